@@ -1,0 +1,115 @@
+"""In-process closed loop of control law (19) on exact double integrators (a test oracle, not the product).
+
+Estimates come from the exact state: the exact closest point of an ellipse to the COM, its normal and
+curvature. Integrated with classical RK4 at a fixed step; the law is evaluated at every RK stage.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.control import Gains, Target, control_law, lyapunov
+from agent.formation import FormationState, state_from_frame, tangent_axes
+
+
+class Ellipse:
+    """Exact ellipse (a along x, b along y, centred at c) for the oracle."""
+
+    def __init__(self, a: float, b: float, center=(0.0, 0.0)):
+        self.a, self.b, self.c = a, b, np.asarray(center, float)
+
+    def closest(self, p):
+        """(point, distance, outward normal, curvature w.r.t. outward normal) for p outside."""
+        a, b = self.a, self.b
+        x, y = p - self.c
+        t = np.arctan2(a * y, b * x)
+        for _ in range(50):
+            ct, st = np.cos(t), np.sin(t)
+            ex, ey = a * ct, b * st
+            dx, dy = -a * st, b * ct
+            ddx, ddy = -ex, -ey
+            g = (ex - x) * dx + (ey - y) * dy
+            h = dx * dx + dy * dy + (ex - x) * ddx + (ey - y) * ddy
+            step = g / h
+            t -= step
+            if abs(step) < 1e-15:
+                break
+        ct, st = np.cos(t), np.sin(t)
+        pt = self.c + np.array([a * ct, b * st])
+        nrm = np.array([b * ct, a * st])
+        nrm /= np.hypot(*nrm)
+        kappa = a * b / (a * a * st * st + b * b * ct * ct) ** 1.5
+        d = float(np.hypot(*(p - pt)))
+        return pt, d, nrm, -kappa
+
+
+def exact_state(curve, r, v, direction) -> FormationState:
+    rc = r.mean(axis=0)
+    pt, _, nrm, kap = curve.closest(rc)
+    axes, kappa = tangent_axes(nrm, kap, direction)
+    return state_from_frame(r, v, pt, axes, kappa)
+
+
+@dataclass
+class LoopResult:
+    t: np.ndarray
+    r: np.ndarray
+    v: np.ndarray
+    V: np.ndarray
+    s: np.ndarray
+    dc: np.ndarray
+    Z: np.ndarray
+    min_pair: float
+    segments: list = field(default_factory=list)
+
+
+def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, record_every=5):
+    """plan: list of (t_start, s0, dc0). Returns LoopResult sampled every record_every steps."""
+    r, v = np.array(r0, float), np.array(v0, float)
+    n = r.shape[0]
+    starts = [p[0] for p in plan]
+
+    def target_at(t):
+        k = int(np.searchsorted(starts, t + 1e-9, side="right")) - 1
+        return Target(np.asarray(plan[k][1], float), float(plan[k][2]))
+
+    def accel(r, v, tgt):
+        st = exact_state(curve, r, v, direction)
+        out = control_law(st, tgt, gains)
+        return out.forces_n @ np.column_stack([axes_of(st, r)]).T if False else _lab_forces(st, out, r, v)
+
+    def _lab_forces(st, out, r, v):
+        rc = r.mean(axis=0)
+        pt, _, nrm, kap = curve.closest(rc)
+        axes, _ = tangent_axes(nrm, kap, direction)
+        return out.forces_n @ axes.T
+
+    steps = int(round(duration / dt))
+    T, R, Vv, VA, S, DC, Zs = [], [], [], [], [], [], []
+    min_pair = np.inf
+    for i in range(steps + 1):
+        t = i * dt
+        tgt = target_at(t)
+        if i % record_every == 0 or i == steps:
+            st = exact_state(curve, r, v, direction)
+            T.append(t); R.append(r.copy()); Vv.append(v.copy())
+            VA.append(lyapunov(st, tgt, gains)); S.append(st.kin.s.copy()); DC.append(st.d_c_m)
+            Zs.append(st.kin.geo.Z)
+        d = r[:, None, :] - r[None, :, :]
+        dist = np.hypot(d[..., 0], d[..., 1])[np.triu_indices(n, 1)]
+        min_pair = min(min_pair, float(dist.min()))
+        if i == steps:
+            break
+        # RK4 on (r, v), target held over the step
+        a1 = _lab_forces(exact_state(curve, r, v, direction), control_law(exact_state(curve, r, v, direction), tgt, gains), r, v)
+        r2, v2 = r + 0.5 * dt * v, v + 0.5 * dt * a1
+        s2 = exact_state(curve, r2, v2, direction); a2 = _lab_forces(s2, control_law(s2, tgt, gains), r2, v2)
+        r3, v3 = r + 0.5 * dt * v2, v + 0.5 * dt * a2
+        s3 = exact_state(curve, r3, v3, direction); a3 = _lab_forces(s3, control_law(s3, tgt, gains), r3, v3)
+        r4, v4 = r + dt * v3, v + dt * a3
+        s4 = exact_state(curve, r4, v4, direction); a4 = _lab_forces(s4, control_law(s4, tgt, gains), r4, v4)
+        r = r + dt / 6 * (v + 2 * v2 + 2 * v3 + v4)
+        v = v + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+    return LoopResult(np.array(T), np.array(R), np.array(Vv), np.array(VA), np.array(S), np.array(DC),
+                      np.array(Zs), min_pair)
