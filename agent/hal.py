@@ -1,0 +1,93 @@
+"""Hardware abstraction for one robot: what the firmware needs from its drivers, nothing more.
+
+A real robot implements :class:`RobotHAL` with its LIDAR driver (scans in the sensor frame), its
+odometer (speed only) and its motor controller (a force in the body frame). The emulator backend
+:class:`EmulatorHAL` implements it over Zenoh against the world process; it subscribes to exactly
+``Keys.agent_subscriptions(k)`` minus peers (which go through the link layer), so ground truth can
+never reach it.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Protocol
+
+from protocol.bus import Bus
+from protocol.codec import Decoded
+from protocol.keys import Keys
+from protocol.messages import ForceCommand, Scan, Speed
+
+
+class RobotHAL(Protocol):
+    def latest_scan(self) -> Scan | None: ...
+    def latest_speed(self) -> Speed | None: ...
+    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> None: ...
+
+
+class EmulatorHAL:
+    """Scan and speed in (latest value), force out, over the world emulator's Zenoh keys.
+
+    Keeps the newest scan and speed (latest-value channels) plus, for lockstep, a condition variable
+    so the firmware can wait for the speed of a given world tick and the scan it announces.
+    """
+
+    def __init__(self, bus: Bus, keys: Keys, robot_id: int):
+        self.robot_id = robot_id
+        self._cond = threading.Condition()
+        self._scan: Scan | None = None
+        self._speed: Speed | None = None
+        self.received = {"scan": 0, "speed": 0}
+        bus.subscribe(keys.scan(robot_id), Scan, self._on_scan)
+        bus.subscribe(keys.speed(robot_id), Speed, self._on_speed)
+        self._cmd = bus.publisher(keys.cmd(robot_id))
+
+    def _on_scan(self, d: Decoded) -> None:
+        if d.msg.robot_id != self.robot_id:
+            return
+        with self._cond:
+            if self._scan is None or d.msg.tick >= self._scan.tick:
+                self._scan = d.msg
+            self.received["scan"] += 1
+            self._cond.notify_all()
+
+    def _on_speed(self, d: Decoded) -> None:
+        if d.msg.robot_id != self.robot_id:
+            return
+        with self._cond:
+            if self._speed is None or d.msg.tick >= self._speed.tick:
+                self._speed = d.msg
+            self.received["speed"] += 1
+            self._cond.notify_all()
+
+    def latest_scan(self) -> Scan | None:
+        with self._cond:
+            return self._scan
+
+    def latest_speed(self) -> Speed | None:
+        with self._cond:
+            return self._speed
+
+    def wait_speed_after(self, tick: int, timeout_s: float) -> Speed | None:
+        """Block until a speed newer than ``tick`` arrives (lockstep tick source); None on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._speed is None or self._speed.tick <= tick:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self._speed
+
+    def wait_scan(self, tick: int, timeout_s: float) -> bool:
+        """Block until the scan of world tick ``tick`` (or newer) is here."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._scan is None or self._scan.tick < tick:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> None:
+        self._cmd.put(ForceCommand(self.robot_id, tick, t_us, (float(force_body_n[0]), float(force_body_n[1])), mode))

@@ -1,0 +1,362 @@
+"""The agent firmware process: one per robot.
+
+Shell around the pure cores: the HAL brings scans and speeds, the link layer brings peers' Algorithm-1
+messages, the task table runs sensor → estimator → peer → control → telemetry at their rates, the
+supervisor decides whether the control output may reach the motors.
+
+Time base. Under lockstep the world's Speed message of tick k *is* the clock: the firmware waits for it,
+waits (with a deadline) for the scan it announces and for every live peer's message of tick k−1, runs the
+due tasks at t = k·Δt and answers with the command of tick k (the world waits for it). In real time the
+scheduler runs on the local monotonic clock and reads the newest inputs; sample times still come from
+the world's timestamps (a synchronised clock, as PTP would give a real robot).
+
+Parameters come in as :class:`AgentParams`, which holds nothing lab-frame: no initial positions, no
+sensor headings, no obstacle geometry.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.control import Gains, Target, control_law, lyapunov
+from agent.estimator import Estimate, EstimatorConfig, FormationEstimator, PeerCandidate
+from agent.hal import EmulatorHAL
+from agent.supervisor import ACTIVE, STOPPED, WAIT, Inputs, Supervisor
+from agent.tasks import Scheduler, task_table
+from protocol.bus import Bus
+from protocol.codec import Decoded
+from protocol.keys import Keys
+from protocol.link import LinkModel, LinkReceiver
+from protocol.messages import PeerObservation, RunControl, Telemetry
+
+log = logging.getLogger("shoreline.agent")
+
+LOCKSTEP_INPUT_DEADLINE_S = 5.0   # how long a lockstep tick waits for a scan or a peer before going on
+READY_HELLO_PERIOD_S = 0.1
+
+
+@dataclass(frozen=True)
+class AgentParams:
+    """Everything the firmware is configured with (robot frame / formation level only)."""
+
+    run_id: str
+    robot_id: int
+    n_robots: int
+    radius_m: float
+    direction: int                      # +1 ccw, −1 cw round the obstacle
+    clock: str                          # "lockstep" | "realtime"
+    tick_hz: float
+    sensor_hz: float
+    estimator_hz: float
+    peer_hz: float
+    control_hz: float
+    telemetry_hz: float
+    diff_window: int
+    peer_timeout_s: float
+    scan_timeout_s: float
+    gains: Gains
+    plan: tuple[tuple[float, tuple[float, ...], float], ...]   # (t_start_s, s⁰, d⁰)
+    link_delay_s: float = 0.0
+    link_jitter_s: float = 0.0
+    link_loss: float = 0.0
+    seed: int = 0
+    max_force_n: float = 50.0           # actuator saturation (norm), N
+    diff_order: int = 2
+
+    def target_at(self, t_s: float) -> tuple[int, Target]:
+        idx = 0
+        for i, (ts, _, _) in enumerate(self.plan):
+            if ts <= t_s + 1e-9:
+                idx = i
+        _, s0, d0 = self.plan[idx]
+        return idx, Target(np.asarray(s0, dtype=float), float(d0))
+
+
+@dataclass
+class _PeerInbox:
+    latest: dict[int, PeerCandidate] = field(default_factory=dict)
+    latest_tick: dict[int, int] = field(default_factory=dict)
+
+
+class Firmware:
+    def __init__(self, p: AgentParams, bus: Bus):
+        self.p = p
+        self.bus = bus
+        self.keys = Keys(p.run_id)
+        self.me = p.robot_id
+        self.hal = EmulatorHAL(bus, self.keys, self.me)
+        self.estimator = FormationEstimator(EstimatorConfig(
+            robot_id=self.me, n_robots=p.n_robots, radius_m=p.radius_m, direction=p.direction,
+            diff_window=p.diff_window, diff_order=p.diff_order, peer_timeout_us=int(p.peer_timeout_s * 1e6)))
+        t_us = int(p.scan_timeout_s * 1e6)
+        self.sup = Supervisor(scan_timeout_us=t_us, speed_timeout_us=t_us, estimate_timeout_us=t_us)
+        self.sched = Scheduler(task_table(p.sensor_hz, p.estimator_hz, p.peer_hz, p.control_hz, p.telemetry_hz), {
+            "sensor": self._task_sensor, "estimator": self._task_estimator, "peer": self._task_peer,
+            "control": self._task_control, "telemetry": self._task_telemetry})
+        self.link = LinkReceiver(LinkModel(p.link_delay_s, p.link_jitter_s, p.link_loss, p.seed), self.me,
+                                 clock=p.clock, tick_hz=p.tick_hz)
+        self._link_lock = threading.Lock()
+        self.inbox = _PeerInbox()
+        self.heard: dict[int, int] = {}          # peer → newest tick seen arriving (before the link model)
+        self._heard_cond = threading.Condition()
+        self.stop_event = threading.Event()
+        self.started = False
+        self.world_seen = False
+        self.counters = {"late_scan": 0, "late_peer": 0, "est_fail": 0, "lyapunov_increase": 0, "ticks": 0}
+        self.est_status: dict[str, int] = {}
+        # latest inputs/outputs
+        self.scan = None
+        self.speed = None
+        self._scan_tick_done = -1
+        self.est: Estimate | None = None
+        self.last_ok_us: int | None = None
+        self.force_body = (0.0, 0.0)
+        self.tick = -1
+        self.now_us = 0
+        self._v_prev: tuple[int, float] | None = None
+        self.v_a = float("nan")
+        self._peer_pub = bus.publisher(self.keys.peer(self.me))
+        self._tel_pub = bus.publisher(self.keys.telemetry(self.me))
+        self.live = bus.liveliness(self.keys.alive_all)
+        bus.subscribe(self.keys.peer_all, PeerObservation, self._on_peer)
+        bus.subscribe(self.keys.control, RunControl, self._on_control)
+
+    # -- inputs (zenoh callback threads: store only) -------------------------------------------
+    def _on_peer(self, d: Decoded) -> None:
+        m: PeerObservation = d.msg
+        src = m.robot_id
+        if src == self.me or src >= self.p.n_robots:
+            return
+        with self._heard_cond:
+            self.heard[src] = max(self.heard.get(src, -10), m.tick)
+            self._heard_cond.notify_all()
+        if m.tick < 0:
+            return  # a readiness hello
+        sent = m.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
+        with self._link_lock:
+            self.link.offer(src, d.seq, sent, m)
+
+    def _on_control(self, d: Decoded) -> None:
+        if d.msg.command == "stop":
+            self.stop_event.set()
+
+    def _alive(self, key: str, live: set[str]) -> bool:
+        return key in live
+
+    def world_alive(self) -> bool:
+        return self._alive(self.keys.alive_world, self.live.snapshot())
+
+    def peers_alive(self) -> list[int]:
+        live = self.live.snapshot()
+        return [j for j in range(self.p.n_robots) if j != self.me and self.keys.alive_agent(j) in live]
+
+    # -- tasks ---------------------------------------------------------------------------------
+    def _task_sensor(self, now_us: int) -> None:
+        self.scan = self.hal.latest_scan()
+        self.speed = self.hal.latest_speed()
+
+    def _drain_link(self) -> None:
+        now = self.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
+        with self._link_lock:
+            due = self.link.pop_due(now)
+        for src, _, m in due:
+            if m.tick <= self.inbox.latest_tick.get(src, -1):
+                continue
+            self.inbox.latest_tick[src] = m.tick
+            valid = m.valid and self.me in m.beta_rad and self.me in m.normal_rad
+            self.inbox.latest[src] = PeerCandidate(
+                robot_id=src, t_us=m.t_us, valid=valid, occluded=m.occluded, d_min_m=m.d_min_m, range_m=m.range_m,
+                beta_rad=m.beta_rad.get(self.me, 0.0), normal_rad=m.normal_rad.get(self.me, 0.0),
+                curvature_1_m=m.curvature_1_m)
+
+    def _task_estimator(self, now_us: int) -> None:
+        self._drain_link()
+        sc = self.scan
+        if sc is None or sc.tick == self._scan_tick_done:
+            return
+        self._scan_tick_done = sc.tick
+        speed = self.speed.speed_m_s if self.speed is not None else None
+        est = self.estimator.update(sc.t_us, sc.ranges_m.astype(float), sc.labels.astype(int), sc.angle_min_rad,
+                                    sc.angle_increment_rad, speed, self.inbox.latest)
+        self.est = est
+        if est.status == "ok":
+            self.last_ok_us = now_us
+        else:
+            self.est_status[est.status] = self.est_status.get(est.status, 0) + 1
+            if est.status != "warming":
+                self.counters["est_fail"] += 1
+
+    def _task_peer(self, now_us: int) -> None:
+        est = self.est
+        f = self.estimator.peer_fields(est) if est is not None else self.estimator.peer_fields(
+            Estimate(now_us, "none"))
+        tick = self.tick
+        t_us = est.t_us if est is not None else now_us
+        self._peer_pub.put(PeerObservation(robot_id=self.me, tick=tick, t_us=t_us, **f))
+
+    def _supervise(self, now_us: int) -> str:
+        last_scan = self.scan.t_us if self.scan is not None else None
+        last_speed = self.speed.t_us if self.speed is not None else None
+        mode = self.sup.step(Inputs(now_us=now_us, world_alive=self.world_alive() or self.p.clock == "lockstep",
+                                    peers_alive=True, ticking=self.tick >= 0, stop=self.stop_event.is_set(),
+                                    last_scan_us=last_scan, last_speed_us=last_speed,
+                                    last_estimate_ok_us=self.last_ok_us))
+        while self.sup.events:
+            t, a, b, why = self.sup.events.pop(0)
+            log.info("t=%.3f mode %s -> %s (%s)", t * 1e-6, a, b, why)
+        return mode
+
+    def _task_control(self, now_us: int) -> None:
+        mode = self._supervise(now_us)
+        est = self.est
+        if mode != ACTIVE or est is None or est.state is None:
+            self.force_body = (0.0, 0.0)
+            return
+        seg, target = self.p.target_at(now_us * 1e-6)
+        out = control_law(est.state, target, self.p.gains)
+        f_body = est.axes_body @ out.forces_n[self.me]
+        norm = float(np.hypot(*f_body))
+        if not np.isfinite(norm):
+            f_body, norm = np.zeros(2), 0.0
+        if norm > self.p.max_force_n:
+            f_body = f_body * (self.p.max_force_n / norm)
+        self.force_body = (float(f_body[0]), float(f_body[1]))
+        v = lyapunov(est.state, target, self.p.gains)
+        if self._v_prev is not None and self._v_prev[0] == seg and v > self._v_prev[1] + 1e-3 * max(1.0, abs(v)):
+            self.counters["lyapunov_increase"] += 1
+        self._v_prev = (seg, v)
+        self.v_a = v
+
+    def _task_telemetry(self, now_us: int) -> None:
+        est = self.est
+        e: dict = {"V_A": self.v_a if np.isfinite(self.v_a) else -1.0}
+        if est is not None and est.state is not None:
+            st = est.state
+            e.update(s=list(map(float, st.kin.s)), s_dot=list(map(float, st.kin.s_dot)), d_c=st.d_c_m,
+                     phi_c=st.phi_c_rad, kappa_c=st.kappa_1_m, gamma_c=st.gamma_c_m_s, omega=st.kin.omega,
+                     upsilon=st.kin.upsilon, sigma_dot=est.sigma_dot_m_s, source=float(est.source),
+                     d_own=est.own_distance_m if np.isfinite(est.own_distance_m) else -1.0)
+        counters = dict(self.counters)
+        counters.update({f"est_{k}": v for k, v in self.est_status.items()})
+        counters.update({f"link_{k}": v for k, v in self.link.counters.items()})
+        counters["rejected"] = self.bus.rejected_total()
+        self._tel_pub.put(Telemetry(robot_id=self.me, tick=self.tick, t_us=now_us, mode=self.sup.mode,
+                                    estimates=e, loops=self.sched.stats(), counters=counters))
+
+    # -- boot: wait for world and peers ----------------------------------------------------------
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Say hello until the world is alive and every peer has been heard directly, then declare this
+        agent's liveliness token: the token means "ready", and the launcher starts the run when all are."""
+        deadline = time.monotonic() + timeout_s
+        peers = [j for j in range(self.p.n_robots) if j != self.me]
+        hello = self.estimator.peer_fields(Estimate(0, "none"))
+        declared = False
+        while not self.stop_event.is_set():
+            self._peer_pub.put(PeerObservation(robot_id=self.me, tick=-1, t_us=0, **hello))
+            if not declared and self.world_alive() and all(j in self.heard for j in peers):
+                self.bus.token(self.keys.alive_agent(self.me))
+                declared = True
+            if declared and len(self.peers_alive()) == len(peers):
+                return True  # every peer heard everyone: the mesh is complete
+            if time.monotonic() > deadline:
+                return False
+            self.stop_event.wait(READY_HELLO_PERIOD_S)
+        return False
+
+    # -- main loops ------------------------------------------------------------------------------
+    def _wait_peers(self, tick: int) -> None:
+        period = max(1, int(round(self.p.tick_hz / self.p.peer_hz)))
+        expect = ((tick - 1) // period) * period
+        if expect < 0:
+            return
+        deadline = time.monotonic() + LOCKSTEP_INPUT_DEADLINE_S
+        with self._heard_cond:
+            while True:
+                live = self.peers_alive()
+                missing = [j for j in live if self.heard.get(j, -10) < expect]
+                if not missing:
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.counters["late_peer"] += 1
+                    log.warning("tick %d: no message of tick %d from peers %s within %.1f s", tick, expect, missing,
+                                LOCKSTEP_INPUT_DEADLINE_S)
+                    return
+                self._heard_cond.wait(min(left, 0.05))
+
+    def run_lockstep(self) -> None:
+        last = -1
+        while not self.stop_event.is_set():
+            sp = self.hal.wait_speed_after(last, 0.5)
+            if sp is None:
+                if self.world_seen and not self.world_alive():
+                    log.info("world gone; stopping")
+                    break
+                continue
+            self.world_seen = True
+            if sp.tick != last + 1 and last >= 0:
+                log.warning("lockstep: tick jumped %d -> %d", last, sp.tick)
+            last = sp.tick
+            self.tick, self.now_us = sp.tick, sp.t_us
+            if sp.scan_tick == sp.tick and not self.hal.wait_scan(sp.tick, LOCKSTEP_INPUT_DEADLINE_S):
+                self.counters["late_scan"] += 1
+            self._wait_peers(sp.tick)
+            self.sched.run_due(sp.t_us)
+            self.hal.actuate(sp.tick, sp.t_us, self.force_body, self.sup.mode)
+            self.counters["ticks"] += 1
+
+    def run_realtime(self) -> None:
+        t0 = time.monotonic_ns() // 1000
+        while not self.stop_event.is_set():
+            sp = self.hal.latest_speed()
+            if sp is not None:
+                self.world_seen = True
+                self.tick = sp.tick
+            elif self.world_seen and not self.world_alive():
+                break
+            if self.world_seen and not self.world_alive():
+                log.info("world gone; stopping")
+                break
+            now = time.monotonic_ns() // 1000 - t0
+            ran = self.sched.run_due(now)
+            if "control" in ran and sp is not None:
+                self.hal.actuate(sp.tick, sp.t_us, self.force_body, self.sup.mode)
+                self.counters["ticks"] += 1
+            wait_us = self.sched.next_due_us() - (time.monotonic_ns() // 1000 - t0)
+            if wait_us > 0:
+                self.stop_event.wait(wait_us * 1e-6)
+
+    def run(self, ready_timeout_s: float = 60.0) -> int:
+        if not self.wait_ready(ready_timeout_s):
+            if self.stop_event.is_set():
+                return 0
+            log.error("world or peers not ready within %.0f s (alive: %s, heard: %s)", ready_timeout_s,
+                      sorted(self.live.snapshot()), sorted(self.heard))
+            return 1
+        log.info("ready: world and %d peers", len(self.peers_alive()))
+        if self.p.clock == "lockstep":
+            self.run_lockstep()
+        else:
+            self.run_realtime()
+        log.info("stopped at tick %d; loops %s; counters %s", self.tick, self.sched.stats(), self.counters)
+        return 0
+
+
+def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0) -> int:
+    """Open the session, run the firmware until stop, close everything in the main flow."""
+    bus = Bus(config, f"agent/{p.robot_id}")
+    fw = None
+    try:
+        fw = Firmware(p, bus)
+        prev = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            prev[sig] = signal.signal(sig, lambda *_: fw.stop_event.set())
+        return fw.run(ready_timeout_s)
+    finally:
+        bus.close()

@@ -1,0 +1,469 @@
+"""Perception from one 360° range scan (paper Algorithm 1, steps 1 and 3–5, 10).
+
+Pure numpy core: no I/O, no clock. Every vector here is in the robot's own *body* (sensor) frame:
+origin at the robot centre (where the sensor sits), x-axis at an angle the robot does not know.
+Nothing here ever sees a lab-frame position.
+
+Scan convention (DESIGN.md): ray ``m`` of ``M`` has bearing ``angle_min_rad + m * angle_increment_rad``;
+``ranges_m[m]`` is ``inf`` for no return; ``labels[m]`` is ``-1`` (no return), ``-2`` (boundary) or
+``k >= 0`` (robot ``k``). A full scan (``M * angle_increment_rad == 2π``) wraps: ray ``M-1`` is the
+neighbour of ray ``0``; both routines below handle that seam.
+
+* :func:`locate_robots` — step 1: the centre ``R_ji`` of every robot seen, by a least-squares fit of a
+  circle of known radius to its hit rays (sub-ray accuracy).
+* :func:`closest_boundary_point` — steps 3–5 and 10: discrete minimum of ``|R_I(α) − query|`` over
+  the boundary rays (eq. 2), then a local polynomial fit of the boundary around it giving the exact
+  closest point of the fitted curve, the outward normal and the signed curvature κ.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+TWO_PI = 2.0 * np.pi
+E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
+
+LABEL_NO_RETURN = -1
+LABEL_BOUNDARY = -2
+
+# Fit-window defaults (see closest_boundary_point).
+HALF_WINDOW_RAYS = 6.0   # half-width of the fit window, in ray spacings (range × increment) at the minimum
+MIN_HALF_WINDOW_RAYS = 3.5  # ... but never below this many ray spacings (keeps ≥ 7 points: a cubic)
+NOISE_SLOPE_STD = 0.01  # with range noise σ the window is widened until the slope std is ~ this (rad)
+MAX_TURN_RAD = 0.35      # the window is shrunk so that the tangent turns at most this much over a half-window
+JUMP_FACTOR = 8.0        # consecutive boundary hits further apart than this × (range × increment) are not contiguous
+MIN_POINTS = 5           # fewer usable boundary points than this → no fix
+
+
+def _bearings(n_rays: int, angle_min_rad: float, angle_increment_rad: float) -> NDArray[np.float64]:
+    return angle_min_rad + angle_increment_rad * np.arange(n_rays, dtype=float)
+
+
+def _is_full_circle(n_rays: int, angle_increment_rad: float) -> bool:
+    return abs(abs(n_rays * angle_increment_rad) - TWO_PI) < 1e-6 * TWO_PI
+
+
+def scan_points(
+    ranges_m: NDArray[np.floating],
+    labels: NDArray[np.integer],
+    angle_min_rad: float,
+    angle_increment_rad: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Hit points of a scan in the body frame (Algorithm 1, step 3: ``R_I(α)`` for every ray α).
+
+    Returns ``(points_m, bearings_rad)``: ``points_m`` (M, 2) in metres, body frame, ``nan`` rows where
+    there is no return (non-finite range or label −1); ``bearings_rad`` (M,) the ray bearings.
+    """
+    r = np.asarray(ranges_m, dtype=float)
+    lab = np.asarray(labels)
+    if r.shape != lab.shape or r.ndim != 1:
+        raise ValueError(f"ranges_m {r.shape} and labels {lab.shape} must be equal 1-D shapes")
+    bearings = _bearings(r.size, angle_min_rad, angle_increment_rad)
+    ok = np.isfinite(r) & (lab != LABEL_NO_RETURN)
+    pts = np.full((r.size, 2), np.nan)
+    pts[ok, 0] = r[ok] * np.cos(bearings[ok])
+    pts[ok, 1] = r[ok] * np.sin(bearings[ok])
+    return pts, bearings
+
+
+# --------------------------------------------------------------------------------------------
+# Step 1: other robots' centres
+# --------------------------------------------------------------------------------------------
+
+def _circle_geometric_gn(
+    pts: NDArray[np.float64], c0: NDArray[np.float64], radius_m: float, iters: int = 30
+) -> NDArray[np.float64]:
+    """Gauss–Newton on the centre c minimising Σ (|P_m − c| − ρ)² (point-to-circle residuals)."""
+    c = c0.copy()
+    for _ in range(iters):
+        diff = pts - c
+        dist = np.hypot(diff[:, 0], diff[:, 1])
+        dist = np.maximum(dist, 1e-12)
+        res = dist - radius_m
+        jac = -diff / dist[:, None]          # ∂res/∂c
+        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        c = c + step
+        if np.hypot(*step) < 1e-14 * (1.0 + np.hypot(*c)):
+            break
+    return c
+
+
+def _ray_model(
+    u: NDArray[np.float64], c: NDArray[np.float64], radius_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Predicted range of each unit ray ``u`` to the circle (c, ρ), its gradient wrt c, and hit mask.
+
+    t(c) = u·c − √(ρ² − (u×c)²); ∂t/∂c = u + (u×c)/√(…) · E u. Missing rays get the closest-approach
+    range u·c (continuous at tangency) and hit = False.
+    """
+    along = u @ c
+    perp = u[:, 0] * c[1] - u[:, 1] * c[0]
+    disc = radius_m**2 - perp**2
+    hit = disc > 0.0
+    s = np.sqrt(np.maximum(disc, 0.0))
+    t = along - s
+    s_eff = np.maximum(s, 0.05 * radius_m)   # bounded gradient near grazing
+    eu = u @ E.T
+    grad = u + (perp / s_eff)[:, None] * eu
+    return t, grad, hit
+
+
+def _fit_one_robot(
+    r: NDArray[np.float64], u: NDArray[np.float64], radius_m: float
+) -> NDArray[np.float64]:
+    """Centre of a disc of known radius from its hit rays (ranges ``r``, unit directions ``u``)."""
+    if r.size == 1:
+        return (r[0] + radius_m) * u[0]
+    mean_dir = u.sum(axis=0)                 # vector mean: no seam at 0/2π
+    norm = np.hypot(*mean_dir)
+    mean_dir = mean_dir / norm if norm > 1e-12 else u[np.argmin(r)]
+    c = (r.min() + radius_m) * mean_dir
+    pts = r[:, None] * u
+    c = _circle_geometric_gn(pts, c, radius_m)
+    # Polish with the ray/circle intersection model: the ML estimate under Gaussian *range* noise.
+    # Levenberg–Marquardt style: only steps that keep every ray on the disc and lower the cost.
+    t, grad, hit = _ray_model(u, c, radius_m)
+    if not hit.all():
+        return c
+    cost = float(np.sum((r - t) ** 2))
+    lam = 1e-6
+    for _ in range(30):
+        jtj = grad.T @ grad
+        g = grad.T @ (r - t)
+        try:
+            step = np.linalg.solve(jtj + lam * np.trace(jtj) * np.eye(2), g)
+        except np.linalg.LinAlgError:
+            break
+        t_new, grad_new, hit_new = _ray_model(u, c + step, radius_m)
+        cost_new = float(np.sum((r - t_new) ** 2))
+        if hit_new.all() and cost_new <= cost:
+            converged = np.hypot(*step) < 1e-14 * (1.0 + np.hypot(*c))
+            c, t, grad, cost = c + step, t_new, grad_new, cost_new
+            lam = max(lam * 0.3, 1e-12)
+            if converged:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e6:
+                break
+    return c
+
+
+def locate_robots(
+    ranges_m: NDArray[np.floating],
+    labels: NDArray[np.integer],
+    angle_min_rad: float,
+    angle_increment_rad: float,
+    radius_m: float = 0.1,
+) -> dict[int, NDArray[np.float64]]:
+    """Centre of every robot seen in the scan (Algorithm 1, step 1: ``R_ji``), body frame, metres.
+
+    Robots are discs of known radius ``radius_m`` (m). For each label k ≥ 0 the centre is fitted to
+    all rays hitting robot k: Gauss–Newton on the point-to-circle distance, started from the mean
+    hit direction at (min range + radius), then polished by least squares on the *ranges* with the
+    exact ray/circle intersection model (the maximum-likelihood fit under Gaussian range noise).
+    Noise-free the centre is exact to round-off. The mean direction is a vector mean, so a robot
+    straddling the 0/2π seam (rays 0… and …M−1) needs no special case. A robot hit by a single ray
+    is put at range + radius along that ray (exact only if the ray passes through its centre).
+    """
+    r = np.asarray(ranges_m, dtype=float)
+    lab = np.asarray(labels)
+    bearings = _bearings(r.size, angle_min_rad, angle_increment_rad)
+    out: dict[int, NDArray[np.float64]] = {}
+    seen = (lab >= 0) & np.isfinite(r)
+    for k in np.unique(lab[seen]):
+        sel = seen & (lab == k)
+        u = np.column_stack((np.cos(bearings[sel]), np.sin(bearings[sel])))
+        out[int(k)] = _fit_one_robot(r[sel], u, radius_m)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Steps 3–5 and 10: closest boundary point, normal, curvature
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BoundaryFix:
+    """The boundary's closest point to a query point, with its local differential geometry.
+
+    All vectors in the body frame.
+
+    * ``point_m`` (2,): closest point ``R_o`` of the fitted boundary to the query point (m).
+    * ``distance_m``: ``|query − point_m|`` (m) — ``d_min`` of eq. (2), refined.
+    * ``normal`` (2,): unit normal ``y_o`` at ``point_m``, pointing from the boundary toward the query.
+      The tangent ``x_o = −E·normal`` makes ``(x_o, y_o)`` right-handed.
+    * ``curvature_1_m``: signed curvature κ (1/m) relative to ``normal``: in the frame (x_o, y_o) the
+      boundary is y ≈ ½ κ x². A convex obstacle seen from outside has κ < 0 (−1/R for a circle of
+      radius R); a concave stretch (bay) has κ > 0. With this sign the paper's "1 ± |κ| d" is
+      ``1 − κ d`` (PAPER-NOTES.md).
+    * ``occluded``: the boundary is hidden (by a robot, a no-return ray, or a depth jump) next to the
+      discrete minimum or inside the fit window on either side: the fix may be biased, and the true
+      closest point may lie in the hidden part.
+    * ``n_points``: boundary points in the final fit.
+    * ``ray_index``: index of the discrete minimum ray ``α_min`` of eq. (2).
+    """
+
+    point_m: NDArray[np.float64]
+    distance_m: float
+    normal: NDArray[np.float64]
+    curvature_1_m: float
+    occluded: bool
+    n_points: int
+    ray_index: int
+
+
+def _contiguous_run(
+    is_b: NDArray[np.bool_],
+    pts: NDArray[np.float64],
+    m0: int,
+    max_arc_m: float,
+    jump_m: NDArray[np.float64],
+    wraps: bool,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], bool, bool]:
+    """Ray indices of the boundary run through ``m0``, in ray order, out to arc length ``max_arc_m``.
+
+    Returns ``(indices, signed_arc_m, blocked_before, blocked_after)``; ``blocked_*`` is True when the
+    run on that side ended on a non-boundary ray, a depth jump or the end of a partial scan, before
+    reaching ``max_arc_m``.
+    """
+    m_total = is_b.size
+    sides: list[tuple[list[int], list[float], bool]] = []
+    for step in (-1, +1):
+        idx: list[int] = []
+        arc: list[float] = []
+        s = 0.0
+        prev = m0
+        blocked = False
+        for _ in range(1, m_total):
+            nxt = prev + step
+            if wraps:
+                nxt %= m_total
+            elif not 0 <= nxt < m_total:
+                blocked = True
+                break
+            if nxt == m0:
+                break
+            if not is_b[nxt]:
+                blocked = True
+                break
+            chord = float(np.hypot(*(pts[nxt] - pts[prev])))
+            if chord > max(jump_m[nxt], jump_m[prev]):
+                blocked = True
+                break
+            s += chord
+            idx.append(nxt)
+            arc.append(s * step)
+            prev = nxt
+            if s > max_arc_m:
+                break
+        sides.append((idx, arc, blocked))
+    before, after = sides
+    indices = np.array(before[0][::-1] + [m0] + after[0], dtype=np.int64)
+    arcs = np.array(before[1][::-1] + [0.0] + after[1])
+    return indices, arcs, before[2], after[2]
+
+
+def _closest_on_poly(
+    coef: NDArray[np.float64], scale: float, q: NDArray[np.float64], lo: float, hi: float
+) -> float:
+    """x in [lo, hi] minimising (x − qx)² + (y(x) − qy)² for y(x) = Σ coef_k (x/scale)^k."""
+    p = np.polynomial.Polynomial(coef)
+    dp, ddp = p.deriv(1), p.deriv(2)
+
+    def y(x):
+        return p(x / scale)
+
+    def y1(x):
+        return dp(x / scale) / scale
+
+    def y2(x):
+        return ddp(x / scale) / scale**2
+
+    grid = np.linspace(lo, hi, 65)
+    f = (grid - q[0]) ** 2 + (y(grid) - q[1]) ** 2
+    x = float(grid[np.argmin(f)])
+    for _ in range(30):
+        g = (x - q[0]) + (y(x) - q[1]) * y1(x)
+        h = 1.0 + y1(x) ** 2 + (y(x) - q[1]) * y2(x)
+        if h <= 0.0:
+            break  # query beyond the centre of curvature: keep the grid minimum
+        x_new = min(max(x - g / h, lo), hi)
+        if abs(x_new - x) < 1e-15 * (1.0 + abs(x)):
+            x = x_new
+            break
+        x = x_new
+    return x
+
+
+def _fit_local(
+    pts_w: NDArray[np.float64],
+    origin: NDArray[np.float64],
+    ey: NDArray[np.float64],
+    query: NDArray[np.float64],
+    half_m: float,
+    extent: float,
+    max_degree: int = 3,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """Fit y(x) in the local frame (x along −E·ey, y along ey, origin ``origin``) and solve.
+
+    Returns (point, unit normal toward the query, signed curvature), body frame.
+    """
+    ex = np.array([ey[1], -ey[0]])                   # ey = E ex
+    rel = pts_w - origin
+    x = rel @ ex
+    y = rel @ ey
+    n = x.size
+    deg = min(max_degree, 3 if n >= 7 else 2)
+    scale = max(half_m, 1e-9)
+    vander = np.vander(x / scale, deg + 1, increasing=True)
+    coef, *_ = np.linalg.lstsq(vander, y, rcond=None)
+    q = np.array([(query - origin) @ ex, (query - origin) @ ey])
+    lo = float(x.min()) - extent
+    hi = float(x.max()) + extent
+    xs = _closest_on_poly(coef, scale, q, lo, hi)
+    p = np.polynomial.Polynomial(coef)
+    ys = float(p(xs / scale))
+    y1 = float(p.deriv(1)(xs / scale) / scale)
+    y2 = float(p.deriv(2)(xs / scale) / scale**2)
+    norm = np.sqrt(1.0 + y1 * y1)
+    n_loc = np.array([-y1, 1.0]) / norm               # +y side: toward the query
+    kappa = y2 / norm**3
+    point = origin + xs * ex + ys * ey
+    normal = n_loc[0] * ex + n_loc[1] * ey
+    # Orient toward the query (the provisional frame already does, unless the query is on the curve).
+    if (query - point) @ normal < 0.0 and np.hypot(*(query - point)) > 1e-9:
+        normal, kappa = -normal, -kappa
+    return point, normal, float(kappa)
+
+
+def closest_boundary_point(
+    points_m: NDArray[np.floating],
+    labels: NDArray[np.integer],
+    query_m: NDArray[np.floating],
+    window_m: float | None = None,
+    *,
+    angle_increment_rad: float | None = None,
+    full_circle: bool | None = None,
+    min_points: int = MIN_POINTS,
+    range_noise_m: float = 0.0,
+) -> BoundaryFix | None:
+    """Closest boundary point to ``query_m`` with normal and curvature (Algorithm 1, steps 3–5, 10).
+
+    ``points_m`` (M, 2): the scan's hit points in ray order, body frame (from :func:`scan_points`);
+    ``labels`` (M,): the scan labels; ``query_m`` (2,): body-frame query point — the COM estimate
+    ``R_ic`` for d_c, or the origin for the robot's own closest point d_i (:func:`own_closest_point`).
+
+    1. Steps 4–5 / eq. (2): among boundary-labelled hits (robot hits never count) the discrete minimum
+       ``α_min`` of ``|R_I(α) − query|``.
+    2. The boundary run through α_min: boundary hits contiguous in ray order with it (across the 0/2π
+       seam for a full scan), cut at non-boundary rays and at depth jumps (consecutive hits more than
+       ``JUMP_FACTOR`` × range × increment apart: another part of a non-convex curve).
+    3. Step 10: in a local frame (x along the provisional tangent, y along the provisional normal
+       toward the query) least squares y = a + b x + c x² (+ d x³ with ≥ 7 points) over the run
+       points with |x| ≤ h (≈ arc length for a window this short; an arc-length guard stops a run
+       that curls back from re-entering). h = ``window_m / 2`` if given, else ``HALF_WINDOW_RAYS``
+       ray spacings Δ = range(α_min) × increment, shrunk (not below ``MIN_HALF_WINDOW_RAYS`` Δ)
+       so the tangent turns ≤ ``MAX_TURN_RAD`` over a half-window. The closest point of the fitted
+       curve to the query (Newton on x) gives the point, the normal (−y′, 1)/√(1+y′²) and
+       κ = y″/(1+y′²)^{3/2}; the fit is then repeated once in the frame of that point so that the
+       window is centred on the true closest point, not on the nearest ray.
+
+    ``range_noise_m`` (σ of the range noise, m; 0 = noise-free): when > 0 the default window is
+    widened until the slope std of the fit is ~``NOISE_SLOPE_STD`` and the fit is quadratic (the
+    cubic term mostly adds variance). ``angle_increment_rad`` defaults to 2π/M and ``full_circle``
+    (does ray M−1 neighbour ray 0?) to True when M × increment = 2π. Returns None when fewer than
+    ``min_points`` boundary points are usable.
+    """
+    pts = np.asarray(points_m, dtype=float)
+    lab = np.asarray(labels)
+    q = np.asarray(query_m, dtype=float).reshape(2)
+    m_total = pts.shape[0]
+    inc = TWO_PI / m_total if angle_increment_rad is None else abs(float(angle_increment_rad))
+    wraps = _is_full_circle(m_total, inc) if full_circle is None else bool(full_circle)
+
+    is_b = (lab == LABEL_BOUNDARY) & np.all(np.isfinite(pts), axis=1)
+    if np.count_nonzero(is_b) < min_points:
+        return None
+    dist = np.full(m_total, np.inf)
+    dist[is_b] = np.hypot(pts[is_b, 0] - q[0], pts[is_b, 1] - q[1])
+    m0 = int(np.argmin(dist))
+
+    ranges = np.hypot(pts[:, 0], pts[:, 1])
+    spacing = np.where(is_b, ranges * inc, np.inf)       # ray spacing at each hit's range (m)
+    jump_m = JUMP_FACTOR * spacing
+    if window_m is not None:
+        half = 0.5 * float(window_m)
+    else:
+        half = HALF_WINDOW_RAYS * spacing[m0]
+        if range_noise_m > 0.0:
+            # slope std of a quadratic fit ≈ σ √(1.5 Δ / h³): widen until it is ≤ NOISE_SLOPE_STD
+            half = max(half, (1.5 * spacing[m0] * range_noise_m**2 / NOISE_SLOPE_STD**2) ** (1.0 / 3.0))
+    max_degree = 2 if range_noise_m > 0.0 else 3
+
+    run, arc, blocked_lo, blocked_hi = _contiguous_run(is_b, pts, m0, 2.0 * half + 4.0 * spacing[m0],
+                                                       jump_m, wraps)
+    if run.size < min_points:
+        return None
+    run_pts = pts[run]
+
+    # Provisional frame at the discrete minimum.
+    origin = pts[m0]
+    to_q = q - origin
+    d0 = float(np.hypot(*to_q))
+    ey = to_q / d0 if d0 > 1e-9 * (1.0 + ranges[m0]) else -origin / ranges[m0]
+
+    point, normal, kappa, used = origin, ey, 0.0, 0
+    arc_c = 0.0
+    for _pass in range(2):
+        # Pass 1: frame at the discrete minimum; pass 2: frame at the refined point, so that the
+        # window is centred on the closest point rather than on the nearest ray.
+        tangent = np.array([ey[1], -ey[0]])
+        along_all = (run_pts - origin) @ tangent             # tangent coordinate (m)
+        for _shrink in range(3):
+            # arc-length guard: a run that curls back cannot re-enter the window
+            along = np.where(np.abs(arc - arc_c) <= 2.0 * half + spacing[m0], along_all, np.inf)
+            sel = np.abs(along) <= half
+            if np.count_nonzero(sel) < min_points:
+                # oblique or sparse hits: take the min_points run points nearest the centre
+                sel = np.zeros(run.size, dtype=bool)
+                sel[np.argsort(np.abs(along))[:min_points]] = True
+            point, normal, kappa = _fit_local(run_pts[sel], origin, ey, q, half, spacing[m0],
+                                              max_degree)
+            used = int(np.count_nonzero(sel))
+            if window_m is not None or range_noise_m > 0.0 or abs(kappa) * half <= MAX_TURN_RAD:
+                break
+            new_half = max(MAX_TURN_RAD / abs(kappa), MIN_HALF_WINDOW_RAYS * spacing[m0])
+            if new_half >= half:
+                break
+            half = new_half
+        origin, ey = point, normal
+        arc_c = float(arc[np.argmin(np.hypot(*(run_pts - point).T))])
+
+    # Occlusion: the run was cut (robot, no return, depth jump) within a half-window of the fix.
+    ex = np.array([normal[1], -normal[0]])
+    x_run = (run_pts - point) @ ex
+    x_lo_end, x_hi_end = x_run[0], x_run[-1]
+    occluded = (blocked_lo and abs(x_lo_end) < half) or (blocked_hi and abs(x_hi_end) < half)
+    distance = float(np.hypot(*(q - point)))
+    return BoundaryFix(
+        point_m=point,
+        distance_m=distance,
+        normal=normal,
+        curvature_1_m=kappa,
+        occluded=bool(occluded),
+        n_points=used,
+        ray_index=m0,
+    )
+
+
+def own_closest_point(
+    points_m: NDArray[np.floating],
+    labels: NDArray[np.integer],
+    window_m: float | None = None,
+    **kwargs: Any,
+) -> BoundaryFix | None:
+    """The robot's own closest boundary point (query = body origin): d_i, y_o, κ at r_o of robot i."""
+    return closest_boundary_point(points_m, labels, np.zeros(2), window_m, **kwargs)

@@ -1,0 +1,87 @@
+"""The agent's supervisor: a pure state machine over input freshness (no clock reads, time passed in).
+
+    BOOT ─▶ WAIT ──(world and every peer alive, first world tick)──▶ WARMUP ──(estimate ok)──▶ ACTIVE
+                                                                     ▲                     │
+                                       (estimate ok and inputs fresh) │                     ▼ (stale input)
+                                                                     └────── FAILSAFE ◀────┘
+    any ──(stop command, or the world gone)──▶ STOPPED
+
+Failsafe: the commanded force is zero. A real robot would brake, but braking needs the velocity's
+direction, which is exactly what a robot without a valid estimate does not know; the world's command
+watchdog zeroes the force the same way when commands stop arriving.
+
+Every input has a named timeout: ``scan_timeout_us`` (newest scan), ``speed_timeout_us`` (newest
+speedometer reading) and ``estimate_timeout_us`` (newest valid estimate).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+BOOT, WAIT, WARMUP, ACTIVE, FAILSAFE, STOPPED = "boot", "wait", "warmup", "active", "failsafe", "stopped"
+
+
+@dataclass(frozen=True)
+class Inputs:
+    now_us: int
+    world_alive: bool
+    peers_alive: bool
+    ticking: bool                 # at least one world tick received
+    stop: bool
+    last_scan_us: int | None
+    last_speed_us: int | None
+    last_estimate_ok_us: int | None
+
+
+@dataclass
+class Supervisor:
+    scan_timeout_us: int = 200_000
+    speed_timeout_us: int = 200_000
+    estimate_timeout_us: int = 200_000
+    mode: str = BOOT
+    events: list[tuple[int, str, str, str]] = field(default_factory=list)
+
+    def _go(self, now_us: int, mode: str, reason: str) -> None:
+        if mode != self.mode:
+            self.events.append((now_us, self.mode, mode, reason))
+            self.mode = mode
+
+    def _stale(self, i: Inputs) -> str | None:
+        def old(t, limit):
+            return t is None or i.now_us - t > limit
+        if old(i.last_scan_us, self.scan_timeout_us):
+            return "scan stale"
+        if old(i.last_speed_us, self.speed_timeout_us):
+            return "speed stale"
+        if old(i.last_estimate_ok_us, self.estimate_timeout_us):
+            return "estimate invalid"
+        return None
+
+    def step(self, i: Inputs) -> str:
+        if self.mode == STOPPED:
+            return self.mode
+        if i.stop:
+            self._go(i.now_us, STOPPED, "stop command")
+            return self.mode
+        if self.mode == BOOT:
+            self._go(i.now_us, WAIT, "booted")
+        if self.mode == WAIT:
+            if i.world_alive and i.peers_alive and i.ticking:
+                self._go(i.now_us, WARMUP, "world and peers alive")
+            return self.mode
+        if not i.world_alive:
+            self._go(i.now_us, STOPPED, "world gone")
+            return self.mode
+        fresh_ok = i.last_estimate_ok_us is not None and i.last_estimate_ok_us == i.now_us
+        if self.mode == WARMUP and fresh_ok:
+            self._go(i.now_us, ACTIVE, "estimate ready")
+        elif self.mode == ACTIVE:
+            why = self._stale(i)
+            if why:
+                self._go(i.now_us, FAILSAFE, why)
+        elif self.mode == FAILSAFE and fresh_ok and self._stale(i) is None:
+            self._go(i.now_us, ACTIVE, "inputs recovered")
+        return self.mode
+
+    @property
+    def may_actuate(self) -> bool:
+        return self.mode == ACTIVE

@@ -1,0 +1,162 @@
+"""The ``shoreline`` command.
+
+    shoreline run [SCENARIO.toml] [--out DIR] [--clock lockstep|realtime] [--set section.key=value ...]
+    shoreline world --scenario FILE --run-id ID [--out DIR] [zenoh options]
+    shoreline agent --id K --scenario FILE --run-id ID [zenoh options]
+
+``run`` with no scenario runs the bundled paper experiment (Section V: Table I start, Table II plan).
+Invalid scenarios and flags get a one-line error naming the problem and exit status 2; nothing starts.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+from protocol.scenario import Scenario, ScenarioError, parse_scenario
+from protocol.zenoh_config import add_cli_arguments, config_from_args
+
+PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors in one line with exit status 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _apply_override(data: dict, assignment: str) -> None:
+    if "=" not in assignment:
+        raise UsageError(f"--set {assignment!r}: expected section.key=value")
+    path, raw = assignment.split("=", 1)
+    parts = path.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise UsageError(f"--set {assignment!r}: the key must be section.key, e.g. link.delay_s")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word: a string such as realtime
+    data.setdefault(parts[0], {})
+    if not isinstance(data[parts[0]], dict):
+        raise UsageError(f"--set {assignment!r}: {parts[0]} is not a table")
+    data[parts[0]][parts[1]] = value
+
+
+def load_scenario_file(path: Path, overrides: list[str] = ()) -> Scenario:
+    """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, validate."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror})") from None
+    try:
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ScenarioError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {exc}") from None
+    for o in overrides:
+        _apply_override(data, o)
+    sc = parse_scenario(data)
+    check_plan_feasible(sc)
+    return sc
+
+
+def check_plan_feasible(sc: Scenario) -> None:
+    """Theorem 4.1 needs Z(s⁰) < d⁰ for every plan segment."""
+    from agent.shape import size
+    import numpy as np
+    for i, seg in enumerate(sc.plan):
+        z = size(np.asarray(seg.s, dtype=float))
+        if not z < seg.dc_m:
+            raise ScenarioError(f"plan[{i}].dc_m: must exceed the formation size Z(s) = {z:.3f} m, got {seg.dc_m}")
+
+
+def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
+    """The firmware's parameters: formation-level only — no lab-frame position, heading or obstacle."""
+    from agent.control import Gains
+    from agent.node import AgentParams
+    if not 0 <= robot_id < sc.n_robots:
+        raise ScenarioError(f"--id: must be in 0..{sc.n_robots - 1}, got {robot_id}")
+    g, a = sc.gains, sc.agent
+    return AgentParams(
+        run_id=run_id, robot_id=robot_id, n_robots=sc.n_robots, radius_m=sc.robots.radius_m,
+        direction=1 if sc.run.direction == "ccw" else -1, clock=clock, tick_hz=sc.physics.tick_hz,
+        sensor_hz=sc.sensor.scan_hz, estimator_hz=a.estimator_hz, peer_hz=a.peer_hz, control_hz=a.control_hz,
+        telemetry_hz=a.telemetry_hz, diff_window=a.diff_window, peer_timeout_s=a.peer_timeout_s,
+        scan_timeout_s=a.scan_timeout_s, gains=Gains(g.k1, g.k2, g.k3, g.k_w, g.k_s, g.k_pair),
+        plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
+        link_delay_s=sc.link.delay_s, link_jitter_s=sc.link.jitter_s, link_loss=sc.link.loss, seed=sc.run.seed)
+
+
+def _logging(name: str) -> None:
+    logging.basicConfig(level=logging.INFO, stream=sys.stdout,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="shoreline", description="GPS-free boundary following by robot formations "
+                "(Zhang & Haq): a pymunk world process and one agent process per robot over Zenoh.")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    r = sub.add_parser("run", help="run a scenario end to end (default: the paper's Section V experiment)")
+    r.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    r.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
+    r.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
+        s = sub.add_parser(name, help=helptext)
+        s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO)
+        s.add_argument("--run-id", default="shoreline", help="first segment of every key expression")
+        s.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
+        s.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+        add_cli_arguments(s)
+        if name == "world":
+            s.add_argument("--out", type=Path, default=Path("runs/world"), help="where truth.csv and logs go")
+            s.add_argument("--autostart", action="store_true",
+                           help="start when all agents are ready instead of waiting for the launcher")
+        else:
+            s.add_argument("--id", type=int, required=True, help="robot index 0..N-1")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        sc = load_scenario_file(args.scenario, args.overrides)
+        clock = args.clock or sc.run.clock
+        if args.cmd == "agent":
+            params = agent_params(sc, args.id, args.run_id, clock)
+        if args.cmd in ("world", "agent"):
+            zconf = config_from_args(args)
+    except (UsageError, ScenarioError, ValueError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(msg if msg.startswith("shoreline") else f"shoreline: error: {msg}", file=sys.stderr)
+        return 2
+    if args.cmd == "run":
+        from deploy.launcher import launch
+        from deploy.report import format_report
+        out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+        res = launch(sc, out, progress=not args.no_progress, clock=clock)
+        if res.summary is not None:
+            print(format_report(res.summary))
+        print(f"run directory: {res.run_dir}")
+        return res.exit_code
+    if args.cmd == "world":
+        _logging("world")
+        from world.node import run_world
+        return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart)
+    _logging(f"agent{args.id}")
+    from agent.node import run_agent
+    return run_agent(params, zconf)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

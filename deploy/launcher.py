@@ -1,0 +1,179 @@
+"""``shoreline run``: start the world and one agent process per robot, run the plan, shut down, summarise.
+
+Topology (the embedded default): every process is a Zenoh *peer* on loopback. The world listens on a
+fixed port that the launcher picks; agents and the launcher connect to it and listen themselves on an
+OS-chosen port, and gossip scouting completes the mesh (ZENOH-NOTES). Processes are started with
+``subprocess`` (never fork after ``zenoh.open``), each with its own log file in the run directory.
+"""
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocol.bus import Bus
+from protocol.codec import Decoded
+from protocol.keys import Keys
+from protocol.messages import Clock, RunControl, Telemetry
+from protocol.scenario import Scenario, scenario_to_dict
+from protocol.zenoh_config import free_tcp_port, make_config
+
+WORLD_UP_TIMEOUT_S = 30.0
+AGENTS_READY_TIMEOUT_S = 60.0
+SHUTDOWN_TIMEOUT_S = 10.0
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    exit_code: int
+    wall_s: float
+    summary: dict | None
+
+
+class _Progress:
+    def __init__(self, total_s: float, enabled: bool):
+        self.total = total_s
+        self.enabled = enabled and total_s > 2.0
+        self.tty = sys.stderr.isatty()
+        self.t_sim = 0.0
+        self._last_print = 0.0
+        self._last_quarter = -1
+        self.wall0 = time.monotonic()
+
+    def on_clock(self, d: Decoded) -> None:
+        self.t_sim = max(self.t_sim, d.msg.t_us / 1e6)
+
+    def draw(self, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        frac = min(1.0, self.t_sim / self.total) if self.total > 0 else 1.0
+        wall = time.monotonic() - self.wall0
+        if self.tty:
+            now = time.monotonic()
+            if not final and now - self._last_print < 0.2:
+                return
+            self._last_print = now
+            bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+            sys.stderr.write(f"\r[{bar}] {self.t_sim:6.1f}/{self.total:.1f} s sim  {wall:6.1f} s wall")
+            if final:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+        else:
+            q = int(frac * 4)
+            if q > self._last_quarter or final:
+                self._last_quarter = q
+                sys.stderr.write(f"progress: {self.t_sim:.1f}/{self.total:.1f} s sim, {wall:.1f} s wall\n")
+                sys.stderr.flush()
+
+
+def _spawn(args: list[str], log_path: Path) -> subprocess.Popen:
+    log = open(log_path, "w", encoding="utf-8")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, env=env)
+
+
+def _end(procs: list[subprocess.Popen], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(3.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None) -> RunResult:
+    """Run the scenario with one world and N agent processes; returns when all have ended."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scen_path = run_dir / "scenario.json"
+    scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
+    run_id = f"run-{secrets.token_hex(4)}"
+    keys = Keys(run_id)
+    port = free_tcp_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    mode = clock or sc.run.clock
+    common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode]
+    world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
+    agents: list[subprocess.Popen] = []
+    bus = Bus(make_config(listen=["tcp/127.0.0.1:0"], connect=[hub]), "launcher")
+    telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
+    tel_lock = threading.Lock()
+    last_tel: dict[int, dict] = {}
+    prog = _Progress(sc.duration_s, progress)
+    wall0 = time.monotonic()
+    code = 0
+    interrupted = False
+
+    def on_tel(d: Decoded) -> None:
+        m: Telemetry = d.msg
+        rec = {"robot": m.robot_id, "tick": m.tick, "t": m.t_us / 1e6, "mode": m.mode, "estimates": m.estimates,
+               "counters": m.counters, "loops": m.loops}
+        with tel_lock:
+            telemetry_log.write(json.dumps(rec) + "\n")
+            if m.tick >= 0:
+                last_tel[m.robot_id] = rec
+
+    try:
+        live = bus.liveliness(keys.alive_all)
+        bus.subscribe(keys.clock, Clock, prog.on_clock)
+        bus.subscribe(keys.telemetry_all, Telemetry, on_tel)
+        control = bus.publisher(keys.control)
+        try:
+            if not live.wait_for([keys.alive_world], WORLD_UP_TIMEOUT_S):
+                raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
+            for k in range(sc.n_robots):
+                agents.append(_spawn(["agent", "--id", str(k), *common, "--connect", hub], run_dir / f"agent-{k}.log"))
+            if not live.wait_for([keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S):
+                dead = [k for k, p in enumerate(agents) if p.poll() is not None]
+                raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
+                                   f" (exited: {dead}; see {run_dir}/agent-*.log)")
+            control.put(RunControl("start", 0))
+            while world.poll() is None:
+                prog.draw()
+                time.sleep(0.05)
+            prog.draw(final=True)
+            if world.returncode != 0:
+                code = 1
+        except KeyboardInterrupt:
+            interrupted = True
+            code = 130
+            sys.stderr.write("\ninterrupted: stopping the world and the agents\n")
+            control.put(RunControl("stop", 0))
+        except RuntimeError as exc:
+            code = 1
+            sys.stderr.write(f"shoreline run: {exc}\n")
+        # shut down: world first (it writes its record), then the agents
+        control.put(RunControl("stop", 0))
+        _end([world], SHUTDOWN_TIMEOUT_S)
+        control.put(RunControl("stop", 0))
+        _end(agents, SHUTDOWN_TIMEOUT_S)
+    finally:
+        for p in [world, *agents]:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        bus.close()
+        telemetry_log.close()
+    wall_s = time.monotonic() - wall0
+    summary = None
+    if (run_dir / "truth.csv").exists():
+        from deploy.report import write_report
+        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel,
+                               exit_codes={"world": world.returncode, **{f"agent{k}": p.returncode
+                                                                          for k, p in enumerate(agents)}})
+    if interrupted:
+        code = 130
+    return RunResult(run_dir, code, wall_s, summary)

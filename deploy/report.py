@@ -1,0 +1,45 @@
+"""After a run: summary.json, the figures and the printed table, from the run directory's record."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from protocol.scenario import Scenario
+
+
+def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telemetry: dict | None = None,
+                 exit_codes: dict | None = None, figures: bool = True) -> dict:
+    """summary.json (ground truth only) + fig3–5; the world's own counters and the agents' last telemetry
+    counters go under ``extra`` for diagnosis."""
+    from deploy.oracle import obstacle_from_scenario
+    from deploy.summary import read_truth_csv, write_summary
+    run_dir = Path(run_dir)
+    world = {}
+    if (run_dir / "world.json").exists():
+        world = json.loads((run_dir / "world.json").read_text())
+    collisions = []
+    ev = run_dir / "events.jsonl"
+    if ev.exists():
+        for line in ev.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("event") == "collision":
+                collisions.append(rec)
+    extra = {"world": world, "exit_codes": exit_codes or {},
+             "agents": {str(k): {"mode": v.get("mode"), "counters": v.get("counters"), "loops": v.get("loops")}
+                        for k, v in (telemetry or {}).items()}}
+    obstacle = obstacle_from_scenario(sc)
+    summary = write_summary(run_dir, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
+                            obstacle=obstacle)
+    if figures:
+        from deploy.plots import write_figures
+        t, P, V = read_truth_csv(run_dir / "truth.csv")
+        write_figures(run_dir, t, P, V, sc, obstacle)
+    return summary
+
+
+def format_report(summary: dict) -> str:
+    from deploy.summary import format_table
+    return format_table(summary)

@@ -1,0 +1,311 @@
+"""Run summary: read ``truth.csv``, score the run against its plan, write ``summary.json``.
+
+Everything here is computed from GROUND TRUTH (lab-frame positions and inertial velocities recorded by
+the world at the control rate), through :mod:`deploy.oracle` — never from what the agents estimated.
+
+``summary.json`` has exactly these top-level keys (plus any ``extra`` the caller adds)::
+
+    segments            list, one entry per plan segment (below)
+    min_dc_minus_Z      min over samples of d_c − Z(s) (m); > 0 is the paper's safety condition (12)
+    min_robot_robot     min centre distance over all pairs and samples (m); contact at 2·radius
+    min_robot_boundary  min SIGNED centre-to-exact-boundary distance (m, < 0 inside); contact at radius
+    collisions          contact count reported by the world (null if the caller did not say)
+    lyapunov_monotone   every segment's lyapunov_monotone (segments without samples are skipped)
+    sim_s               last sample time (s)
+    wall_s              wall-clock length of the run (s), as passed by the caller
+    mode                how the run was executed (defaults to ``run.clock``)
+    seed                ``run.seed``
+
+and per segment::
+
+    t_start, t_end      s; t_end = next segment's start (the run's end for the last one)
+    dc_desired, s_desired   the plan's d⁰ (m) and s⁰ (m / rad)
+    dc_final, s_final       truth at the last sample of the segment
+    dc_settle_s, s_settle_s time after t_start from which the value stays within SETTLE_REL (2 %) of
+                            the desired one until the segment's end (s: every component, angles too);
+                            null if it is not within the band at the segment's last sample
+    lyapunov_monotone   V_A of (13) never rises inside the segment by more than the tolerance
+    lyapunov_max_increase   max over samples of V_A(t) − min_{t' ≤ t} V_A(t') inside the segment
+
+V_A depends on the target, so it jumps at plan switches; monotonicity is only asked for inside a
+segment. The rise is measured against the running minimum, so a slow creep made of steps each below
+the tolerance is still caught. Tolerance at a sample: ``LYAPUNOV_RTOL·|running min| + LYAPUNOV_ATOL``.
+Non-finite values (inf, nan) become ``null`` in the JSON; a segment whose V_A is ever infinite
+(state outside the admissible set) is not monotone and has ``lyapunov_max_increase = null``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from deploy.oracle import lyapunov_series, obstacle_from_scenario, truth_series
+
+SETTLE_REL = 0.02
+"""Settling band: |x − x⁰| ≤ SETTLE_REL·|x⁰| (Table II targets are all non-zero)."""
+LYAPUNOV_RTOL = 1e-6
+"""Relative tolerance on a rise of V_A inside a segment."""
+LYAPUNOV_ATOL = 1e-6
+"""Absolute tolerance on a rise of V_A (dimensionless V_A units): CSV rounding and integration noise."""
+
+TRUTH_CSV = "truth.csv"
+SUMMARY_JSON = "summary.json"
+TOP_KEYS = ("segments", "min_dc_minus_Z", "min_robot_robot", "min_robot_boundary", "collisions",
+            "lyapunov_monotone", "sim_s", "wall_s", "mode", "seed")
+SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_final", "dc_settle_s",
+                "s_settle_s", "lyapunov_monotone", "lyapunov_max_increase")
+
+
+# ------------------------------------------------------------------------------------------- truth.csv
+def truth_header(n_robots: int) -> list[str]:
+    """Column names of truth.csv: ``t, x1, y1, vx1, vy1, …, xN, yN, vxN, vyN`` (robots numbered from 1)."""
+    cols = ["t"]
+    for i in range(1, n_robots + 1):
+        cols += [f"x{i}", f"y{i}", f"vx{i}", f"vy{i}"]
+    return cols
+
+
+def read_truth_csv(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (T,) s, P (T, N, 2) m, V (T, N, 2) m/s), lab frame, from a truth.csv.
+
+    The header must be exactly :func:`truth_header` (whitespace around names ignored); a file with a
+    header and no rows gives T = 0.
+    """
+    path = Path(path)
+    with path.open("r", encoding="utf-8") as fh:
+        header = fh.readline()
+    names = [c.strip() for c in header.strip().split(",")]
+    if len(names) < 5 or (len(names) - 1) % 4 != 0:
+        raise ValueError(f"{path}: header must be t followed by 4 columns per robot, got {len(names)} columns")
+    n = (len(names) - 1) // 4
+    expected = truth_header(n)
+    for k, (got, want) in enumerate(zip(names, expected)):
+        if got != want:
+            raise ValueError(f"{path}: column {k + 1} must be {want!r}, got {got!r}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "input contained no data" for a header-only file
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=float)
+    if data.size == 0:
+        data = np.zeros((0, len(names)))
+    if data.shape[1] != len(names):
+        raise ValueError(f"{path}: rows have {data.shape[1]} columns, header has {len(names)}")
+    t = data[:, 0].copy()
+    block = data[:, 1:].reshape(-1, n, 4)
+    return t, block[:, :, 0:2].copy(), block[:, :, 2:4].copy()
+
+
+def write_truth_csv(path, t, P, V, fmt: str = "%.10g") -> None:
+    """Write (t, P, V) in the truth.csv format (what :func:`read_truth_csv` reads)."""
+    t = np.asarray(t, dtype=float)
+    P = np.asarray(P, dtype=float)
+    V = np.asarray(V, dtype=float)
+    n = P.shape[1]
+    data = np.concatenate([t[:, None], np.concatenate([P, V], axis=2).reshape(len(t), 4 * n)],
+                          axis=1)
+    np.savetxt(path, data, delimiter=",", header=",".join(truth_header(n)), comments="", fmt=fmt)
+
+
+# ------------------------------------------------------------------------------------------ cores
+def settle_time(t, x, x_desired, t_start: float, rel: float = SETTLE_REL):
+    """Time after ``t_start`` (s) from which ``x`` stays within ``rel·|x_desired|`` of ``x_desired``
+    up to the last sample, or None if it is outside the band at the last sample (or there are no
+    samples). ``x`` (T,) or (T, n): for a vector every component must be inside its own band.
+
+    Sample-based: the answer is the time of the first sample of the final run of in-band samples.
+    """
+    t = np.asarray(t, dtype=float)
+    if len(t) == 0:
+        return None
+    x = np.asarray(x, dtype=float).reshape(len(t), -1)
+    x0 = np.asarray(x_desired, dtype=float).reshape(1, -1)
+    inside = np.all(np.abs(x - x0) <= rel * np.abs(x0), axis=1)
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    first = 0 if outside.size == 0 else int(outside[-1]) + 1
+    return float(t[first] - t_start)
+
+
+def lyapunov_rise(v, rtol: float = LYAPUNOV_RTOL, atol: float = LYAPUNOV_ATOL) -> tuple[bool, float]:
+    """(monotone, max_rise) of a V_A series that should be non-increasing.
+
+    max_rise = max_j (v_j − min_{i≤j} v_i) ≥ 0; monotone is True when at every sample the rise is
+    within ``rtol·|running min| + atol``. Any non-finite value gives (False, inf) — or (False, nan)
+    when the series is infinite throughout — so that the caller can tell it apart.
+    """
+    v = np.asarray(v, dtype=float)
+    if v.size == 0:
+        return True, 0.0
+    if not np.all(np.isfinite(v)):
+        return False, (math.inf if np.any(np.isfinite(v)) else math.nan)
+    running_min = np.minimum.accumulate(v)
+    rise = v - running_min
+    ok = bool(np.all(rise <= rtol * np.abs(running_min) + atol))
+    return ok, float(rise.max())
+
+
+def _min_pair_distance(P: np.ndarray) -> float:
+    """Min centre distance over all pairs and samples; one pair block at a time (N up to 128)."""
+    best = math.inf
+    n = P.shape[1]
+    for i in range(n - 1):
+        d = P[:, i + 1:, :] - P[:, i:i + 1, :]
+        best = min(best, float(np.sqrt(np.min(np.einsum("tkj,tkj->tk", d, d)))))
+    return best
+
+
+def _signed_boundary_distances(obstacle, pts: np.ndarray) -> np.ndarray:
+    f = getattr(obstacle, "signed_distances", None)
+    return f(pts) if f is not None else obstacle.distances(pts)
+
+
+def _count(collisions):
+    if collisions is None:
+        return None
+    if isinstance(collisions, (int, np.integer)):
+        return int(collisions)
+    return len(collisions)
+
+
+def _json_value(x):
+    """numpy → plain Python; non-finite floats → None (strict JSON has no inf / nan)."""
+    if isinstance(x, dict):
+        return {k: _json_value(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_value(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [_json_value(v) for v in x.tolist()]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    return x
+
+
+def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None, mode=None, extra=None,
+                     lyapunov_rtol: float = LYAPUNOV_RTOL, lyapunov_atol: float = LYAPUNOV_ATOL) -> dict:
+    """The summary (JSON-ready dict, keys as in the module doc) of truth arrays t (T,), P, V (T, N, 2).
+
+    ``collisions``: a count or the world's list of collision events. ``extra``: more top-level
+    entries; a key that clashes with a fixed key is an error.
+    """
+    t = np.asarray(t, dtype=float)
+    P = np.asarray(P, dtype=float)
+    V = np.asarray(V, dtype=float)
+    if len(t) == 0:
+        raise ValueError("truth has no samples: nothing to summarise")
+    if P.shape[1] != sc.n_robots:
+        raise ValueError(f"truth has {P.shape[1]} robots, the scenario {sc.n_robots}")
+    if obstacle is None:
+        obstacle = obstacle_from_scenario(sc)
+    ts = truth_series(t, P, sc, obstacle)
+    va = lyapunov_series(t, P, V, sc, obstacle)
+    plan = sc.plan
+    t_run_end = float(sc.duration_s)
+
+    segments = []
+    for k, seg in enumerate(plan):
+        t0 = float(seg.t_start_s)
+        t1 = min(float(plan[k + 1].t_start_s), t_run_end) if k + 1 < len(plan) else t_run_end
+        s0 = np.asarray(seg.s, dtype=float)
+        idx = np.flatnonzero(ts.segment == k)
+        entry = {"t_start": t0, "t_end": t1, "dc_desired": float(seg.dc_m), "s_desired": s0.tolist(),
+                 "dc_final": None, "s_final": None, "dc_settle_s": None, "s_settle_s": None,
+                 "lyapunov_monotone": None, "lyapunov_max_increase": None}
+        if idx.size:
+            last = idx[-1]
+            mono, rise = lyapunov_rise(va[idx], lyapunov_rtol, lyapunov_atol)
+            entry.update(dc_final=float(ts.d_c_m[last]), s_final=ts.s[last].tolist(),
+                         dc_settle_s=settle_time(t[idx], ts.d_c_m[idx], seg.dc_m, t0),
+                         s_settle_s=settle_time(t[idx], ts.s[idx], s0, t0),
+                         lyapunov_monotone=mono, lyapunov_max_increase=rise)
+        segments.append(entry)
+
+    monotone = [s["lyapunov_monotone"] for s in segments if s["lyapunov_monotone"] is not None]
+    out = {
+        "segments": segments,
+        "min_dc_minus_Z": float(np.min(ts.d_c_m - ts.z_m)),
+        "min_robot_robot": _min_pair_distance(P),
+        "min_robot_boundary": float(np.min(_signed_boundary_distances(obstacle, P.reshape(-1, 2)))),
+        "collisions": _count(collisions),
+        "lyapunov_monotone": bool(all(monotone)),
+        "sim_s": float(t[-1]),
+        "wall_s": None if wall_s is None else float(wall_s),
+        "mode": sc.run.clock if mode is None else str(mode),
+        "seed": int(sc.run.seed),
+    }
+    if extra:
+        clash = sorted(set(extra) & set(out))
+        if clash:
+            raise ValueError(f"extra: keys {clash} are fixed summary keys")
+        out.update(extra)
+    return _json_value(out)
+
+
+def summarize(truth_csv, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None) -> dict:
+    """:func:`summarize_arrays` of a truth.csv file."""
+    t, P, V = read_truth_csv(truth_csv)
+    return summarize_arrays(t, P, V, sc, obstacle, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra)
+
+
+def write_summary(run_dir, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None) -> dict:
+    """Summarise ``run_dir/truth.csv`` into ``run_dir/summary.json``; returns the summary."""
+    run_dir = Path(run_dir)
+    summary = summarize(run_dir / TRUTH_CSV, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
+                        obstacle=obstacle)
+    (run_dir / SUMMARY_JSON).write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return summary
+
+
+# ------------------------------------------------------------------------------------------ table
+def _f(x, spec: str = ".3f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _vec(x, limit: int = 6) -> str:
+    if x is None:
+        return "-"
+    body = ",".join(format(v, ".3f") for v in x[:limit])
+    return body + (",…" if len(x) > limit else "")
+
+
+def format_table(summary: dict) -> str:
+    """Plain-text per-segment table (what the CLI prints) followed by the run-wide figures.
+
+    Settle times are seconds after the segment's start ('-' = never settled); V_A mono shows the
+    per-segment verdict and the largest rise.
+    """
+    segs = summary["segments"]
+    header = ["seg", "t [s]", "dc des", "dc fin", "dc settle", "s des", "s fin", "s settle", "V_A mono (max rise)"]
+    rows = []
+    for k, s in enumerate(segs):
+        mono = s["lyapunov_monotone"]
+        mono_txt = "-" if mono is None else ("yes" if mono else "NO")
+        if s["lyapunov_max_increase"] is not None:
+            mono_txt += f" ({s['lyapunov_max_increase']:.1e})"
+        elif mono is False:
+            mono_txt += " (inf)"
+        rows.append([str(k), f"{s['t_start']:g}-{s['t_end']:g}", _f(s["dc_desired"]), _f(s["dc_final"]),
+                     _f(s["dc_settle_s"], ".2f"), _vec(s["s_desired"]), _vec(s["s_final"]),
+                     _f(s["s_settle_s"], ".2f"), mono_txt])
+    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header] + rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    coll = summary["collisions"]
+    lines += [
+        "",
+        f"min d_c - Z        {_f(summary['min_dc_minus_Z'], '.4f')} m",
+        f"min robot-robot    {_f(summary['min_robot_robot'], '.4f')} m (centres)",
+        f"min robot-boundary {_f(summary['min_robot_boundary'], '.4f')} m (centre, signed)",
+        f"collisions         {'-' if coll is None else coll}",
+        f"V_A monotone       {'yes' if summary['lyapunov_monotone'] else 'NO'}",
+        f"sim {_f(summary['sim_s'], '.2f')} s, wall {_f(summary['wall_s'], '.2f')} s, "
+        f"mode {summary['mode']}, seed {summary['seed']}",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,145 @@
+"""A thin layer over one Zenoh session, shared by the world, the agents and the launcher.
+
+* ``Bus.publisher(key)`` encodes messages in the versioned envelope with a per-key sequence number.
+  Publishers use congestion control DROP (a slow subscriber never stalls a control loop: see
+  ZENOH-NOTES, "never BLOCK on a control path").
+* ``Bus.subscribe(key, expect, handler)`` decodes in the Zenoh callback thread and hands the message to
+  ``handler``; handlers must only store/queue (no Zenoh calls, no blocking). Bytes that do not decode
+  are counted per subscription (``Bus.rejected``) with the last reason kept, never raised.
+* ``Bus.liveliness(key)`` tracks which tokens under a key expression are alive, with a condition
+  variable so that callers can wait for a set of peers with a deadline.
+* ``Bus.close()`` undeclares everything and closes the session: call it in the main flow (try/finally),
+  a process that exits with callbacks declared and the session open hangs at interpreter exit.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable, Iterable
+
+import zenoh
+
+from .codec import Decoded, Decoder, encode
+from .messages import Message
+
+
+class Publisher:
+    def __init__(self, bus: "Bus", key: str):
+        self._pub = bus.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
+        self._src = bus.src
+        self._seq = 0
+        self.key = key
+
+    def put(self, msg: Message) -> int:
+        """Publish ``msg``; returns the sequence number used."""
+        seq = self._seq
+        self._seq += 1
+        self._pub.put(encode(msg, self._src, seq))
+        return seq
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Liveliness:
+    """The set of alive tokens under one key expression (thread-safe)."""
+
+    def __init__(self) -> None:
+        self.alive: set[str] = set()
+        self.cond = threading.Condition()
+        self.events: list[tuple[float, str, str]] = []  # (monotonic s, "up"/"down", key)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(key)
+                self.events.append((time.monotonic(), "up", key))
+            else:
+                self.alive.discard(key)
+                self.events.append((time.monotonic(), "down", key))
+            self.cond.notify_all()
+
+    def snapshot(self) -> set[str]:
+        with self.cond:
+            return set(self.alive)
+
+    def wait_for(self, keys: Iterable[str], timeout_s: float) -> bool:
+        """Wait until every key in ``keys`` is alive; False on timeout."""
+        want = set(keys)
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while not want <= self.alive:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cond.wait(left)
+            return True
+
+
+class Bus:
+    """One Zenoh session plus the declarations made on it."""
+
+    def __init__(self, config: zenoh.Config, src: str):
+        self.src = src
+        self.session = zenoh.open(config)
+        self._decl: list = []
+        self.rejected: dict[str, int] = {}
+        self.last_reject: dict[str, str] = {}
+        self._lock = threading.Lock()
+
+    def publisher(self, key: str) -> Publisher:
+        pub = Publisher(self, key)
+        self._decl.append(pub)
+        return pub
+
+    def subscribe(self, key: str, expect: type[Message] | None, handler: Callable[[Decoded], None]):
+        decoder = Decoder(expect=expect)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            d = decoder.decode(sample.payload.to_bytes())
+            if d is None:
+                with self._lock:
+                    self.rejected[key] = self.rejected.get(key, 0) + 1
+                    self.last_reject[key] = decoder.last_error or "undecodable"
+                return
+            try:
+                handler(d)
+            except Exception as exc:  # a handler bug must not kill the zenoh callback thread
+                with self._lock:
+                    self.rejected[key] = self.rejected.get(key, 0) + 1
+                    self.last_reject[key] = f"handler error: {exc!r}"
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._decl.append(sub)
+        return sub
+
+    def liveliness(self, key: str) -> Liveliness:
+        live = Liveliness()
+        sub = self.session.liveliness().declare_subscriber(key, live._on_sample, history=True)
+        self._decl.append(sub)
+        return live
+
+    def token(self, key: str):
+        tok = self.session.liveliness().declare_token(key)
+        self._decl.append(tok)
+        return tok
+
+    def rejected_total(self) -> int:
+        with self._lock:
+            return sum(self.rejected.values())
+
+    def close(self) -> None:
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._decl.clear()
+        self.session.close()
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,165 @@
+"""Simulated agent-to-agent link: per-message delay (fixed + uniform jitter) and loss.
+
+Zenoh has no delay or random-loss model (and ``tc netem`` is not available here), so the
+receiving agent applies one: each peer message that arrives is passed through
+:class:`LinkReceiver`, which drops it or holds it until its delivery time.
+
+The fate of a message is a pure function of ``(seed, src, dst, seq)`` (BLAKE2b, not Python's
+salted ``hash()``), so a lockstep run is reproducible message by message whatever the
+arrival order or process scheduling; two recipients of one broadcast see independent fates
+(the link src->dst is what is modelled, not the sender).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import math
+import struct
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["LinkModel", "LinkReceiver", "CLOCKS"]
+
+CLOCKS = ("lockstep", "realtime")
+_PACK = struct.Struct("<qqqq")
+_U = struct.Struct("<QQ")
+_TWO64 = float(2**64)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkModel:
+    """Link parameters, identical on every link of a run (the scenario's ``[link]`` section).
+
+    * ``delay_s``: fixed one-way delay, s (>= 0);
+    * ``jitter_s``: extra delay drawn uniformly in [0, jitter_s), s (>= 0);
+    * ``loss``: probability in [0, 1) that a message on a link is lost;
+    * ``seed``: the run seed (64-bit signed int).
+    """
+
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    loss: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("delay_s", "jitter_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= v < math.inf):
+                raise ValueError(f"LinkModel.{name}: must be a finite float >= 0, got {v!r}")
+        if isinstance(self.loss, bool) or not isinstance(self.loss, (int, float)) or not (0.0 <= self.loss < 1.0):
+            raise ValueError(f"LinkModel.loss: must be in [0, 1), got {self.loss!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not (-(2**63) <= self.seed < 2**63):
+            raise ValueError(f"LinkModel.seed: must be a 64-bit int, got {self.seed!r}")
+
+    def uniforms(self, src: int, dst: int, seq: int) -> tuple[float, float]:
+        """Two independent uniforms in [0, 1) determined by (seed, src, dst, seq)."""
+        h = hashlib.blake2b(_PACK.pack(self.seed, src, dst, seq), digest_size=16, person=b"shoreline-link").digest()
+        a, b = _U.unpack(h)
+        return a / _TWO64, b / _TWO64
+
+    def fate(self, src: int, dst: int, seq: int) -> tuple[bool, float]:
+        """(lost, delay_s) of message ``seq`` from agent ``src`` to agent ``dst``.
+
+        ``lost`` iff u1 < loss; ``delay_s = delay_s + jitter_s * u2``. Pure and deterministic.
+        ``seq`` is the sender's envelope sequence number (reduced mod 2**63 to fit the hash key).
+        """
+        u1, u2 = self.uniforms(src, dst, seq % (2**63))
+        return (u1 < self.loss), self.delay_s + self.jitter_s * u2
+
+    @property
+    def is_ideal(self) -> bool:
+        """True when the link neither delays nor loses (messages usable at the next tick)."""
+        return self.delay_s == 0.0 and self.jitter_s == 0.0 and self.loss == 0.0
+
+
+class LinkReceiver:
+    """Receiving end of all links into agent ``dst``: drops lost messages, holds the others until
+    they are due, and hands them out in a deterministic order.
+
+    Time base (``clock``):
+
+    * ``"lockstep"``: ``sent`` and ``now`` are world ticks. ``sent`` is the *sender's* tick (from
+      the message), and a message is due at tick
+      ``sent + max(1, ceil(delay_s * tick_hz - 1e-9))`` — never in the tick it was sent in, so
+      every agent sees the same peer data whatever the process scheduling.
+    * ``"realtime"``: ``sent`` and ``now`` are the receiver's monotonic time in integer µs;
+      ``sent`` is when the message arrived here, and it is due at
+      ``sent + round(delay_s * 1e6)`` (the model delay comes on top of the real one).
+
+    The queue holds at most ``capacity`` messages; when full the oldest *offered* one is dropped
+    and counted as ``overflow``. Counters: ``offered``, ``lost``, ``delivered``, ``overflow``.
+    """
+
+    __slots__ = ("model", "dst", "clock", "tick_hz", "capacity", "counters", "_heap", "_live", "_n")
+
+    def __init__(self, model: LinkModel, dst: int, clock: str = "lockstep", tick_hz: float = 50.0, capacity: int = 1024):
+        if clock not in CLOCKS:
+            raise ValueError(f"LinkReceiver.clock: {clock!r} is not one of 'lockstep', 'realtime'")
+        if not (isinstance(tick_hz, (int, float)) and tick_hz > 0):
+            raise ValueError(f"LinkReceiver.tick_hz: must be > 0, got {tick_hz!r}")
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"LinkReceiver.capacity: must be an int >= 1, got {capacity!r}")
+        self.model = model
+        self.dst = dst
+        self.clock = clock
+        self.tick_hz = float(tick_hz)
+        self.capacity = capacity
+        self.counters: dict[str, int] = {"offered": 0, "lost": 0, "delivered": 0, "overflow": 0}
+        self._heap: list[tuple[int, int, int, int]] = []  # (due, src, seq, entry id)
+        self._live: OrderedDict[int, Any] = OrderedDict()  # entry id -> payload, in offer order
+        self._n = 0
+
+    def due_time(self, sent: int, delay_s: float) -> int:
+        """Delivery time (tick or µs, see the class doc) of a message sent at ``sent``."""
+        if self.clock == "lockstep":
+            return sent + max(1, math.ceil(delay_s * self.tick_hz - 1e-9))
+        return sent + round(delay_s * 1e6)
+
+    def offer(self, src: int, seq: int, sent: int, payload: Any) -> bool:
+        """Hand in a message from agent ``src`` with envelope sequence ``seq``; ``sent`` as in the
+        class doc. Returns False if the link lost it (it is then counted and forgotten)."""
+        self.counters["offered"] += 1
+        lost, delay_s = self.model.fate(src, self.dst, seq)
+        if lost:
+            self.counters["lost"] += 1
+            return False
+        if len(self._live) >= self.capacity:
+            self._live.popitem(last=False)  # its heap entry is skipped lazily in pop_due
+            self.counters["overflow"] += 1
+        eid = self._n
+        self._n += 1
+        self._live[eid] = payload
+        heapq.heappush(self._heap, (self.due_time(int(sent), delay_s), src, seq, eid))
+        if len(self._heap) > 4 * self.capacity:  # many overflow leftovers: drop them
+            self._heap = [e for e in self._heap if e[3] in self._live]
+            heapq.heapify(self._heap)
+        return True
+
+    def pop_due(self, now: int) -> list[tuple[int, int, Any]]:
+        """Messages due at or before ``now`` as ``(src, seq, payload)``, ordered by due time, then
+        src, then seq (then offer order for exact duplicates)."""
+        out: list[tuple[int, int, Any]] = []
+        heap = self._heap
+        live = self._live
+        while heap and heap[0][0] <= now:
+            _, src, seq, eid = heapq.heappop(heap)
+            payload = live.pop(eid, _GONE)
+            if payload is not _GONE:
+                out.append((src, seq, payload))
+        self.counters["delivered"] += len(out)
+        return out
+
+    def __len__(self) -> int:
+        """Messages held (not lost, not yet delivered, not dropped by overflow)."""
+        return len(self._live)
+
+    def next_due(self) -> int | None:
+        """Earliest delivery time among held messages, or None when empty."""
+        while self._heap and self._heap[0][3] not in self._live:
+            heapq.heappop(self._heap)
+        return self._heap[0][0] if self._heap else None
+
+
+_GONE = object()

@@ -1,0 +1,555 @@
+"""Message schemas: one frozen dataclass per message that crosses a process boundary.
+
+Every message class carries ``TYPE`` (its name on the wire, in the envelope built by
+:mod:`protocol.codec`) and ``VERSION``. Rules for changing a message:
+
+* adding an optional field (with a default) keeps the version; old decoders ignore it;
+* changing a unit, a frame or the meaning of a field means a new field name (never reuse a name);
+* removing or retyping a field bumps ``VERSION``; decoders reject versions newer than theirs.
+
+Conventions (see DESIGN.md): distances in metres, angles in radians, wire time in integer
+microseconds (``t_us``, the publisher's clock: simulated time in lockstep, wall time in realtime),
+``tick`` = the world's integer exchange tick. Robots are numbered 0..N-1.
+
+Each class converts itself to a msgpack-ready *body* (``to_body``) and back (``from_body``).
+``from_body`` raises ``ValueError`` naming the field on a missing or ill-typed field and ignores
+fields it does not know (forward compatibility). ``__post_init__`` validates types and shapes
+cheaply and normalises numeric types (numpy scalars -> Python ``int``/``float``) so that every
+message can be packed as is.
+
+Arrays held by messages are read-only numpy arrays (a read-only view of the caller's array when no
+conversion was needed: copy the source first if you will keep mutating it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+
+__all__ = [
+    "Message",
+    "Scan",
+    "Speed",
+    "ForceCommand",
+    "PeerObservation",
+    "Telemetry",
+    "Clock",
+    "GroundTruth",
+    "RunControl",
+    "MESSAGE_TYPES",
+    "LABEL_NONE",
+    "LABEL_BOUNDARY",
+    "CLOCK_MODES",
+    "RUN_COMMANDS",
+]
+
+LABEL_NONE = -1
+"""Scan label of a ray with no return (its range is ``inf``)."""
+LABEL_BOUNDARY = -2
+"""Scan label of a ray that hit the obstacle boundary."""
+CLOCK_MODES = ("lockstep", "realtime")
+RUN_COMMANDS = ("start", "stop")
+
+_F32 = np.dtype("<f4")
+_I8 = np.dtype("i1")
+
+
+# --------------------------------------------------------------------------------------------
+# Cheap field checks. They return the normalised value or raise ValueError naming the field.
+
+
+def _int(cls_name: str, name: str, value: Any, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{cls_name}.{name}: must be an int, got {type(value).__name__}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{cls_name}.{name}: must be >= {minimum}, got {value}")
+    return value
+
+
+def _float(cls_name: str, name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{cls_name}.{name}: must be a float, got {type(value).__name__}")
+    return float(value)
+
+
+def _bool(cls_name: str, name: str, value: Any) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{cls_name}.{name}: must be a bool, got {type(value).__name__}")
+    return bool(value)
+
+
+def _str(cls_name: str, name: str, value: Any, allowed: tuple[str, ...] | None = None) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{cls_name}.{name}: must be a str, got {type(value).__name__}")
+    if allowed is not None and value not in allowed:
+        raise ValueError(f"{cls_name}.{name}: {value!r} is not one of {', '.join(map(repr, allowed))}")
+    return value
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
+
+
+def _int_float_map(cls_name: str, name: str, value: Any) -> dict[int, float]:
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{cls_name}.{name}: must be a dict[int, float], got {type(value).__name__}")
+    out: dict[int, float] = {}
+    for k, v in value.items():
+        if isinstance(k, str) and k.lstrip("-").isdigit():  # tolerate str keys from JSON-ish peers
+            k = int(k)
+        out[_int(cls_name, f"{name} key", k, 0)] = _float(cls_name, f"{name}[{k}]", v)
+    return out
+
+
+def _get(cls_name: str, body: Mapping[str, Any], name: str) -> Any:
+    try:
+        return body[name]
+    except KeyError:
+        raise ValueError(f"{cls_name}.{name}: missing") from None
+
+
+def _bytes(cls_name: str, name: str, value: Any) -> bytes:
+    if not isinstance(value, (bytes, bytearray, memoryview)):
+        raise ValueError(f"{cls_name}.{name}: must be bytes, got {type(value).__name__}")
+    return value
+
+
+class Message:
+    """Mixin shared by all message dataclasses: body conversion driven by the field list.
+
+    Subclasses override ``to_body``/``from_body`` only for fields that need a wire encoding
+    other than the plain value (arrays, tuples, int-keyed maps).
+    """
+
+    __slots__ = ()
+    TYPE: ClassVar[str]
+    VERSION: ClassVar[int] = 1
+
+    def to_body(self) -> dict[str, Any]:
+        """Return the msgpack-ready body map (field name -> plain value)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}  # type: ignore[arg-type]
+
+    @classmethod
+    def from_body(cls, body: Mapping[str, Any], version: int = 1):
+        """Build the message from a decoded body; unknown keys are ignored.
+
+        ``version`` is the sender's schema version (<= ``VERSION``); version 1 is the only one so
+        far, so it is accepted as long as the fields are present.
+        """
+        n = cls.__name__
+        return cls(**{f.name: _get(n, body, f.name) for f in fields(cls)})  # type: ignore[arg-type]
+
+
+def _array_eq(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return bool(np.array_equal(a, b, equal_nan=True)) if np.shape(a) == np.shape(b) else False
+    return a == b
+
+
+def _fields_eq(self: Any, other: Any) -> bool:
+    if other.__class__ is not self.__class__:
+        return NotImplemented
+    return all(_array_eq(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
+
+
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False, slots=True)
+class Scan(Message):
+    """One 360° range scan of robot ``robot_id``, in that robot's body (sensor) frame.
+
+    Ray ``m`` has bearing ``angle_min_rad + m * angle_increment_rad`` from the body x-axis
+    (counter-clockwise). ``ranges_m[m]`` is the distance in metres from the robot centre to the
+    first hit, ``inf`` if nothing is within ``max_range_m``. ``labels[m]`` says what was hit:
+    ``-1`` nothing (range ``inf``), ``-2`` the obstacle boundary, ``k >= 0`` robot ``k``.
+
+    Wire encoding: ``ranges_m`` as little-endian float32 bytes (so ranges are float32 in Python
+    too: a float64 input is rounded once, here, and then round-trips exactly), ``labels`` as int8
+    bytes (robot ids are therefore limited to 0..127).
+    ``tick`` is the world tick at which the scan was taken, ``t_us`` its sample time.
+    """
+
+    TYPE: ClassVar[str] = "scan"
+    VERSION: ClassVar[int] = 1
+
+    robot_id: int
+    tick: int
+    t_us: int
+    angle_min_rad: float
+    angle_increment_rad: float
+    max_range_m: float
+    ranges_m: np.ndarray
+    labels: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = "Scan"
+        s = object.__setattr__
+        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
+        s(self, "tick", _int(n, "tick", self.tick))
+        s(self, "t_us", _int(n, "t_us", self.t_us))
+        s(self, "angle_min_rad", _float(n, "angle_min_rad", self.angle_min_rad))
+        s(self, "angle_increment_rad", _float(n, "angle_increment_rad", self.angle_increment_rad))
+        s(self, "max_range_m", _float(n, "max_range_m", self.max_range_m))
+        try:
+            r = np.asarray(self.ranges_m, dtype=_F32)
+        except (TypeError, ValueError):
+            raise ValueError(f"{n}.ranges_m: must be a float array") from None
+        if r.ndim != 1 or r.size == 0:
+            raise ValueError(f"{n}.ranges_m: must be a non-empty 1-D array, got shape {r.shape}")
+        lab = self.labels
+        if not isinstance(lab, np.ndarray) or lab.dtype != _I8:
+            try:
+                lab_any = np.asarray(lab)
+            except (TypeError, ValueError):
+                raise ValueError(f"{n}.labels: must be an int array") from None
+            if lab_any.dtype.kind not in "iu":
+                raise ValueError(f"{n}.labels: must be an int array, got dtype {lab_any.dtype}")
+            if lab_any.size and (lab_any.min() < LABEL_BOUNDARY or lab_any.max() > 127):
+                raise ValueError(f"{n}.labels: values must be in [-2, 127]")
+            lab = lab_any.astype(_I8)
+        if lab.shape != r.shape:
+            raise ValueError(f"{n}.labels: shape {lab.shape} does not match ranges_m {r.shape}")
+        s(self, "ranges_m", _readonly(r))
+        s(self, "labels", _readonly(lab))
+
+    __eq__ = _fields_eq
+
+    @property
+    def n_rays(self) -> int:
+        """Number of rays M."""
+        return int(self.ranges_m.shape[0])
+
+    def bearings_rad(self) -> np.ndarray:
+        """Bearing of every ray in the body frame, float64 array (M,)."""
+        return self.angle_min_rad + self.angle_increment_rad * np.arange(self.n_rays)
+
+    def to_body(self) -> dict[str, Any]:
+        return {
+            "robot_id": self.robot_id,
+            "tick": self.tick,
+            "t_us": self.t_us,
+            "angle_min_rad": self.angle_min_rad,
+            "angle_increment_rad": self.angle_increment_rad,
+            "max_range_m": self.max_range_m,
+            "ranges_m": self.ranges_m.tobytes(),
+            "labels": self.labels.tobytes(),
+        }
+
+    @classmethod
+    def from_body(cls, body: Mapping[str, Any], version: int = 1) -> "Scan":
+        n = "Scan"
+        rb = _bytes(n, "ranges_m", _get(n, body, "ranges_m"))
+        lb = _bytes(n, "labels", _get(n, body, "labels"))
+        if len(rb) % 4:
+            raise ValueError(f"{n}.ranges_m: byte length {len(rb)} is not a multiple of 4")
+        return cls(
+            robot_id=_get(n, body, "robot_id"),
+            tick=_get(n, body, "tick"),
+            t_us=_get(n, body, "t_us"),
+            angle_min_rad=_get(n, body, "angle_min_rad"),
+            angle_increment_rad=_get(n, body, "angle_increment_rad"),
+            max_range_m=_get(n, body, "max_range_m"),
+            ranges_m=np.frombuffer(rb, dtype=_F32),
+            labels=np.frombuffer(lb, dtype=_I8),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Speed(Message):
+    """Speed of robot ``robot_id`` (what an odometer gives: the magnitude of the velocity, m/s).
+
+    Published by the world every tick, after the scan of the same tick, so that
+    ``scan_tick`` — the tick of the newest scan published for this robot at or before ``tick``
+    (-1 if none yet) — lets the agent pair a speed with the scan it belongs to.
+    """
+
+    TYPE: ClassVar[str] = "speed"
+    VERSION: ClassVar[int] = 1
+
+    robot_id: int
+    tick: int
+    t_us: int
+    speed_m_s: float
+    scan_tick: int
+
+    def __post_init__(self) -> None:
+        n = "Speed"
+        s = object.__setattr__
+        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
+        s(self, "tick", _int(n, "tick", self.tick))
+        s(self, "t_us", _int(n, "t_us", self.t_us))
+        s(self, "speed_m_s", _float(n, "speed_m_s", self.speed_m_s))
+        s(self, "scan_tick", _int(n, "scan_tick", self.scan_tick, -1))
+
+
+@dataclass(frozen=True, slots=True)
+class ForceCommand(Message):
+    """Agent -> world: the force to apply to robot ``robot_id``, in newtons, in the robot's body
+    (sensor) frame — the frame of its scans; the world rotates it into the lab frame.
+
+    ``tick`` is the world tick this command answers (the tick of the speed/scan it was computed
+    from); ``mode`` is the agent's supervisor mode when it computed the command (free text such as
+    "follow", "failsafe"; the world logs it and may treat non-nominal modes specially).
+    """
+
+    TYPE: ClassVar[str] = "force_command"
+    VERSION: ClassVar[int] = 1
+
+    robot_id: int
+    tick: int
+    t_us: int
+    force_body_n: tuple[float, float]
+    mode: str
+
+    def __post_init__(self) -> None:
+        n = "ForceCommand"
+        s = object.__setattr__
+        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
+        s(self, "tick", _int(n, "tick", self.tick))
+        s(self, "t_us", _int(n, "t_us", self.t_us))
+        f = self.force_body_n
+        if isinstance(f, (str, bytes)) or not hasattr(f, "__len__") or len(f) != 2:
+            raise ValueError(f"{n}.force_body_n: must be a pair of floats")
+        s(self, "force_body_n", (_float(n, "force_body_n[0]", f[0]), _float(n, "force_body_n[1]", f[1])))
+        s(self, "mode", _str(n, "mode", self.mode))
+
+    def to_body(self) -> dict[str, Any]:
+        return {
+            "robot_id": self.robot_id,
+            "tick": self.tick,
+            "t_us": self.t_us,
+            "force_body_n": list(self.force_body_n),
+            "mode": self.mode,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class PeerObservation(Message):
+    """Algorithm 1's peer message: sender ``robot_id`` = k's candidate for the boundary point
+    closest to the formation's centre of mass (COM).
+
+    ``valid`` is False when k has no candidate (no boundary return, estimator not ready); the
+    geometric fields are then meaningless. ``occluded`` is True when the boundary in the
+    direction of interest is hidden behind a robot.
+
+    * ``d_min_m``: distance from the COM to the candidate point, metres.
+    * ``range_m``: distance from the sender k to the candidate point, metres.
+    * ``beta_rad[j]``: for recipient j, the angle from the direction (k -> robot j) to the
+      direction (k -> candidate point), counter-clockwise, radians. Angles between two directions
+      measured by k are frame-free, so j can use them without knowing k's sensor heading.
+    * ``normal_rad[j]``: the angle from (k -> robot j) to the outward boundary normal at the
+      candidate (pointing from the boundary toward the COM), radians.
+    * ``curvature_1_m``: boundary curvature at the candidate, 1/m, signed with respect to that
+      outward normal n: kappa = <dT/ds, n> for the unit tangent T. A convex obstacle seen from
+      outside bends away from n, so kappa < 0 there (a circle of radius R gives -1/R), and the
+      paper's "1 + |kappa| d" reads 1 - kappa d in this signed form (see PAPER-NOTES).
+
+    Wire encoding: ``beta_rad``/``normal_rad`` as msgpack maps with integer keys (the codec
+    decodes with non-string keys allowed, so the int keys round-trip).
+    """
+
+    TYPE: ClassVar[str] = "peer_observation"
+    VERSION: ClassVar[int] = 1
+
+    robot_id: int
+    tick: int
+    t_us: int
+    valid: bool
+    occluded: bool
+    d_min_m: float
+    range_m: float
+    beta_rad: dict[int, float]
+    normal_rad: dict[int, float]
+    curvature_1_m: float
+
+    def __post_init__(self) -> None:
+        n = "PeerObservation"
+        s = object.__setattr__
+        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
+        s(self, "tick", _int(n, "tick", self.tick))
+        s(self, "t_us", _int(n, "t_us", self.t_us))
+        s(self, "valid", _bool(n, "valid", self.valid))
+        s(self, "occluded", _bool(n, "occluded", self.occluded))
+        s(self, "d_min_m", _float(n, "d_min_m", self.d_min_m))
+        s(self, "range_m", _float(n, "range_m", self.range_m))
+        s(self, "beta_rad", _int_float_map(n, "beta_rad", self.beta_rad))
+        s(self, "normal_rad", _int_float_map(n, "normal_rad", self.normal_rad))
+        s(self, "curvature_1_m", _float(n, "curvature_1_m", self.curvature_1_m))
+
+
+def _check_telemetry_maps(n: str, estimates: Any, loops: Any, counters: Any):
+    if not isinstance(estimates, Mapping):
+        raise ValueError(f"{n}.estimates: must be a dict[str, float | list[float]]")
+    est: dict[str, float | list[float]] = {}
+    for k, v in estimates.items():
+        _str(n, "estimates key", k)
+        if isinstance(v, (list, tuple, np.ndarray)):
+            est[k] = [_float(n, f"estimates[{k!r}][]", x) for x in v]
+        else:
+            est[k] = _float(n, f"estimates[{k!r}]", v)
+    if not isinstance(loops, Mapping):
+        raise ValueError(f"{n}.loops: must be a dict[str, dict[str, int]]")
+    lp: dict[str, dict[str, int]] = {}
+    for k, v in loops.items():
+        _str(n, "loops key", k)
+        if not isinstance(v, Mapping):
+            raise ValueError(f"{n}.loops[{k!r}]: must be a dict[str, int]")
+        lp[k] = {_str(n, f"loops[{k!r}] key", kk): _int(n, f"loops[{k!r}][{kk!r}]", vv) for kk, vv in v.items()}
+    if not isinstance(counters, Mapping):
+        raise ValueError(f"{n}.counters: must be a dict[str, int]")
+    ct = {_str(n, "counters key", k): _int(n, f"counters[{k!r}]", v) for k, v in counters.items()}
+    return est, lp, ct
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry(Message):
+    """Agent -> recorder: a snapshot of robot ``robot_id``'s state, for logs and plots only.
+
+    * ``mode``: supervisor mode ("follow", "failsafe", ...).
+    * ``estimates``: named estimates with units in the names (``"d_c_m"``, ``"phi_c_rad"``,
+      ``"s"`` as a list, ...): float or list of floats.
+    * ``loops``: per scheduled loop, its perf counters (e.g. ``{"control": {"runs": 500,
+      "overruns": 0, "skipped": 0, "max_us": 812}}``).
+    * ``counters``: other named event counts (decoder errors, link losses, timeouts, ...).
+    """
+
+    TYPE: ClassVar[str] = "telemetry"
+    VERSION: ClassVar[int] = 1
+
+    robot_id: int
+    tick: int
+    t_us: int
+    mode: str
+    estimates: dict[str, float | list[float]]
+    loops: dict[str, dict[str, int]]
+    counters: dict[str, int]
+
+    def __post_init__(self) -> None:
+        n = "Telemetry"
+        s = object.__setattr__
+        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
+        s(self, "tick", _int(n, "tick", self.tick))
+        s(self, "t_us", _int(n, "t_us", self.t_us))
+        s(self, "mode", _str(n, "mode", self.mode))
+        est, lp, ct = _check_telemetry_maps(n, self.estimates, self.loops, self.counters)
+        s(self, "estimates", est)
+        s(self, "loops", lp)
+        s(self, "counters", ct)
+
+
+@dataclass(frozen=True, slots=True)
+class Clock(Message):
+    """World -> everyone: the world's tick and time.
+
+    In ``"lockstep"`` mode ``t_us`` is simulated time (= tick / tick_hz) and the world advances
+    only when every agent has answered the tick; in ``"realtime"`` mode ``t_us`` is the world's
+    monotonic wall time and the world never waits.
+    """
+
+    TYPE: ClassVar[str] = "clock"
+    VERSION: ClassVar[int] = 1
+
+    tick: int
+    t_us: int
+    mode: str
+
+    def __post_init__(self) -> None:
+        n = "Clock"
+        object.__setattr__(self, "tick", _int(n, "tick", self.tick))
+        object.__setattr__(self, "t_us", _int(n, "t_us", self.t_us))
+        object.__setattr__(self, "mode", _str(n, "mode", self.mode, CLOCK_MODES))
+
+
+@dataclass(frozen=True, eq=False, slots=True)
+class GroundTruth(Message):
+    """World -> recorder only (no agent subscribes): every robot's lab-frame state at ``tick``.
+
+    ``positions_lab_m`` and ``velocities_lab_m_s`` are float64 arrays (N, 2), row i = robot i,
+    lab frame. Wire encoding: nested lists of floats (exact for float64).
+    """
+
+    TYPE: ClassVar[str] = "ground_truth"
+    VERSION: ClassVar[int] = 1
+
+    tick: int
+    t_us: int
+    positions_lab_m: np.ndarray
+    velocities_lab_m_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = "GroundTruth"
+        s = object.__setattr__
+        s(self, "tick", _int(n, "tick", self.tick))
+        s(self, "t_us", _int(n, "t_us", self.t_us))
+        arrs = []
+        for name in ("positions_lab_m", "velocities_lab_m_s"):
+            try:
+                a = np.asarray(getattr(self, name), dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{n}.{name}: must be a float array (N, 2)") from None
+            if a.ndim != 2 or a.shape[1] != 2:
+                raise ValueError(f"{n}.{name}: must have shape (N, 2), got {a.shape}")
+            arrs.append(_readonly(a))
+        if arrs[0].shape != arrs[1].shape:
+            raise ValueError(f"{n}.velocities_lab_m_s: shape {arrs[1].shape} does not match positions_lab_m {arrs[0].shape}")
+        s(self, "positions_lab_m", arrs[0])
+        s(self, "velocities_lab_m_s", arrs[1])
+
+    __eq__ = _fields_eq
+
+    def to_body(self) -> dict[str, Any]:
+        return {
+            "tick": self.tick,
+            "t_us": self.t_us,
+            "positions_lab_m": self.positions_lab_m.tolist(),
+            "velocities_lab_m_s": self.velocities_lab_m_s.tolist(),
+        }
+
+    @classmethod
+    def from_body(cls, body: Mapping[str, Any], version: int = 1) -> "GroundTruth":
+        n = "GroundTruth"
+        p = _get(n, body, "positions_lab_m")
+        v = _get(n, body, "velocities_lab_m_s")
+        for name, x in (("positions_lab_m", p), ("velocities_lab_m_s", v)):
+            if not isinstance(x, list) or not all(
+                isinstance(row, list) and len(row) == 2 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in row)
+                for row in x
+            ):
+                raise ValueError(f"{n}.{name}: must be a list of [x, y] floats")
+        return cls(
+            tick=_get(n, body, "tick"),
+            t_us=_get(n, body, "t_us"),
+            positions_lab_m=np.array(p, dtype=np.float64).reshape(-1, 2),
+            velocities_lab_m_s=np.array(v, dtype=np.float64).reshape(-1, 2),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class RunControl(Message):
+    """Launcher -> world and agents: ``"start"`` once every process is up (liveliness seen),
+    ``"stop"`` to end the run (processes then close their sessions and exit).
+    ``t_us`` is the launcher's wall time."""
+
+    TYPE: ClassVar[str] = "run_control"
+    VERSION: ClassVar[int] = 1
+
+    command: str
+    t_us: int
+
+    def __post_init__(self) -> None:
+        n = "RunControl"
+        object.__setattr__(self, "command", _str(n, "command", self.command, RUN_COMMANDS))
+        object.__setattr__(self, "t_us", _int(n, "t_us", self.t_us))
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    c.TYPE: c for c in (Scan, Speed, ForceCommand, PeerObservation, Telemetry, Clock, GroundTruth, RunControl)
+}
+"""Wire type name -> message class; the codec's registry."""

@@ -1,0 +1,599 @@
+"""Scenario files (TOML): parse, validate and hold everything a run is a function of.
+
+The format and every default are those of DESIGN.md ("Scenario"). Required: ``robots.positions_m``,
+``robots.velocities_m_s`` and at least one ``[[plan]]`` segment; ``obstacle.points_m`` when
+``obstacle.kind`` is ``"curve"`` or ``"polygon"``. Everything else has the DESIGN.md default.
+
+Validation errors raise :class:`ScenarioError` with one line that names the field (``section.key``,
+``plan[i].key``) and the allowed values or range. Unknown keys are errors (typo protection).
+
+Shape variables (``plan[i].s``, 2N-3 entries) follow Fig. 1 of the paper, generalised as a fan
+from robot 0 (the paper's robot 1): ``s = (|r1-r0|, |r2-r0|, angle(r1-r0 -> r2-r0),
+|r3-r0|, angle(r2-r0 -> r3-r0), ...)`` — i.e. entries 0 and 1 are distances, then the pattern
+(angle, distance) repeats, ending with an angle; angles are measured counter-clockwise. Distances
+must be > 0 m and angles in (0, 2π) rad; see :func:`shape_variable_kinds`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .link import LinkModel
+
+__all__ = [
+    "ScenarioError",
+    "RunConfig",
+    "ObstacleConfig",
+    "RobotsConfig",
+    "SensorConfig",
+    "PhysicsConfig",
+    "AgentConfig",
+    "GainsConfig",
+    "LinkConfig",
+    "Segment",
+    "Scenario",
+    "load_scenario",
+    "parse_scenario",
+    "scenario_to_dict",
+    "shape_variable_kinds",
+    "MAX_ROBOTS",
+    "DEFAULT_LAST_SEGMENT_S",
+]
+
+MAX_ROBOTS = 128
+"""Scan labels are int8 on the wire, so robot ids are 0..127."""
+DEFAULT_LAST_SEGMENT_S = 4.0
+"""Length of the last plan segment when ``run.duration_s`` is not given (the paper's 26-30 s)."""
+TWO_PI = 2.0 * math.pi
+
+
+class ScenarioError(ValueError):
+    """A scenario is invalid. The message is one line naming the field."""
+
+
+# --------------------------------------------------------------------------------------------
+# Section dataclasses (plain frozen containers; ``parse_scenario`` is what validates).
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """``[run]``: ``seed`` owns every random draw of the run; ``clock`` "lockstep" (the world
+    waits for every agent each tick: a run is a pure function of scenario + seed) or "realtime";
+    ``direction`` of travel round the obstacle seen from outside, "ccw" or "cw"; ``duration_s``
+    (None = end of the plan, see :attr:`Scenario.duration_s`)."""
+
+    seed: int = 7
+    clock: str = "lockstep"
+    direction: str = "ccw"
+    duration_s: float | None = None
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """``[obstacle]``, lab frame. "ellipse": ``center_m``, ``semi_axes_m`` (along the ellipse's own
+    x and y axes), ``rotation_rad`` (of its x-axis from the lab x-axis, counter-clockwise).
+    "curve": closed smooth curve (periodic spline) through ``points_m``; "polygon": closed polygon
+    with vertices ``points_m``. ``segments``: polyline resolution used by physics and ray cast."""
+
+    kind: str = "ellipse"
+    center_m: tuple[float, float] = (0.0, 0.0)
+    semi_axes_m: tuple[float, float] = (10.0, 5.0)
+    rotation_rad: float = 0.0
+    points_m: tuple[tuple[float, float], ...] | None = None
+    segments: int = 2000
+
+
+@dataclass(frozen=True)
+class RobotsConfig:
+    """``[robots]``, lab frame. ``positions_m``/``velocities_m_s``: one (x, y) per robot (robot
+    index 0 = the paper's robot 1). ``sensor_heading_rad``: lab-frame angle of each robot's sensor
+    x-axis at t = 0, None = random (see :meth:`Scenario.sensor_headings`). ``sensor_spin_rad_s``:
+    rate at which each sensor frame turns in the lab frame, one per robot (a scalar in the file
+    is expanded)."""
+
+    positions_m: tuple[tuple[float, float], ...]
+    velocities_m_s: tuple[tuple[float, float], ...]
+    radius_m: float = 0.1
+    sensor_heading_rad: tuple[float, ...] | None = None
+    sensor_spin_rad_s: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """``[sensor]``: ``rays`` per 360° scan (angle increment 2π/rays), scans at ``scan_hz``;
+    returns closer than ``min_range_m`` or farther than ``max_range_m`` are no return; Gaussian
+    noise sigmas on ranges (m) and on the speed (m/s)."""
+
+    rays: int = 360
+    scan_hz: float = 50.0
+    max_range_m: float = 30.0
+    min_range_m: float = 0.1
+    range_noise_m: float = 0.0
+    speed_noise_m_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """``[physics]``: pymunk step ``step_s``; world<->agent exchange at ``tick_hz`` (a speed is
+    published and a command expected every tick); ``command_timeout_s`` (wall time) after which
+    the world zeroes a silent agent's force."""
+
+    step_s: float = 0.002
+    tick_hz: float = 50.0
+    command_timeout_s: float = 0.2
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """``[agent]``: loop rates (each must divide ``physics.tick_hz``), the sliding-window
+    differentiator length in samples, and input timeouts (s)."""
+
+    control_hz: float = 50.0
+    estimator_hz: float = 50.0
+    peer_hz: float = 50.0
+    telemetry_hz: float = 10.0
+    diff_window: int = 5
+    peer_timeout_s: float = 0.2
+    scan_timeout_s: float = 0.2
+
+
+@dataclass(frozen=True)
+class GainsConfig:
+    """``[gains]``: k1, k2, k3 of the control law (paper eqs. 17-20); k_w and k_s scale the
+    barrier functions h̃(w) = k_w (w - w0)²/w and h_i(s) = k_s (s - s0)²/s; k_pair scales the
+    extra pairwise collision barrier (0 disables it)."""
+
+    k1: float = 2.0
+    k2: float = 4.0
+    k3: float = 3.0
+    k_w: float = 1.0
+    k_s: float = 3.0
+    k_pair: float = 1.0
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """``[link]``: agent-to-agent link model (see :mod:`protocol.link`): fixed delay (s), uniform
+    jitter in [0, jitter_s) (s), loss probability in [0, 1)."""
+
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    loss: float = 0.0
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One ``[[plan]]`` entry, in force from ``t_start_s`` until the next segment's start:
+    desired shape ``s`` (2N-3 entries, see the module doc) and desired distance ``dc_m`` from the
+    formation's COM to the closest boundary point."""
+
+    t_start_s: float
+    s: tuple[float, ...]
+    dc_m: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    run: RunConfig
+    obstacle: ObstacleConfig
+    robots: RobotsConfig
+    sensor: SensorConfig
+    physics: PhysicsConfig
+    agent: AgentConfig
+    gains: GainsConfig
+    link: LinkConfig
+    plan: tuple[Segment, ...]
+
+    @property
+    def n_robots(self) -> int:
+        return len(self.robots.positions_m)
+
+    @property
+    def duration_s(self) -> float:
+        """Run length, s: ``run.duration_s`` if given, else the last segment's start + 4 s."""
+        if self.run.duration_s is not None:
+            return self.run.duration_s
+        return self.plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S
+
+    @property
+    def n_ticks(self) -> int:
+        """Number of world ticks in the run (rounded ``duration_s * tick_hz``)."""
+        return int(round(self.duration_s * self.physics.tick_hz))
+
+    @property
+    def steps_per_tick(self) -> int:
+        """Physics steps per world tick (validated to be an integer)."""
+        return int(round(1.0 / (self.physics.tick_hz * self.physics.step_s)))
+
+    def ticks_per(self, rate_hz: float) -> int:
+        """World ticks per period of a loop running at ``rate_hz`` (a validated rate divides
+        ``physics.tick_hz``; e.g. telemetry 10 Hz at 50 Hz ticks -> 5)."""
+        return int(round(self.physics.tick_hz / rate_hz))
+
+    @property
+    def ticks_per_scan(self) -> int:
+        return self.ticks_per(self.sensor.scan_hz)
+
+    def segment_index_at(self, t_s: float) -> int:
+        """Index of the plan segment in force at time ``t_s`` (the first one before 0)."""
+        idx = 0
+        for i, seg in enumerate(self.plan):
+            if seg.t_start_s <= t_s:
+                idx = i
+            else:
+                break
+        return idx
+
+    def segment_at(self, t_s: float) -> Segment:
+        """The plan segment in force at time ``t_s`` (segments hold until the next one starts)."""
+        return self.plan[self.segment_index_at(t_s)]
+
+    def sensor_headings(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Lab-frame heading (rad) of each robot's sensor x-axis at t = 0, float64 (N,).
+
+        ``robots.sensor_heading_rad`` if given; otherwise uniform in [0, 2π) drawn as
+        ``rng.uniform(0, 2π, N)`` with ``rng = numpy.random.default_rng(run.seed)`` unless a
+        generator is passed — so the world and an oracle calling this get the same angles.
+        """
+        if self.robots.sensor_heading_rad is not None:
+            return np.array(self.robots.sensor_heading_rad, dtype=np.float64)
+        if rng is None:
+            rng = np.random.default_rng(self.run.seed)
+        return rng.uniform(0.0, TWO_PI, self.n_robots)
+
+    def link_model(self) -> LinkModel:
+        """The :class:`protocol.link.LinkModel` of this run (``[link]`` + ``run.seed``)."""
+        return LinkModel(self.link.delay_s, self.link.jitter_s, self.link.loss, self.run.seed)
+
+    @property
+    def shape_kinds(self) -> tuple[str, ...]:
+        return shape_variable_kinds(self.n_robots)
+
+
+def shape_variable_kinds(n_robots: int) -> tuple[str, ...]:
+    """Kind of each of the 2N-3 shape variables: ``"distance"`` (m) or ``"angle"`` (rad).
+
+    N = 3: ("distance", "distance", "angle") as in the paper's Fig. 1; N = 4 adds
+    ("distance", "angle") and so on (fan from robot 0, see the module doc).
+    """
+    if n_robots < 3:
+        raise ValueError(f"n_robots: must be >= 3, got {n_robots}")
+    return ("distance", "distance", "angle") + ("distance", "angle") * (n_robots - 3)
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing helpers
+
+
+_REQUIRED = object()
+
+
+def _fmt(v: Any) -> str:
+    """repr of an offending value, kept short so that the error stays one readable line."""
+    r = " ".join(repr(v).split())
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def _range_text(ge=None, gt=None, le=None, lt=None) -> str:
+    if (ge is not None or gt is not None) and (le is not None or lt is not None):
+        lo = f"[{ge:g}" if ge is not None else f"({gt:g}"
+        hi = f"{le:g}]" if le is not None else f"{lt:g})"
+        return f"in {lo}, {hi}"
+    if ge is not None:
+        return f">= {ge:g}"
+    if gt is not None:
+        return f"> {gt:g}"
+    if le is not None:
+        return f"<= {le:g}"
+    if lt is not None:
+        return f"< {lt:g}"
+    return ""
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_float(path: str, v: Any, ge=None, gt=None, le=None, lt=None, what: str = "a number",
+                 range_text: str | None = None) -> float:
+    rng = _range_text(ge, gt, le, lt) if range_text is None else range_text
+    desc = f"must be {what}" + (f" {rng}" if rng else "")
+    if not _is_number(v) or not math.isfinite(v):
+        raise ScenarioError(f"{path}: {desc}, got {_fmt(v)}")
+    v = float(v)
+    if (ge is not None and v < ge) or (gt is not None and v <= gt) or (le is not None and v > le) or (lt is not None and v >= lt):
+        raise ScenarioError(f"{path}: {desc}, got {_fmt(v)}")
+    return v
+
+
+def _check_int(path: str, v: Any, ge=None) -> int:
+    desc = "must be an integer" + (f" >= {ge}" if ge is not None else "")
+    if isinstance(v, bool) or not isinstance(v, int) or (ge is not None and v < ge):
+        raise ScenarioError(f"{path}: {desc}, got {_fmt(v)}")
+    return v
+
+
+def _check_choice(path: str, v: Any, choices: tuple[str, ...]) -> str:
+    if not isinstance(v, str) or v not in choices:
+        raise ScenarioError(f"{path}: {_fmt(v)} is not one of {', '.join(map(repr, choices))}")
+    return v
+
+
+def _check_list(path: str, v: Any, n: int | None = None, min_len: int | None = None, what: str = "a list") -> list:
+    if not isinstance(v, (list, tuple)):
+        raise ScenarioError(f"{path}: must be {what}, got {_fmt(v)}")
+    if n is not None and len(v) != n:
+        raise ScenarioError(f"{path}: must have {n} entries, got {len(v)}")
+    if min_len is not None and len(v) < min_len:
+        raise ScenarioError(f"{path}: must have at least {min_len} entries, got {len(v)}")
+    return list(v)
+
+
+def _check_xy(path: str, v: Any) -> tuple[float, float]:
+    v = _check_list(path, v, what="a list [x, y]")
+    if len(v) != 2:
+        raise ScenarioError(f"{path}: must be a list [x, y] of 2 numbers, got {len(v)} entries")
+    return (_check_float(f"{path}[0]", v[0]), _check_float(f"{path}[1]", v[1]))
+
+
+def _check_points(path: str, v: Any, n: int | None = None, min_len: int | None = None) -> tuple[tuple[float, float], ...]:
+    v = _check_list(path, v, what="a list of [x, y] pairs")
+    if n is not None and len(v) != n:
+        raise ScenarioError(f"{path}: must have {n} entries (one per robot), got {len(v)}")
+    if min_len is not None and len(v) < min_len:
+        raise ScenarioError(f"{path}: must have at least {min_len} [x, y] entries, got {len(v)}")
+    return tuple(_check_xy(f"{path}[{i}]", p) for i, p in enumerate(v))
+
+
+class _Table:
+    """A TOML table being read: typed getters with defaults, and a check for unknown keys."""
+
+    def __init__(self, path: str, data: Any, allowed: tuple[str, ...]):
+        if data is None:
+            data = {}
+        if not isinstance(data, Mapping):
+            raise ScenarioError(f"{path}: must be a table, got {_fmt(data)}")
+        self.path = path
+        self.data = data
+        self.allowed = allowed
+        for k in data:
+            if k not in allowed:
+                raise ScenarioError(f"{path}.{k}: unknown key (allowed: {', '.join(allowed)})")
+
+    def p(self, key: str) -> str:
+        return f"{self.path}.{key}"
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = _REQUIRED, hint: str = "") -> Any:
+        if key in self.data:
+            return self.data[key]
+        if default is _REQUIRED:
+            raise ScenarioError(f"{self.p(key)}: required{' (' + hint + ')' if hint else ''}")
+        return default
+
+    def float(self, key: str, default: Any = _REQUIRED, **bounds) -> float:
+        if key not in self.data and default is not _REQUIRED:
+            return default
+        return _check_float(self.p(key), self.raw(key), **bounds)
+
+    def int(self, key: str, default: Any = _REQUIRED, ge=None) -> int:
+        if key not in self.data and default is not _REQUIRED:
+            return default
+        return _check_int(self.p(key), self.raw(key), ge=ge)
+
+    def choice(self, key: str, default: str, choices: tuple[str, ...]) -> str:
+        return _check_choice(self.p(key), self.data.get(key, default), choices)
+
+
+def _check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
+    ratio = tick_hz / rate_hz
+    r = round(ratio)
+    if r < 1 or abs(ratio - r) > 1e-9 * max(1.0, ratio):
+        raise ScenarioError(
+            f"{path}: must divide physics.tick_hz = {tick_hz:g} Hz into an integer number of ticks "
+            f"(e.g. {tick_hz:g}, {tick_hz / 2:g}, {tick_hz / 5:g}), got {rate_hz:g}"
+        )
+
+
+_SECTIONS = ("run", "obstacle", "robots", "sensor", "physics", "agent", "gains", "link", "plan")
+
+
+def parse_scenario(data: Mapping[str, Any]) -> Scenario:
+    """Validate a scenario mapping (as loaded from TOML) and return the :class:`Scenario`.
+    Raises :class:`ScenarioError` (one line naming the field) on the first problem found."""
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"scenario: must be a table, got {type(data).__name__}")
+    for k in data:
+        if k not in _SECTIONS:
+            raise ScenarioError(f"{k}: unknown section (allowed: {', '.join(_SECTIONS)})")
+
+    # [run]
+    t = _Table("run", data.get("run"), ("seed", "clock", "direction", "duration_s"))
+    seed = t.int("seed", RunConfig.seed)
+    if not -(2**63) <= seed < 2**63:
+        raise ScenarioError(f"run.seed: must be a 64-bit integer, got {seed}")
+    run_clock = t.choice("clock", RunConfig.clock, ("lockstep", "realtime"))
+    direction = t.choice("direction", RunConfig.direction, ("ccw", "cw"))
+    duration_s = t.float("duration_s", None, gt=0.0)
+
+    # [obstacle]
+    t = _Table("obstacle", data.get("obstacle"),
+               ("kind", "center_m", "semi_axes_m", "rotation_rad", "points_m", "segments"))
+    kind = t.choice("kind", ObstacleConfig.kind, ("ellipse", "curve", "polygon"))
+    segments = t.int("segments", ObstacleConfig.segments, ge=16)
+    if kind == "ellipse":
+        if t.has("points_m"):
+            raise ScenarioError("obstacle.points_m: only for kind 'curve' or 'polygon' (kind is 'ellipse')")
+        center = _check_xy("obstacle.center_m", t.data["center_m"]) if t.has("center_m") else ObstacleConfig.center_m
+        if t.has("semi_axes_m"):
+            ax = _check_list("obstacle.semi_axes_m", t.data["semi_axes_m"], n=2, what="a list [a, b]")
+            axes = tuple(_check_float(f"obstacle.semi_axes_m[{i}]", a, gt=0.0) for i, a in enumerate(ax))
+        else:
+            axes = ObstacleConfig.semi_axes_m
+        rotation = t.float("rotation_rad", ObstacleConfig.rotation_rad)
+        obstacle = ObstacleConfig(kind, center, axes, rotation, None, segments)  # type: ignore[arg-type]
+    else:
+        for k in ("center_m", "semi_axes_m", "rotation_rad"):
+            if t.has(k):
+                raise ScenarioError(f"obstacle.{k}: only for kind 'ellipse' (kind is {kind!r}; give points_m)")
+        pts = _check_points("obstacle.points_m", t.raw("points_m", hint=f"list of [x, y] in metres for kind {kind!r}"), min_len=3)
+        obstacle = ObstacleConfig(kind=kind, points_m=pts, segments=segments)
+
+    # [robots]
+    t = _Table("robots", data.get("robots"),
+               ("radius_m", "positions_m", "velocities_m_s", "sensor_heading_rad", "sensor_spin_rad_s"))
+    radius = t.float("radius_m", RobotsConfig.radius_m, gt=0.0)
+    pos = _check_points("robots.positions_m", t.raw("positions_m", hint="list of [x, y] in metres, one per robot"))
+    n = len(pos)
+    if n < 3:
+        raise ScenarioError(f"robots.positions_m: N >= 3 robots required, got {n}")
+    if n > MAX_ROBOTS:
+        raise ScenarioError(f"robots.positions_m: at most {MAX_ROBOTS} robots (int8 scan labels), got {n}")
+    vel = _check_points("robots.velocities_m_s", t.raw("velocities_m_s", hint="list of [vx, vy] in m/s, one per robot"), n=n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = math.dist(pos[i], pos[j])
+            if d < 2.0 * radius:
+                raise ScenarioError(
+                    f"robots.positions_m: robots {i} and {j} overlap (distance {d:g} m < 2 * radius_m = {2 * radius:g} m)")
+    heading = None
+    if t.has("sensor_heading_rad"):
+        h = _check_list("robots.sensor_heading_rad", t.data["sensor_heading_rad"], what="a list of angles (one per robot)")
+        if len(h) != n:
+            raise ScenarioError(f"robots.sensor_heading_rad: must have {n} entries (one per robot), got {len(h)}")
+        heading = tuple(_check_float(f"robots.sensor_heading_rad[{i}]", x) for i, x in enumerate(h))
+    spin_raw = t.data.get("sensor_spin_rad_s", 0.0)
+    if isinstance(spin_raw, (list, tuple)):
+        if len(spin_raw) != n:
+            raise ScenarioError(f"robots.sensor_spin_rad_s: must be a number or have {n} entries (one per robot), got {len(spin_raw)}")
+        spin = tuple(_check_float(f"robots.sensor_spin_rad_s[{i}]", x) for i, x in enumerate(spin_raw))
+    else:
+        spin = (_check_float("robots.sensor_spin_rad_s", spin_raw, what="a number or a list (one per robot)"),) * n
+    robots = RobotsConfig(pos, vel, radius, heading, spin)
+
+    # [physics] (before the rates that must divide tick_hz)
+    t = _Table("physics", data.get("physics"), ("step_s", "tick_hz", "command_timeout_s"))
+    step_s = t.float("step_s", PhysicsConfig.step_s, gt=0.0)
+    tick_hz = t.float("tick_hz", PhysicsConfig.tick_hz, gt=0.0)
+    cmd_to = t.float("command_timeout_s", PhysicsConfig.command_timeout_s, gt=0.0)
+    q = 1.0 / (tick_hz * step_s)
+    if round(q) < 1 or abs(q - round(q)) > 1e-6 * max(1.0, q):
+        raise ScenarioError(
+            f"physics.step_s: the tick period 1/physics.tick_hz = {1.0 / tick_hz:g} s must be an integer multiple of step_s, got {step_s:g}")
+    physics = PhysicsConfig(step_s, tick_hz, cmd_to)
+
+    # [sensor]
+    t = _Table("sensor", data.get("sensor"),
+               ("rays", "scan_hz", "max_range_m", "min_range_m", "range_noise_m", "speed_noise_m_s"))
+    rays = t.int("rays", SensorConfig.rays, ge=8)
+    scan_hz = t.float("scan_hz", SensorConfig.scan_hz, gt=0.0)
+    _check_rate_divides("sensor.scan_hz", scan_hz, tick_hz)
+    max_r = t.float("max_range_m", SensorConfig.max_range_m, gt=0.0)
+    min_r = t.float("min_range_m", SensorConfig.min_range_m, ge=0.0)
+    if min_r >= max_r:
+        raise ScenarioError(f"sensor.min_range_m: must be < sensor.max_range_m = {max_r:g}, got {min_r:g}")
+    sensor = SensorConfig(rays, scan_hz, max_r, min_r,
+                          t.float("range_noise_m", SensorConfig.range_noise_m, ge=0.0),
+                          t.float("speed_noise_m_s", SensorConfig.speed_noise_m_s, ge=0.0))
+
+    # [agent]
+    t = _Table("agent", data.get("agent"),
+               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "diff_window", "peer_timeout_s", "scan_timeout_s"))
+    rates = {}
+    for k in ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz"):
+        rates[k] = t.float(k, getattr(AgentConfig, k), gt=0.0)
+        _check_rate_divides(f"agent.{k}", rates[k], tick_hz)
+    agent = AgentConfig(**rates,
+                        diff_window=t.int("diff_window", AgentConfig.diff_window, ge=2),
+                        peer_timeout_s=t.float("peer_timeout_s", AgentConfig.peer_timeout_s, gt=0.0),
+                        scan_timeout_s=t.float("scan_timeout_s", AgentConfig.scan_timeout_s, gt=0.0))
+
+    # [gains]
+    t = _Table("gains", data.get("gains"), ("k1", "k2", "k3", "k_w", "k_s", "k_pair"))
+    gains = GainsConfig(**{k: t.float(k, getattr(GainsConfig, k), gt=0.0) for k in ("k1", "k2", "k3")},
+                        **{k: t.float(k, getattr(GainsConfig, k), ge=0.0) for k in ("k_w", "k_s", "k_pair")})
+
+    # [link]
+    t = _Table("link", data.get("link"), ("delay_s", "jitter_s", "loss"))
+    link = LinkConfig(t.float("delay_s", 0.0, ge=0.0), t.float("jitter_s", 0.0, ge=0.0),
+                      t.float("loss", 0.0, ge=0.0, lt=1.0))
+
+    # [[plan]]
+    raw_plan = data.get("plan")
+    if raw_plan is None:
+        raise ScenarioError("plan: required (at least one [[plan]] segment with t_start_s = 0)")
+    if not isinstance(raw_plan, (list, tuple)) or not raw_plan:
+        raise ScenarioError(f"plan: must be a non-empty array of tables ([[plan]]), got {_fmt(raw_plan)}")
+    kinds = shape_variable_kinds(n)
+    plan = []
+    for i, seg in enumerate(raw_plan):
+        st = _Table(f"plan[{i}]", seg, ("t_start_s", "s", "dc_m"))
+        t0 = st.float("t_start_s", ge=0.0)
+        if i == 0 and t0 != 0.0:
+            raise ScenarioError(f"plan[0].t_start_s: the first segment must start at 0, got {t0:g}")
+        if i > 0 and t0 <= plan[-1].t_start_s:
+            raise ScenarioError(
+                f"plan[{i}].t_start_s: segments must be sorted by strictly increasing start, got {t0:g} after {plan[-1].t_start_s:g}")
+        s_raw = _check_list(f"plan[{i}].s", st.raw("s", hint=f"{2 * n - 3} shape variables"), what="a list of numbers")
+        if len(s_raw) != 2 * n - 3:
+            raise ScenarioError(f"plan[{i}].s: must have 2N-3 = {2 * n - 3} entries for N = {n} robots, got {len(s_raw)}")
+        s = []
+        for j, (x, kind_j) in enumerate(zip(s_raw, kinds)):
+            if kind_j == "distance":
+                s.append(_check_float(f"plan[{i}].s[{j}]", x, gt=0.0, what="a shape distance", range_text="> 0 m"))
+            else:
+                s.append(_check_float(f"plan[{i}].s[{j}]", x, gt=0.0, lt=TWO_PI, what="a shape angle",
+                                        range_text="in (0, 2π) rad"))
+        plan.append(Segment(t0, tuple(s), st.float("dc_m", gt=0.0)))
+    if duration_s is not None and duration_s <= plan[-1].t_start_s:
+        raise ScenarioError(
+            f"run.duration_s: must be > the last plan segment's t_start_s = {plan[-1].t_start_s:g}, got {duration_s:g}")
+
+    return Scenario(RunConfig(seed, run_clock, direction, duration_s), obstacle, robots, sensor, physics,
+                    agent, gains, link, tuple(plan))
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a TOML scenario file. Errors (unreadable file, TOML syntax, invalid
+    field) raise :class:`ScenarioError` with one line."""
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: invalid TOML: {' '.join(str(exc).split())}") from None
+    return parse_scenario(data)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
+    """The scenario as a TOML-ready mapping (lists, no None) that ``parse_scenario`` maps back to
+    an equal :class:`Scenario`. Fields that do not apply (ellipse parameters of a polygon) and
+    unset optional fields are left out."""
+    out: dict[str, Any] = {}
+    for f in fields(sc):
+        if f.name == "plan":
+            continue
+        sec = {k: _plain(v) for k, v in asdict(getattr(sc, f.name)).items() if v is not None}
+        out[f.name] = sec
+    if sc.obstacle.kind != "ellipse":
+        for k in ("center_m", "semi_axes_m", "rotation_rad"):
+            out["obstacle"].pop(k, None)
+    out["plan"] = [{"t_start_s": seg.t_start_s, "s": list(seg.s), "dc_m": seg.dc_m} for seg in sc.plan]
+    return out

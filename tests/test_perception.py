@@ -1,0 +1,385 @@
+"""agent.perception against an exact ray caster (tests/synthetic_scan.py) and analytic curves.
+
+Run with ``-s`` to see the measured errors. Error scale: the ray spacing at the closest point,
+Δ = range × 2π/360 (1.7 cm at 1 m, 6.5 cm at 3.7 m); the default fit window is ±6 Δ.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from synthetic_scan import Scan, cast_scan, ellipse, exact_closest, polar, to_body  # noqa: E402
+
+from agent.perception import (  # noqa: E402
+    BoundaryFix,
+    closest_boundary_point,
+    locate_robots,
+    own_closest_point,
+    scan_points,
+)
+
+RADIUS_M = 0.1
+ELLIPSE = ellipse(10.0, 5.0)
+ELLIPSE_POLY = ELLIPSE.polyline(20_000)
+TREFOIL = polar(6.0, 1.5, 3)               # r(θ) = 6 + 1.5 cos 3θ: concave bays at θ = π/3 + k 2π/3
+TREFOIL_POLY = TREFOIL.polyline(30_000)
+
+# Equilateral formation of side 1 m (s = (1, 1, π/3)) about its COM.
+TRIANGLE = np.array([[-0.5, -np.sqrt(3) / 6], [0.5, -np.sqrt(3) / 6], [0.0, np.sqrt(3) / 3]])
+
+
+def _rot(a: float) -> np.ndarray:
+    return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+
+def _points(scan: Scan) -> np.ndarray:
+    return scan_points(scan.ranges_m, scan.labels, scan.angle_min_rad, scan.angle_increment_rad)[0]
+
+
+def _errors(fix: BoundaryFix, truth, sensor_lab, heading) -> tuple[float, float, float, float]:
+    """(point error m, distance error m, normal angle error rad, curvature error 1/m)."""
+    p_true = to_body(truth.point_m - sensor_lab, heading)
+    n_true = to_body(truth.normal, heading)
+    e_p = float(np.hypot(*(fix.point_m - p_true)))
+    e_d = abs(fix.distance_m - truth.distance_m)
+    e_n = float(np.arccos(np.clip(fix.normal @ n_true, -1.0, 1.0)))
+    e_k = abs(fix.curvature_1_m - truth.curvature_1_m)
+    return e_p, e_d, e_n, e_k
+
+
+def _formation_fixes(curve, poly, com_lab, rot, rng, noise_m=0.0):
+    """For each robot of a triangle about com_lab: its fix of the COM's and of its own closest point.
+
+    Yields (fix, truth, sensor_lab, heading, spacing_m, which) with the COM estimated from
+    locate_robots (Algorithm 1, steps 1–2), all in the robot's body frame.
+    """
+    pos = com_lab + TRIANGLE @ _rot(rot).T
+    for i in range(3):
+        heading = rng.uniform(-np.pi, np.pi)
+        others = {j: pos[j] for j in range(3) if j != i}
+        scan = cast_scan(pos[i], poly, others, heading_rad=heading, noise_m=noise_m, rng=rng)
+        pts = _points(scan)
+        centres = locate_robots(scan.ranges_m, scan.labels, scan.angle_min_rad,
+                                scan.angle_increment_rad, RADIUS_M)
+        assert sorted(centres) == sorted(others)
+        com_body = sum(centres.values()) / 3.0          # own position is the origin
+        for which, q_lab, q_body in (("com", com_lab, com_body), ("own", pos[i], np.zeros(2))):
+            fix = closest_boundary_point(pts, scan.labels, q_body, range_noise_m=noise_m)
+            assert fix is not None
+            truth = exact_closest(curve, q_lab)
+            spacing = float(np.hypot(*fix.point_m)) * scan.angle_increment_rad
+            yield fix, truth, pos[i], heading, spacing, which
+
+
+# ------------------------------------------------------------------------- ellipse, noise-free
+
+# COM positions: near the end of the major axis (κ = −0.4) and near the minor axis (κ = −0.05),
+# d_c from 1.3 to 3.7 m.
+ELLIPSE_COMS = [(-11.3, 0.0), (-12.5, 0.4), (-13.67, 0.0), (-11.5, 1.5),
+                (0.5, 6.3), (-1.0, 7.5), (0.0, 8.7), (7.0, 5.5)]
+
+
+def test_ellipse_formation_closest_point_normal_curvature_noise_free():
+    # Tolerances. Noise-free, the only errors are the polyline's chord sag (~1e-7 m) and the
+    # polynomial model error over the ±6 Δ window: a cubic leaves the x⁴ term, which biases
+    # y'' by ~ (6/7) h² y'''' — for R = 2.5 m and h = 6 Δ ≈ 0.4 m that is ~1e-3 1/m on κ.
+    # Measured worst (non-occluded): point 3.4e-4 Δ, distance 6.3e-6 m, normal 6.7e-6 rad,
+    # κ 6.7e-4 1/m. Tolerances: point and distance 1e-3 Δ (≤ 65 µm at 3.7 m), normal
+    # 2e-4 rad, κ 5e-3 1/m (~1 % of the tightest |κ| = 0.4).
+    # Fixes flagged occluded (a formation mate hides the closest point) are excluded here; see
+    # the occlusion tests.
+    rng = np.random.default_rng(2)
+    worst = np.zeros(4)
+    n_occ = n_ok = 0
+    for k, com in enumerate(ELLIPSE_COMS):
+        for fix, truth, s_lab, h, spacing, which in _formation_fixes(
+                ELLIPSE, ELLIPSE_POLY, np.array(com), rng.uniform(0, 2 * np.pi), rng):
+            if fix.occluded:
+                n_occ += 1
+                continue
+            n_ok += 1
+            e_p, e_d, e_n, e_k = _errors(fix, truth, s_lab, h)
+            assert fix.curvature_1_m < 0.0            # convex obstacle seen from outside
+            assert e_p < 1e-3 * spacing, (com, which, e_p, spacing)
+            assert e_d < 1e-3 * spacing, (com, which, e_d)
+            assert e_n < 2e-4, (com, which, e_n)
+            assert e_k < 5e-3, (com, which, e_k, truth.curvature_1_m)
+            worst = np.maximum(worst, [e_p / spacing, e_d, e_n, e_k])
+    print(f"\n[ellipse noise-free] {n_ok} fixes ({n_occ} occluded skipped): worst point "
+          f"{worst[0]:.2e} Δ, distance {worst[1]:.2e} m, normal {worst[2]:.2e} rad, "
+          f"curvature {worst[3]:.2e} 1/m")
+    assert n_ok >= 40
+
+
+def test_ellipse_formation_with_range_noise_degrades_gracefully():
+    # σ = 1 cm, comparable to Δ. With range_noise_m given, the window is widened until the slope
+    # std is ~0.01 rad and the fit is quadratic. Measured (non-occluded): RMS distance 3.9 mm,
+    # normal 7.8e-3 rad, κ 0.11 1/m; worst distance 1.0 cm, normal 0.023 rad, κ 0.27 1/m.
+    # Tolerances on every fix: distance 1.5 σ, normal 0.05 rad, curvature 0.5 1/m; RMS normal
+    # < 0.02 rad. The tangential position of the point is weak (∝ slope error × d: RMS 2 cm).
+    sigma = 0.01
+    rng = np.random.default_rng(5)
+    errs = []
+    for com in ELLIPSE_COMS:
+        for fix, truth, s_lab, h, spacing, which in _formation_fixes(
+                ELLIPSE, ELLIPSE_POLY, np.array(com), rng.uniform(0, 2 * np.pi), rng, sigma):
+            if fix.occluded:
+                continue
+            e = _errors(fix, truth, s_lab, h)
+            assert e[1] < 1.5 * sigma, (com, which, e)
+            assert e[2] < 0.05, (com, which, e)
+            assert e[3] < 0.5, (com, which, e)
+            errs.append(e)
+    errs = np.array(errs)
+    rms = np.sqrt(np.mean(errs**2, axis=0))
+    print(f"\n[ellipse σ={sigma} m] {len(errs)} fixes: RMS point {rms[0]:.2e} m, distance "
+          f"{rms[1]:.2e} m, normal {rms[2]:.2e} rad, curvature {rms[3]:.2e} 1/m; worst distance "
+          f"{errs[:, 1].max():.2e} m, normal {errs[:, 2].max():.2e} rad, curvature {errs[:, 3].max():.2e}")
+    assert rms[2] < 0.02
+
+
+# ------------------------------------------------------------------------- non-convex
+
+@pytest.mark.parametrize("d_m, offset_rad", [(1.0, 0.0), (1.5, 0.05), (0.8, -0.08)])
+def test_closest_point_in_concave_bay_has_positive_curvature(d_m, offset_rad):
+    # Bay of the trefoil at θ = π/3: r = 4.5 m, κ = +0.444 1/m (radius of curvature 2.25 m > d);
+    # off the bay's axis κ drops to ~0.25 but stays positive.
+    # Same model-error argument as the ellipse: tolerances point 1e-3 Δ, normal 2e-4 rad, κ 5e-3.
+    theta = np.pi / 3 + offset_rad
+    bay = TREFOIL.p(np.array([theta]))[0]
+    sensor = bay + d_m * bay / np.hypot(*bay)
+    heading = 0.3 + 7 * d_m
+    scan = cast_scan(sensor, TREFOIL_POLY, heading_rad=heading)
+    fix = own_closest_point(_points(scan), scan.labels)
+    truth = exact_closest(TREFOIL, sensor)
+    assert truth.curvature_1_m > 0.1
+    assert fix is not None and not fix.occluded
+    spacing = truth.distance_m * scan.angle_increment_rad
+    e_p, e_d, e_n, e_k = _errors(fix, truth, sensor, heading)
+    print(f"\n[trefoil bay d={d_m}] κ true {truth.curvature_1_m:+.5f} got {fix.curvature_1_m:+.5f}; "
+          f"point {e_p:.2e} m ({e_p / spacing:.1e} Δ), normal {e_n:.2e} rad, κ {e_k:.2e} 1/m")
+    assert fix.curvature_1_m > 0.0
+    assert e_p < 1e-3 * spacing and e_d < 1e-3 * spacing
+    assert e_n < 2e-4
+    assert e_k < 5e-3
+
+
+def test_closest_point_on_trefoil_lobe_is_convex():
+    sensor = np.array([7.5 + 1.2, 0.3])
+    scan = cast_scan(sensor, TREFOIL_POLY, heading_rad=-1.0)
+    fix = own_closest_point(_points(scan), scan.labels)
+    truth = exact_closest(TREFOIL, sensor)
+    assert fix.curvature_1_m < 0.0 and truth.curvature_1_m < 0.0
+    assert abs(fix.curvature_1_m - truth.curvature_1_m) < 5e-3
+
+
+# ------------------------------------------------------------------------- occlusion
+
+def test_closest_point_when_robot_hides_it_is_flagged_occluded():
+    sensor = np.array([-12.0, 0.0])
+    robots = {4: np.array([-11.0, 0.0])}        # sits on the sensor → closest point line
+    scan = cast_scan(sensor, ELLIPSE_POLY, robots, heading_rad=2.0)
+    fix = own_closest_point(_points(scan), scan.labels)
+    assert fix is not None
+    assert fix.occluded
+    assert scan.labels[fix.ray_index] == -2
+    # Robot hits are never boundary: the robot is 0.9 m away, the boundary ~2 m.
+    assert fix.distance_m > 1.9
+
+
+def test_closest_point_when_robot_shadows_window_side_is_flagged_or_accurate():
+    # A robot hides part of the fit window but not the closest point itself: either flagged, or
+    # the fix is still within the noise-free tolerances.
+    sensor = np.array([-12.0, 0.0])
+    truth = exact_closest(ELLIPSE, sensor)
+    for y in (0.06, 0.12, 0.2, 0.3, 0.5):
+        scan = cast_scan(sensor, ELLIPSE_POLY, {1: np.array([-11.2, y])}, heading_rad=0.4)
+        fix = own_closest_point(_points(scan), scan.labels)
+        spacing = truth.distance_m * scan.angle_increment_rad
+        e_p, e_d, e_n, e_k = _errors(fix, truth, sensor, 0.4)
+        print(f"\n[robot at y={y}] occluded={fix.occluded} n={fix.n_points} point {e_p:.2e} m "
+              f"normal {e_n:.2e} rad κ {e_k:.2e}")
+        assert scan.labels[fix.ray_index] == -2
+        assert fix.occluded or (e_p < 1e-3 * spacing and e_n < 2e-4 and e_k < 5e-3)
+    # Far-away robot: not flagged.
+    scan = cast_scan(sensor, ELLIPSE_POLY, {1: np.array([-11.2, 1.5])}, heading_rad=0.4)
+    assert not own_closest_point(_points(scan), scan.labels).occluded
+
+
+def test_explicit_window_is_honoured_and_wider_window_averages_noise():
+    sensor = np.array([-12.0, 0.0])
+    truth = exact_closest(ELLIPSE, sensor)
+    rng = np.random.default_rng(9)
+    e_small, e_wide = [], []
+    for _ in range(20):
+        scan = cast_scan(sensor, ELLIPSE_POLY, heading_rad=rng.uniform(-3, 3), noise_m=0.01, rng=rng)
+        pts = _points(scan)
+        small = own_closest_point(pts, scan.labels, window_m=0.3)
+        wide = own_closest_point(pts, scan.labels, window_m=1.2)
+        assert small.n_points < wide.n_points
+        e_small.append(abs(small.distance_m - truth.distance_m))
+        e_wide.append(abs(wide.distance_m - truth.distance_m))
+    print(f"\n[window 0.3 vs 1.2 m, σ=1 cm] RMS distance error {np.sqrt(np.mean(np.square(e_small))):.2e}"
+          f" vs {np.sqrt(np.mean(np.square(e_wide))):.2e} m")
+    assert np.mean(np.square(e_wide)) < np.mean(np.square(e_small))
+
+
+def test_too_few_boundary_points_returns_none():
+    scan = cast_scan([-12.0, 0.0], ELLIPSE_POLY, max_range_m=30.0)
+    labels = np.full_like(scan.labels, -1)
+    labels[:4] = -2
+    pts = _points(scan)
+    assert closest_boundary_point(pts, labels, np.zeros(2)) is None
+    assert own_closest_point(pts, np.zeros_like(scan.labels) + 3) is None
+
+
+# ------------------------------------------------------------------------- frames and seam
+
+def test_rotating_body_frame_rotates_fix_exactly():
+    # Same scan, angle_min shifted by α: the body frame is rotated by α, so the fix must rotate
+    # with it and distance/curvature stay put (to round-off).
+    sensor = np.array([-12.2, 0.7])
+    scan = cast_scan(sensor, ELLIPSE_POLY, {0: np.array([-11.5, 1.4])}, heading_rad=0.0)
+    base = own_closest_point(_points(scan), scan.labels)
+    worst = 0.0
+    for alpha in (0.37, 2.0, -1.234, np.pi):
+        pts = scan_points(scan.ranges_m, scan.labels, scan.angle_min_rad + alpha,
+                          scan.angle_increment_rad)[0]
+        fix = own_closest_point(pts, scan.labels)
+        r = _rot(alpha)
+        worst = max(worst, np.hypot(*(fix.point_m - r @ base.point_m)),
+                    np.hypot(*(fix.normal - r @ base.normal)),
+                    abs(fix.distance_m - base.distance_m), abs(fix.curvature_1_m - base.curvature_1_m))
+    print(f"\n[body-frame rotation] worst change {worst:.1e}")
+    assert worst < 1e-9
+
+
+def test_closest_point_straddling_scan_seam_matches_unrolled_scan():
+    # Roll the scan so the minimum ray lands on ray 0, 1, M−1, M−2: the window wraps the seam.
+    sensor = np.array([-12.2, 0.7])
+    scan = cast_scan(sensor, ELLIPSE_POLY, heading_rad=0.0)
+    base = own_closest_point(_points(scan), scan.labels)
+    m = scan.ranges_m.size
+    for target in (0, 1, m - 1, m - 2):
+        k = target - base.ray_index
+        ranges, labels = np.roll(scan.ranges_m, k), np.roll(scan.labels, k)
+        pts = scan_points(ranges, labels, scan.angle_min_rad - k * scan.angle_increment_rad,
+                          scan.angle_increment_rad)[0]
+        fix = own_closest_point(pts, labels)
+        assert fix.ray_index == target
+        assert fix.n_points == base.n_points
+        assert np.allclose(fix.point_m, base.point_m, atol=1e-9)
+        assert abs(fix.curvature_1_m - base.curvature_1_m) < 1e-9
+
+
+def test_recast_with_arbitrary_sensor_heading_is_invariant_to_tolerance():
+    # A different heading makes the rays hit different boundary points, so invariance holds only
+    # to the noise-free tolerances (distance 1e-4 Δ here — a single fix at 2 m range —, normal
+    # 2e-4 rad, κ 5e-3 1/m). Measured spread: distance 2e-8 m, κ 6.5e-6, normal 1.7e-6 rad.
+    sensor = np.array([-11.8, -0.9])
+    truth = exact_closest(ELLIPSE, sensor)
+    spacing = truth.distance_m * 2 * np.pi / 360
+    fixes = []
+    for heading in (0.0, 0.1234, 1.0, 2.5, -2.9, 4e-3):
+        scan = cast_scan(sensor, ELLIPSE_POLY, heading_rad=heading)
+        fix = own_closest_point(_points(scan), scan.labels)
+        p_lab = sensor + _rot(heading) @ fix.point_m
+        fixes.append((fix.distance_m, fix.curvature_1_m, *(_rot(heading) @ fix.normal), *p_lab))
+    fixes = np.array(fixes)
+    spread = fixes.max(axis=0) - fixes.min(axis=0)
+    print(f"\n[heading sweep] spread distance {spread[0]:.1e} m, κ {spread[1]:.1e}, "
+          f"normal {np.hypot(*spread[2:4]):.1e}, point {np.hypot(*spread[4:6]):.1e} m")
+    assert spread[0] < 1e-4 * spacing
+    assert spread[1] < 5e-3
+    assert np.hypot(*spread[2:4]) < 2e-4
+    assert np.hypot(*spread[4:6]) < 1e-3 * spacing
+
+
+# ------------------------------------------------------------------------- locate_robots
+
+def test_locate_robots_exact_noise_free():
+    # Robots may hide one another; a robot seen by a single ray is not exact (see the single-ray
+    # test) and is skipped here. Two or more rays on a disc of known radius pin the centre.
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    n_fitted = 0
+    for _ in range(20):
+        heading = rng.uniform(-np.pi, np.pi)
+        robots = {k: rng.uniform(-3, 3, 2) for k in range(4)}
+        robots = {k: c for k, c in robots.items() if np.hypot(*c) > 0.4}
+        scan = cast_scan([0.0, 0.0], np.array([[50, 50], [-50, 50], [-50, -50], [50, -50.0]]),
+                         robots, heading_rad=heading)
+        est = locate_robots(scan.ranges_m, scan.labels, scan.angle_min_rad,
+                            scan.angle_increment_rad, RADIUS_M)
+        for k, c in robots.items():
+            if np.count_nonzero(scan.labels == k) >= 2:
+                n_fitted += 1
+                worst = max(worst, np.hypot(*(est[k] - to_body(c, heading))))
+    print(f"\n[locate_robots noise-free] {n_fitted} robots, worst centre error {worst:.1e} m")
+    assert n_fitted >= 50
+    assert worst < 1e-9
+
+
+def test_locate_robots_across_scan_seam():
+    c_body = np.array([1.5, 0.02])            # bearing ~0.8°: rays M−1, 0, 1, 2 … hit it
+    scan = cast_scan([0.0, 0.0], np.zeros((3, 2)) + 1e3, {7: c_body}, heading_rad=0.0)
+    assert scan.labels[0] == 7 and scan.labels[-1] == 7
+    est = locate_robots(scan.ranges_m, scan.labels, scan.angle_min_rad, scan.angle_increment_rad)
+    assert np.hypot(*(est[7] - c_body)) < 1e-9
+    # Same with the body frame rotated half a ray the other way.
+    scan = cast_scan([0.0, 0.0], np.zeros((3, 2)) + 1e3, {7: c_body}, heading_rad=0.01,
+                     angle_min_rad=-np.pi)
+    est = locate_robots(scan.ranges_m, scan.labels, scan.angle_min_rad, scan.angle_increment_rad)
+    assert np.hypot(*(est[7] - to_body(c_body, 0.01))) < 1e-9
+
+
+def test_locate_robots_single_ray_hit():
+    inc = 2 * np.pi / 360
+    # Centre exactly on ray 10 at 20 m: one ray, estimate = range + radius along it (exact).
+    c = 20.0 * np.array([np.cos(10 * inc), np.sin(10 * inc)])
+    scan = cast_scan([0.0, 0.0], np.zeros((3, 2)) + 1e3, {2: c})
+    assert np.count_nonzero(scan.labels == 2) == 1
+    est = locate_robots(scan.ranges_m, scan.labels, 0.0, inc)
+    assert np.hypot(*(est[2] - c)) < 1e-9
+    # Off the ray by 0.06 m: still one ray; the error is bounded by the radius.
+    c_off = c + 0.06 * np.array([-np.sin(10 * inc), np.cos(10 * inc)])
+    scan = cast_scan([0.0, 0.0], np.zeros((3, 2)) + 1e3, {2: c_off})
+    assert np.count_nonzero(scan.labels == 2) == 1
+    est = locate_robots(scan.ranges_m, scan.labels, 0.0, inc)
+    err = np.hypot(*(est[2] - c_off))
+    print(f"\n[single ray, 6 cm off the ray] centre error {err:.3f} m")
+    assert err < RADIUS_M
+
+
+def test_locate_robots_with_range_noise_is_least_squares_accurate():
+    # σ = 1 cm on each range; a robot 1–3 m away is hit by 3–12 rays. Ranges pin the centre
+    # along the line of sight to ~σ/√n, but across it only through the few grazing rays, so the
+    # error is of order σ: measured RMS ≈ 0.6 σ (0.85 σ with 3–4 rays, 0.5 σ with ≥ 8).
+    # Tolerance: RMS < σ, worst < 4 σ.
+    sigma = 0.01
+    rng = np.random.default_rng(3)
+    errs = []
+    naive = []
+    for _ in range(200):
+        rng_m = rng.uniform(1.0, 3.0)
+        b = rng.uniform(-np.pi, np.pi)
+        c = rng_m * np.array([np.cos(b), np.sin(b)])
+        scan = cast_scan([0.0, 0.0], np.zeros((3, 2)) + 1e3, {0: c}, noise_m=sigma, rng=rng)
+        est = locate_robots(scan.ranges_m, scan.labels, scan.angle_min_rad,
+                            scan.angle_increment_rad)
+        errs.append(np.hypot(*(est[0] - c)))
+        sel = scan.labels == 0
+        u = np.array([np.cos(b), np.sin(b)])
+        naive.append(np.hypot(*((scan.ranges_m[sel].min() + RADIUS_M) * u - c)))
+    errs = np.array(errs)
+    rms = float(np.sqrt(np.mean(errs**2)))
+    print(f"\n[locate_robots σ={sigma} m] RMS centre error {rms * 1e3:.2f} mm, worst "
+          f"{errs.max() * 1e3:.2f} mm (min-range+radius along the true bearing: RMS "
+          f"{np.sqrt(np.mean(np.square(naive))) * 1e3:.2f} mm)")
+    assert rms < sigma
+    assert errs.max() < 4 * sigma

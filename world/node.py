@@ -1,0 +1,260 @@
+"""The world-emulator process: pymunk physics, sensors, actuation, the clock and the ground-truth record.
+
+Per tick k (period 1/physics.tick_hz):
+  1. every ``ticks_per_scan`` ticks publish each robot's Scan (its body frame), then every tick its Speed
+     (speed only, and the tick of the newest scan so the agent can pair them);
+  2. write the ground-truth row of tick k to ``truth.csv`` (lab frame; never published to agents —
+     GroundTruth goes on ``Keys.truth``, which no agent subscribes to);
+  3. lockstep: wait until every *live* agent has answered tick k with its ForceCommand;
+     real time: take the newest command of each robot, zeroing a robot whose command is older than
+     ``physics.command_timeout_s`` (the watchdog, logged once per episode);
+  4. hold the forces (zero-order hold) and advance the physics by one tick of fixed substeps.
+
+Lockstep runs are a pure function of scenario and seed: the world waits for agents, agents wait for the
+world and for each other's previous-tick messages, nothing depends on wall time.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from protocol.bus import Bus
+from protocol.codec import Decoded
+from protocol.keys import Keys
+from protocol.messages import Clock, ForceCommand, GroundTruth, RunControl, Scan, Speed
+from protocol.scenario import Scenario
+from world.geometry import Obstacle
+from world.sim import WorldSim
+
+log = logging.getLogger("shoreline.world")
+
+LOCKSTEP_COMMAND_DEADLINE_S = 10.0
+TRUTH_PUBLISH_EVERY = 5   # ticks between GroundTruth messages to the recorder
+
+
+def obstacle_from_scenario(sc: Scenario) -> Obstacle:
+    o = sc.obstacle
+    if o.kind == "ellipse":
+        return Obstacle.ellipse(o.center_m, o.semi_axes_m, o.rotation_rad, o.segments)
+    if o.kind == "curve":
+        return Obstacle.curve(o.points_m, o.segments)
+    return Obstacle.polygon(o.points_m)
+
+
+def _per_robot(values, n: int) -> np.ndarray:
+    v = np.asarray(values if values is not None and len(values) else [0.0], dtype=float).reshape(-1)
+    return np.full(n, v[0]) if v.size == 1 else v
+
+
+def sim_from_scenario(sc: Scenario) -> WorldSim:
+    n = sc.n_robots
+    s = sc.sensor
+    return WorldSim(obstacle_from_scenario(sc), sc.robots.positions_m, sc.robots.velocities_m_s,
+                    radius_m=sc.robots.radius_m, sensor_heading_rad=sc.sensor_headings(),
+                    sensor_spin_rad_s=_per_robot(sc.robots.sensor_spin_rad_s, n), rays=s.rays,
+                    max_range_m=s.max_range_m, min_range_m=s.min_range_m, range_noise_m=s.range_noise_m,
+                    speed_noise_m_s=s.speed_noise_m_s, step_s=sc.physics.step_s, seed=sc.run.seed)
+
+
+def truth_header(n: int) -> str:
+    cols = ["t"]
+    for i in range(1, n + 1):
+        cols += [f"x{i}", f"y{i}", f"vx{i}", f"vy{i}"]
+    return ",".join(cols)
+
+
+class WorldNode:
+    def __init__(self, sc: Scenario, run_id: str, out_dir: Path, bus: Bus, clock: str | None = None):
+        self.sc = sc
+        self.mode = clock or sc.run.clock
+        self.keys = Keys(run_id)
+        self.bus = bus
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.sim = sim_from_scenario(sc)
+        self.n = sc.n_robots
+        self.tick_us = int(round(1e6 / sc.physics.tick_hz))
+        self._cond = threading.Condition()
+        self.cmds: dict[int, ForceCommand] = {}
+        self.cmd_rx_ns: dict[int, int] = {}
+        self.started = threading.Event()
+        self.stop = threading.Event()
+        self.counters = {"late_ticks": 0, "command_waits_timed_out": 0, "watchdog_zeroed": 0, "stale_commands": 0}
+        self.scan_pubs = [bus.publisher(self.keys.scan(k)) for k in range(self.n)]
+        self.speed_pubs = [bus.publisher(self.keys.speed(k)) for k in range(self.n)]
+        self.clock_pub = bus.publisher(self.keys.clock)
+        self.truth_pub = bus.publisher(self.keys.truth)
+        self.live = bus.liveliness(self.keys.alive_agents)
+        bus.subscribe(self.keys.cmd_all, ForceCommand, self._on_cmd)
+        bus.subscribe(self.keys.control, RunControl, self._on_control)
+        bus.token(self.keys.alive_world)
+        self.events = open(self.out / "events.jsonl", "a", encoding="utf-8")
+        self._n_collisions_logged = 0
+
+    # zenoh callbacks: store only
+    def _on_cmd(self, d: Decoded) -> None:
+        m: ForceCommand = d.msg
+        if not 0 <= m.robot_id < self.n:
+            return
+        with self._cond:
+            old = self.cmds.get(m.robot_id)
+            if old is None or m.tick >= old.tick:
+                self.cmds[m.robot_id] = m
+                self.cmd_rx_ns[m.robot_id] = time.monotonic_ns()
+            self._cond.notify_all()
+
+    def _on_control(self, d: Decoded) -> None:
+        if d.msg.command == "start":
+            self.started.set()
+        elif d.msg.command == "stop":
+            self.stop.set()
+            self.started.set()
+        with self._cond:
+            self._cond.notify_all()
+
+    def event(self, t_s: float, kind: str, **kw) -> None:
+        rec = {"t": round(t_s, 6), "source": "world", "event": kind, **kw}
+        self.events.write(json.dumps(rec) + "\n")
+        self.events.flush()
+
+    def live_agents(self) -> list[int]:
+        live = self.live.snapshot()
+        return [k for k in range(self.n) if self.keys.alive_agent(k) in live]
+
+    # one tick's outputs
+    def publish_sensors(self, k: int) -> None:
+        t_us = self.sim.t_us
+        scan_now = k % self.sc.ticks_per_scan == 0
+        scan_tick = k if scan_now else (k // self.sc.ticks_per_scan) * self.sc.ticks_per_scan
+        for r in range(self.n):
+            if scan_now:
+                ranges, labels, amin, inc = self.sim.scan(r)
+                self.scan_pubs[r].put(Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges, labels))
+            self.speed_pubs[r].put(Speed(r, k, t_us, float(self.sim.speed(r)), scan_tick))
+        self.clock_pub.put(Clock(k, t_us, self.mode))
+
+    def truth_row(self, k: int) -> str:
+        P, V = self.sim.positions(), self.sim.velocities()
+        if k % TRUTH_PUBLISH_EVERY == 0:
+            self.truth_pub.put(GroundTruth(k, self.sim.t_us, P, V))
+        vals = [repr(self.sim.t_us / 1e6)]
+        for i in range(self.n):
+            vals += [repr(float(P[i, 0])), repr(float(P[i, 1])), repr(float(V[i, 0])), repr(float(V[i, 1]))]
+        return ",".join(vals)
+
+    def wait_commands(self, k: int) -> None:
+        deadline = time.monotonic() + LOCKSTEP_COMMAND_DEADLINE_S
+        with self._cond:
+            while not self.stop.is_set():
+                missing = [r for r in self.live_agents() if self.cmds.get(r) is None or self.cmds[r].tick < k]
+                if not missing:
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.counters["command_waits_timed_out"] += 1
+                    self.event(self.sim.t_s, "command_timeout", tick=k, robots=missing)
+                    log.warning("tick %d: no command from %s within %.0f s", k, missing, LOCKSTEP_COMMAND_DEADLINE_S)
+                    return
+                self._cond.wait(min(left, 0.05))
+
+    def apply_commands(self, k: int, watchdog: bool) -> None:
+        timeout_ns = int(self.sc.physics.command_timeout_s * 1e9)
+        now = time.monotonic_ns()
+        with self._cond:
+            cmds = dict(self.cmds)
+            rx = dict(self.cmd_rx_ns)
+        for r in range(self.n):
+            c = cmds.get(r)
+            stale = c is None or (watchdog and now - rx.get(r, 0) > timeout_ns)
+            if stale:
+                if c is not None and not getattr(self, f"_wd{r}", False):
+                    self.counters["watchdog_zeroed"] += 1
+                    self.event(self.sim.t_s, "watchdog_zero", robot=r, last_tick=c.tick)
+                    log.warning("watchdog: robot %d command stale (last tick %d); force zeroed", r, c.tick)
+                setattr(self, f"_wd{r}", c is not None)
+                self.sim.clear_force(r)
+                continue
+            setattr(self, f"_wd{r}", False)
+            self.sim.set_force_body(r, *c.force_body_n)
+
+    def log_collisions(self) -> None:
+        for ev in self.sim.collisions[self._n_collisions_logged:]:
+            self.event(ev.t_s, "collision", kind=ev.kind, i=ev.i, j=ev.j)
+            log.warning("collision at t=%.3f: %s %d-%d", ev.t_s, ev.kind, ev.i, ev.j)
+        self._n_collisions_logged = len(self.sim.collisions)
+
+    def run(self, start_timeout_s: float = 120.0, autostart: bool = False) -> int:
+        """Wait for 'start' (or, with autostart, for every agent alive), then run the whole plan."""
+        deadline = time.monotonic() + start_timeout_s
+        while not self.started.is_set():
+            if autostart and len(self.live_agents()) == self.n:
+                break
+            if time.monotonic() > deadline:
+                log.error("no start within %.0f s (agents alive: %s)", start_timeout_s, self.live_agents())
+                return 1
+            # keep announcing tick -1 time so agents can see the world before the start
+            self.clock_pub.put(Clock(0, 0, self.mode))
+            self.started.wait(0.1)
+        if self.stop.is_set():
+            return 0
+        n_ticks = self.sc.n_ticks
+        self.event(0.0, "start", mode=self.mode, ticks=n_ticks, agents=self.live_agents())
+        log.info("start: %s, %d ticks, agents alive %s", self.mode, n_ticks, self.live_agents())
+        wall0 = time.monotonic_ns()
+        tick_s = self.tick_us / 1e6
+        with open(self.out / "truth.csv", "w", encoding="utf-8", newline="\n") as truth:
+            truth.write(truth_header(self.n) + "\n")
+            for k in range(n_ticks + 1):
+                if self.stop.is_set():
+                    self.event(self.sim.t_s, "stopped_early", tick=k)
+                    break
+                if self.mode == "realtime":
+                    due = wall0 + k * self.tick_us * 1000
+                    lag = time.monotonic_ns() - due
+                    if lag < 0:
+                        self.stop.wait(-lag / 1e9)
+                    elif lag > self.tick_us * 1000:
+                        self.counters["late_ticks"] += 1
+                self.publish_sensors(k)
+                truth.write(self.truth_row(k) + "\n")
+                if k == n_ticks:
+                    break
+                if self.mode == "lockstep":
+                    self.wait_commands(k)
+                    self.apply_commands(k, watchdog=False)
+                else:
+                    self.apply_commands(k, watchdog=True)
+                self.sim.step(tick_s)
+                self.log_collisions()
+        wall_s = (time.monotonic_ns() - wall0) / 1e9
+        info = {"sim_s": self.sim.t_s, "wall_s": wall_s, "mode": self.mode, "seed": self.sc.run.seed,
+                "collisions": len(self.sim.collisions), "min_robot_robot_m": self.sim.min_robot_robot_m,
+                "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
+        (self.out / "world.json").write_text(json.dumps(info, indent=2))
+        self.event(self.sim.t_s, "end", **{k: v for k, v in info.items() if k != "mode"})
+        log.info("done: %s", info)
+        return 0
+
+    def close(self) -> None:
+        self.events.close()
+
+
+def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | None = None,
+              autostart: bool = False) -> int:
+    import signal
+    bus = Bus(config, "world")
+    node = None
+    try:
+        node = WorldNode(sc, run_id, out_dir, bus, clock)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: (node.stop.set(), node.started.set()))
+        return node.run(autostart=autostart)
+    finally:
+        if node is not None:
+            node.close()
+        bus.close()
