@@ -215,17 +215,21 @@ class Firmware:
     def _task_control(self, now_us: int) -> None:
         mode = self._supervise(now_us)
         est = self.est
+        t_world = self.speed.t_us if self.speed is not None else now_us
         if mode != ACTIVE or est is None or est.state is None:
             self.force_body = (0.0, 0.0)
+            if est is not None and est.state is not None:
+                self.estimator.record_input(t_world, np.zeros((self.p.n_robots, 2)))
             return
-        seg, target = self.p.target_at(now_us * 1e-6)
+        seg, target = self.p.target_at(t_world * 1e-6)
         out = control_law(est.state, target, self.p.gains)
-        f_body = est.axes_body @ out.forces_n[self.me]
-        norm = float(np.hypot(*f_body))
-        if not np.isfinite(norm):
-            f_body, norm = np.zeros(2), 0.0
-        if norm > self.p.max_force_n:
-            f_body = f_body * (self.p.max_force_n / norm)
+        forces = out.forces_n
+        norms = np.hypot(forces[:, 0], forces[:, 1])
+        if not np.all(np.isfinite(norms)):
+            forces, norms = np.zeros_like(forces), np.zeros(len(norms))
+        forces = forces * np.minimum(1.0, self.p.max_force_n / np.maximum(norms, 1e-12))[:, None]
+        self.estimator.record_input(t_world, forces)   # every robot applies its own row of the same law
+        f_body = est.axes_body @ forces[self.me]
         self.force_body = (float(f_body[0]), float(f_body[1]))
         v = lyapunov(est.state, target, self.p.gains)
         if self._v_prev is not None and self._v_prev[0] == seg and v > self._v_prev[1] + 1e-3 * max(1.0, abs(v)):

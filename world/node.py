@@ -117,8 +117,8 @@ class WorldNode:
         with self._cond:
             self._cond.notify_all()
 
-    def event(self, t_s: float, kind: str, **kw) -> None:
-        rec = {"t": round(t_s, 6), "source": "world", "event": kind, **kw}
+    def event(self, t_s: float, name: str, **kw) -> None:
+        rec = {"t": round(t_s, 6), "source": "world", "event": name, **kw}
         self.events.write(json.dumps(rec) + "\n")
         self.events.flush()
 
