@@ -106,8 +106,17 @@ class Estimate:
     centres_body: dict[int, np.ndarray] = field(default_factory=dict)
     com_body: np.ndarray | None = None
     own_fix: BoundaryFix | None = None
-    own_distance_m: float = float("nan")  # d_i: this robot to its own closest boundary point
     sigma_dot_m_s: float = float("nan")
+    points_m: np.ndarray | None = None    # the scan's points (body frame), for on-demand queries
+    labels: np.ndarray | None = None
+
+    def own_distance_m(self) -> float:
+        """d_i: this robot to its own closest boundary point (Algorithm 2's d_i), computed on demand
+        (telemetry rate): the control path does not need it."""
+        if self.points_m is None:
+            return float("nan")
+        fix = closest_boundary_point(self.points_m, self.labels, np.zeros(2))
+        return float(fix.distance_m) if fix is not None else float("nan")
 
 
 class SlidingDifferentiator:
@@ -318,12 +327,10 @@ class FormationEstimator:
         com = P.mean(axis=0)
         points, _ = scan_points(ranges_m, labels, angle_min_rad, angle_increment_rad)
         fix = closest_boundary_point(points, labels, com)
-        own_d = closest_boundary_point(points, labels, np.zeros(2))
         own = None if fix is None else Candidate(me, fix.point_m, fix.normal, fix.curvature_1_m,
                                                  fix.distance_m, fix.occluded)
         chosen = self._choose(own, self._peer_candidates(t_us, centres, peers or {}))
-        base = dict(centres_body=centres, com_body=com, own_fix=fix,
-                    own_distance_m=float(own_d.distance_m) if own_d is not None else float("nan"))
+        base = dict(centres_body=centres, com_body=com, own_fix=fix, points_m=points, labels=labels)
         if chosen is None:
             return self._fail(t_us, "no_boundary", centres, **base)
         axes, kappa = tangent_axes(chosen.normal, chosen.curvature_1_m, cfg.direction)

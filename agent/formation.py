@@ -74,3 +74,31 @@ def state_from_frame(positions: np.ndarray, velocities: np.ndarray, origin: np.n
     q = (np.asarray(positions, dtype=float) - origin) @ axes
     w = np.asarray(velocities, dtype=float) @ axes
     return formation_state(q, w, kappa_1_m)
+
+
+def predict_state(st: FormationState, accel: np.ndarray, dt_s: float) -> tuple[FormationState, np.ndarray]:
+    """The state dt_s ahead under the accelerations ``accel`` (N, 2, tangent axes, held), and the new
+    tangent axes expressed in the current ones (2×2, columns x_o', y_o').
+
+    Used for actuation-delay compensation: a command computed at t acts from t + dt, and with the fast
+    turning of the plan switches (φ̇_c ≈ 15 rad/s) an uncompensated delay turns steering into thrust.
+    Robots move as double integrators in the current (fixed) axes; the boundary near r_o is replaced by
+    its osculating circle (a straight line when κ = 0) to find the new closest point and tangent frame.
+    """
+    if dt_s <= 0.0:
+        return st, np.eye(2)
+    r = st.positions_m + st.velocities_m_s * dt_s + 0.5 * accel * dt_s * dt_s
+    v = st.velocities_m_s + accel * dt_s
+    rc = r.mean(axis=0)
+    k = st.kappa_1_m
+    if abs(k) < 1e-9:
+        origin = np.array([rc[0], 0.0])
+        axes = np.eye(2)
+    else:
+        centre = np.array([0.0, 1.0 / k])
+        u = rc - centre
+        u = u / np.hypot(u[0], u[1])
+        origin = centre + u / abs(k)
+        y_o = -np.sign(k) * u
+        axes = np.column_stack([-(E @ y_o), y_o])
+    return state_from_frame(r, v, origin, axes, k), axes

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.control import Gains, Target, control_law, lyapunov
+from agent.formation import predict_state
 from agent.estimator import Estimate, EstimatorConfig, FormationEstimator, PeerCandidate
 from agent.hal import EmulatorHAL
 from agent.supervisor import ACTIVE, STOPPED, WAIT, Inputs, Supervisor
@@ -33,12 +34,13 @@ from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.link import LinkModel, LinkReceiver
-from protocol.messages import PeerObservation, RunControl, Telemetry
+from protocol.messages import REALTIME_ACTUATION_PHASE, PeerObservation, RunControl, Telemetry
 
 log = logging.getLogger("shoreline.agent")
 
 LOCKSTEP_INPUT_DEADLINE_S = 5.0   # how long a lockstep tick waits for a scan or a peer before going on
 READY_HELLO_PERIOD_S = 0.1
+REALTIME_SCAN_WAIT_S = 0.005     # real time: how long a tick waits for the scan its Speed announces
 
 
 @dataclass(frozen=True)
@@ -119,6 +121,9 @@ class Firmware:
         self.force_body = (0.0, 0.0)
         self.tick = -1
         self.now_us = 0
+        self._accel_prev = np.zeros((p.n_robots, 2))   # forces (tangent axes) acting until the next command
+        self._tick_busy_us: list[int] = []   # speed arrival → command sent, per tick (µs)
+        self._act_offset_us = int(round(REALTIME_ACTUATION_PHASE * 1e6 / p.tick_hz))
         self._v_prev: tuple[int, float] | None = None
         self.v_a = float("nan")
         self._peer_pub = bus.publisher(self.keys.peer(self.me))
@@ -215,20 +220,26 @@ class Firmware:
     def _task_control(self, now_us: int) -> None:
         mode = self._supervise(now_us)
         est = self.est
-        t_world = self.speed.t_us if self.speed is not None else now_us
+        # when the world starts applying this command: at the tick under lockstep, at the tick's
+        # actuation instant in real time
+        t_world = now_us if self.p.clock == "lockstep" else now_us + self._act_offset_us
         if mode != ACTIVE or est is None or est.state is None:
             self.force_body = (0.0, 0.0)
+            self._accel_prev = np.zeros((self.p.n_robots, 2))
             if est is not None and est.state is not None:
-                self.estimator.record_input(t_world, np.zeros((self.p.n_robots, 2)))
+                self.estimator.record_input(t_world, self._accel_prev)
             return
-        seg, target = self.p.target_at(t_world * 1e-6)
-        out = control_law(est.state, target, self.p.gains)
-        forces = out.forces_n
+        seg, target = self.p.target_at(now_us * 1e-6)
+        # actuation-delay compensation: evaluate the law at the state the command will act on
+        state, axes_new = predict_state(est.state, self._accel_prev, (t_world - est.t_us) * 1e-6)
+        out = control_law(state, target, self.p.gains)
+        forces = out.forces_n @ axes_new.T       # back to the axes of the estimate
         norms = np.hypot(forces[:, 0], forces[:, 1])
         if not np.all(np.isfinite(norms)):
             forces, norms = np.zeros_like(forces), np.zeros(len(norms))
         forces = forces * np.minimum(1.0, self.p.max_force_n / np.maximum(norms, 1e-12))[:, None]
         self.estimator.record_input(t_world, forces)   # every robot applies its own row of the same law
+        self._accel_prev = forces
         f_body = est.axes_body @ forces[self.me]
         self.force_body = (float(f_body[0]), float(f_body[1]))
         v = lyapunov(est.state, target, self.p.gains)
@@ -245,7 +256,7 @@ class Firmware:
             e.update(s=list(map(float, st.kin.s)), s_dot=list(map(float, st.kin.s_dot)), d_c=st.d_c_m,
                      phi_c=st.phi_c_rad, kappa_c=st.kappa_1_m, gamma_c=st.gamma_c_m_s, omega=st.kin.omega,
                      upsilon=st.kin.upsilon, sigma_dot=est.sigma_dot_m_s, source=float(est.source),
-                     d_own=est.own_distance_m if np.isfinite(est.own_distance_m) else -1.0)
+                     d_own=(lambda d: d if np.isfinite(d) else -1.0)(est.own_distance_m()))
         counters = dict(self.counters)
         counters.update({f"est_{k}": v for k, v in self.est_status.items()})
         counters.update({f"link_{k}": v for k, v in self.link.counters.items()})
@@ -294,7 +305,14 @@ class Firmware:
                     return
                 self._heard_cond.wait(min(left, 0.05))
 
-    def run_lockstep(self) -> None:
+    def run_loop(self) -> None:
+        """Tick-driven main loop, both clocks. The world's Speed of tick k is the time base (t = k·Δt,
+        a synchronised clock); the task table runs on it at fixed rates. Lockstep additionally waits
+        (with deadlines) for the scan the Speed announces and for every live peer's message of tick k−1,
+        and always answers tick k — the world waits for that answer. In real time nothing waits: a tick
+        that arrives while the previous one is still being processed is skipped (counted by the
+        scheduler), and the command reaches the world for its *next* tick."""
+        lockstep = self.p.clock == "lockstep"
         last = -1
         while not self.stop_event.is_set():
             sp = self.hal.wait_speed_after(last, 0.5)
@@ -303,38 +321,23 @@ class Firmware:
                     log.info("world gone; stopping")
                     break
                 continue
+            t_rx = time.monotonic_ns()
             self.world_seen = True
-            if sp.tick != last + 1 and last >= 0:
+            if lockstep and last >= 0 and sp.tick != last + 1:
                 log.warning("lockstep: tick jumped %d -> %d", last, sp.tick)
             last = sp.tick
             self.tick, self.now_us = sp.tick, sp.t_us
-            if sp.scan_tick == sp.tick and not self.hal.wait_scan(sp.tick, LOCKSTEP_INPUT_DEADLINE_S):
+            # the Speed announces the scan of its tick: wait for it (it is already in flight)
+            deadline = LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_SCAN_WAIT_S
+            if sp.scan_tick == sp.tick and not self.hal.wait_scan(sp.tick, deadline):
                 self.counters["late_scan"] += 1
-            self._wait_peers(sp.tick)
-            self.sched.run_due(sp.t_us)
-            self.hal.actuate(sp.tick, sp.t_us, self.force_body, self.sup.mode)
-            self.counters["ticks"] += 1
-
-    def run_realtime(self) -> None:
-        t0 = time.monotonic_ns() // 1000
-        while not self.stop_event.is_set():
-            sp = self.hal.latest_speed()
-            if sp is not None:
-                self.world_seen = True
-                self.tick = sp.tick
-            elif self.world_seen and not self.world_alive():
-                break
-            if self.world_seen and not self.world_alive():
-                log.info("world gone; stopping")
-                break
-            now = time.monotonic_ns() // 1000 - t0
-            ran = self.sched.run_due(now)
-            if "control" in ran and sp is not None:
+            if lockstep:
+                self._wait_peers(sp.tick)
+            ran = self.sched.run_due(sp.t_us)
+            if lockstep or "control" in ran:
                 self.hal.actuate(sp.tick, sp.t_us, self.force_body, self.sup.mode)
                 self.counters["ticks"] += 1
-            wait_us = self.sched.next_due_us() - (time.monotonic_ns() // 1000 - t0)
-            if wait_us > 0:
-                self.stop_event.wait(wait_us * 1e-6)
+                self._tick_busy_us.append((time.monotonic_ns() - t_rx) // 1000)
 
     def run(self, ready_timeout_s: float = 60.0) -> int:
         if not self.wait_ready(ready_timeout_s):
@@ -344,11 +347,10 @@ class Firmware:
                       sorted(self.live.snapshot()), sorted(self.heard))
             return 1
         log.info("ready: world and %d peers", len(self.peers_alive()))
-        if self.p.clock == "lockstep":
-            self.run_lockstep()
-        else:
-            self.run_realtime()
-        log.info("stopped at tick %d; loops %s; counters %s", self.tick, self.sched.stats(), self.counters)
+        self.run_loop()
+        busy = np.asarray(self._tick_busy_us or [0]) / 1000.0
+        log.info("stopped at tick %d; tick processing ms p50 %.2f p99 %.2f max %.2f; loops %s; counters %s", self.tick,
+                 np.percentile(busy, 50), np.percentile(busy, 99), busy.max(), self.sched.stats(), self.counters)
         return 0
 
 

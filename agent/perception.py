@@ -266,21 +266,30 @@ def _contiguous_run(
     return indices, arcs, before[2], after[2]
 
 
+def _horner(c: list[float], u):
+    """Σ c_k u^k (u a float or an array); plain Horner, no numpy.polynomial object overhead."""
+    acc = 0.0 * u
+    for ck in reversed(c):
+        acc = acc * u + ck
+    return acc
+
+
 def _closest_on_poly(
     coef: NDArray[np.float64], scale: float, q: NDArray[np.float64], lo: float, hi: float
 ) -> float:
     """x in [lo, hi] minimising (x − qx)² + (y(x) − qy)² for y(x) = Σ coef_k (x/scale)^k."""
-    p = np.polynomial.Polynomial(coef)
-    dp, ddp = p.deriv(1), p.deriv(2)
+    c0 = [float(c) for c in coef]
+    c1 = [k * c0[k] for k in range(1, len(c0))]
+    c2 = [k * c1[k] for k in range(1, len(c1))]
 
     def y(x):
-        return p(x / scale)
+        return _horner(c0, x / scale)
 
     def y1(x):
-        return dp(x / scale) / scale
+        return _horner(c1, x / scale) / scale
 
     def y2(x):
-        return ddp(x / scale) / scale**2
+        return _horner(c2, x / scale) / scale**2
 
     grid = np.linspace(lo, hi, 65)
     f = (grid - q[0]) ** 2 + (y(grid) - q[1]) ** 2
@@ -324,10 +333,13 @@ def _fit_local(
     lo = float(x.min()) - extent
     hi = float(x.max()) + extent
     xs = _closest_on_poly(coef, scale, q, lo, hi)
-    p = np.polynomial.Polynomial(coef)
-    ys = float(p(xs / scale))
-    y1 = float(p.deriv(1)(xs / scale) / scale)
-    y2 = float(p.deriv(2)(xs / scale) / scale**2)
+    c0 = [float(c) for c in coef]
+    c1 = [k * c0[k] for k in range(1, len(c0))]
+    c2 = [k * c1[k] for k in range(1, len(c1))]
+    u = xs / scale
+    ys = _horner(c0, u)
+    y1 = _horner(c1, u) / scale
+    y2 = _horner(c2, u) / scale**2
     norm = np.sqrt(1.0 + y1 * y1)
     n_loc = np.array([-y1, 1.0]) / norm               # +y side: toward the query
     kappa = y2 / norm**3

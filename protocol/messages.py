@@ -289,6 +289,13 @@ class Speed(Message):
         s(self, "scan_tick", _int(n, "scan_tick", self.scan_tick, -1))
 
 
+REALTIME_ACTUATION_PHASE = 0.8
+"""Real-time clock: the world applies every robot's newest command at the same instant of each tick,
+t_k + REALTIME_ACTUATION_PHASE / tick_hz (synchronous actuation). All robots' forces then switch
+together, as under lockstep (where they switch at t_k), and the agents know when: the estimator's input
+compensation depends on it. A command that misses the instant waits for the next tick's (counted)."""
+
+
 @dataclass(frozen=True, slots=True)
 class ForceCommand(Message):
     """Agent -> world: the force to apply to robot ``robot_id``, in newtons, in the robot's body

@@ -26,7 +26,7 @@ import numpy as np
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
-from protocol.messages import Clock, ForceCommand, GroundTruth, RunControl, Scan, Speed
+from protocol.messages import REALTIME_ACTUATION_PHASE, Clock, ForceCommand, GroundTruth, RunControl, Scan, Speed
 from protocol.scenario import Scenario
 from world.geometry import Obstacle
 from world.sim import WorldSim
@@ -95,6 +95,11 @@ class WorldNode:
         bus.token(self.keys.alive_world)
         self.events = open(self.out / "events.jsonl", "a", encoding="utf-8")
         self._n_collisions_logged = 0
+        self._applied: dict[int, tuple] = {}
+        self._tick_now = -1
+        self._tick_wall_ns = 0
+        self._latency_us: list[int] = []   # command arrival after its tick's sensors went out
+        self._act_substep = int(round(REALTIME_ACTUATION_PHASE * sc.steps_per_tick))
 
     # zenoh callbacks: store only
     def _on_cmd(self, d: Decoded) -> None:
@@ -105,7 +110,10 @@ class WorldNode:
             old = self.cmds.get(m.robot_id)
             if old is None or m.tick >= old.tick:
                 self.cmds[m.robot_id] = m
-                self.cmd_rx_ns[m.robot_id] = time.monotonic_ns()
+                now = time.monotonic_ns()
+                self.cmd_rx_ns[m.robot_id] = now
+                if m.tick == self._tick_now:
+                    self._latency_us.append((now - self._tick_wall_ns) // 1000)
             self._cond.notify_all()
 
     def _on_control(self, d: Decoded) -> None:
@@ -127,16 +135,26 @@ class WorldNode:
         return [k for k in range(self.n) if self.keys.alive_agent(k) in live]
 
     # one tick's outputs
-    def publish_sensors(self, k: int) -> None:
+    def sample_sensors(self, k: int) -> list:
+        """What every robot's sensors read at tick k (the physics must be at t_k): scans when due, then
+        speeds. Sampling is separate from publishing so that in real time the ray casts run as soon as
+        the physics reaches t_k, and the readings go out at t_k itself."""
         t_us = self.sim.t_us
         scan_now = k % self.sc.ticks_per_scan == 0
         scan_tick = k if scan_now else (k // self.sc.ticks_per_scan) * self.sc.ticks_per_scan
+        out = []
         for r in range(self.n):
             if scan_now:
                 ranges, labels, amin, inc = self.sim.scan(r)
-                self.scan_pubs[r].put(Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges, labels))
-            self.speed_pubs[r].put(Speed(r, k, t_us, float(self.sim.speed(r)), scan_tick))
-        self.clock_pub.put(Clock(k, t_us, self.mode))
+                out.append((self.scan_pubs[r], Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges, labels)))
+            out.append((self.speed_pubs[r], Speed(r, k, t_us, float(self.sim.speed(r)), scan_tick)))
+        out.append((self.clock_pub, Clock(k, t_us, self.mode)))
+        return out
+
+    @staticmethod
+    def publish(readings: list) -> None:
+        for pub, msg in readings:
+            pub.put(msg)
 
     def truth_row(self, k: int) -> str:
         P, V = self.sim.positions(), self.sim.velocities()
@@ -170,6 +188,7 @@ class WorldNode:
             rx = dict(self.cmd_rx_ns)
         for r in range(self.n):
             c = cmds.get(r)
+            stale_before = getattr(self, f"_wd{r}", False)
             stale = c is None or (watchdog and now - rx.get(r, 0) > timeout_ns)
             if stale:
                 if c is not None and not getattr(self, f"_wd{r}", False):
@@ -180,7 +199,18 @@ class WorldNode:
                 self.sim.clear_force(r)
                 continue
             setattr(self, f"_wd{r}", False)
-            self.sim.set_force_body(r, *c.force_body_n)
+            if watchdog and c.tick < k:
+                self.counters["stale_commands"] += 1   # missed this tick's actuation instant
+            if self._applied.get(r) != (c.tick, c.t_us, c.force_body_n) or stale_before:
+                self.sim.set_force_body(r, *c.force_body_n)   # body frame at the moment it is applied
+                self._applied[r] = (c.tick, c.t_us, c.force_body_n)
+
+    def _pace(self, wall0_ns: int, t_us: int) -> int:
+        """Sleep until wall time wall0 + t; returns how late we already were (µs, ≤ 0 if on time)."""
+        lag_ns = time.monotonic_ns() - (wall0_ns + t_us * 1000)
+        if lag_ns < 0:
+            self.stop.wait(-lag_ns / 1e9)
+        return lag_ns // 1000
 
     def log_collisions(self) -> None:
         for ev in self.sim.collisions[self._n_collisions_logged:]:
@@ -213,28 +243,37 @@ class WorldNode:
                 if self.stop.is_set():
                     self.event(self.sim.t_s, "stopped_early", tick=k)
                     break
-                if self.mode == "realtime":
-                    due = wall0 + k * self.tick_us * 1000
-                    lag = time.monotonic_ns() - due
-                    if lag < 0:
-                        self.stop.wait(-lag / 1e9)
-                    elif lag > self.tick_us * 1000:
-                        self.counters["late_ticks"] += 1
-                self.publish_sensors(k)
+                readings = self.sample_sensors(k)
+                if self.mode == "realtime" and self._pace(wall0, k * self.tick_us) > self.tick_us:
+                    self.counters["late_ticks"] += 1
+                self._tick_wall_ns = time.monotonic_ns()
+                self._tick_now = k
+                self.publish(readings)
                 truth.write(self.truth_row(k) + "\n")
                 if k == n_ticks:
                     break
                 if self.mode == "lockstep":
                     self.wait_commands(k)
                     self.apply_commands(k, watchdog=False)
+                    self.sim.step(tick_s)
                 else:
-                    self.apply_commands(k, watchdog=True)
-                self.sim.step(tick_s)
+                    # real time: every physics substep at its wall time; the newest commands are applied
+                    # together at the tick's actuation instant (protocol.messages.REALTIME_ACTUATION_PHASE)
+                    for j in range(self.sc.steps_per_tick):
+                        if j:
+                            self._pace(wall0, k * self.tick_us + j * self.sim.step_us)
+                        if j == self._act_substep:
+                            self.apply_commands(k, watchdog=True)
+                        self.sim.step_substeps(1)
                 self.log_collisions()
         wall_s = (time.monotonic_ns() - wall0) / 1e9
         info = {"sim_s": self.sim.t_s, "wall_s": wall_s, "mode": self.mode, "seed": self.sc.run.seed,
                 "collisions": len(self.sim.collisions), "min_robot_robot_m": self.sim.min_robot_robot_m,
                 "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
+        if self._latency_us:
+            lat = np.asarray(self._latency_us) / 1000.0
+            info["command_latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
+                                          "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
         (self.out / "world.json").write_text(json.dumps(info, indent=2))
         self.event(self.sim.t_s, "end", **{k: v for k, v in info.items() if k != "mode"})
         log.info("done: %s", info)
