@@ -144,8 +144,10 @@ class Firmware:
         if m.tick < 0:
             return  # a readiness hello
         sent = m.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
+        # the link model's per-message key is the sender's tick, not the envelope seq: the number of
+        # readiness hellos before the start (hence the seq) depends on process timing, the tick does not
         with self._link_lock:
-            self.link.offer(src, d.seq, sent, m)
+            self.link.offer(src, m.tick, sent, m)
 
     def _on_control(self, d: Decoded) -> None:
         if d.msg.command == "stop":
