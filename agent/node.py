@@ -15,6 +15,7 @@ sensor headings, no obstacle geometry.
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import signal
@@ -353,6 +354,8 @@ class Firmware:
         busy = np.asarray(self._tick_busy_us or [0]) / 1000.0
         log.info("stopped at tick %d; tick processing ms p50 %.2f p99 %.2f max %.2f; loops %s; counters %s", self.tick,
                  np.percentile(busy, 50), np.percentile(busy, 99), busy.max(), self.sched.stats(), self.counters)
+        log.info("rejected messages: %s", json.dumps({"total": self.bus.rejected_total(), "by_key": self.bus.rejected,
+                                                      "last": self.bus.last_reject}))
         return 0
 
 

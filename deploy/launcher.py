@@ -141,9 +141,12 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
                                    f" (exited: {dead}; see {run_dir}/agent-*.log)")
             control.put(RunControl("start", 0))
-            while world.poll() is None:
-                prog.draw()
-                time.sleep(0.05)
+            while True:
+                try:
+                    world.wait(0.1)
+                    break
+                except subprocess.TimeoutExpired:
+                    prog.draw()
             prog.draw(final=True)
             if world.returncode != 0:
                 code = 1

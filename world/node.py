@@ -97,6 +97,7 @@ class WorldNode:
         self._n_collisions_logged = 0
         self._applied: dict[int, tuple] = {}
         self._tick_now = -1
+        self._was_alive: set[int] = set()
         self._tick_wall_ns = 0
         self._latency_us: list[int] = []   # command arrival after its tick's sensors went out
         self._act_substep = int(round(REALTIME_ACTUATION_PHASE * sc.steps_per_tick))
@@ -132,7 +133,15 @@ class WorldNode:
 
     def live_agents(self) -> list[int]:
         live = self.live.snapshot()
-        return [k for k in range(self.n) if self.keys.alive_agent(k) in live]
+        alive = [k for k in range(self.n) if self.keys.alive_agent(k) in live]
+        if self.started.is_set():
+            for k in sorted(self._was_alive - set(alive)):
+                self.event(self.sim.t_s, "agent_lost", robot=k)
+                log.warning("agent %d lost (liveliness token gone); its robot coasts with zero force", k)
+                self.sim.clear_force(k)
+                self.cmds.pop(k, None)
+            self._was_alive = set(alive)
+        return alive
 
     # one tick's outputs
     def sample_sensors(self, k: int) -> list:
@@ -223,6 +232,7 @@ class WorldNode:
         deadline = time.monotonic() + start_timeout_s
         while not self.started.is_set():
             if autostart and len(self.live_agents()) == self.n:
+                self.started.set()
                 break
             if time.monotonic() > deadline:
                 log.error("no start within %.0f s (agents alive: %s)", start_timeout_s, self.live_agents())
@@ -233,7 +243,8 @@ class WorldNode:
         if self.stop.is_set():
             return 0
         n_ticks = self.sc.n_ticks
-        self.event(0.0, "start", mode=self.mode, ticks=n_ticks, agents=self.live_agents())
+        self._was_alive = set(self.live_agents())
+        self.event(0.0, "start", mode=self.mode, ticks=n_ticks, agents=sorted(self._was_alive))
         log.info("start: %s, %d ticks, agents alive %s", self.mode, n_ticks, self.live_agents())
         wall0 = time.monotonic_ns()
         tick_s = self.tick_us / 1e6
@@ -243,6 +254,7 @@ class WorldNode:
                 if self.stop.is_set():
                     self.event(self.sim.t_s, "stopped_early", tick=k)
                     break
+                self.live_agents()   # logs agents that went away
                 readings = self.sample_sensors(k)
                 if self.mode == "realtime" and self._pace(wall0, k * self.tick_us) > self.tick_us:
                     self.counters["late_ticks"] += 1
@@ -267,7 +279,8 @@ class WorldNode:
                         self.sim.step_substeps(1)
                 self.log_collisions()
         wall_s = (time.monotonic_ns() - wall0) / 1e9
-        info = {"sim_s": self.sim.t_s, "wall_s": wall_s, "mode": self.mode, "seed": self.sc.run.seed,
+        info = {"rejected_messages": self.bus.rejected_total(), "rejected_last": self.bus.last_reject,
+                "sim_s": self.sim.t_s, "wall_s": wall_s, "mode": self.mode, "seed": self.sc.run.seed,
                 "collisions": len(self.sim.collisions), "min_robot_robot_m": self.sim.min_robot_robot_m,
                 "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
         if self._latency_us:

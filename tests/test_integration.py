@@ -1,0 +1,226 @@
+"""Whole-stack tests: the real world process and one agent process per robot over Zenoh on loopback.
+
+Every run picks its own free loopback port and its own run id (the first key segment), so runs never
+hear each other; every process started is ended (the launcher kills what does not exit). Waits are on
+conditions with deadlines (process exit, liveliness, a first message), never bare sleeps.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from protocol.bus import Bus
+from protocol.codec import Decoded
+from protocol.keys import Keys
+from protocol.messages import Clock, PeerObservation
+from protocol.zenoh_config import free_tcp_port, make_config
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
+SHORT = ROOT / "tests" / "scenarios" / "short.toml"
+RUN_TIMEOUT_S = 240
+
+
+def shoreline(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def run_scenario(tmp: Path, *args: str) -> dict:
+    out = tmp / "run"
+    res = shoreline("run", *args, "--out", str(out), "--no-progress")
+    assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+    return json.loads((out / "summary.json").read_text())
+
+
+def assert_meets_table_ii(summary: dict, rel: float, angle_tol: float) -> None:
+    """The issue's acceptance criteria, on ground truth."""
+    assert summary["collisions"] == 0
+    assert summary["min_dc_minus_Z"] > 0.0
+    for seg in summary["segments"]:
+        d0 = seg["dc_desired"]
+        assert abs(seg["dc_final"] - d0) <= rel * d0, seg
+        for k in (0, 1):
+            assert abs(seg["s_final"][k] - seg["s_desired"][k]) <= rel * seg["s_desired"][k], seg
+        assert abs(seg["s_final"][2] - seg["s_desired"][2]) <= angle_tol, seg
+        assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
+
+
+def test_paper_demo_lockstep_meets_table_ii(tmp_path):
+    s = run_scenario(tmp_path)
+    assert s["mode"] == "lockstep" and s["sim_s"] == pytest.approx(30.0)
+    assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
+    for name in ("truth.csv", "fig3.png", "fig4.png", "fig5.png", "world.log", "agent-0.log", "events.jsonl"):
+        assert (tmp_path / "run" / name).stat().st_size > 0, name
+
+
+def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
+    s = run_scenario(tmp_path, "--set", "robots.sensor_spin_rad_s=0.5")
+    assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
+
+
+def test_paper_demo_in_real_time(tmp_path):
+    s = run_scenario(tmp_path, "--clock", "realtime")
+    assert s["mode"] == "realtime"
+    assert_meets_table_ii(s, rel=0.02, angle_tol=0.04)
+
+
+@pytest.mark.parametrize("link", [(), ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")],
+                         ids=["ideal_link", "delay_50ms_loss_20pct"])
+def test_lockstep_runs_with_the_same_seed_give_byte_identical_truth(tmp_path, link):
+    a = tmp_path / "a"
+    b = tmp_path / "b"
+    for out in (a, b):
+        res = shoreline("run", str(SHORT), *link, "--out", str(out), "--no-progress")
+        assert res.returncode == 0, res.stderr
+    ta, tb = (a / "truth.csv").read_bytes(), (b / "truth.csv").read_bytes()
+    assert len(ta.splitlines()) == 6 * 50 + 2
+    assert ta == tb
+    if link:  # the link model really dropped messages
+        tel = [json.loads(x) for x in (a / "telemetry.jsonl").read_text().splitlines()]
+        lost = max(r["counters"].get("link_lost", 0) for r in tel)
+        assert lost > 0
+
+
+def test_invalid_scenario_gets_one_line_naming_the_field_and_starts_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PAPER.read_text().replace('kind = "ellipse"', 'kind = "circle"'))
+    out = tmp_path / "never"
+    res = shoreline("run", str(bad), "--out", str(out))
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "obstacle.kind" in lines[0] and "ellipse" in lines[0]
+    assert not out.exists()
+
+
+def test_plan_that_violates_z_below_dc_is_rejected(tmp_path):
+    res = shoreline("run", "--set", "run.duration_s=31", "--out", str(tmp_path / "x"), "--no-progress",
+                    "--set", "gains.k1=-1")
+    assert res.returncode == 2 and "gains.k1" in res.stderr
+    bad = tmp_path / "z.toml"
+    bad.write_text(PAPER.read_text().replace("dc_m = 2.3", "dc_m = 1.9"))
+    res = shoreline("run", str(bad), "--out", str(tmp_path / "y"))
+    assert res.returncode == 2 and "plan[2].dc_m" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_unknown_flag_is_a_one_line_error(tmp_path):
+    res = shoreline("run", "--frobnicate")
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "--frobnicate" in res.stderr
+
+
+class ByHand:
+    """World and agents started one by one (``shoreline world``/``shoreline agent``), as on several hosts."""
+
+    def __init__(self, tmp: Path, scenario: Path, *extra: str):
+        self.port = free_tcp_port()
+        self.hub = f"tcp/127.0.0.1:{self.port}"
+        self.run_id = f"t{os.getpid()}-{self.port}"
+        self.keys = Keys(self.run_id)
+        self.out = tmp
+        common = ["--scenario", str(scenario), "--run-id", self.run_id, *extra]
+        self.procs: list[subprocess.Popen] = []
+        self.world = self._spawn(["world", *common, "--out", str(tmp), "--listen", self.hub, "--autostart"], "world")
+        self.agents = [self._spawn(["agent", "--id", str(k), *common, "--connect", self.hub], f"agent-{k}")
+                       for k in range(3)]
+
+    def _spawn(self, args, name):
+        log = open(self.out / f"{name}.log", "w")
+        p = subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, stdout=log,
+                             stderr=subprocess.STDOUT)
+        self.procs.append(p)
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.out / f"{name}.log").read_text()
+
+    def end(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in self.procs:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        assert all(p.poll() is not None for p in self.procs)
+
+
+def _watch_clock(bus: Bus, keys: Keys) -> tuple[threading.Condition, list[int]]:
+    cond, last = threading.Condition(), [-1]
+
+    def on_clock(d: Decoded) -> None:
+        with cond:
+            last[0] = max(last[0], d.msg.tick)
+            cond.notify_all()
+
+    bus.subscribe(keys.clock, Clock, on_clock)
+    return cond, last
+
+
+def _wait_tick(cond, last, tick, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    with cond:
+        while last[0] < tick:
+            left = deadline - time.monotonic()
+            assert left > 0, f"no clock tick {tick} within {timeout_s} s (last {last[0]})"
+            cond.wait(left)
+
+
+def test_malformed_messages_to_world_and_agents_are_counted_and_the_run_completes(tmp_path):
+    run = ByHand(tmp_path, SHORT)
+    bus = Bus(make_config(connect=[run.hub]), "fuzzer")
+    try:
+        cond, last = _watch_clock(bus, run.keys)
+        _wait_tick(cond, last, 20, 60)
+        junk = [b"", b"\xff\x00garbage", b"\x93\x01\x02\x03", b'\x85\xa4type\xa4scan\xa1v\x05\xa3src\xa1x\xa3seq\x00\xa4body\x80']
+        for key in (run.keys.scan(0), run.keys.speed(1), run.keys.peer(2), run.keys.cmd(0), run.keys.control):
+            for j in junk:
+                bus.session.put(key, j)
+        # a well-formed peer message from a robot id that does not exist
+        bus.publisher(run.keys.peer(7)).put(PeerObservation(7, 30, 0, True, False, 1.0, 1.0, {0: 0.1}, {0: 0.2}, -0.1))
+        assert run.world.wait(90) == 0
+        for k, a in enumerate(run.agents):
+            assert a.wait(30) == 0, run.log(f"agent-{k}")
+    finally:
+        bus.close()
+        run.end()
+    truth = (tmp_path / "truth.csv").read_text().splitlines()
+    assert len(truth) == 6 * 50 + 2
+    world = json.loads((tmp_path / "world.json").read_text())
+    assert world["rejected_messages"] >= 2 * len(junk)          # cmd and control junk
+    for k in (0, 1, 2):
+        line = [x for x in run.log(f"agent-{k}").splitlines() if "rejected messages" in x][-1]
+        rejected = json.loads(line.split("rejected messages: ", 1)[1])
+        assert rejected["total"] >= len(junk), line
+    assert "Traceback" not in run.log("world") and not any("Traceback" in run.log(f"agent-{k}") for k in range(3))
+
+
+def test_killed_agent_is_noticed_and_the_others_finish(tmp_path):
+    """Fault injection: kill -9 one agent mid-run; the lockstep world stops waiting for it (liveliness)."""
+    run = ByHand(tmp_path, SHORT)
+    bus = Bus(make_config(connect=[run.hub]), "observer")
+    try:
+        cond, last = _watch_clock(bus, run.keys)
+        _wait_tick(cond, last, 100, 60)
+        run.agents[2].kill()
+        assert run.world.wait(90) == 0
+        for a in run.agents[:2]:
+            assert a.wait(30) == 0
+    finally:
+        bus.close()
+        run.end()
+    events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "agent_lost" and e["robot"] == 2 for e in events)
+    assert len((tmp_path / "truth.csv").read_text().splitlines()) == 6 * 50 + 2
