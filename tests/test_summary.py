@@ -139,9 +139,9 @@ def test_lyapunov_rise_flags_an_increase():
 
 
 def test_lyapunov_rise_catches_slow_creep_made_of_steps_below_tolerance():
-    v = 1.0 + np.arange(2000) * 5e-7  # every step 5e-7 (< tolerance), 1e-3 in all
+    v = 1.0 + np.arange(2000) * 5e-6  # every step 5e-6 (< the 1e-3 tolerance), 1e-2 in all
     ok, rise = lyapunov_rise(v)
-    assert not ok and rise == pytest.approx(1999 * 5e-7)
+    assert not ok and rise == pytest.approx(1999 * 5e-6)
 
 
 def test_lyapunov_rise_accepts_rounding_noise_within_tolerance():

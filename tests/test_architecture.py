@@ -1,0 +1,95 @@
+"""The architecture's rules, checked on the source: who imports whom, and that no agent can see ground truth."""
+from __future__ import annotations
+
+import ast
+import dataclasses
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from protocol.keys import Keys
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _imports(package: str) -> dict[str, set[str]]:
+    out = {}
+    for path in sorted((ROOT / package).glob("*.py")):
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names.add(node.module.split(".")[0])
+        out[path.name] = names
+    return out
+
+
+@pytest.mark.parametrize("package,forbidden", [("protocol", {"agent", "world", "deploy"}),
+                                               ("world", {"agent", "deploy"}),
+                                               ("agent", {"world", "deploy"})])
+def test_package_never_imports_the_forbidden_ones(package, forbidden):
+    bad = {f: sorted(names & forbidden) for f, names in _imports(package).items() if names & forbidden}
+    assert not bad, f"{package} imports {bad}"
+
+
+def test_agent_source_never_names_ground_truth():
+    for path in (ROOT / "agent").glob("*.py"):
+        src = path.read_text()
+        assert "GroundTruth" not in src and ".truth" not in src and "_lab" not in src.replace("_label", ""), path
+
+
+def test_agent_parameters_hold_nothing_lab_frame():
+    from agent.node import AgentParams
+    names = {f.name for f in dataclasses.fields(AgentParams)}
+    for word in ("position", "velocit", "heading", "obstacle", "semi_axes", "center", "lab", "points"):
+        assert not any(word in n for n in names), (word, names)
+
+
+class _RecordingBus:
+    """Stands in for protocol.bus.Bus: records what the firmware declares, opens no session."""
+
+    def __init__(self):
+        self.subscribed: list[str] = []
+        self.liveliness_keys: list[str] = []
+        self.src = "agent/test"
+
+    def subscribe(self, key, expect, handler):
+        self.subscribed.append(key)
+
+    def liveliness(self, key):
+        from protocol.bus import Liveliness
+        self.liveliness_keys.append(key)
+        return Liveliness()
+
+    def publisher(self, key):
+        class _P:
+            def put(self, msg):
+                return 0
+        return _P()
+
+    def token(self, key):
+        return None
+
+    def rejected_total(self):
+        return 0
+
+
+def test_firmware_subscribes_only_to_its_sensors_peers_and_run_control():
+    """If an agent could hear ground truth (or another robot's sensors), this fails."""
+    from agent.control import Gains
+    from agent.node import AgentParams, Firmware
+    keys = Keys("arch")
+    p = AgentParams(run_id="arch", robot_id=1, n_robots=3, radius_m=0.1, direction=1, clock="lockstep", tick_hz=50,
+                    sensor_hz=50, estimator_hz=50, peer_hz=50, control_hz=50, telemetry_hz=10, diff_window=5,
+                    peer_timeout_s=0.2, scan_timeout_s=0.2, gains=Gains(), plan=((0.0, (1.0, 1.0, 1.0), 1.3),))
+    bus = _RecordingBus()
+    Firmware(p, bus)
+    allowed = set(keys.agent_subscriptions(1))
+    assert bus.subscribed and set(bus.subscribed) <= allowed
+    truth = zenoh.KeyExpr(keys.truth)
+    for key in bus.subscribed + bus.liveliness_keys:
+        assert not zenoh.KeyExpr(key).intersects(truth), key
+        for other in (0, 2):
+            assert not zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(keys.scan(other))), key
