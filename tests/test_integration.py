@@ -224,3 +224,41 @@ def test_killed_agent_is_noticed_and_the_others_finish(tmp_path):
     events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "agent_lost" and e["robot"] == 2 for e in events)
     assert len((tmp_path / "truth.csv").read_text().splitlines()) == 6 * 50 + 2
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
+    """SIGINT to `shoreline run` mid-run: the world stops early and still writes its record, every
+    process ends, and the summary is written from what was recorded."""
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(SHORT), "--out", str(out)], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        for line in p.stderr:  # non-tty progress lines: "progress: 1.5/6.0 s sim, ..."
+            if line.startswith("progress:") and float(line.split()[1].split("/")[0]) >= 1.0:
+                break
+            assert time.monotonic() < deadline, "no progress within 60 s"
+        p.send_signal(signal.SIGINT)
+        assert p.wait(60) == 130
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert _processes_mentioning(str(out)) == []
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "stopped_early" for e in events) and any(e["event"] == "end" for e in events)
+    summary = json.loads((out / "summary.json").read_text())
+    assert 1.0 <= summary["sim_s"] < 6.0
+    assert len((out / "truth.csv").read_text().splitlines()) >= 52

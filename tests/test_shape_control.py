@@ -171,3 +171,36 @@ def test_closed_loop_runs_the_paper_plan_settles_and_never_collides():
         bad = np.abs(res.dc[m] - d0) > 0.02 * d0
         settle = 0.0 if not bad.any() else res.t[m][np.where(bad)[0][-1] + 1] - ts
         assert settle < 5.0
+
+
+@pytest.mark.parametrize("n", [3, 4, 6, 10])
+def test_omega_and_upsilon_against_finite_differences_along_the_motion(n):
+    """Ω = ψ̇ and ṡ by central differences of ψ(r + εv) and s(r + εv); Υ = Ω + A ṡ."""
+    from agent.shape import gauge_angle
+    rng = np.random.default_rng(40 + n)
+    r, v = _random_formation(rng, n)
+    k = decompose(r, v)
+    h = 1e-6
+    dpsi = (gauge_angle(r + h * v) - gauge_angle(r - h * v)) / (2 * h)
+    ds = (shape_from_positions(r + h * v) - shape_from_positions(r - h * v)) / (2 * h)
+    assert k.omega == pytest.approx(dpsi, rel=1e-6, abs=1e-7)
+    assert np.allclose(k.s_dot, ds, rtol=1e-6, atol=1e-7)
+    assert k.upsilon == pytest.approx(dpsi + k.geo.A @ ds, rel=1e-6, abs=1e-7)
+
+
+@pytest.mark.parametrize("n", [3, 4, 6])
+def test_vector_potentials_and_metric_against_finite_differences_of_body_positions(n):
+    """I·A = Σ ρ_i × ∂ρ_i/∂s and G = Σ DᵢᵀDᵢ − I AᵀA with D from finite differences of ρ(s)."""
+    rng = np.random.default_rng(50 + n)
+    r, _ = _random_formation(rng, n)
+    s = shape_from_positions(r)
+    rho, _ = body_positions(s)
+    h = 1e-6
+    D = np.stack([(body_positions(s + h * e)[0] - body_positions(s - h * e)[0]) / (2 * h) for e in np.eye(s.size)],
+                 axis=-1)
+    inertia = np.sum(rho * rho)
+    A = np.sum(rho[:, 0, None] * D[:, 1, :] - rho[:, 1, None] * D[:, 0, :], axis=0) / inertia
+    G = np.einsum("ika,ikb->ab", D, D) - inertia * np.outer(A, A)
+    geo = geometry(s)
+    assert np.allclose(geo.A, A, atol=1e-7)
+    assert np.allclose(geo.G, G, atol=1e-6)
