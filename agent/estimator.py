@@ -321,7 +321,7 @@ class FormationEstimator:
         seen = locate_robots(ranges_m, labels, angle_min_rad, angle_increment_rad, cfg.radius_m)
         centres = {j: np.asarray(p, dtype=float) for j, p in seen.items() if j != me}
         centres[me] = np.zeros(2)
-        if len(centres) < cfg.n_robots:
+        if any(j not in centres for j in range(cfg.n_robots)):
             return self._fail(t_us, "robots_missing", centres)
         P = np.vstack([centres[j] for j in range(cfg.n_robots)])
         com = P.mean(axis=0)

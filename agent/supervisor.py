@@ -1,6 +1,6 @@
 """The agent's supervisor: a pure state machine over input freshness (no clock reads, time passed in).
 
-    BOOT ─▶ WAIT ──(world and every peer alive, first world tick)──▶ WARMUP ──(estimate ok)──▶ ACTIVE
+    BOOT ─▶ WAIT ──(world and every peer alive, first world tick)──▶ WARMUP ──(estimate ok, inputs fresh)──▶ ACTIVE
                                                                      ▲                     │
                                        (estimate ok and inputs fresh) │                     ▼ (stale input)
                                                                      └────── FAILSAFE ◀────┘
@@ -72,7 +72,7 @@ class Supervisor:
             self._go(i.now_us, STOPPED, "world gone")
             return self.mode
         fresh_ok = i.last_estimate_ok_us is not None and i.last_estimate_ok_us == i.now_us
-        if self.mode == WARMUP and fresh_ok:
+        if self.mode == WARMUP and fresh_ok and self._stale(i) is None:
             self._go(i.now_us, ACTIVE, "estimate ready")
         elif self.mode == ACTIVE:
             why = self._stale(i)

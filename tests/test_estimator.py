@@ -29,6 +29,7 @@ from synthetic_scan import cast_scan, ellipse  # noqa: E402
 
 from agent.estimator import (  # noqa: E402
     AlongTrackFilter,
+    Estimate,
     EstimatorConfig,
     FormationEstimator,
     PeerCandidate,
@@ -266,6 +267,12 @@ def test_robot_moving_backward_after_initialisation_still_estimated_right():
     # 4 m/s² and moves backward from t = 0.125 s while the COM keeps a constant velocity (the others
     # accelerate forward at 2 m/s²). At initialisation (t = 80 ms) the first root is right and seeds
     # the filter; later the true σ̇ is the second root, and the filter must follow it.
+    # Tolerance 6e-3 (m/s, rad/s, rad): at 4 m/s² the compensation's neglected frame rotation is
+    # |f|·W·Δt·κσ̇·Δt ≈ 4·0.1·0.3·0.02 ≈ 2e-3 m/s on q̇, and around the reversal (t ≈ 0.125 s) robot 2
+    # moves across the track, its speed says nothing about σ̇ and the filter coasts; measured worst
+    # γ_c 3.8e-3 m/s (= b_x ≈ 2.5 × the σ̇ error), σ̇ 1.3e-3. Taking the first root instead is off by
+    # > 0.5 m/s, a hundred times the tolerance.
+    TOL_BACKWARD = 6e-3
     v0 = np.array([(0.1, -1.2), (-0.1, -1.3), (0.3, -0.5)])
     accel = np.array([(0.0, -2.0), (0.0, -2.0), (0.0, 4.0)])
     me = 2
@@ -292,8 +299,8 @@ def test_robot_moving_backward_after_initialisation_still_estimated_right():
         err = _rate_errors(e.state, ex)
         worst = np.maximum(worst, err)
         worst_sd = max(worst_sd, abs(e.sigma_dot_m_s - sd_true))
-        assert abs(e.sigma_dot_m_s - sd_true) < TOL_RATE, (k, e.sigma_dot_m_s, sd_true)
-        assert np.all(err < TOL_RATE), (k, err)
+        assert abs(e.sigma_dot_m_s - sd_true) < TOL_BACKWARD, (k, e.sigma_dot_m_s, sd_true)
+        assert np.all(err < TOL_BACKWARD), (k, err)
     print(f"\n[robot moving backward] {n_backward} backward samples; worst σ̇ {worst_sd:.1e} m/s, ṡ "
           f"{worst[0]:.1e}, Υ {worst[1]:.1e}, φ_c {worst[2]:.1e}, γ_c {worst[3]:.1e}; the first root "
           f"would be off by up to {first_root_err:.2f} m/s")
@@ -400,7 +407,6 @@ def test_fresh_unoccluded_own_fix_never_replaced_even_by_smaller_peer_d_min():
 
 
 def test_peer_fields_invalid_without_fix():
-    from agent.estimator import Estimate
     est = FormationEstimator(EstimatorConfig(0, 3))
     f = est.peer_fields(Estimate(0, "none"))
     assert f["valid"] is False and f["beta_rad"] == {} and f["occluded"] is True
@@ -419,7 +425,7 @@ def test_window_shorter_than_order_plus_two_rejected():
 
 def test_quadratic_signal_exact_slope_with_order_two_and_centre_lag_with_order_one():
     # y = 1 + 2t + 3t² (and −y): slope at t = 80 ms is 2 + 6·0.08 = 2.48. A least-squares line over
-    # symmetric samples has the slope at the window centre, 2 + 6·0.04 = 2.36: a lag of 0.12.
+    # symmetric samples has the slope at the window centre, 2 + 6·0.04 = 2.24: a lag of 0.24.
     d2, d1 = SlidingDifferentiator(5, 2), SlidingDifferentiator(5, 1)
     for t_us in T5:
         t = t_us * 1e-6
@@ -429,7 +435,7 @@ def test_quadratic_signal_exact_slope_with_order_two_and_centre_lag_with_order_o
             d.push(t_us, np.array([y, -y]))
     assert d2.ready and d1.ready
     assert d2.slope() == pytest.approx([2.48, -2.48], abs=1e-10)
-    assert d1.slope() == pytest.approx([2.36, -2.36], abs=1e-10)
+    assert d1.slope() == pytest.approx([2.24, -2.24], abs=1e-10)
 
 
 def _kinked(t_s, v0, a, t_step_s):
@@ -511,3 +517,19 @@ def test_gap_longer_than_max_gap_restarts_warmup():
     assert e.status == "ok"
     t = 4 * DT_US + est.cfg.max_gap_us + 1
     assert _update(est, t, scan, 0.0).status == "warming"
+
+
+def test_robots_missing_when_a_robot_is_missing_but_a_stray_label_is_seen():
+    est = FormationEstimator(EstimatorConfig(0, 3, radius_m=RADIUS_M))
+    scan = _scan(R0, 0, 0.3, robots={1: R0[1], 5: R0[2]})      # robot 2's disc carries label 5
+    e = _update(est, 0, scan, 1.0)
+    assert e.status == "robots_missing" and e.state is None
+
+
+def test_own_distance_on_demand_matches_exact_distance_of_robot_to_boundary():
+    # Algorithm 2's d_i, telemetry only: the robot's own closest point (query = body origin).
+    hist, _ = _run_history(2, 0.7, 0.0, None, 1)
+    _, e, _, _ = hist[0]
+    _, d_true, _, _ = ELL.closest(R0[2])
+    assert abs(e.own_distance_m() - d_true) < TOL_D
+    assert np.isnan(Estimate(0, "none").own_distance_m())

@@ -316,3 +316,11 @@ def test_predict_state_near_circle_matches_exact_closest_point(direction, inside
         assert err < 1e-9, (dt, err, turn)
     print(f"\n[predict_state, circle R={radius} inside={inside} direction {direction:+d}] worst error "
           f"{worst:.1e} (frame turn at the longest dt {turn:.2f} rad)")
+
+
+def test_warmup_does_not_activate_with_stale_speed():
+    sup = Supervisor()
+    sup.step(_inp(T0))
+    assert sup.mode == WARMUP
+    sup.step(_inp(T0 + 20_000, speed=500_000, est=0))      # speed 0.5 s old, estimate fresh
+    assert sup.mode != ACTIVE and not sup.may_actuate
