@@ -78,6 +78,7 @@ class EstimatorConfig:
     diff_order: int = 2
     peer_timeout_us: int = 200_000
     max_gap_us: int = 100_000     # a longer gap between scans restarts the differentiator
+    source_hysteresis_m: float = 0.005  # keep the last peer source unless another is this much closer
     speed_sigma_m_s: float = 0.03  # speedometer + differentiation error, 1σ (along-track filter)
     accel_sigma_m_s2: float = 1.0  # unmodelled COM acceleration, 1σ (along-track filter)
 
@@ -117,6 +118,37 @@ class Estimate:
             return float("nan")
         fix = closest_boundary_point(self.points_m, self.labels, np.zeros(2))
         return float(fix.distance_m) if fix is not None else float("nan")
+
+
+def _reproject(point: np.ndarray, normal: np.ndarray, kappa_out: float, query: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Closest point to ``query`` on the osculating circle (a line if κ ≈ 0) of the boundary at ``point``
+    (outward ``normal``, curvature ``kappa_out`` w.r.t. it), and the outward normal there."""
+    if abs(kappa_out) < 1e-9:
+        t = np.array([-normal[1], normal[0]])
+        return point + float((query - point) @ t) * t, normal
+    centre = point + normal / kappa_out
+    d = query - centre
+    dn = float(np.hypot(d[0], d[1]))
+    if dn < 1e-12:
+        return point, normal
+    u = d / dn
+    p = centre + u / abs(kappa_out)
+    n = u if dn > 1.0 / abs(kappa_out) else -u
+    return p, n
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One scan's own view (Algorithm 1 steps 1–5), body frame."""
+
+    t_us: int
+    status: str                                  # "ok" | "robots_missing"
+    centres_body: dict[int, np.ndarray]
+    com_body: np.ndarray | None
+    own_fix: BoundaryFix | None
+    points_m: np.ndarray
+    labels: np.ndarray
 
 
 class SlidingDifferentiator:
@@ -264,12 +296,21 @@ class FormationEstimator:
         self.diff = SlidingDifferentiator(cfg.diff_window, cfg.diff_order)
         self.track = AlongTrackFilter(cfg.speed_sigma_m_s, cfg.accel_sigma_m_s2)
         self._drift = 0.0   # a_c,x + κσ̇V_c,y from the last estimate and command
+        self._source = -1   # robot whose closest-point candidate was used last
         self.last_t_us: int | None = None
         self.last: Estimate | None = None
 
     # -- Algorithm 1 -----------------------------------------------------------------------------
-    def _peer_candidates(self, t_us: int, centres: Mapping[int, np.ndarray],
+    def _peer_candidates(self, t_us: int, centres: Mapping[int, np.ndarray], com: np.ndarray,
                          peers: Mapping[int, PeerCandidate]) -> list[Candidate]:
+        """Step 9 (eq. (4)): each fresh, valid peer's candidate in this robot's frame, re-projected on the
+        candidate's osculating circle to the point closest to the *current* COM estimate.
+
+        A peer's message is at least a tick old and the closest point slides along the boundary as the
+        formation moves; the boundary point it names is still a point of the curve, with its normal and
+        curvature, so the local circle through it gives the current closest point to second order. All
+        candidates then refer to the same COM, and their distances (used for the min of (3)) are fresh.
+        """
         out = []
         for k, m in peers.items():
             if not m.valid or k not in centres or t_us - m.t_us > self.cfg.peer_timeout_us:
@@ -281,18 +322,33 @@ class FormationEstimator:
             u = -p_k / dist  # direction sender → me, in my frame
             point = p_k + m.range_m * (_rot(m.beta_rad) @ u)
             normal = _rot(m.normal_rad) @ u
-            out.append(Candidate(k, point, normal, m.curvature_1_m, m.d_min_m, m.occluded))
+            point, normal = _reproject(point, normal, m.curvature_1_m, com)
+            out.append(Candidate(k, point, normal, m.curvature_1_m, float(np.hypot(*(com - point))), m.occluded))
         return out
 
     def _choose(self, own: Candidate | None, peers: list[Candidate]) -> Candidate | None:
         """Step 8: the agreed closest point. A fresh, unoccluded own fix wins; otherwise the peer
-        candidate with the smallest (occluded, d_min) — the min of (3) among the candidates left."""
+        candidate with the smallest (occluded, d_min) — the min of (3) among the candidates left — where
+        the source used last time is kept while it is within ``source_hysteresis_m`` of the best:
+        switching sources shifts the tangent frame by the candidates' disagreement, which the
+        differentiator would read as motion."""
         if own is not None and not own.occluded:
+            self._source = own.source
             return own
         cands = sorted(peers, key=lambda c: (c.occluded, c.d_min_m, c.source))
         if own is not None and (not cands or cands[0].occluded):
+            self._source = own.source
             return own
-        return cands[0] if cands else own
+        if not cands:
+            return own
+        best = cands[0]
+        for c in cands:
+            if (c.source == self._source and c.occluded == best.occluded
+                    and c.d_min_m <= best.d_min_m + self.cfg.source_hysteresis_m):
+                best = c
+                break
+        self._source = best.source
+        return best
 
     def peer_fields(self, est: Estimate) -> dict:
         """This robot's Algorithm-1 message (steps 6–7) from its own fix, for every peer it sees."""
@@ -313,24 +369,43 @@ class FormationEstimator:
                 "curvature_1_m": float(fix.curvature_1_m)}
 
     # -- one estimator step ----------------------------------------------------------------------
+    def observe(self, t_us: int, ranges_m: np.ndarray, labels: np.ndarray, angle_min_rad: float,
+                angle_increment_rad: float) -> "Observation":
+        """Algorithm 1, steps 1–5: this robot's own view — robot centres, COM, its closest-point fix.
+        What it publishes to its peers (``peer_fields``) comes from this alone, so the peer exchange
+        can happen between ``observe`` and ``estimate`` within one tick."""
+        cfg = self.cfg
+        seen = locate_robots(ranges_m, labels, angle_min_rad, angle_increment_rad, cfg.radius_m)
+        centres = {j: np.asarray(p, dtype=float) for j, p in seen.items() if j != cfg.robot_id}
+        centres[cfg.robot_id] = np.zeros(2)
+        points, _ = scan_points(ranges_m, labels, angle_min_rad, angle_increment_rad)
+        if any(j not in centres for j in range(cfg.n_robots)):
+            return Observation(t_us, "robots_missing", centres, None, None, points, labels)
+        com = np.vstack([centres[j] for j in range(cfg.n_robots)]).mean(axis=0)
+        fix = closest_boundary_point(points, labels, com)
+        return Observation(t_us, "ok", centres, com, fix, points, labels)
+
     def update(self, t_us: int, ranges_m: np.ndarray, labels: np.ndarray, angle_min_rad: float,
                angle_increment_rad: float, speed_m_s: float | None,
                peers: Mapping[int, PeerCandidate] | None = None) -> Estimate:
+        """observe + estimate in one call (peers' messages from an earlier exchange)."""
+        return self.estimate(self.observe(t_us, ranges_m, labels, angle_min_rad, angle_increment_rad),
+                             speed_m_s, peers)
+
+    def estimate(self, obs: "Observation", speed_m_s: float | None,
+                 peers: Mapping[int, PeerCandidate] | None = None) -> Estimate:
+        """Algorithm 1 steps 8–10, Algorithm 2 and eq. (7) from an observation and the peers' messages."""
         cfg = self.cfg
         me = cfg.robot_id
-        seen = locate_robots(ranges_m, labels, angle_min_rad, angle_increment_rad, cfg.radius_m)
-        centres = {j: np.asarray(p, dtype=float) for j, p in seen.items() if j != me}
-        centres[me] = np.zeros(2)
-        if any(j not in centres for j in range(cfg.n_robots)):
-            return self._fail(t_us, "robots_missing", centres)
+        t_us, centres = obs.t_us, obs.centres_body
+        if obs.status != "ok":
+            return self._fail(t_us, obs.status, centres)
         P = np.vstack([centres[j] for j in range(cfg.n_robots)])
-        com = P.mean(axis=0)
-        points, _ = scan_points(ranges_m, labels, angle_min_rad, angle_increment_rad)
-        fix = closest_boundary_point(points, labels, com)
+        com, fix = obs.com_body, obs.own_fix
         own = None if fix is None else Candidate(me, fix.point_m, fix.normal, fix.curvature_1_m,
                                                  fix.distance_m, fix.occluded)
-        chosen = self._choose(own, self._peer_candidates(t_us, centres, peers or {}))
-        base = dict(centres_body=centres, com_body=com, own_fix=fix, points_m=points, labels=labels)
+        chosen = self._choose(own, self._peer_candidates(t_us, centres, com, peers or {}))
+        base = dict(centres_body=centres, com_body=com, own_fix=fix, points_m=obs.points_m, labels=obs.labels)
         if chosen is None:
             return self._fail(t_us, "no_boundary", centres, **base)
         axes, kappa = tangent_axes(chosen.normal, chosen.curvature_1_m, cfg.direction)

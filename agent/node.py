@@ -41,7 +41,10 @@ log = logging.getLogger("shoreline.agent")
 
 LOCKSTEP_INPUT_DEADLINE_S = 5.0   # how long a lockstep tick waits for a scan or a peer before going on
 READY_HELLO_PERIOD_S = 0.1
-REALTIME_SCAN_WAIT_S = 0.005     # real time: how long a tick waits for the scan its Speed announces
+REALTIME_SCAN_WAIT_S = 0.005
+REALTIME_PEER_WAIT_S = 0.0        # real time: no wait for peers (their newest arrived message is used)
+PHASE_1 = ("sensor", "peer")
+PHASE_2 = ("estimator", "control", "telemetry")     # real time: how long a tick waits for the scan its Speed announces
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,8 @@ class Firmware:
         self.speed = None
         self._scan_tick_done = -1
         self.est: Estimate | None = None
+        self.obs = None
+        self._obs_new = False
         self.last_ok_us: int | None = None
         self.force_body = (0.0, 0.0)
         self.tick = -1
@@ -166,8 +171,16 @@ class Firmware:
 
     # -- tasks ---------------------------------------------------------------------------------
     def _task_sensor(self, now_us: int) -> None:
+        """Newest scan and speed; a new scan is perceived at once (Algorithm 1 steps 1–5), so that the
+        peer task can publish this tick's fix before the estimator needs the peers'."""
         self.scan = self.hal.latest_scan()
         self.speed = self.hal.latest_speed()
+        sc = self.scan
+        if sc is not None and sc.tick != self._scan_tick_done:
+            self._scan_tick_done = sc.tick
+            self.obs = self.estimator.observe(sc.t_us, sc.ranges_m.astype(float), sc.labels.astype(int),
+                                              sc.angle_min_rad, sc.angle_increment_rad)
+            self._obs_new = True
 
     def _drain_link(self) -> None:
         now = self.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
@@ -185,13 +198,11 @@ class Firmware:
 
     def _task_estimator(self, now_us: int) -> None:
         self._drain_link()
-        sc = self.scan
-        if sc is None or sc.tick == self._scan_tick_done:
+        if self.obs is None or not self._obs_new:
             return
-        self._scan_tick_done = sc.tick
+        self._obs_new = False
         speed = self.speed.speed_m_s if self.speed is not None else None
-        est = self.estimator.update(sc.t_us, sc.ranges_m.astype(float), sc.labels.astype(int), sc.angle_min_rad,
-                                    sc.angle_increment_rad, speed, self.inbox.latest)
+        est = self.estimator.estimate(self.obs, speed, self.inbox.latest)
         self.est = est
         if est.status == "ok":
             self.last_ok_us = now_us
@@ -201,12 +212,10 @@ class Firmware:
                 self.counters["est_fail"] += 1
 
     def _task_peer(self, now_us: int) -> None:
-        est = self.est
-        f = self.estimator.peer_fields(est) if est is not None else self.estimator.peer_fields(
-            Estimate(now_us, "none"))
-        tick = self.tick
-        t_us = est.t_us if est is not None else now_us
-        self._peer_pub.put(PeerObservation(robot_id=self.me, tick=tick, t_us=t_us, **f))
+        obs = self.obs
+        f = self.estimator.peer_fields(obs if obs is not None else Estimate(now_us, "none"))
+        t_us = obs.t_us if obs is not None else now_us
+        self._peer_pub.put(PeerObservation(robot_id=self.me, tick=self.tick, t_us=t_us, **f))
 
     def _supervise(self, now_us: int) -> str:
         last_scan = self.scan.t_us if self.scan is not None else None
@@ -288,12 +297,14 @@ class Firmware:
         return False
 
     # -- main loops ------------------------------------------------------------------------------
-    def _wait_peers(self, tick: int) -> None:
+    def _wait_peers(self, tick: int, timeout_s: float) -> None:
+        """Wait until every live peer's newest message that can be due at ``tick`` has arrived: with the
+        link model's minimum delay of d ticks, the one sent at the last peer tick ≤ tick − d."""
         period = max(1, int(round(self.p.tick_hz / self.p.peer_hz)))
-        expect = ((tick - 1) // period) * period
+        expect = ((tick - self.link.min_delay_ticks()) // period) * period
         if expect < 0:
             return
-        deadline = time.monotonic() + LOCKSTEP_INPUT_DEADLINE_S
+        deadline = time.monotonic() + timeout_s
         with self._heard_cond:
             while True:
                 live = self.peers_alive()
@@ -303,8 +314,9 @@ class Firmware:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self.counters["late_peer"] += 1
-                    log.warning("tick %d: no message of tick %d from peers %s within %.1f s", tick, expect, missing,
-                                LOCKSTEP_INPUT_DEADLINE_S)
+                    if self.p.clock == "lockstep":
+                        log.warning("tick %d: no message of tick %d from peers %s within %.1f s", tick, expect,
+                                    missing, timeout_s)
                     return
                 self._heard_cond.wait(min(left, 0.05))
 
@@ -334,9 +346,13 @@ class Firmware:
             deadline = LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_SCAN_WAIT_S
             if sp.scan_tick == sp.tick and not self.hal.wait_scan(sp.tick, deadline):
                 self.counters["late_scan"] += 1
-            if lockstep:
-                self._wait_peers(sp.tick)
-            ran = self.sched.run_due(sp.t_us)
+            # phase 1: perceive and publish this tick's Algorithm-1 message; then the peers' (lockstep:
+            # all of them, so the run is deterministic; real time: a short bounded wait); phase 2: estimate,
+            # control, telemetry
+            ran = self.sched.run_due(sp.t_us, only=PHASE_1)
+            if lockstep or REALTIME_PEER_WAIT_S > 0:
+                self._wait_peers(sp.tick, LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_PEER_WAIT_S)
+            ran += self.sched.run_due(sp.t_us, only=PHASE_2)
             if lockstep or "control" in ran:
                 self.hal.actuate(sp.tick, sp.t_us, self.force_body, self.sup.mode)
                 self.counters["ticks"] += 1

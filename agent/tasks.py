@@ -31,9 +31,9 @@ def task_table(sensor_hz: float, estimator_hz: float, peer_hz: float, control_hz
                telemetry_hz: float) -> tuple[TaskSpec, ...]:
     """THE table of the agent's loops, in the order they run within one instant."""
     return (
-        TaskSpec("sensor", sensor_hz, 500),          # newest scan + speed into the estimator's inbox
-        TaskSpec("estimator", estimator_hz, 8_000),  # Algorithm 1 + 2, eq. (7)
-        TaskSpec("peer", peer_hz, 1_000),            # publish this robot's Algorithm-1 message
+        TaskSpec("sensor", sensor_hz, 4_000),        # newest scan + speed; perception (Alg. 1 steps 1–5)
+        TaskSpec("peer", peer_hz, 1_000),            # publish this robot's Algorithm-1 message (steps 6–7)
+        TaskSpec("estimator", estimator_hz, 3_000),  # Alg. 1 steps 8–10, Alg. 2, eq. (7)
         TaskSpec("control", control_hz, 3_000),      # law (19) → own force
         TaskSpec("telemetry", telemetry_hz, 1_000),
     )
@@ -69,11 +69,12 @@ class Scheduler:
             raise ValueError(f"no function for task(s) {missing}")
         self.entries = [_Entry(s, fns[s.name], start_us) for s in specs]
 
-    def run_due(self, now_us: int) -> list[str]:
-        """Run every due task once, in table order; returns the names run."""
+    def run_due(self, now_us: int, only: tuple[str, ...] | None = None) -> list[str]:
+        """Run every due task once, in table order (only those named in ``only``, if given: a tick can
+        be split in phases around a wait); returns the names run."""
         ran = []
         for e in self.entries:
-            if now_us < e.next_due_us:
+            if now_us < e.next_due_us or (only is not None and e.spec.name not in only):
                 continue
             period = e.spec.period_us
             late = (now_us - e.next_due_us) // period

@@ -82,8 +82,10 @@ class LinkReceiver:
 
     * ``"lockstep"``: ``sent`` and ``now`` are world ticks. ``sent`` is the *sender's* tick (from
       the message), and a message is due at tick
-      ``sent + max(1, ceil(delay_s * tick_hz - 1e-9))`` — never in the tick it was sent in, so
-      every agent sees the same peer data whatever the process scheduling.
+      ``sent + ceil(delay_s * tick_hz - 1e-9)`` (delays rounded up to whole ticks). A zero-delay
+      message is usable in the tick it was sent in: the agents exchange Algorithm 1's messages within
+      a tick and wait (in lockstep) until every live peer's message due by then has arrived, so every
+      agent sees the same peer data whatever the process scheduling.
     * ``"realtime"``: ``sent`` and ``now`` are the receiver's monotonic time in integer µs;
       ``sent`` is when the message arrived here, and it is due at
       ``sent + round(delay_s * 1e6)`` (the model delay comes on top of the real one).
@@ -114,7 +116,7 @@ class LinkReceiver:
     def due_time(self, sent: int, delay_s: float) -> int:
         """Delivery time (tick or µs, see the class doc) of a message sent at ``sent``."""
         if self.clock == "lockstep":
-            return sent + max(1, math.ceil(delay_s * self.tick_hz - 1e-9))
+            return sent + math.ceil(delay_s * self.tick_hz - 1e-9)
         return sent + round(delay_s * 1e6)
 
     def offer(self, src: int, seq: int, sent: int, payload: Any) -> bool:
@@ -154,6 +156,10 @@ class LinkReceiver:
     def __len__(self) -> int:
         """Messages held (not lost, not yet delivered, not dropped by overflow)."""
         return len(self._live)
+
+    def min_delay_ticks(self) -> int:
+        """Lockstep: the smallest delivery delay any message can have (fixed part; jitter only adds)."""
+        return math.ceil(self.model.delay_s * self.tick_hz - 1e-9)
 
     def next_due(self) -> int | None:
         """Earliest delivery time among held messages, or None when empty."""

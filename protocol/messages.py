@@ -289,7 +289,7 @@ class Speed(Message):
         s(self, "scan_tick", _int(n, "scan_tick", self.scan_tick, -1))
 
 
-REALTIME_ACTUATION_PHASE = 0.8
+REALTIME_ACTUATION_PHASE = 0.9
 """Real-time clock: the world applies every robot's newest command at the same instant of each tick,
 t_k + REALTIME_ACTUATION_PHASE / tick_hz (synchronous actuation). All robots' forces then switch
 together, as under lockstep (where they switch at t_k), and the agents know when: the estimator's input

@@ -340,9 +340,9 @@ def test_peer_candidate_reconstructs_own_fix_in_receiver_frame_with_other_headin
         assert not e_k.own_fix.occluded
         fields = est_k.peer_fields(e_k)
         assert fields["valid"] and set(fields["beta_rad"]) == {0, 1, 2} - {k}
-        (cand,) = est0._peer_candidates(0, e0.centres_body, {k: _message(fields, k, 0, 0)})
+        (cand,) = est0._peer_candidates(0, e0.centres_body, e0.com_body, {k: _message(fields, k, 0, 0)})
         assert cand.source == k and not cand.occluded
-        assert cand.d_min_m == pytest.approx(e_k.own_fix.distance_m)
+        assert cand.d_min_m == pytest.approx(e_k.own_fix.distance_m, abs=1e-4)  # re-measured from 0's COM
         e_pt = float(np.hypot(*(cand.point_m - e0.own_fix.point_m)))
         e_n = _angle_between(cand.normal, e0.own_fix.normal)
         e_k_ = abs(cand.curvature_1_m - e0.own_fix.curvature_1_m)
@@ -394,7 +394,7 @@ def test_stale_peer_older_than_timeout_is_ignored(age_us, used):
     est, e = _one_shot(R_OCC, 0, HEADINGS[0], t_us=now, peers=peers)
     assert e.own_fix.occluded
     assert (e.source != 0) == used
-    assert len(est._peer_candidates(now, e.centres_body, peers)) == (2 if used else 0)
+    assert len(est._peer_candidates(now, e.centres_body, e.com_body, peers)) == (2 if used else 0)
 
 
 def test_fresh_unoccluded_own_fix_never_replaced_even_by_smaller_peer_d_min():

@@ -29,7 +29,7 @@ def _recording_scheduler(specs=SPECS, start_us: int = 0):
 def test_task_periods_are_integer_microseconds():
     assert [s.period_us for s in SPECS] == [20_000, 40_000, 100_000]
     table = task_table(50.0, 50.0, 25.0, 50.0, 10.0)
-    assert [s.name for s in table] == ["sensor", "estimator", "peer", "control", "telemetry"]
+    assert [s.name for s in table] == ["sensor", "peer", "estimator", "control", "telemetry"]
 
 
 def test_rates_on_50hz_time_base_run_right_counts_in_table_order():

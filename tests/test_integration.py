@@ -262,3 +262,16 @@ def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert 1.0 <= summary["sim_s"] < 6.0
     assert len((out / "truth.csv").read_text().splitlines()) >= 52
+
+
+def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
+    """N = 4 (5 shape variables, one added pair barrier). Robot 3 starts behind the others, its own
+    closest-point fix occluded: it estimates from its peers' Algorithm-1 messages (same-tick exchange)."""
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"))
+    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
+    for seg in s["segments"]:
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
+        assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
+    tel = [json.loads(x) for x in (tmp_path / "run" / "telemetry.jsonl").read_text().splitlines()]
+    sources = {r["estimates"]["source"] for r in tel if r["robot"] == 3 and "source" in r["estimates"]}
+    assert sources - {3.0}, "robot 3 never used a peer's closest point"

@@ -58,18 +58,22 @@ def test_invalid_model_parameters_raise_naming_them(kw, field):
         LinkModel(**kw)
 
 
-def test_lockstep_message_is_never_usable_in_its_own_tick():
+def test_lockstep_zero_delay_message_is_usable_in_its_own_tick_and_a_delayed_one_later():
     r = LinkReceiver(LinkModel(), dst=0, clock="lockstep", tick_hz=50.0)
     r.offer(src=1, seq=0, sent=10, payload="a")
-    assert r.pop_due(10) == []
-    assert r.pop_due(11) == [(1, 0, "a")]
+    assert r.pop_due(9) == []
+    assert r.pop_due(10) == [(1, 0, "a")]
+    d = LinkReceiver(LinkModel(delay_s=0.05), dst=0, clock="lockstep", tick_hz=50.0)
+    assert d.min_delay_ticks() == 3
+    d.offer(src=1, seq=0, sent=10, payload="b")
+    assert d.pop_due(12) == [] and d.pop_due(13) == [(1, 0, "b")]
 
 
 def test_lockstep_delay_rounds_up_to_whole_ticks():
     r = LinkReceiver(LinkModel(delay_s=0.04), dst=0, tick_hz=50.0)  # exactly 2 ticks (float noise tolerated)
     assert r.due_time(5, 0.04) == 7
     assert r.due_time(5, 0.041) == 8
-    assert r.due_time(5, 0.0) == 6
+    assert r.due_time(5, 0.0) == 5
 
 
 def test_lockstep_delivery_order_is_by_due_tick_then_src_then_seq():
@@ -79,7 +83,7 @@ def test_lockstep_delivery_order_is_by_due_tick_then_src_then_seq():
     for seq in range(20):
         for src in (3, 1, 2):  # offered in a scrambled src order
             r.offer(src, seq, sent=seq, payload=(src, seq))
-            sent[(src, seq)] = seq + max(1, math.ceil(m.fate(src, 0, seq)[1] * 50 - 1e-9))
+            sent[(src, seq)] = seq + math.ceil(m.fate(src, 0, seq)[1] * 50 - 1e-9)
     got = []
     for now in range(40):
         batch = r.pop_due(now)

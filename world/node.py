@@ -93,7 +93,7 @@ class WorldNode:
         bus.subscribe(self.keys.cmd_all, ForceCommand, self._on_cmd)
         bus.subscribe(self.keys.control, RunControl, self._on_control)
         bus.token(self.keys.alive_world)
-        self.events = open(self.out / "events.jsonl", "a", encoding="utf-8")
+        self.events = open(self.out / "events.jsonl", "w", encoding="utf-8")
         self._n_collisions_logged = 0
         self._applied: dict[int, tuple] = {}
         self._tick_now = -1
