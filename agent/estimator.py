@@ -78,6 +78,7 @@ class EstimatorConfig:
     diff_order: int = 2
     peer_timeout_us: int = 200_000
     max_gap_us: int = 100_000     # a longer gap between scans restarts the differentiator
+    range_noise_m: float = 0.0     # the LIDAR's range noise (datasheet σ): widens the boundary fit
     source_hysteresis_m: float = 0.005  # keep the last peer source unless another is this much closer
     speed_sigma_m_s: float = 0.03  # speedometer + differentiation error, 1σ (along-track filter)
     accel_sigma_m_s2: float = 1.0  # unmodelled COM acceleration, 1σ (along-track filter)
@@ -382,7 +383,7 @@ class FormationEstimator:
         if any(j not in centres for j in range(cfg.n_robots)):
             return Observation(t_us, "robots_missing", centres, None, None, points, labels)
         com = np.vstack([centres[j] for j in range(cfg.n_robots)]).mean(axis=0)
-        fix = closest_boundary_point(points, labels, com)
+        fix = closest_boundary_point(points, labels, com, range_noise_m=cfg.range_noise_m)
         return Observation(t_us, "ok", centres, com, fix, points, labels)
 
     def update(self, t_us: int, ranges_m: np.ndarray, labels: np.ndarray, angle_min_rad: float,

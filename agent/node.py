@@ -74,6 +74,7 @@ class AgentParams:
     seed: int = 0
     max_force_n: float = 50.0           # actuator saturation (norm), N
     diff_order: int = 2
+    range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
 
     def target_at(self, t_s: float) -> tuple[int, Target]:
         idx = 0
@@ -99,7 +100,8 @@ class Firmware:
         self.hal = EmulatorHAL(bus, self.keys, self.me)
         self.estimator = FormationEstimator(EstimatorConfig(
             robot_id=self.me, n_robots=p.n_robots, radius_m=p.radius_m, direction=p.direction,
-            diff_window=p.diff_window, diff_order=p.diff_order, peer_timeout_us=int(p.peer_timeout_s * 1e6)))
+            diff_window=p.diff_window, diff_order=p.diff_order, peer_timeout_us=int(p.peer_timeout_s * 1e6),
+            range_noise_m=p.range_noise_m))
         t_us = int(p.scan_timeout_s * 1e6)
         self.sup = Supervisor(scan_timeout_us=t_us, speed_timeout_us=t_us, estimate_timeout_us=t_us)
         self.sched = Scheduler(task_table(p.sensor_hz, p.estimator_hz, p.peer_hz, p.control_hz, p.telemetry_hz), {

@@ -139,6 +139,7 @@ class AgentConfig:
     peer_hz: float = 50.0
     telemetry_hz: float = 10.0
     diff_window: int = 5
+    diff_order: int = 2       # 1 or 2: polynomial order of the (input-compensated) differentiator
     peer_timeout_s: float = 0.2
     scan_timeout_s: float = 0.2
 
@@ -406,6 +407,12 @@ def _check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
 _SECTIONS = ("run", "obstacle", "robots", "sensor", "physics", "agent", "gains", "link", "plan")
 
 
+def _check_order(order: int) -> int:
+    if order not in (1, 2):
+        raise ScenarioError(f"agent.diff_order: must be 1 or 2, got {order}")
+    return order
+
+
 def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     """Validate a scenario mapping (as loaded from TOML) and return the :class:`Scenario`.
     Raises :class:`ScenarioError` (one line naming the field) on the first problem found."""
@@ -506,13 +513,15 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
 
     # [agent]
     t = _Table("agent", data.get("agent"),
-               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "diff_window", "peer_timeout_s", "scan_timeout_s"))
+               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "diff_window", "diff_order", "peer_timeout_s",
+                "scan_timeout_s"))
     rates = {}
     for k in ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz"):
         rates[k] = t.float(k, getattr(AgentConfig, k), gt=0.0)
         _check_rate_divides(f"agent.{k}", rates[k], tick_hz)
     agent = AgentConfig(**rates,
                         diff_window=t.int("diff_window", AgentConfig.diff_window, ge=2),
+                        diff_order=_check_order(t.int("diff_order", AgentConfig.diff_order, ge=1)),
                         peer_timeout_s=t.float("peer_timeout_s", AgentConfig.peer_timeout_s, gt=0.0),
                         scan_timeout_s=t.float("scan_timeout_s", AgentConfig.scan_timeout_s, gt=0.0))
 
