@@ -151,9 +151,9 @@ class GainsConfig:
     extra pairwise collision barrier (0 disables it)."""
 
     k1: float = 2.0
-    k2: float = 4.0
+    k2: float = 8.0
     k3: float = 3.0
-    k_w: float = 1.0
+    k_w: float = 3.0
     k_s: float = 3.0
     k_pair: float = 1.0
 
