@@ -1,6 +1,7 @@
 """The ``shoreline`` command.
 
     shoreline run [SCENARIO.toml] [--out DIR] [--clock lockstep|realtime] [--set section.key=value ...]
+    shoreline study [SCENARIO.toml] --vary section.key=v1,v2,... [--vary ...] [--set ...] [--out DIR]
     shoreline world --scenario FILE --run-id ID [--out DIR] [zenoh options]
     shoreline agent --id K --scenario FILE --run-id ID [zenoh options]
 
@@ -112,6 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
+    st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    st.add_argument("--vary", action="append", required=True, metavar="SECTION.KEY=V1,V2,...",
+                    help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid)")
+    st.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a fixed override for every run (repeatable)")
+    st.add_argument("--out", type=Path, default=None, help="study directory (default: a new folder under runs/)")
+    st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO)
@@ -131,6 +140,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if args.cmd == "study":
+            from deploy.study import parse_vary, grid
+            vary = parse_vary(args.vary)
+            for point in grid(vary):   # every grid point validated before anything starts
+                load_scenario_file(args.scenario, args.overrides + point)
         sc = load_scenario_file(args.scenario, args.overrides)
         clock = args.clock or sc.run.clock
         if args.cmd == "agent":
@@ -141,6 +155,12 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(msg if msg.startswith("shoreline") else f"shoreline: error: {msg}", file=sys.stderr)
         return 2
+    if args.cmd == "study":
+        from deploy.study import run_study
+        out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
+        rows = run_study(args.scenario, args.overrides, vary, out, load_scenario_file, clock=args.clock)
+        print(f"study: {len(rows)} runs, table in {out / 'study.csv'}")
+        return 0 if all(r["exit_code"] == 0 for r in rows) else 1
     if args.cmd == "run":
         from deploy.launcher import launch
         from deploy.report import format_report

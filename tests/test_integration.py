@@ -275,3 +275,21 @@ def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
     tel = [json.loads(x) for x in (tmp_path / "run" / "telemetry.jsonl").read_text().splitlines()]
     sources = {r["estimates"]["source"] for r in tel if r["robot"] == 3 and "source" in r["estimates"]}
     assert sources - {3.0}, "robot 3 never used a peer's closest point"
+
+
+def test_study_sweeps_a_link_grid_and_tabulates_each_run(tmp_path):
+    import csv
+    out = tmp_path / "study"
+    res = shoreline("study", str(SHORT), "--vary", "link.loss=0,0.5", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    rows = list(csv.DictReader((out / "study.csv").open()))
+    assert [r["overrides"] for r in rows] == ["link.loss=0", "link.loss=0.5"]
+    assert int(rows[0]["link_lost"]) == 0 and int(rows[1]["link_lost"]) > 0
+    assert all(r["exit_code"] == "0" and float(r["min_dc_minus_Z_m"]) > 0 for r in rows)
+    assert (out / "run00" / "truth.csv").exists() and (out / "run01" / "summary.json").exists()
+
+
+def test_study_with_an_invalid_grid_value_starts_nothing(tmp_path):
+    res = shoreline("study", str(SHORT), "--vary", "link.loss=0,1.5", "--out", str(tmp_path / "s"))
+    assert res.returncode == 2 and "link.loss" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()
