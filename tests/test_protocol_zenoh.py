@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import threading
 import time
 
 import pytest
@@ -82,16 +83,24 @@ def exchange(listener_conf, talker_conf, key, deadline_s=10.0):
     try:
         b = zenoh.open(talker_conf)
         try:
-            sub = a.declare_subscriber(key)  # FIFO channel; keep the reference
+            got: list = []
+            arrived = threading.Event()
+
+            def on_sample(sample):
+                got.append((sample.payload.to_bytes(), str(sample.key_expr)))
+                arrived.set()
+
+            sub = a.declare_subscriber(key, on_sample)
             pub = b.declare_publisher(key)
             end = time.monotonic() + deadline_s
-            while time.monotonic() < end:
-                pub.put(b"ping")  # re-sent: the first puts may precede the route
-                sample = sub.try_recv()
-                if sample is not None:
-                    return sample.payload.to_bytes(), str(sample.key_expr)
-                time.sleep(0.01)  # poll period, bounded by the deadline above
-            return None, None
+            try:
+                while time.monotonic() < end:
+                    pub.put(b"ping")  # re-sent: the first puts may precede the route
+                    if arrived.wait(0.05):  # wait on the condition (first sample), bounded per attempt
+                        return got[0]
+                return None, None
+            finally:
+                sub.undeclare()
         finally:
             b.close()
     finally:
