@@ -114,7 +114,6 @@ class Firmware:
         self.heard: dict[int, int] = {}          # peer → newest tick seen arriving (before the link model)
         self._heard_cond = threading.Condition()
         self.stop_event = threading.Event()
-        self.started = False
         self.world_seen = False
         self.counters = {"late_scan": 0, "late_peer": 0, "est_fail": 0, "lyapunov_increase": 0, "ticks": 0}
         self.est_status: dict[str, int] = {}
