@@ -93,3 +93,9 @@ def test_firmware_subscribes_only_to_its_sensors_peers_and_run_control():
         assert not zenoh.KeyExpr(key).intersects(truth), key
         for other in (0, 2):
             assert not zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(keys.scan(other))), key
+
+
+def test_gain_defaults_of_the_law_and_of_the_scenario_schema_agree():
+    from agent.control import Gains
+    from protocol.scenario import GainsConfig
+    assert dataclasses.asdict(Gains()) == dataclasses.asdict(GainsConfig())

@@ -293,3 +293,13 @@ def test_study_with_an_invalid_grid_value_starts_nothing(tmp_path):
     res = shoreline("study", str(SHORT), "--vary", "link.loss=0,1.5", "--out", str(tmp_path / "s"))
     assert res.returncode == 2 and "link.loss" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "s").exists()
+
+
+def test_six_robot_hexagon_grows_on_plan(tmp_path):
+    """N = 6 (9 shape variables, 6 added pair barriers): seven processes in lockstep on loopback."""
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "hexagon6.toml"))
+    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
+    for seg in s["segments"]:
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
+        assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
+        assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
