@@ -15,6 +15,7 @@ sensor headings, no obstacle geometry.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -75,6 +76,31 @@ class AgentParams:
     max_force_n: float = 50.0           # actuator saturation (norm), N
     diff_order: int = 2
     range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
+
+    def to_json(self) -> str:
+        """The firmware's parameter file: what a robot is configured with, nothing lab-frame."""
+        d = dataclasses.asdict(self)
+        return json.dumps(d, indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> "AgentParams":
+        """Parse a parameter file; a missing or unknown field raises ValueError naming it."""
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"agent parameters: not valid JSON ({exc})") from None
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"agent parameters: unknown field {unknown[0]!r}")
+        try:
+            d["gains"] = Gains(**d["gains"])
+            d["plan"] = tuple((float(t), tuple(float(x) for x in s0), float(dc)) for t, s0, dc in d["plan"])
+            return cls(**d)
+        except KeyError as exc:
+            raise ValueError(f"agent parameters: missing field {exc.args[0]!r}") from None
+        except TypeError as exc:
+            raise ValueError(f"agent parameters: {exc}") from None
 
     def target_at(self, t_s: float) -> tuple[int, Target]:
         idx = 0

@@ -133,20 +133,33 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--autostart", action="store_true",
                            help="start when all agents are ready instead of waiting for the launcher")
         else:
-            s.add_argument("--id", type=int, required=True, help="robot index 0..N-1")
+            s.add_argument("--id", type=int, default=None, help="robot index 0..N-1 (with --scenario)")
+            s.add_argument("--params", type=Path, default=None,
+                           help="the firmware's parameter file (written by `shoreline run`), instead of --scenario")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if args.cmd == "agent" and args.params is not None:
+            from agent.node import AgentParams
+            try:
+                params = AgentParams.from_json(args.params.read_text(encoding="utf-8"))
+            except OSError as exc:
+                raise UsageError(f"--params {args.params}: cannot read ({exc.strerror})") from None
+            zconf = config_from_args(args)
+            args.cmd = "agent-params"
+        elif args.cmd == "agent" and args.id is None:
+            raise UsageError("shoreline agent: give --id K (with --scenario) or --params FILE")
         if args.cmd == "study":
             from deploy.study import parse_vary, grid
             vary = parse_vary(args.vary)
             for point in grid(vary):   # every grid point validated before anything starts
                 load_scenario_file(args.scenario, args.overrides + point)
-        sc = load_scenario_file(args.scenario, args.overrides)
-        clock = args.clock or sc.run.clock
+        if args.cmd != "agent-params":
+            sc = load_scenario_file(args.scenario, args.overrides)
+            clock = args.clock or sc.run.clock
         if args.cmd == "agent":
             params = agent_params(sc, args.id, args.run_id, clock)
         if args.cmd in ("world", "agent"):
@@ -174,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         _logging("world")
         from world.node import run_world
         return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart)
-    _logging(f"agent{args.id}")
+    _logging(f"agent{params.robot_id}")
     from agent.node import run_agent
     return run_agent(params, zconf)
 

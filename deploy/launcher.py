@@ -134,8 +134,12 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         try:
             if not live.wait_for([keys.alive_world], WORLD_UP_TIMEOUT_S):
                 raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
+            from deploy.cli import agent_params
             for k in range(sc.n_robots):
-                agents.append(_spawn(["agent", "--id", str(k), *common, "--connect", hub], run_dir / f"agent-{k}.log"))
+                # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
+                params = run_dir / f"agent-{k}.params.json"
+                params.write_text(agent_params(sc, k, run_id, mode).to_json())
+                agents.append(_spawn(["agent", "--params", str(params), "--connect", hub], run_dir / f"agent-{k}.log"))
             if not live.wait_for([keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S):
                 dead = [k for k, p in enumerate(agents) if p.poll() is not None]
                 raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"

@@ -99,3 +99,20 @@ def test_gain_defaults_of_the_law_and_of_the_scenario_schema_agree():
     from agent.control import Gains
     from protocol.scenario import GainsConfig
     assert dataclasses.asdict(Gains()) == dataclasses.asdict(GainsConfig())
+
+
+def test_agent_parameter_file_round_trips_and_names_a_bad_field():
+    from deploy.cli import PAPER_SCENARIO, agent_params, load_scenario_file
+    from agent.node import AgentParams
+    p = agent_params(load_scenario_file(PAPER_SCENARIO), 2, "arch", "lockstep")
+    text = p.to_json()
+    assert AgentParams.from_json(text) == p
+    for word in ("position", "velocit", "heading", "semi_axes", "center_m"):
+        assert word not in text, word
+    with pytest.raises(ValueError, match="unknown field 'positions_m'"):
+        AgentParams.from_json(text[:-2] + ', "positions_m": [[0, 0]]}')
+    with pytest.raises(ValueError, match="missing field 'gains'"):
+        import json
+        d = json.loads(text)
+        del d["gains"]
+        AgentParams.from_json(json.dumps(d))
