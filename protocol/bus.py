@@ -136,7 +136,11 @@ class Bus:
             except Exception:
                 pass
         self._decl.clear()
-        self.session.close()
+        try:
+            self.session.close()
+        except Exception as exc:  # e.g. "close operation timed out" when a peer is frozen (SIGSTOP)
+            import sys
+            print(f"{self.src}: zenoh session close: {exc}", file=sys.stderr)
 
     def __enter__(self) -> "Bus":
         return self

@@ -303,3 +303,28 @@ def test_six_robot_hexagon_grows_on_plan(tmp_path):
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
         assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
         assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
+
+
+def test_frozen_agent_in_real_time_is_caught_by_the_command_watchdog(tmp_path):
+    """Fault injection: SIGSTOP one agent (its liveliness lease outlives the run, so only its commands
+    stop). The world's watchdog zeroes that robot's force after physics.command_timeout_s and logs it."""
+    run = ByHand(tmp_path, SHORT, "--clock", "realtime")
+    bus = Bus(make_config(connect=[run.hub]), "observer")
+    try:
+        cond, last = _watch_clock(bus, run.keys)
+        _wait_tick(cond, last, 50, 60)
+        run.agents[2].send_signal(signal.SIGSTOP)
+        assert run.world.wait(60) == 0
+        run.agents[2].send_signal(signal.SIGCONT)
+        for a in run.agents:
+            assert a.wait(30) == 0
+    finally:
+        for a in run.agents:
+            if a.poll() is None:
+                a.send_signal(signal.SIGCONT)
+        bus.close()
+        run.end()
+    events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
+    zeroed = [e for e in events if e["event"] == "watchdog_zero"]
+    assert [e["robot"] for e in zeroed] == [2]
+    assert zeroed[0]["t"] >= 1.0

@@ -95,7 +95,8 @@ class WorldNode:
         bus.token(self.keys.alive_world)
         self.events = open(self.out / "events.jsonl", "w", encoding="utf-8")
         self._n_collisions_logged = 0
-        self._applied: dict[int, tuple] = {}
+        self._applied: dict[int, tuple] = {}   # robot → the command whose force is being held
+        self._zeroed: set[int] = set()          # robots whose force the watchdog holds at zero
         self._tick_now = -1
         self._was_alive: set[int] = set()
         self._tick_wall_ns = 0
@@ -190,6 +191,8 @@ class WorldNode:
                 self._cond.wait(min(left, 0.05))
 
     def apply_commands(self, k: int, watchdog: bool) -> None:
+        """Hold each robot's newest command (zero-order hold). With ``watchdog`` (real time) a command
+        older than physics.command_timeout_s zeroes the robot's force, logged once per episode."""
         timeout_ns = int(self.sc.physics.command_timeout_s * 1e9)
         now = time.monotonic_ns()
         with self._cond:
@@ -197,22 +200,22 @@ class WorldNode:
             rx = dict(self.cmd_rx_ns)
         for r in range(self.n):
             c = cmds.get(r)
-            stale_before = getattr(self, f"_wd{r}", False)
-            stale = c is None or (watchdog and now - rx.get(r, 0) > timeout_ns)
-            if stale:
-                if c is not None and not getattr(self, f"_wd{r}", False):
+            if c is None or (watchdog and now - rx.get(r, 0) > timeout_ns):
+                if c is not None and r not in self._zeroed:
                     self.counters["watchdog_zeroed"] += 1
                     self.event(self.sim.t_s, "watchdog_zero", robot=r, last_tick=c.tick)
                     log.warning("watchdog: robot %d command stale (last tick %d); force zeroed", r, c.tick)
-                setattr(self, f"_wd{r}", c is not None)
+                    self._zeroed.add(r)
                 self.sim.clear_force(r)
+                self._applied.pop(r, None)
                 continue
-            setattr(self, f"_wd{r}", False)
+            self._zeroed.discard(r)
             if watchdog and c.tick < k:
                 self.counters["stale_commands"] += 1   # missed this tick's actuation instant
-            if self._applied.get(r) != (c.tick, c.t_us, c.force_body_n) or stale_before:
+            key = (c.tick, c.t_us, c.force_body_n)
+            if self._applied.get(r) != key:
                 self.sim.set_force_body(r, *c.force_body_n)   # body frame at the moment it is applied
-                self._applied[r] = (c.tick, c.t_us, c.force_body_n)
+                self._applied[r] = key
 
     def _pace(self, wall0_ns: int, t_us: int) -> int:
         """Sleep until wall time wall0 + t; returns how late we already were (µs, ≤ 0 if on time)."""
