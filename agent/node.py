@@ -1,14 +1,16 @@
 """The agent firmware process: one per robot.
 
 Shell around the pure cores: the HAL brings scans and speeds, the link layer brings peers' Algorithm-1
-messages, the task table runs sensor → estimator → peer → control → telemetry at their rates, the
-supervisor decides whether the control output may reach the motors.
+messages, the task table runs sensor (+ perception) → peer → estimator → control → telemetry at their
+rates, the supervisor decides whether the control output may reach the motors.
 
-Time base. Under lockstep the world's Speed message of tick k *is* the clock: the firmware waits for it,
-waits (with a deadline) for the scan it announces and for every live peer's message of tick k−1, runs the
-due tasks at t = k·Δt and answers with the command of tick k (the world waits for it). In real time the
-scheduler runs on the local monotonic clock and reads the newest inputs; sample times still come from
-the world's timestamps (a synchronised clock, as PTP would give a real robot).
+Time base. The world's Speed message of tick k *is* the clock (t = k·Δt, the world's timestamps serve as
+a synchronised clock, as PTP would give a real robot). Each tick runs in two phases: perceive and
+publish this robot's Algorithm-1 message; then estimate, control and answer. Under lockstep the firmware
+waits (with deadlines) for the scan the Speed announces and, between the phases, for every live peer's
+message that can be due, and always answers tick k (the world waits for it). In real time it waits only
+briefly for the scan and uses the peers' newest arrived messages; the world applies the command at the
+tick's actuation instant, which the law is evaluated for (actuation-delay compensation).
 
 Parameters come in as :class:`AgentParams`, which holds nothing lab-frame: no initial positions, no
 sensor headings, no obstacle geometry.
@@ -348,12 +350,8 @@ class Firmware:
                 self._heard_cond.wait(min(left, 0.05))
 
     def run_loop(self) -> None:
-        """Tick-driven main loop, both clocks. The world's Speed of tick k is the time base (t = k·Δt,
-        a synchronised clock); the task table runs on it at fixed rates. Lockstep additionally waits
-        (with deadlines) for the scan the Speed announces and for every live peer's message of tick k−1,
-        and always answers tick k — the world waits for that answer. In real time nothing waits: a tick
-        that arrives while the previous one is still being processed is skipped (counted by the
-        scheduler), and the command reaches the world for its *next* tick."""
+        """Tick-driven main loop, both clocks (see the module docstring). In real time a tick that
+        arrives while the previous one is still being processed is skipped (counted by the scheduler)."""
         lockstep = self.p.clock == "lockstep"
         last = -1
         while not self.stop_event.is_set():
