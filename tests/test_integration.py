@@ -56,12 +56,40 @@ def assert_meets_table_ii(summary: dict, rel: float, angle_tol: float) -> None:
         assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
 
 
-def test_paper_demo_lockstep_meets_table_ii(tmp_path):
-    s = run_scenario(tmp_path)
+@pytest.fixture(scope="module")
+def paper_lockstep_run(tmp_path_factory) -> Path:
+    """One default `shoreline run` (the paper demo, lockstep), shared by the tests that read it."""
+    out = tmp_path_factory.mktemp("paper") / "run"
+    res = shoreline("run", "--out", str(out), "--no-progress")
+    assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+    return out
+
+
+def test_paper_demo_lockstep_meets_table_ii(paper_lockstep_run):
+    s = json.loads((paper_lockstep_run / "summary.json").read_text())
     assert s["mode"] == "lockstep" and s["sim_s"] == pytest.approx(30.0)
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
     for name in ("truth.csv", "fig3.png", "fig4.png", "fig5.png", "world.log", "agent-0.log", "events.jsonl"):
-        assert (tmp_path / "run" / name).stat().st_size > 0, name
+        assert (paper_lockstep_run / name).stat().st_size > 0, name
+
+
+def test_paper_demo_rerun_with_the_same_seed_gives_byte_identical_truth(paper_lockstep_run, tmp_path):
+    again = tmp_path / "again"
+    res = shoreline("run", "--out", str(again), "--no-progress")
+    assert res.returncode == 0, res.stderr
+    assert (again / "truth.csv").read_bytes() == (paper_lockstep_run / "truth.csv").read_bytes()
+
+
+def test_paper_demo_with_a_lossy_delayed_link_is_reproducible(tmp_path):
+    """The paper demo twice with 50 ms delay and 20 % loss on every agent link: byte-identical truth."""
+    link = ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        res = shoreline("run", *link, "--out", str(out), "--no-progress")
+        assert res.returncode == 0, res.stderr
+    assert (outs[0] / "truth.csv").read_bytes() == (outs[1] / "truth.csv").read_bytes()
+    tel = [json.loads(x) for x in (outs[0] / "telemetry.jsonl").read_text().splitlines()]
+    assert max(r["counters"].get("link_lost", 0) for r in tel) > 0
 
 
 def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
@@ -73,23 +101,6 @@ def test_paper_demo_in_real_time(tmp_path):
     s = run_scenario(tmp_path, "--clock", "realtime")
     assert s["mode"] == "realtime"
     assert_meets_table_ii(s, rel=0.02, angle_tol=0.04)
-
-
-@pytest.mark.parametrize("link", [(), ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")],
-                         ids=["ideal_link", "delay_50ms_loss_20pct"])
-def test_lockstep_runs_with_the_same_seed_give_byte_identical_truth(tmp_path, link):
-    a = tmp_path / "a"
-    b = tmp_path / "b"
-    for out in (a, b):
-        res = shoreline("run", str(SHORT), *link, "--out", str(out), "--no-progress")
-        assert res.returncode == 0, res.stderr
-    ta, tb = (a / "truth.csv").read_bytes(), (b / "truth.csv").read_bytes()
-    assert len(ta.splitlines()) == 6 * 50 + 2
-    assert ta == tb
-    if link:  # the link model really dropped messages
-        tel = [json.loads(x) for x in (a / "telemetry.jsonl").read_text().splitlines()]
-        lost = max(r["counters"].get("link_lost", 0) for r in tel)
-        assert lost > 0
 
 
 def test_invalid_scenario_gets_one_line_naming_the_field_and_starts_nothing(tmp_path):
