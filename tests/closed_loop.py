@@ -5,7 +5,7 @@ curvature. Integrated with classical RK4 at a fixed step; the law is evaluated a
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,10 +44,15 @@ class Ellipse:
         return pt, d, nrm, -kappa
 
 
-def exact_state(curve, r, v, direction) -> FormationState:
-    rc = r.mean(axis=0)
-    pt, _, nrm, kap = curve.closest(rc)
+def exact_frame(curve, r, direction):
+    """(closest point of the COM, tangent axes, κ w.r.t. y_o) from the exact curve."""
+    pt, _, nrm, kap = curve.closest(r.mean(axis=0))
     axes, kappa = tangent_axes(nrm, kap, direction)
+    return pt, axes, kappa
+
+
+def exact_state(curve, r, v, direction) -> FormationState:
+    pt, axes, kappa = exact_frame(curve, r, direction)
     return state_from_frame(r, v, pt, axes, kappa)
 
 
@@ -61,7 +66,6 @@ class LoopResult:
     dc: np.ndarray
     Z: np.ndarray
     min_pair: float
-    segments: list = field(default_factory=list)
 
 
 def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, record_every=5):
@@ -75,15 +79,9 @@ def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, rec
         return Target(np.asarray(plan[k][1], float), float(plan[k][2]))
 
     def accel(r, v, tgt):
-        st = exact_state(curve, r, v, direction)
-        out = control_law(st, tgt, gains)
-        return out.forces_n @ np.column_stack([axes_of(st, r)]).T if False else _lab_forces(st, out, r, v)
-
-    def _lab_forces(st, out, r, v):
-        rc = r.mean(axis=0)
-        pt, _, nrm, kap = curve.closest(rc)
-        axes, _ = tangent_axes(nrm, kap, direction)
-        return out.forces_n @ axes.T
+        """Lab-frame accelerations (unit masses) commanded by law (19) at the exact state."""
+        pt, axes, kappa = exact_frame(curve, r, direction)
+        return control_law(state_from_frame(r, v, pt, axes, kappa), tgt, gains).forces_n @ axes.T
 
     steps = int(round(duration / dt))
     T, R, Vv, VA, S, DC, Zs = [], [], [], [], [], [], []
@@ -102,13 +100,13 @@ def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, rec
         if i == steps:
             break
         # RK4 on (r, v), target held over the step
-        a1 = _lab_forces(exact_state(curve, r, v, direction), control_law(exact_state(curve, r, v, direction), tgt, gains), r, v)
+        a1 = accel(r, v, tgt)
         r2, v2 = r + 0.5 * dt * v, v + 0.5 * dt * a1
-        s2 = exact_state(curve, r2, v2, direction); a2 = _lab_forces(s2, control_law(s2, tgt, gains), r2, v2)
+        a2 = accel(r2, v2, tgt)
         r3, v3 = r + 0.5 * dt * v2, v + 0.5 * dt * a2
-        s3 = exact_state(curve, r3, v3, direction); a3 = _lab_forces(s3, control_law(s3, tgt, gains), r3, v3)
+        a3 = accel(r3, v3, tgt)
         r4, v4 = r + dt * v3, v + dt * a3
-        s4 = exact_state(curve, r4, v4, direction); a4 = _lab_forces(s4, control_law(s4, tgt, gains), r4, v4)
+        a4 = accel(r4, v4, tgt)
         r = r + dt / 6 * (v + 2 * v2 + 2 * v3 + v4)
         v = v + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
     return LoopResult(np.array(T), np.array(R), np.array(Vv), np.array(VA), np.array(S), np.array(DC),
