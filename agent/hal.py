@@ -41,23 +41,23 @@ class EmulatorHAL:
         bus.subscribe(keys.speed(robot_id), Speed, self._on_speed)
         self._cmd = bus.publisher(keys.cmd(robot_id))
 
-    def _on_scan(self, d: Decoded) -> None:
+    def _store(self, kind: str, d: Decoded) -> None:
+        """Latest-value channel: keep the newest message (by tick) of this robot's scan or speed."""
         if d.msg.robot_id != self.robot_id:
             return
+        attr = "_" + kind
         with self._cond:
-            if self._scan is None or d.msg.tick >= self._scan.tick:
-                self._scan = d.msg
-            self.received["scan"] += 1
+            old = getattr(self, attr)
+            if old is None or d.msg.tick >= old.tick:
+                setattr(self, attr, d.msg)
+            self.received[kind] += 1
             self._cond.notify_all()
 
+    def _on_scan(self, d: Decoded) -> None:
+        self._store("scan", d)
+
     def _on_speed(self, d: Decoded) -> None:
-        if d.msg.robot_id != self.robot_id:
-            return
-        with self._cond:
-            if self._speed is None or d.msg.tick >= self._speed.tick:
-                self._speed = d.msg
-            self.received["speed"] += 1
-            self._cond.notify_all()
+        self._store("speed", d)
 
     def latest_scan(self) -> Scan | None:
         with self._cond:

@@ -188,11 +188,8 @@ class Firmware:
         if d.msg.command == "stop":
             self.stop_event.set()
 
-    def _alive(self, key: str, live: set[str]) -> bool:
-        return key in live
-
     def world_alive(self) -> bool:
-        return self._alive(self.keys.alive_world, self.live.snapshot())
+        return self.keys.alive_world in self.live.snapshot()
 
     def peers_alive(self) -> list[int]:
         live = self.live.snapshot()

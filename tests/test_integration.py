@@ -168,44 +168,47 @@ class ByHand:
         assert all(p.poll() is not None for p in self.procs)
 
 
-def _watch_clock(bus: Bus, keys: Keys) -> tuple[threading.Condition, list[int]]:
-    cond, last = threading.Condition(), [-1]
+class Observer:
+    """A test-side Zenoh session on a by-hand run that follows the world's clock."""
 
-    def on_clock(d: Decoded) -> None:
-        with cond:
-            last[0] = max(last[0], d.msg.tick)
-            cond.notify_all()
+    def __init__(self, run: ByHand, name: str):
+        self.bus = Bus(make_config(connect=[run.hub]), name)
+        self._cond, self._last = threading.Condition(), -1
+        self.bus.subscribe(run.keys.clock, Clock, self._on_clock)
 
-    bus.subscribe(keys.clock, Clock, on_clock)
-    return cond, last
+    def _on_clock(self, d: Decoded) -> None:
+        with self._cond:
+            self._last = max(self._last, d.msg.tick)
+            self._cond.notify_all()
 
+    def wait_tick(self, tick: int, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._last < tick:
+                left = deadline - time.monotonic()
+                assert left > 0, f"no clock tick {tick} within {timeout_s} s (last {self._last})"
+                self._cond.wait(left)
 
-def _wait_tick(cond, last, tick, timeout_s):
-    deadline = time.monotonic() + timeout_s
-    with cond:
-        while last[0] < tick:
-            left = deadline - time.monotonic()
-            assert left > 0, f"no clock tick {tick} within {timeout_s} s (last {last[0]})"
-            cond.wait(left)
+    def close(self) -> None:
+        self.bus.close()
 
 
 def test_malformed_messages_to_world_and_agents_are_counted_and_the_run_completes(tmp_path):
     run = ByHand(tmp_path, SHORT)
-    bus = Bus(make_config(connect=[run.hub]), "fuzzer")
+    obs = Observer(run, "fuzzer")
     try:
-        cond, last = _watch_clock(bus, run.keys)
-        _wait_tick(cond, last, 20, 60)
+        obs.wait_tick(20, 60)
         junk = [b"", b"\xff\x00garbage", b"\x93\x01\x02\x03", b'\x85\xa4type\xa4scan\xa1v\x05\xa3src\xa1x\xa3seq\x00\xa4body\x80']
         for key in (run.keys.scan(0), run.keys.speed(1), run.keys.peer(2), run.keys.cmd(0), run.keys.control):
             for j in junk:
-                bus.session.put(key, j)
+                obs.bus.session.put(key, j)
         # a well-formed peer message from a robot id that does not exist
-        bus.publisher(run.keys.peer(7)).put(PeerObservation(7, 30, 0, True, False, 1.0, 1.0, {0: 0.1}, {0: 0.2}, -0.1))
+        obs.bus.publisher(run.keys.peer(7)).put(PeerObservation(7, 30, 0, True, False, 1.0, 1.0, {0: 0.1}, {0: 0.2}, -0.1))
         assert run.world.wait(90) == 0
         for k, a in enumerate(run.agents):
             assert a.wait(30) == 0, run.log(f"agent-{k}")
     finally:
-        bus.close()
+        obs.close()
         run.end()
     truth = (tmp_path / "truth.csv").read_text().splitlines()
     assert len(truth) == 6 * 50 + 2
@@ -221,16 +224,15 @@ def test_malformed_messages_to_world_and_agents_are_counted_and_the_run_complete
 def test_killed_agent_is_noticed_and_the_others_finish(tmp_path):
     """Fault injection: kill -9 one agent mid-run; the lockstep world stops waiting for it (liveliness)."""
     run = ByHand(tmp_path, SHORT)
-    bus = Bus(make_config(connect=[run.hub]), "observer")
+    obs = Observer(run, "observer")
     try:
-        cond, last = _watch_clock(bus, run.keys)
-        _wait_tick(cond, last, 100, 60)
+        obs.wait_tick(100, 60)
         run.agents[2].kill()
         assert run.world.wait(90) == 0
         for a in run.agents[:2]:
             assert a.wait(30) == 0
     finally:
-        bus.close()
+        obs.close()
         run.end()
     events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "agent_lost" and e["robot"] == 2 for e in events)
@@ -320,10 +322,9 @@ def test_frozen_agent_in_real_time_is_caught_by_the_command_watchdog(tmp_path):
     """Fault injection: SIGSTOP one agent (its liveliness lease outlives the run, so only its commands
     stop). The world's watchdog zeroes that robot's force after physics.command_timeout_s and logs it."""
     run = ByHand(tmp_path, SHORT, "--clock", "realtime")
-    bus = Bus(make_config(connect=[run.hub]), "observer")
+    obs = Observer(run, "observer")
     try:
-        cond, last = _watch_clock(bus, run.keys)
-        _wait_tick(cond, last, 50, 60)
+        obs.wait_tick(50, 60)
         run.agents[2].send_signal(signal.SIGSTOP)
         assert run.world.wait(60) == 0
         run.agents[2].send_signal(signal.SIGCONT)
@@ -333,7 +334,7 @@ def test_frozen_agent_in_real_time_is_caught_by_the_command_watchdog(tmp_path):
         for a in run.agents:
             if a.poll() is None:
                 a.send_signal(signal.SIGCONT)
-        bus.close()
+        obs.close()
         run.end()
     events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     zeroed = [e for e in events if e["event"] == "watchdog_zero"]
