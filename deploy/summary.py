@@ -64,12 +64,7 @@ SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_fi
 
 
 # ------------------------------------------------------------------------------------------- truth.csv
-def truth_header(n_robots: int) -> list[str]:
-    """Column names of truth.csv: ``t, x1, y1, vx1, vy1, …, xN, yN, vxN, vyN`` (robots numbered from 1)."""
-    cols = ["t"]
-    for i in range(1, n_robots + 1):
-        cols += [f"x{i}", f"y{i}", f"vx{i}", f"vy{i}"]
-    return cols
+from world.node import truth_header  # noqa: E402  (the world writes truth.csv; one definition of its header)
 
 
 def read_truth_csv(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

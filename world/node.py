@@ -61,11 +61,12 @@ def sim_from_scenario(sc: Scenario) -> WorldSim:
                     speed_noise_m_s=s.speed_noise_m_s, step_s=sc.physics.step_s, seed=sc.run.seed)
 
 
-def truth_header(n: int) -> str:
+def truth_header(n_robots: int) -> list[str]:
+    """Column names of truth.csv: ``t, x1, y1, vx1, vy1, …, xN, yN, vxN, vyN`` (robots numbered from 1)."""
     cols = ["t"]
-    for i in range(1, n + 1):
+    for i in range(1, n_robots + 1):
         cols += [f"x{i}", f"y{i}", f"vx{i}", f"vy{i}"]
-    return ",".join(cols)
+    return cols
 
 
 class WorldNode:
@@ -252,7 +253,7 @@ class WorldNode:
         wall0 = time.monotonic_ns()
         tick_s = self.tick_us / 1e6
         with open(self.out / "truth.csv", "w", encoding="utf-8", newline="\n") as truth:
-            truth.write(truth_header(self.n) + "\n")
+            truth.write(",".join(truth_header(self.n)) + "\n")
             for k in range(n_ticks + 1):
                 if self.stop.is_set():
                     self.event(self.sim.t_s, "stopped_early", tick=k)
