@@ -36,6 +36,10 @@ NOISE_SLOPE_STD = 0.01  # with range noise σ the window is widened until the sl
 MAX_TURN_RAD = 0.35      # the window is shrunk so that the tangent turns at most this much over a half-window
 JUMP_FACTOR = 8.0        # consecutive boundary hits further apart than this × (range × increment) are not contiguous
 MIN_POINTS = 5           # fewer usable boundary points than this → no fix
+# Model-error floors of the fit's variances (noise-free errors measured on the 10 × 5 ellipse, ×2):
+FIT_FLOOR_DISTANCE_M = 5e-5
+FIT_FLOOR_NORMAL_RAD = 2e-5
+FIT_FLOOR_CURVATURE_1_M = 2e-3
 
 
 def _bearings(n_rays: int, angle_min_rad: float, angle_increment_rad: float) -> NDArray[np.float64]:
@@ -204,6 +208,9 @@ class BoundaryFix:
       closest point may lie in the hidden part.
     * ``n_points``: boundary points in the final fit.
     * ``ray_index``: index of the discrete minimum ray ``α_min`` of eq. (2).
+    * ``var_distance_m2``, ``var_normal_rad2``, ``var_curvature_1_m2``: the fit's variances of the
+      distance, the normal's angle and κ: the least-squares covariance under the range noise σ given
+      to :func:`closest_boundary_point`, plus model-error floors ``FIT_FLOOR_*``.
     """
 
     point_m: NDArray[np.float64]
@@ -213,6 +220,9 @@ class BoundaryFix:
     occluded: bool
     n_points: int
     ray_index: int
+    var_distance_m2: float = FIT_FLOOR_DISTANCE_M**2
+    var_normal_rad2: float = FIT_FLOOR_NORMAL_RAD**2
+    var_curvature_1_m2: float = FIT_FLOOR_CURVATURE_1_M**2
 
 
 def _contiguous_run(
@@ -315,10 +325,12 @@ def _fit_local(
     half_m: float,
     extent: float,
     max_degree: int = 3,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float, tuple[float, float, float]]:
     """Fit y(x) in the local frame (x along −E·ey, y along ey, origin ``origin``) and solve.
 
-    Returns (point, unit normal toward the query, signed curvature), body frame.
+    Returns (point, unit normal toward the query, signed curvature, gains), body frame. ``gains``
+    are the least-squares variances of y, y′ and y″ at the solution per unit variance of the
+    points' y (so σ² × gains are the fit's variances of the distance, the normal angle and κ).
     """
     ex = np.array([ey[1], -ey[0]])                   # ey = E ex
     rel = pts_w - origin
@@ -329,6 +341,10 @@ def _fit_local(
     scale = max(half_m, 1e-9)
     vander = np.vander(x / scale, deg + 1, increasing=True)
     coef, *_ = np.linalg.lstsq(vander, y, rcond=None)
+    try:
+        cov = np.linalg.inv(vander.T @ vander)
+    except np.linalg.LinAlgError:
+        cov = np.full((deg + 1, deg + 1), np.inf)
     q = np.array([(query - origin) @ ex, (query - origin) @ ey])
     lo = float(x.min()) - extent
     hi = float(x.max()) + extent
@@ -345,10 +361,15 @@ def _fit_local(
     kappa = y2 / norm**3
     point = origin + xs * ex + ys * ey
     normal = n_loc[0] * ex + n_loc[1] * ey
+    powers = np.arange(deg + 1, dtype=float)
+    v0 = u ** powers
+    v1 = np.where(powers >= 1, powers * u ** np.maximum(powers - 1, 0), 0.0) / scale
+    v2 = np.where(powers >= 2, powers * (powers - 1) * u ** np.maximum(powers - 2, 0), 0.0) / scale**2
+    gains = (float(v0 @ cov @ v0), float(v1 @ cov @ v1) / norm**4, float(v2 @ cov @ v2) / norm**6)
     # Orient toward the query (the provisional frame already does, unless the query is on the curve).
     if (query - point) @ normal < 0.0 and np.hypot(*(query - point)) > 1e-9:
         normal, kappa = -normal, -kappa
-    return point, normal, float(kappa)
+    return point, normal, float(kappa), gains
 
 
 def closest_boundary_point(
@@ -427,7 +448,7 @@ def closest_boundary_point(
     d0 = float(np.hypot(*to_q))
     ey = to_q / d0 if d0 > 1e-9 * (1.0 + ranges[m0]) else -origin / ranges[m0]
 
-    point, normal, kappa, used = origin, ey, 0.0, 0
+    point, normal, kappa, used, gains = origin, ey, 0.0, 0, (np.inf, np.inf, np.inf)
     arc_c = 0.0
     for _pass in range(2):
         # Pass 1: frame at the discrete minimum; pass 2: frame at the refined point, so that the
@@ -442,8 +463,8 @@ def closest_boundary_point(
                 # oblique or sparse hits: take the min_points run points nearest the centre
                 sel = np.zeros(run.size, dtype=bool)
                 sel[np.argsort(np.abs(along))[:min_points]] = True
-            point, normal, kappa = _fit_local(run_pts[sel], origin, ey, q, half, spacing[m0],
-                                              max_degree)
+            point, normal, kappa, gains = _fit_local(run_pts[sel], origin, ey, q, half, spacing[m0],
+                                                     max_degree)
             used = int(np.count_nonzero(sel))
             if window_m is not None or range_noise_m > 0.0 or abs(kappa) * half <= MAX_TURN_RAD:
                 break
@@ -460,6 +481,7 @@ def closest_boundary_point(
     x_lo_end, x_hi_end = x_run[0], x_run[-1]
     occluded = (blocked_lo and abs(x_lo_end) < half) or (blocked_hi and abs(x_hi_end) < half)
     distance = float(np.hypot(*(q - point)))
+    var_r = range_noise_m**2
     return BoundaryFix(
         point_m=point,
         distance_m=distance,
@@ -468,6 +490,9 @@ def closest_boundary_point(
         occluded=bool(occluded),
         n_points=used,
         ray_index=m0,
+        var_distance_m2=var_r * gains[0] + FIT_FLOOR_DISTANCE_M**2,
+        var_normal_rad2=var_r * gains[1] + FIT_FLOOR_NORMAL_RAD**2,
+        var_curvature_1_m2=var_r * gains[2] + FIT_FLOOR_CURVATURE_1_M**2,
     )
 
 

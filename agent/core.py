@@ -1,0 +1,227 @@
+"""The firmware's per-tick logic without I/O: perceive → share → fuse → control.
+
+``AgentCore`` is what one robot computes each tick, as a pure object (no Zenoh, no clock reads: ticks
+and microseconds come in). The firmware process (``agent.node``) feeds it from the HAL and the link
+layer; the in-process loop of the tests feeds it from a pymunk world directly. Both therefore run the
+same code.
+
+A tick, for robot i:
+
+1. ``perceive``: Algorithm 1 steps 1–5 on i's scan (robot centres, COM, the closest boundary point
+   with its fit variances), then i's *frame measurement*: every robot it sees in its own estimate of
+   the tangent frame. It goes into i's filter, with i's speed reading, and out to the peers
+   (``outgoing``), with the force i applied last tick.
+2. ``receive`` (any number of times, any order): a peer's message; filed at the peer's tick.
+3. ``estimate``: the shared filter (``agent.fusion``) advanced to this tick, and i's body axes in the
+   filter's tangent frame by aligning what i sees (its body-frame view of the other robots) with the
+   fused positions (2-D Kabsch): i needs no boundary fix of its own to act.
+4. ``control``: law (19) on the fused state (predicted to the actuation instant), one force per robot;
+   i applies its row, files all rows in its filter (its own as actual, the others as guesses until the
+   peers' messages say what they applied).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.control import Gains, Target, control_law
+from agent.estimator import EstimatorConfig, FormationEstimator, Observation
+from agent.formation import predict_state, tangent_axes
+from agent.fusion import FilterConfig, FormationFilter, FrameMeasurement, FusedEstimate
+from agent.perception import LABEL_BOUNDARY, closest_boundary_point
+
+CENTRE_FLOOR_M = 2e-5   # model-error floor of a fitted robot centre (noise-free error ≈ 1e-13 m)
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    robot_id: int
+    n_robots: int
+    radius_m: float
+    direction: int
+    tick_s: float
+    actuation_phase: float            # a tick's force acts from t_k + phase·Δt
+    gains: Gains
+    plan: tuple[tuple[float, tuple[float, ...], float], ...]
+    max_force_n: float = 50.0
+    range_noise_m: float = 0.0
+    speed_noise_m_s: float = 0.0
+    accel_sigma_m_s2: float = 0.15
+
+    def target_at(self, t_s: float) -> tuple[int, Target]:
+        idx = 0
+        for i, (ts, _, _) in enumerate(self.plan):
+            if ts <= t_s + 1e-9:
+                idx = i
+        _, s0, d0 = self.plan[idx]
+        return idx, Target(np.asarray(s0, dtype=float), float(d0))
+
+
+def frame_measurement(obs: Observation, tick: int, cfg: CoreConfig) -> FrameMeasurement | None:
+    """Robot i's view in its own estimate of the tangent frame; None without an unoccluded fix of the
+    boundary point closest to the COM of all N robots."""
+    fix = obs.own_fix
+    if obs.status != "ok" or fix is None or fix.occluded:
+        return None
+    n = cfg.n_robots
+    axes, kappa = tangent_axes(fix.normal, fix.curvature_1_m, cfg.direction)
+    q = np.full((n, 2), np.nan)
+    var_c = np.full(n, CENTRE_FLOOR_M ** 2)
+    var_r = cfg.range_noise_m ** 2
+    for j, p in obs.centres_body.items():
+        if 0 <= j < n:
+            q[j] = (p - fix.point_m) @ axes
+            if j != cfg.robot_id:
+                hits = max(int(np.count_nonzero(obs.labels == j)), 1)
+                var_c[j] += 2.0 * var_r / hits
+    # the COM is the mean of the centres: its error moves the distance too
+    var_d = fix.var_distance_m2 + float(np.sum(var_c)) / n ** 2
+    return FrameMeasurement(cfg.robot_id, tick, q, kappa, var_c, fix.var_normal_rad2, var_d,
+                            fix.var_curvature_1_m2)
+
+
+def body_axes(centres_body: dict[int, np.ndarray], q_o: np.ndarray, me: int) -> np.ndarray | None:
+    """Columns x_o, y_o of the fused tangent frame in robot ``me``'s body frame: the rotation that best
+    maps the fused relative positions q_j − q_me onto the seen body-frame centres (2-D Kabsch)."""
+    c = s = 0.0
+    for j, p in centres_body.items():
+        if j == me or not 0 <= j < q_o.shape[0]:
+            continue
+        a = q_o[j] - q_o[me]
+        c += float(a @ p)
+        s += float(a[0] * p[1] - a[1] * p[0])
+    if c == 0.0 and s == 0.0:
+        return None
+    th = math.atan2(s, c)
+    return np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """This tick's message fields (``protocol.messages.PeerObservation`` without the header)."""
+
+    valid: bool
+    occluded: bool
+    positions_tangent_m: tuple[float, ...]
+    var_centre_m2: tuple[float, ...]
+    var_normal_rad2: float
+    var_distance_m2: float
+    curvature_tangent_1_m: float
+    var_curvature_1_m2: float
+    speed_m_s: float
+    force_tick: int
+    force_tangent_n: tuple[float, float]
+    force_valid: bool
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    force_body_n: tuple[float, float]
+    forces_o: np.ndarray | None        # every robot's force, tangent axes of the estimate (N)
+    target_index: int
+
+
+class AgentCore:
+    def __init__(self, cfg: CoreConfig):
+        self.cfg = cfg
+        self.me = cfg.robot_id
+        self.perception = FormationEstimator(EstimatorConfig(
+            robot_id=cfg.robot_id, n_robots=cfg.n_robots, radius_m=cfg.radius_m, direction=cfg.direction,
+            range_noise_m=cfg.range_noise_m))
+        self.filter = FormationFilter(FilterConfig(
+            n_robots=cfg.n_robots, tick_s=cfg.tick_s, actuation_phase=cfg.actuation_phase,
+            speed_sigma_m_s=cfg.speed_noise_m_s, accel_sigma_m_s2=cfg.accel_sigma_m_s2))
+        self.obs: Observation | None = None
+        self.fused: FusedEstimate | None = None
+        self.axes_body: np.ndarray | None = None
+        self._applied: tuple[int, np.ndarray] | None = None   # (tick, force_o) of the last own force
+
+    # -- 1. perceive ------------------------------------------------------------------------------
+    def perceive(self, tick: int, t_us: int, ranges_m, labels, angle_min_rad: float, angle_increment_rad: float,
+                 speed_m_s: float | None) -> Outgoing:
+        obs = self.perception.observe(t_us, np.asarray(ranges_m, dtype=float), np.asarray(labels, dtype=int),
+                                      angle_min_rad, angle_increment_rad)
+        self.obs = obs
+        fm = frame_measurement(obs, tick, self.cfg)
+        if fm is not None:
+            self.filter.add_frame(fm)
+        sp = float("nan") if speed_m_s is None else float(speed_m_s)
+        self.filter.add_speed(tick, self.me, sp)
+        return self.outgoing(fm, sp, bool(obs.own_fix is not None and obs.own_fix.occluded))
+
+    def outgoing(self, fm: FrameMeasurement | None, speed_m_s: float, occluded: bool) -> Outgoing:
+        n = self.cfg.n_robots
+        ft, f = (self._applied if self._applied is not None else (-1, np.zeros(2)))
+        if fm is None:
+            pos, var_c, vn, vd, k, vk = (float("nan"),) * (2 * n), (1.0,) * n, 1.0, 1.0, 0.0, 1.0
+        else:
+            pos = tuple(float(v) for v in fm.q_m.reshape(-1))
+            var_c = tuple(float(v) for v in fm.var_centre_m2)
+            vn, vd, k, vk = fm.var_angle_rad2, fm.var_dist_m2, fm.kappa_1_m, fm.var_kappa
+        return Outgoing(fm is not None, occluded, pos, var_c, vn, vd, k, vk, speed_m_s, ft,
+                        (float(f[0]), float(f[1])), self._applied is not None)
+
+    # -- 2. receive -------------------------------------------------------------------------------
+    def receive(self, src: int, tick: int, m) -> None:
+        """A peer's message (``PeerObservation`` or ``Outgoing``-like) of tick ``tick``."""
+        n = self.cfg.n_robots
+        if src == self.me or not 0 <= src < n:
+            return
+        if m.valid and len(m.positions_tangent_m) == 2 * n:
+            q = np.asarray(m.positions_tangent_m, dtype=float).reshape(n, 2)
+            var_c = np.asarray(m.var_centre_m2, dtype=float)
+            if np.all(var_c > 0) and m.var_normal_rad2 > 0 and m.var_distance_m2 > 0 and m.var_curvature_1_m2 > 0:
+                self.filter.add_frame(FrameMeasurement(src, tick, q, m.curvature_tangent_1_m, var_c,
+                                                       m.var_normal_rad2, m.var_distance_m2, m.var_curvature_1_m2))
+        self.filter.add_speed(tick, src, m.speed_m_s)
+        if m.force_valid and m.force_tick >= 0:
+            self.filter.set_force(m.force_tick, src, np.asarray(m.force_tangent_n, dtype=float), actual=True)
+
+    # -- 3. estimate ------------------------------------------------------------------------------
+    def estimate(self, tick: int) -> FusedEstimate:
+        fe = self.filter.advance(tick)
+        self.fused = fe
+        self.axes_body = None
+        if fe.x is not None and self.obs is not None:
+            n = self.cfg.n_robots
+            self.axes_body = body_axes(self.obs.centres_body, fe.x[:2 * n].reshape(n, 2), self.me)
+        return fe
+
+    # -- 4. control -------------------------------------------------------------------------------
+    def control(self, tick: int, now_us: int, t_world_us: int, active: bool) -> ControlResult:
+        """Law (19) at the fused state; this robot's force in its body frame (zero unless ``active``
+        and the estimate is ok)."""
+        fe, n = self.fused, self.cfg.n_robots
+        seg, target = self.cfg.target_at(now_us * 1e-6)
+        if not active or fe is None or not fe.ok or fe.state is None or self.axes_body is None:
+            self._record(tick, np.zeros((n, 2)), all_rows=False)
+            return ControlResult((0.0, 0.0), None, seg)
+        held = self.filter.slots[tick].post.held_f
+        state, axes_new = predict_state(fe.state, held, (t_world_us - now_us) * 1e-6)
+        out = control_law(state, target, self.cfg.gains)
+        forces = out.forces_n @ axes_new.T       # back to the axes of the estimate
+        norms = np.hypot(forces[:, 0], forces[:, 1])
+        if not np.all(np.isfinite(norms)):
+            forces, norms = np.zeros_like(forces), np.zeros(n)
+        forces = forces * np.minimum(1.0, self.cfg.max_force_n / np.maximum(norms, 1e-12))[:, None]
+        self._record(tick, forces, all_rows=True)
+        f_body = self.axes_body @ forces[self.me]
+        return ControlResult((float(f_body[0]), float(f_body[1])), forces, seg)
+
+    def _record(self, tick: int, forces: np.ndarray, all_rows: bool) -> None:
+        self.filter.set_force(tick, self.me, forces[self.me], actual=True)
+        if all_rows:
+            for j in range(self.cfg.n_robots):
+                if j != self.me:
+                    self.filter.set_force(tick, j, forces[j], actual=False)
+        self._applied = (tick, forces[self.me].copy())
+
+    def own_distance_m(self) -> float:
+        """d_i: this robot to its own closest boundary point (telemetry)."""
+        obs = self.obs
+        if obs is None or not np.any(obs.labels == LABEL_BOUNDARY):
+            return float("nan")
+        fix = closest_boundary_point(obs.points_m, obs.labels, np.zeros(2))
+        return float(fix.distance_m) if fix is not None else float("nan")

@@ -1,0 +1,502 @@
+"""One formation estimate shared by every robot: a model-based filter over frame-free measurements.
+
+Pure core (no I/O, no clock reads; ticks and seconds come in as arguments).
+
+Why. Law (19) gives one force per robot from one state. When each robot differentiates its own noisy
+view, the rows the robots apply come from N different states and the total force is one nobody
+designed; with 1 mm of range noise the paper formation flew apart. Here every robot runs *the same
+deterministic filter on the same measurements*: each tick every robot publishes what it measured, in
+the tangent frame it measured (frame-free: defined by the boundary, not by its sensor), and its
+speedometer reading and the force it actually applied; every robot fuses all of them in robot order.
+With all messages of a tick in hand (lockstep, no link delay) the estimates are bit-identical, and
+so are the forces. With late or lost messages they differ by what is missing, and converge again.
+
+State (n = 4N + 1), in the tangent frame of the boundary point r_o closest to the COM (x_o along the
+direction of travel, y_o = E x_o; ``agent.formation``):
+
+    x = [q_0 … q_{N−1} (positions − r_o, m), w_0 … w_{N−1} (inertial velocities, m/s), κ (1/m)]
+
+mean_j q_j,x = 0 by definition of r_o. Prediction: r̈_j = f_j (unit masses) with the applied forces,
+held in the lab frame (zero-order hold), over the boundary's osculating circle: robots move as double
+integrators in the axes of tick k, then the closest point to the new COM on the circle of curvature κ
+gives the new origin and axes (exact for a circular boundary; ``_propagate``). κ is a random walk per
+metre travelled. Unmodelled acceleration is white noise (``accel_sigma_m_s2``).
+
+Measurements, each with the covariance its sensor figures give (``range_noise_m``, speed noise):
+
+* robot i's *frame measurement*: the positions of the robots it sees in its own estimate of the
+  tangent frame, and κ there. Its error is the centres' fit error plus the error of i's boundary fit:
+  a rotation of the whole view about the COM (σ_θ) and a shift along y_o (σ_d); ``frame_covariance``.
+  Linear in x.
+* robot j's speedometer, |w_j| = γ_j: nonlinear (EKF linearisation w_j/|w_j|). Moving head-on to the
+  boundary, it says nothing about the along-track velocity, and the covariance shows it.
+
+The along-track velocity of a rigidly translating formation is invisible in the positions (the frame
+moves with it): only the speedometers see it, through their sign-ambiguous |·| (Algorithm 2's arcsin
+±). The filter starts with positions only for ``init_ticks`` ticks (relative and normal velocities
+become known), then takes the forward root of the speed equations for that one unobservable mode
+(the formation moves forward round the boundary, as in the paper's start), with a variance from how
+much the speeds say about it; from then on the known forces carry it through the head-on singularity.
+
+Gating and divergence: every update is NIS-gated (χ² at ``gate_prob``); a tick whose frame
+measurements are all rejected counts towards ``diverge_ticks``, after which (or when the position
+covariance exceeds ``max_position_sigma_m``) the filter restarts from the measurements and reports
+``diverged`` until it is warm again: the supervisor then zeroes the force instead of steering on a
+wrong state.
+
+Late and lost messages. A short history keeps, per tick, the measurements, the forces and the
+posterior. A message for an older tick is filed at its tick and the filter re-runs from there
+(out-of-sequence measurements fused at the time they were taken); a force not yet heard is replaced by
+the one this robot computed for that peer, and corrected when the peer's message arrives. A lost
+message is simply missing.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.formation import FormationState, formation_state
+
+E = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+WARMING, OK, DIVERGED, NO_DATA = "warming", "ok", "diverged", "no_data"
+
+
+def chi2_quantile(dof: int, p: float) -> float:
+    """Wilson–Hilferty approximation of the χ² quantile (within ~1 % for dof ≥ 1 at p ≤ 0.9999)."""
+    # standard normal quantile by Acklam's rational approximation is overkill: bisection on erf
+    lo, hi = -10.0, 10.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if 0.5 * (1.0 + math.erf(mid / math.sqrt(2.0))) < p:
+            lo = mid
+        else:
+            hi = mid
+    z = 0.5 * (lo + hi)
+    k = float(dof)
+    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    n_robots: int
+    tick_s: float
+    actuation_phase: float = 0.0       # a tick's force acts from t_k + phase·Δt (real time: 0.9)
+    accel_sigma_m_s2: float = 0.15     # unmodelled acceleration, white, per axis
+    kappa_walk_1_m: float = 0.15       # κ random walk: σ growth per √(m travelled by r_o)
+    speed_sigma_m_s: float = 0.0       # speedometer noise (datasheet σ)
+    speed_floor_m_s: float = 2e-3      # ... never below this (quantisation, timing)
+    init_velocity_sigma_m_s: float = 3.0
+    init_ticks: int = 4                # positions-only ticks before the along-track root is chosen
+    gate_prob: float = 0.9999
+    diverge_ticks: int = 10            # consecutive ticks with every frame measurement rejected
+    max_position_sigma_m: float = 0.5
+    history_ticks: int = 25            # how late a message may be and still be fused (ticks)
+
+
+@dataclass(frozen=True)
+class FrameMeasurement:
+    """Robot ``robot_id``'s view at ``tick`` in its own estimate of the tangent frame.
+
+    q_m (N, 2): positions of the robots seen (NaN rows for robots not seen), m. Variances: var_centre_m2
+    (N,) of each fitted centre (m²), var_angle of the boundary normal (rad²), var_dist of the COM's
+    boundary distance (m²), var_kappa of κ (1/m²)."""
+
+    robot_id: int
+    tick: int
+    q_m: np.ndarray
+    kappa_1_m: float
+    var_centre_m2: np.ndarray
+    var_angle_rad2: float
+    var_dist_m2: float
+    var_kappa: float
+
+
+@dataclass
+class _Slot:
+    frames: dict[int, FrameMeasurement] = field(default_factory=dict)
+    speeds: dict[int, tuple[float, float]] = field(default_factory=dict)   # robot -> (γ, var)
+    forces: dict[int, tuple[np.ndarray, bool]] = field(default_factory=dict)  # robot -> (f_o, actual)
+    post: "_Post | None" = None
+
+
+@dataclass(frozen=True)
+class _Post:
+    """Filter posterior after a tick (immutable: replays start from it)."""
+
+    x: np.ndarray | None
+    P: np.ndarray | None
+    held_f: np.ndarray            # forces acting at the end of the tick, in this tick's axes
+    status: str
+    age: int                      # ticks since (re)initialisation
+    rejected_run: int             # consecutive ticks with every frame measurement rejected
+
+
+@dataclass(frozen=True)
+class FusedEstimate:
+    tick: int
+    status: str
+    state: FormationState | None
+    x: np.ndarray | None
+    P: np.ndarray | None
+
+    @property
+    def ok(self) -> bool:
+        return self.status == OK
+
+
+def frame_covariance(q: np.ndarray, seen: np.ndarray, var_centre: np.ndarray, var_angle: float,
+                     var_dist: float, floor_m2: float = 1e-10) -> np.ndarray:
+    """Covariance (2m × 2m over the seen robots, in robot order, x/y interleaved) of a frame measurement.
+
+    Centres: independent, var_centre[j] each (the observer's own, at its origin, only a floor).
+    Boundary fit: a rotation δθ of the view about the COM, Δq_j = δθ·E(q_j − q_c), and a shift δd
+    along y_o common to all robots."""
+    idx = np.flatnonzero(seen)
+    m = idx.size
+    qc = np.array([0.0, float(np.mean(q[seen, 1]))])
+    g = (q[idx] - qc) @ E.T                    # E (q_j − q_c), rows
+    g = g.reshape(-1)
+    h = np.tile([0.0, 1.0], m)
+    R = var_angle * np.outer(g, g) + var_dist * np.outer(h, h)
+    R[np.diag_indices_from(R)] += np.repeat(np.asarray(var_centre, dtype=float)[idx], 2) + floor_m2
+    return R
+
+
+def _propagate(X: np.ndarray, F: np.ndarray, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Batch propagation over dt under forces F (B or 1, N, 2) held in the lab frame.
+
+    Robots move as double integrators in the current axes; the new origin is the closest point to the
+    new COM on the osculating circle y = κx²/2 (κ w.r.t. y_o), reached after turning θ = atan2(κa, 1 −
+    κb) for a COM at (a, b). Returns the new states and θ (the axes turn by θ; a lab-held vector's
+    components rotate by −θ)."""
+    B = X.shape[0]
+    q = X[:, :2 * n].reshape(B, n, 2)
+    w = X[:, 2 * n:4 * n].reshape(B, n, 2)
+    k = X[:, 4 * n]
+    r = q + w * dt + 0.5 * F * dt * dt
+    v = w + F * dt
+    a = r[:, :, 0].mean(axis=1)
+    b = r[:, :, 1].mean(axis=1)
+    th = np.arctan2(k * a, 1.0 - k * b)
+    # arc length σ = θ/κ, continuous through κ = 0 (σ → a): σ = a·atan2(κa, 1−κb)/(κa)
+    ka = k * a
+    small = np.abs(ka) < 1e-8
+    ratio = np.where(small, 1.0 / np.where(small, 1.0 - k * b, 1.0), th / np.where(small, 1.0, ka))
+    sig = a * ratio
+    t2 = th * th
+    sinc = np.where(np.abs(th) < 1e-4, 1.0 - t2 / 6.0, np.sin(th) / np.where(th == 0.0, 1.0, th))
+    cosc = np.where(np.abs(th) < 1e-4, th / 2.0 - th * t2 / 24.0, (1.0 - np.cos(th)) / np.where(th == 0.0, 1.0, th))
+    ox, oy = sig * sinc, sig * cosc
+    c, s = np.cos(th), np.sin(th)
+    dx = r[:, :, 0] - ox[:, None]
+    dy = r[:, :, 1] - oy[:, None]
+    out = np.empty_like(X)
+    qn = out[:, :2 * n].reshape(B, n, 2)
+    qn[:, :, 0] = c[:, None] * dx + s[:, None] * dy
+    qn[:, :, 1] = -s[:, None] * dx + c[:, None] * dy
+    wn = out[:, 2 * n:4 * n].reshape(B, n, 2)
+    wn[:, :, 0] = c[:, None] * v[:, :, 0] + s[:, None] * v[:, :, 1]
+    wn[:, :, 1] = -s[:, None] * v[:, :, 0] + c[:, None] * v[:, :, 1]
+    out[:, 4 * n] = k
+    return out, th
+
+
+def _rotate_into(F: np.ndarray, th: float) -> np.ndarray:
+    """Components of lab-held vectors (N, 2) in axes turned by θ."""
+    c, s = math.cos(th), math.sin(th)
+    return np.column_stack([c * F[:, 0] + s * F[:, 1], -s * F[:, 0] + c * F[:, 1]])
+
+
+class FormationFilter:
+    """The shared filter. Feed it with ``add_frame``, ``add_speed`` and ``set_force`` (any tick in the
+    history window, any order), then ``advance(tick)``; the result is a pure function of what was
+    fed, so robots fed the same messages agree bit for bit."""
+
+    def __init__(self, cfg: FilterConfig):
+        self.cfg = cfg
+        self.n = cfg.n_robots
+        self.dim = 4 * self.n + 1
+        self.slots: dict[int, _Slot] = {}
+        self.head: int | None = None          # newest tick with a posterior
+        self._dirty: int | None = None        # oldest tick whose inputs changed since processed
+        self.counters = {"frames": 0, "frames_rejected": 0, "speeds": 0, "speeds_rejected": 0,
+                         "too_late": 0, "resets": 0, "replayed_ticks": 0}
+        self._gate = {d: chi2_quantile(d, cfg.gate_prob) for d in range(1, 2 * self.n + 2)}
+        # finite-difference steps for the prediction Jacobian
+        self._fd = np.concatenate([np.full(2 * self.n, 1e-6), np.full(2 * self.n, 1e-6), [1e-7]])
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _slot(self, tick: int) -> _Slot | None:
+        if self.head is not None and tick <= self.head - self.cfg.history_ticks:
+            self.counters["too_late"] += 1
+            return None
+        s = self.slots.get(tick)
+        if s is None:
+            s = self.slots[tick] = _Slot()
+        return s
+
+    def _touch(self, tick: int) -> None:
+        if self.head is not None and tick <= self.head:
+            self._dirty = tick if self._dirty is None else min(self._dirty, tick)
+
+    def add_frame(self, m: FrameMeasurement) -> None:
+        s = self._slot(m.tick)
+        if s is not None:
+            s.frames[m.robot_id] = m
+            self._touch(m.tick)
+
+    def add_speed(self, tick: int, robot: int, speed_m_s: float) -> None:
+        s = self._slot(tick)
+        if s is not None and math.isfinite(speed_m_s):
+            var = max(self.cfg.speed_sigma_m_s, self.cfg.speed_floor_m_s) ** 2
+            s.speeds[robot] = (float(speed_m_s), var)
+            self._touch(tick)
+
+    def set_force(self, tick: int, robot: int, force_o: np.ndarray, actual: bool) -> None:
+        """The force robot ``robot`` applied from tick ``tick`` on (tangent axes of that tick's
+        estimate). A guess (actual=False) never overwrites a force heard from the robot itself."""
+        s = self._slot(tick)
+        if s is None:
+            return
+        old = s.forces.get(robot)
+        if old is not None and old[1] and not actual:
+            return
+        f = np.asarray(force_o, dtype=float).reshape(2)
+        if old is not None and old[1] == actual and np.array_equal(old[0], f):
+            return
+        s.forces[robot] = (f, actual)
+        # the force of tick k acts on the prediction into tick k+1
+        self._touch(tick + 1)
+
+    # -- the filter -----------------------------------------------------------------------------
+    def advance(self, tick: int) -> FusedEstimate:
+        """Process every tick up to ``tick`` whose inputs are new or changed; return the estimate."""
+        start = tick if self.head is None else self.head + 1
+        if self._dirty is not None:
+            start = min(start, self._dirty)
+        oldest = min(self.slots) if self.slots else tick
+        start = max(start, oldest)
+        prev = self.slots[start - 1].post if (start - 1) in self.slots else None
+        for k in range(start, tick + 1):
+            slot = self.slots.setdefault(k, _Slot())
+            if self.head is not None and k <= self.head:
+                self.counters["replayed_ticks"] += 1
+            slot.post = self._process(k, prev)
+            prev = slot.post
+        self.head = tick if self.head is None else max(self.head, tick)
+        self._dirty = None
+        for k in [k for k in self.slots if k <= self.head - self.cfg.history_ticks]:
+            del self.slots[k]
+        return self.estimate(tick)
+
+    def estimate(self, tick: int) -> FusedEstimate:
+        s = self.slots.get(tick)
+        post = s.post if s is not None else None
+        if post is None or post.x is None:
+            return FusedEstimate(tick, NO_DATA if post is None else post.status, None, None, None)
+        n = self.n
+        x = post.x
+        st = None
+        if post.status == OK:
+            st = formation_state(x[:2 * n].reshape(n, 2), x[2 * n:4 * n].reshape(n, 2), float(x[4 * n]))
+        return FusedEstimate(tick, post.status, st, x, post.P)
+
+    def _forces(self, tick: int, prev_x: np.ndarray) -> np.ndarray:
+        """Forces (N, 2) applied from ``tick``: heard, else guessed, else zero."""
+        F = np.zeros((self.n, 2))
+        s = self.slots.get(tick)
+        if s is not None:
+            for j, (f, _) in s.forces.items():
+                if 0 <= j < self.n:
+                    F[j] = f
+        return F
+
+    def _predict(self, prev: _Post, F_new: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, P at the next tick and the held force in the new axes."""
+        cfg, n = self.cfg, self.n
+        dt = cfg.tick_s
+        x = prev.x
+        X = np.vstack([x[None, :], x[None, :] + np.diag(self._fd)])
+        phase = cfg.actuation_phase
+        if phase > 0.0:
+            X1, th1 = _propagate(X, prev.held_f[None], phase * dt, n)
+            c, s = np.cos(th1), np.sin(th1)
+            Fn = np.empty((X.shape[0], n, 2))
+            Fn[:, :, 0] = c[:, None] * F_new[None, :, 0] + s[:, None] * F_new[None, :, 1]
+            Fn[:, :, 1] = -s[:, None] * F_new[None, :, 0] + c[:, None] * F_new[None, :, 1]
+            X2, th2 = _propagate(X1, Fn, (1.0 - phase) * dt, n)
+            th = th1 + th2
+        else:
+            X2, th = _propagate(X, F_new[None], dt, n)
+        xn = X2[0]
+        J = ((X2[1:] - xn[None, :]) / self._fd[:, None]).T
+        P = J @ prev.P @ J.T
+        # white acceleration noise per robot axis
+        sa2 = cfg.accel_sigma_m_s2 ** 2
+        qpp, qpv, qvv = sa2 * dt ** 3 / 3.0, sa2 * dt ** 2 / 2.0, sa2 * dt
+        i = np.arange(2 * n)
+        P[i, i] += qpp
+        P[2 * n + i, 2 * n + i] += qvv
+        P[i, 2 * n + i] += qpv
+        P[2 * n + i, i] += qpv
+        travelled = abs(float(np.mean(xn[2 * n:4 * n:2]))) * dt
+        P[4 * n, 4 * n] += cfg.kappa_walk_1_m ** 2 * travelled + 1e-10
+        held = _rotate_into(F_new, float(th[0]))
+        return xn, 0.5 * (P + P.T), held
+
+    def _update(self, x, P, H_idx, z, R, dof_key) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Linear update on the components H_idx; NIS-gated."""
+        nu = z - x[H_idx]
+        S = P[np.ix_(H_idx, H_idx)] + R
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            return x, P, False
+        y = np.linalg.solve(L, nu)
+        if float(y @ y) > self._gate[min(dof_key, max(self._gate))]:
+            return x, P, False
+        PHt = P[:, H_idx]
+        K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T
+        x = x + K @ nu
+        P = P - K @ PHt.T
+        return x, 0.5 * (P + P.T), True
+
+    def _update_speed(self, x, P, j, gamma, var) -> tuple[np.ndarray, np.ndarray, bool]:
+        n = self.n
+        iw = 2 * n + 2 * j
+        wj = x[iw:iw + 2]
+        sp = float(np.hypot(wj[0], wj[1]))
+        if sp < 1e-3:
+            return x, P, True
+        h = wj / sp
+        idx = np.array([iw, iw + 1])
+        Ph = P[:, idx] @ h
+        S = float(h @ Ph[idx]) + var
+        nu = gamma - sp
+        if nu * nu / S > self._gate[1]:
+            return x, P, False
+        K = Ph / S
+        x = x + K * nu
+        P = P - np.outer(K, Ph)
+        return x, 0.5 * (P + P.T), True
+
+    def _frame_update(self, x, P, m: FrameMeasurement) -> tuple[np.ndarray, np.ndarray, bool]:
+        n = self.n
+        seen = np.all(np.isfinite(m.q_m), axis=1)
+        if not seen.any():
+            return x, P, True
+        R = frame_covariance(m.q_m, seen, m.var_centre_m2, m.var_angle_rad2, m.var_dist_m2)
+        idx = np.flatnonzero(seen)
+        H_idx = np.concatenate([np.column_stack([2 * idx, 2 * idx + 1]).reshape(-1), [4 * n]])
+        z = np.concatenate([m.q_m[idx].reshape(-1), [m.kappa_1_m]])
+        Rk = np.zeros((R.shape[0] + 1, R.shape[0] + 1))
+        Rk[:-1, :-1] = R
+        Rk[-1, -1] = m.var_kappa
+        return self._update(x, P, H_idx, z, Rk, 2 * idx.size + 1)
+
+    def _initialise(self, slot: _Slot) -> _Post | None:
+        """First state from the tick's frame measurements: precision-weighted positions and κ,
+        velocities unknown."""
+        n = self.n
+        frames = [slot.frames[j] for j in sorted(slot.frames)]
+        if not frames:
+            return None
+        num = np.zeros((n, 2))
+        den = np.zeros(n)
+        kn = kd = 0.0
+        for m in frames:
+            seen = np.all(np.isfinite(m.q_m), axis=1)
+            var = np.asarray(m.var_centre_m2)[seen] + m.var_dist_m2 + m.var_angle_rad2 + 1e-10
+            num[seen] += m.q_m[seen] / var[:, None]
+            den[seen] += 1.0 / var
+            kn += m.kappa_1_m / m.var_kappa
+            kd += 1.0 / m.var_kappa
+        if np.any(den == 0.0):
+            return None
+        x = np.zeros(self.dim)
+        x[:2 * n] = (num / den[:, None]).reshape(-1)
+        x[4 * n] = kn / kd
+        P = np.zeros((self.dim, self.dim))
+        pv = np.repeat(1.0 / den, 2)
+        P[np.arange(2 * n), np.arange(2 * n)] = pv
+        iv = 2 * n + np.arange(2 * n)
+        P[iv, iv] = self.cfg.init_velocity_sigma_m_s ** 2
+        P[4 * n, 4 * n] = 1.0 / kd
+        return _Post(x, P, np.zeros((n, 2)), WARMING, 0, 0)
+
+    def _choose_along_track(self, x: np.ndarray, P: np.ndarray, speeds: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Set the one mode positions cannot see, a common along-track motion w_j += δ b_j with
+        b_j = (1 − κ q_j,y, κ q_j,x), from the speed equations |w_j + δ b_j| = γ_j: per robot the
+        larger (forward) root, weighted by its sensitivity; its variance from the same."""
+        n = self.n
+        q = x[:2 * n].reshape(n, 2)
+        w = x[2 * n:4 * n].reshape(n, 2)
+        k = x[4 * n]
+        b = np.column_stack([1.0 - k * q[:, 1], k * q[:, 0]])
+        num = den = 0.0
+        for j in sorted(speeds):
+            gamma, var = speeds[j]
+            bb = float(b[j] @ b[j])
+            ab = float(w[j] @ b[j])
+            c = float(w[j] @ w[j]) - gamma * gamma
+            disc = ab * ab - bb * c
+            if disc <= 0.0:
+                delta, sens = -ab / bb, 0.0
+            else:
+                delta = (-ab + math.sqrt(disc)) / bb
+                wj = w[j] + delta * b[j]
+                sens = abs(float(wj @ b[j])) / max(float(np.hypot(*wj)), 1e-9)
+            wt = sens * sens / var
+            num += wt * delta
+            den += wt
+        if den <= 0.0:
+            # no speed says anything: take the sensitivity-free mean root, keep it uncertain
+            delta, var_d = 0.0, 1.0
+        else:
+            delta, var_d = num / den, max(1.0 / den, 1e-6)
+        v = np.zeros(self.dim)
+        v[2 * n:4 * n] = b.reshape(-1)
+        x = x + delta * v
+        # the covariance along v becomes var_d·|v|² (x moved by δ·v), decorrelated from the rest
+        u = v / np.linalg.norm(v)
+        Pi = np.eye(self.dim) - np.outer(u, u)
+        P = Pi @ P @ Pi + var_d * float(v @ v) * np.outer(u, u)
+        return x, 0.5 * (P + P.T)
+
+    def _process(self, k: int, prev: _Post | None) -> _Post | None:
+        cfg, n = self.cfg, self.n
+        slot = self.slots[k]
+        if prev is None or prev.x is None:
+            init = self._initialise(slot)
+            if init is not None:
+                return init
+            return _Post(None, None, np.zeros((n, 2)), prev.status if prev is not None else NO_DATA, 0, 0)
+        F = self._forces(k - 1, prev.x)
+        x, P, held = self._predict(prev, F)
+        age = prev.age + 1
+        offered = accepted = 0
+        for j in sorted(slot.frames):
+            x, P, ok = self._frame_update(x, P, slot.frames[j])
+            offered += 1
+            accepted += ok
+            self.counters["frames"] += 1
+            self.counters["frames_rejected"] += not ok
+        status = prev.status
+        if status == WARMING and age >= cfg.init_ticks and slot.speeds:
+            x, P = self._choose_along_track(x, P, slot.speeds)
+            status = OK
+        elif status == OK:
+            for j in sorted(slot.speeds):
+                if 0 <= j < n:
+                    x, P, ok = self._update_speed(x, P, j, *slot.speeds[j])
+                    self.counters["speeds"] += 1
+                    self.counters["speeds_rejected"] += not ok
+        run = prev.rejected_run + 1 if (offered and not accepted) else 0
+        pos_sigma = math.sqrt(max(float(np.max(np.diag(P)[:2 * n])), 0.0))
+        if run >= cfg.diverge_ticks or pos_sigma > cfg.max_position_sigma_m or not np.all(np.isfinite(x)):
+            self.counters["resets"] += 1
+            return _Post(None, None, np.zeros((n, 2)), DIVERGED, 0, 0)
+        return _Post(x, P, held, status, age, run)
