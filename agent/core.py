@@ -141,15 +141,19 @@ class AgentCore:
     # -- 1. perceive ------------------------------------------------------------------------------
     def perceive(self, tick: int, t_us: int, ranges_m, labels, angle_min_rad: float, angle_increment_rad: float,
                  speed_m_s: float | None) -> Outgoing:
-        obs = self.perception.observe(t_us, np.asarray(ranges_m, dtype=float), np.asarray(labels, dtype=int),
-                                      angle_min_rad, angle_increment_rad)
-        self.obs = obs
-        fm = frame_measurement(obs, tick, self.cfg)
-        if fm is not None:
-            self.filter.add_frame(fm)
+        """This tick's scan (``ranges_m`` None: no new scan this tick) and speed reading."""
+        fm, occluded = None, False
+        if ranges_m is not None:
+            obs = self.perception.observe(t_us, np.asarray(ranges_m, dtype=float), np.asarray(labels, dtype=int),
+                                          angle_min_rad, angle_increment_rad)
+            self.obs = obs
+            fm = frame_measurement(obs, tick, self.cfg)
+            if fm is not None:
+                self.filter.add_frame(fm)
+            occluded = bool(obs.own_fix is not None and obs.own_fix.occluded)
         sp = float("nan") if speed_m_s is None else float(speed_m_s)
         self.filter.add_speed(tick, self.me, sp)
-        return self.outgoing(fm, sp, bool(obs.own_fix is not None and obs.own_fix.occluded))
+        return self.outgoing(fm, sp, occluded)
 
     def outgoing(self, fm: FrameMeasurement | None, speed_m_s: float, occluded: bool) -> Outgoing:
         n = self.cfg.n_robots

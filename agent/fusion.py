@@ -146,6 +146,26 @@ class FusedEstimate:
     def ok(self) -> bool:
         return self.status == OK
 
+    @property
+    def sigma_n_c_m(self) -> float:
+        """1σ of the COM's signed distance n_c = mean q_y (m)."""
+        if self.P is None:
+            return float("nan")
+        n = (self.P.shape[0] - 1) // 4
+        g = np.zeros(self.P.shape[0])
+        g[1:2 * n:2] = 1.0 / n
+        return float(np.sqrt(max(g @ self.P @ g, 0.0)))
+
+    @property
+    def sigma_along_m_s(self) -> float:
+        """1σ of the COM's along-track velocity mean w_x (m/s): large when the speeds cannot see it."""
+        if self.P is None:
+            return float("nan")
+        n = (self.P.shape[0] - 1) // 4
+        g = np.zeros(self.P.shape[0])
+        g[2 * n:4 * n:2] = 1.0 / n
+        return float(np.sqrt(max(g @ self.P @ g, 0.0)))
+
 
 def frame_covariance(q: np.ndarray, seen: np.ndarray, var_centre: np.ndarray, var_angle: float,
                      var_dist: float, floor_m2: float = 1e-10) -> np.ndarray:

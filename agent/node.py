@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.control import Gains, Target, control_law, lyapunov
-from agent.formation import predict_state
-from agent.estimator import Estimate, EstimatorConfig, FormationEstimator, PeerCandidate
+from agent.control import Gains, Target, lyapunov
+from agent.core import AgentCore, CoreConfig, Outgoing
+from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
 from agent.supervisor import ACTIVE, STOPPED, WAIT, Inputs, Supervisor
 from agent.tasks import Scheduler, task_table
@@ -78,6 +78,7 @@ class AgentParams:
     max_force_n: float = 50.0           # actuator saturation (norm), N
     diff_order: int = 2
     range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
+    speed_noise_m_s: float = 0.0        # the speedometer's datasheet noise (σ): weights its readings
 
     def to_json(self) -> str:
         """The firmware's parameter file: what a robot is configured with, nothing lab-frame."""
@@ -113,12 +114,6 @@ class AgentParams:
         return idx, Target(np.asarray(s0, dtype=float), float(d0))
 
 
-@dataclass
-class _PeerInbox:
-    latest: dict[int, PeerCandidate] = field(default_factory=dict)
-    latest_tick: dict[int, int] = field(default_factory=dict)
-
-
 class Firmware:
     def __init__(self, p: AgentParams, bus: Bus):
         self.p = p
@@ -126,10 +121,11 @@ class Firmware:
         self.keys = Keys(p.run_id)
         self.me = p.robot_id
         self.hal = EmulatorHAL(bus, self.keys, self.me)
-        self.estimator = FormationEstimator(EstimatorConfig(
+        self.core = AgentCore(CoreConfig(
             robot_id=self.me, n_robots=p.n_robots, radius_m=p.radius_m, direction=p.direction,
-            diff_window=p.diff_window, diff_order=p.diff_order, peer_timeout_us=int(p.peer_timeout_s * 1e6),
-            range_noise_m=p.range_noise_m))
+            tick_s=1.0 / p.tick_hz, actuation_phase=0.0 if p.clock == "lockstep" else REALTIME_ACTUATION_PHASE,
+            gains=p.gains, plan=p.plan, max_force_n=p.max_force_n, range_noise_m=p.range_noise_m,
+            speed_noise_m_s=p.speed_noise_m_s))
         t_us = int(p.scan_timeout_s * 1e6)
         self.sup = Supervisor(scan_timeout_us=t_us, speed_timeout_us=t_us, estimate_timeout_us=t_us)
         self.sched = Scheduler(task_table(p.sensor_hz, p.estimator_hz, p.peer_hz, p.control_hz, p.telemetry_hz), {
@@ -138,7 +134,6 @@ class Firmware:
         self.link = LinkReceiver(LinkModel(p.link_delay_s, p.link_jitter_s, p.link_loss, p.seed), self.me,
                                  clock=p.clock, tick_hz=p.tick_hz)
         self._link_lock = threading.Lock()
-        self.inbox = _PeerInbox()
         self.heard: dict[int, int] = {}          # peer → newest tick seen arriving (before the link model)
         self._heard_cond = threading.Condition()
         self.stop_event = threading.Event()
@@ -149,14 +144,13 @@ class Firmware:
         self.scan = None
         self.speed = None
         self._scan_tick_done = -1
-        self.est: Estimate | None = None
-        self.obs = None
-        self._obs_new = False
+        self._speed_tick_done = -1
+        self.est: FusedEstimate | None = None
+        self.out: Outgoing | None = None
         self.last_ok_us: int | None = None
         self.force_body = (0.0, 0.0)
         self.tick = -1
         self.now_us = 0
-        self._accel_prev = np.zeros((p.n_robots, 2))   # forces (tangent axes) acting until the next command
         self._tick_busy_us: list[int] = []   # speed arrival → command sent, per tick (µs)
         self._act_offset_us = int(round(REALTIME_ACTUATION_PHASE * 1e6 / p.tick_hz))
         self._v_prev: tuple[int, float] | None = None
@@ -197,51 +191,43 @@ class Firmware:
 
     # -- tasks ---------------------------------------------------------------------------------
     def _task_sensor(self, now_us: int) -> None:
-        """Newest scan and speed; a new scan is perceived at once (Algorithm 1 steps 1–5), so that the
-        peer task can publish this tick's fix before the estimator needs the peers'."""
+        """Newest scan and speed. A new scan is perceived at once (Algorithm 1 steps 1–5 and this
+        robot's frame measurement), so that the peer task can publish it before the estimator fuses
+        the peers'; a speed without a new scan is filed alone."""
         self.scan = self.hal.latest_scan()
         self.speed = self.hal.latest_speed()
-        sc = self.scan
+        sc, sp = self.scan, self.speed
+        speed = sp.speed_m_s if sp is not None and sp.tick == self.tick else None
         if sc is not None and sc.tick != self._scan_tick_done:
             self._scan_tick_done = sc.tick
-            self.obs = self.estimator.observe(sc.t_us, sc.ranges_m.astype(float), sc.labels.astype(int),
-                                              sc.angle_min_rad, sc.angle_increment_rad)
-            self._obs_new = True
+            self.out = self.core.perceive(self.tick, sc.t_us, sc.ranges_m, sc.labels, sc.angle_min_rad,
+                                          sc.angle_increment_rad, speed)
+        elif sp is not None and sp.tick != self._speed_tick_done:
+            self.out = self.core.perceive(self.tick, sp.t_us, None, None, 0.0, 0.0, speed)
+        if sp is not None:
+            self._speed_tick_done = sp.tick
 
     def _drain_link(self) -> None:
         now = self.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
         with self._link_lock:
             due = self.link.pop_due(now)
         for src, _, m in due:
-            if m.tick <= self.inbox.latest_tick.get(src, -1):
-                continue
-            self.inbox.latest_tick[src] = m.tick
-            valid = m.valid and self.me in m.beta_rad and self.me in m.normal_rad
-            self.inbox.latest[src] = PeerCandidate(
-                robot_id=src, t_us=m.t_us, valid=valid, occluded=m.occluded, d_min_m=m.d_min_m, range_m=m.range_m,
-                beta_rad=m.beta_rad.get(self.me, 0.0), normal_rad=m.normal_rad.get(self.me, 0.0),
-                curvature_1_m=m.curvature_1_m)
+            self.core.receive(src, m.tick, m)
 
     def _task_estimator(self, now_us: int) -> None:
         self._drain_link()
-        if self.obs is None or not self._obs_new:
-            return
-        self._obs_new = False
-        speed = self.speed.speed_m_s if self.speed is not None else None
-        est = self.estimator.estimate(self.obs, speed, self.inbox.latest)
+        est = self.core.estimate(self.tick)
         self.est = est
-        if est.status == "ok":
+        if est.ok:
             self.last_ok_us = now_us
         else:
             self.est_status[est.status] = self.est_status.get(est.status, 0) + 1
-            if est.status != "warming":
+            if est.status not in ("warming", "no_data"):
                 self.counters["est_fail"] += 1
 
     def _task_peer(self, now_us: int) -> None:
-        obs = self.obs
-        f = self.estimator.peer_fields(obs if obs is not None else Estimate(now_us, "none"))
-        t_us = obs.t_us if obs is not None else now_us
-        self._peer_pub.put(PeerObservation(robot_id=self.me, tick=self.tick, t_us=t_us, **f))
+        out = self.out if self.out is not None else self.core.outgoing(None, float("nan"), False)
+        self._peer_pub.put(PeerObservation(robot_id=self.me, tick=self.tick, t_us=now_us, **dataclasses.asdict(out)))
 
     def _supervise(self, now_us: int) -> str:
         last_scan = self.scan.t_us if self.scan is not None else None
@@ -257,29 +243,15 @@ class Firmware:
 
     def _task_control(self, now_us: int) -> None:
         mode = self._supervise(now_us)
-        est = self.est
         # when the world starts applying this command: at the tick under lockstep, at the tick's
-        # actuation instant in real time
+        # actuation instant in real time (the core evaluates the law for that instant)
         t_world = now_us if self.p.clock == "lockstep" else now_us + self._act_offset_us
-        if mode != ACTIVE or est is None or est.state is None:
-            self.force_body = (0.0, 0.0)
-            self._accel_prev = np.zeros((self.p.n_robots, 2))
-            if est is not None and est.state is not None:
-                self.estimator.record_input(t_world, self._accel_prev)
+        res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE)
+        self.force_body = res.force_body_n
+        est = self.est
+        if res.forces_o is None or est is None or est.state is None:
             return
         seg, target = self.p.target_at(now_us * 1e-6)
-        # actuation-delay compensation: evaluate the law at the state the command will act on
-        state, axes_new = predict_state(est.state, self._accel_prev, (t_world - est.t_us) * 1e-6)
-        out = control_law(state, target, self.p.gains)
-        forces = out.forces_n @ axes_new.T       # back to the axes of the estimate
-        norms = np.hypot(forces[:, 0], forces[:, 1])
-        if not np.all(np.isfinite(norms)):
-            forces, norms = np.zeros_like(forces), np.zeros(len(norms))
-        forces = forces * np.minimum(1.0, self.p.max_force_n / np.maximum(norms, 1e-12))[:, None]
-        self.estimator.record_input(t_world, forces)   # every robot applies its own row of the same law
-        self._accel_prev = forces
-        f_body = est.axes_body @ forces[self.me]
-        self.force_body = (float(f_body[0]), float(f_body[1]))
         v = lyapunov(est.state, target, self.p.gains)
         if self._v_prev is not None and self._v_prev[0] == seg and v > self._v_prev[1] + 1e-3 * max(1.0, abs(v)):
             self.counters["lyapunov_increase"] += 1
@@ -293,11 +265,12 @@ class Firmware:
             st = est.state
             e.update(s=list(map(float, st.kin.s)), s_dot=list(map(float, st.kin.s_dot)), d_c=st.d_c_m,
                      phi_c=st.phi_c_rad, kappa_c=st.kappa_1_m, gamma_c=st.gamma_c_m_s, omega=st.kin.omega,
-                     upsilon=st.kin.upsilon, sigma_dot=est.sigma_dot_m_s, source=float(est.source),
-                     d_own=(lambda d: d if np.isfinite(d) else -1.0)(est.own_distance_m()))
+                     upsilon=st.kin.upsilon, sigma_n_c_m=est.sigma_n_c_m, sigma_along_m_s=est.sigma_along_m_s,
+                     d_own=(lambda d: d if np.isfinite(d) else -1.0)(self.core.own_distance_m()))
         counters = dict(self.counters)
         counters.update({f"est_{k}": v for k, v in self.est_status.items()})
         counters.update({f"link_{k}": v for k, v in self.link.counters.items()})
+        counters.update({f"filter_{k}": v for k, v in self.core.filter.counters.items()})
         counters["rejected"] = self.bus.rejected_total()
         self._tel_pub.put(Telemetry(robot_id=self.me, tick=self.tick, t_us=now_us, mode=self.sup.mode,
                                     estimates=e, loops=self.sched.stats(), counters=counters))
@@ -308,7 +281,7 @@ class Firmware:
         agent's liveliness token: the token means "ready", and the launcher starts the run when all are."""
         deadline = time.monotonic() + timeout_s
         peers = [j for j in range(self.p.n_robots) if j != self.me]
-        hello = self.estimator.peer_fields(Estimate(0, "none"))
+        hello = dataclasses.asdict(self.core.outgoing(None, float("nan"), False))
         declared = False
         while not self.stop_event.is_set():
             self._peer_pub.put(PeerObservation(robot_id=self.me, tick=-1, t_us=0, **hello))

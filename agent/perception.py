@@ -36,6 +36,7 @@ NOISE_SLOPE_STD = 0.01  # with range noise σ the window is widened until the sl
 MAX_TURN_RAD = 0.35      # the window is shrunk so that the tangent turns at most this much over a half-window
 JUMP_FACTOR = 8.0        # consecutive boundary hits further apart than this × (range × increment) are not contiguous
 MIN_POINTS = 5           # fewer usable boundary points than this → no fix
+CENTRE_STEP_TOL_M = 1e-12  # the centre fits stop at a step this small (quadratic convergence: exact to round-off)
 # Model-error floors of the fit's variances (noise-free errors measured on the 10 × 5 ellipse, ×2):
 FIT_FLOOR_DISTANCE_M = 5e-5
 FIT_FLOOR_NORMAL_RAD = 2e-5
@@ -77,6 +78,14 @@ def scan_points(
 # Step 1: other robots' centres
 # --------------------------------------------------------------------------------------------
 
+def _solve2(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """x with a x = b for a 2×2 system (Cramer's rule: no LAPACK call overhead); None if singular."""
+    det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    if not abs(det) > 1e-300:
+        return None
+    return np.array([(b[0] * a[1, 1] - b[1] * a[0, 1]) / det, (a[0, 0] * b[1] - a[1, 0] * b[0]) / det])
+
+
 def _circle_geometric_gn(
     pts: NDArray[np.float64], c0: NDArray[np.float64], radius_m: float, iters: int = 30
 ) -> NDArray[np.float64]:
@@ -88,9 +97,11 @@ def _circle_geometric_gn(
         dist = np.maximum(dist, 1e-12)
         res = dist - radius_m
         jac = -diff / dist[:, None]          # ∂res/∂c
-        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        step = _solve2(jac.T @ jac, -(jac.T @ res))
+        if step is None:
+            break
         c = c + step
-        if np.hypot(*step) < 1e-14 * (1.0 + np.hypot(*c)):
+        if np.hypot(*step) < CENTRE_STEP_TOL_M:
             break
     return c
 
@@ -137,10 +148,11 @@ def _fit_one_robot(
     for _ in range(30):
         jtj = grad.T @ grad
         g = grad.T @ (r - t)
-        try:
-            step = np.linalg.solve(jtj + lam * np.trace(jtj) * np.eye(2), g)
-        except np.linalg.LinAlgError:
+        step = _solve2(jtj + lam * (jtj[0, 0] + jtj[1, 1]) * np.eye(2), g)
+        if step is None:
             break
+        if np.hypot(*step) < CENTRE_STEP_TOL_M:
+            break   # at the optimum to far below any range noise (steps beyond are round-off)
         t_new, grad_new, hit_new = _ray_model(u, c + step, radius_m)
         cost_new = float(np.sum((r - t_new) ** 2))
         if hit_new.all() and cost_new <= cost:

@@ -94,7 +94,7 @@ def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
         scan_timeout_s=a.scan_timeout_s, gains=Gains(g.k1, g.k2, g.k3, g.k_w, g.k_s, g.k_pair),
         plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
         link_delay_s=sc.link.delay_s, link_jitter_s=sc.link.jitter_s, link_loss=sc.link.loss, seed=sc.run.seed,
-        range_noise_m=sc.sensor.range_noise_m, diff_order=a.diff_order)
+        range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s, diff_order=a.diff_order)
 
 
 def _logging(name: str) -> None:

@@ -107,6 +107,15 @@ def _int_float_map(cls_name: str, name: str, value: Any) -> dict[int, float]:
     return out
 
 
+def _float_list(cls_name: str, name: str, value: Any, size: int | None = None) -> tuple[float, ...]:
+    if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__"):
+        raise ValueError(f"{cls_name}.{name}: must be a list of floats, got {type(value).__name__}")
+    out = tuple(_float(cls_name, f"{name}[]", v) for v in value)
+    if size is not None and len(out) != size:
+        raise ValueError(f"{cls_name}.{name}: must hold {size} floats, got {len(out)}")
+    return out
+
+
 def _get(cls_name: str, body: Mapping[str, Any], name: str) -> Any:
     try:
         return body[name]
@@ -147,6 +156,9 @@ class Message:
 
 
 def _array_eq(a: Any, b: Any) -> bool:
+    if isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b) and all(
+            isinstance(v, float) for v in a + b):
+        return bool(np.array_equal(np.array(a), np.array(b), equal_nan=True))
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         return bool(np.array_equal(a, b, equal_nan=True)) if np.shape(a) == np.shape(b) else False
     return a == b
@@ -337,44 +349,45 @@ class ForceCommand(Message):
         }
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, eq=False, slots=True)
 class PeerObservation(Message):
-    """Algorithm 1's peer message: sender ``robot_id`` = k's candidate for the boundary point
-    closest to the formation's centre of mass (COM).
+    """Agent k -> every agent, each tick: what k measured, for the formation's shared filter
+    (``agent.fusion``), and the force k applied. Frame-free: positions are in k's own estimate of
+    the tangent frame of the boundary point closest to the COM (x_o along the direction of travel),
+    which is defined by the boundary, not by k's sensor.
 
-    ``valid`` is False when k has no candidate (no boundary return, estimator not ready); the
-    geometric fields are then meaningless. ``occluded`` is True when the boundary in the
-    direction of interest is hidden behind a robot.
+    * ``valid``: the frame measurement is present (k saw every robot and an unoccluded boundary).
+    * ``occluded``: k's boundary fix was hidden (by a robot, a no-return ray or a depth jump).
+    * ``positions_tangent_m``: 2N floats, robot j at [2j, 2j+1] (m); NaN for robots k did not see.
+    * ``var_centre_m2``: N floats, variance of each fitted robot centre (m²).
+    * ``var_normal_rad2``, ``var_distance_m2``: variance of k's boundary normal (rad²) and of the
+      COM's distance to the boundary (m²), from the fit and the range noise.
+    * ``curvature_tangent_1_m``: κ at r_o, signed w.r.t. y_o; ``var_curvature_1_m2`` its variance.
+    * ``speed_m_s``: k's speedometer reading of this tick (NaN if none).
+    * ``force_tick``, ``force_tangent_n``: the force k applied from tick ``force_tick`` on, in the
+      tangent axes of its estimate of that tick (N); ``force_valid`` False when there is none.
 
-    * ``d_min_m``: distance from the COM to the candidate point, metres.
-    * ``range_m``: distance from the sender k to the candidate point, metres.
-    * ``beta_rad[j]``: for recipient j, the angle from the direction (k -> robot j) to the
-      direction (k -> candidate point), counter-clockwise, radians. Angles between two directions
-      measured by k are frame-free, so j can use them without knowing k's sensor heading.
-    * ``normal_rad[j]``: the angle from (k -> robot j) to the outward boundary normal at the
-      candidate (pointing from the boundary toward the COM), radians.
-    * ``curvature_1_m``: boundary curvature at the candidate, 1/m, signed with respect to that
-      outward normal n: kappa = <dT/ds, n> for the unit tangent T. A convex obstacle seen from
-      outside bends away from n, so kappa < 0 there (a circle of radius R gives -1/R), and the
-      paper's "1 + |kappa| d" reads 1 - kappa d in this signed form (see PAPER-NOTES).
-
-    Wire encoding: ``beta_rad``/``normal_rad`` as msgpack maps with integer keys (the codec
-    decodes with non-string keys allowed, so the int keys round-trip).
+    Version 2 replaced version 1's Algorithm-1 candidate (d_min and angles to each recipient).
     """
 
     TYPE: ClassVar[str] = "peer_observation"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     robot_id: int
     tick: int
     t_us: int
     valid: bool
     occluded: bool
-    d_min_m: float
-    range_m: float
-    beta_rad: dict[int, float]
-    normal_rad: dict[int, float]
-    curvature_1_m: float
+    positions_tangent_m: tuple[float, ...]
+    var_centre_m2: tuple[float, ...]
+    var_normal_rad2: float
+    var_distance_m2: float
+    curvature_tangent_1_m: float
+    var_curvature_1_m2: float
+    speed_m_s: float
+    force_tick: int
+    force_tangent_n: tuple[float, ...]
+    force_valid: bool
 
     def __post_init__(self) -> None:
         n = "PeerObservation"
@@ -384,11 +397,31 @@ class PeerObservation(Message):
         s(self, "t_us", _int(n, "t_us", self.t_us))
         s(self, "valid", _bool(n, "valid", self.valid))
         s(self, "occluded", _bool(n, "occluded", self.occluded))
-        s(self, "d_min_m", _float(n, "d_min_m", self.d_min_m))
-        s(self, "range_m", _float(n, "range_m", self.range_m))
-        s(self, "beta_rad", _int_float_map(n, "beta_rad", self.beta_rad))
-        s(self, "normal_rad", _int_float_map(n, "normal_rad", self.normal_rad))
-        s(self, "curvature_1_m", _float(n, "curvature_1_m", self.curvature_1_m))
+        s(self, "positions_tangent_m", _float_list(n, "positions_tangent_m", self.positions_tangent_m))
+        s(self, "var_centre_m2", _float_list(n, "var_centre_m2", self.var_centre_m2))
+        if 2 * len(self.var_centre_m2) != len(self.positions_tangent_m):
+            raise ValueError(f"{n}.positions_tangent_m: must hold 2 floats per var_centre_m2 entry, got "
+                             f"{len(self.positions_tangent_m)} for {len(self.var_centre_m2)}")
+        for f in ("var_normal_rad2", "var_distance_m2", "curvature_tangent_1_m", "var_curvature_1_m2",
+                  "speed_m_s"):
+            s(self, f, _float(n, f, getattr(self, f)))
+        s(self, "force_tick", _int(n, "force_tick", self.force_tick))
+        s(self, "force_tangent_n", _float_list(n, "force_tangent_n", self.force_tangent_n, size=2))
+        s(self, "force_valid", _bool(n, "force_valid", self.force_valid))
+
+    __eq__ = _fields_eq
+
+    @classmethod
+    def from_body(cls, body: Mapping[str, Any], version: int = 2) -> "PeerObservation":
+        if version < 2:
+            raise ValueError(f"PeerObservation: version {version} (Algorithm-1 candidate) is no longer understood")
+        return super(PeerObservation, cls).from_body(body, version)
+
+    def to_body(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        for f in ("positions_tangent_m", "var_centre_m2", "force_tangent_n"):
+            d[f] = list(d[f])
+        return d
 
 
 def _check_telemetry_maps(n: str, estimates: Any, loops: Any, counters: Any):

@@ -203,7 +203,8 @@ def test_malformed_messages_to_world_and_agents_are_counted_and_the_run_complete
             for j in junk:
                 obs.bus.session.put(key, j)
         # a well-formed peer message from a robot id that does not exist
-        obs.bus.publisher(run.keys.peer(7)).put(PeerObservation(7, 30, 0, True, False, 1.0, 1.0, {0: 0.1}, {0: 0.2}, -0.1))
+        obs.bus.publisher(run.keys.peer(7)).put(PeerObservation(
+            7, 30, 0, True, False, (0.0,) * 6, (1e-5,) * 3, 1e-5, 1e-5, 0.1, 0.01, 1.0, 29, (1.0, 0.0), True))
         assert run.world.wait(90) == 0
         for k, a in enumerate(run.agents):
             assert a.wait(30) == 0, run.log(f"agent-{k}")

@@ -37,8 +37,11 @@ def samples():
         Speed(robot_id=0, tick=10, t_us=200_000, speed_m_s=1.25, scan_tick=10),
         Speed(robot_id=0, tick=0, t_us=0, speed_m_s=0.0, scan_tick=-1),
         ForceCommand(robot_id=2, tick=11, t_us=220_000, force_body_n=(0.5, -1.5), mode="follow"),
-        PeerObservation(robot_id=1, tick=4, t_us=80_000, valid=True, occluded=False, d_min_m=3.6, range_m=3.5,
-                        beta_rad={0: 0.25, 2: -1.0}, normal_rad={0: 0.3, 2: -0.9}, curvature_1_m=-0.05),
+        PeerObservation(robot_id=1, tick=4, t_us=80_000, valid=True, occluded=False,
+                        positions_tangent_m=(0.1, -1.2, -0.5, -1.4, float("nan"), float("nan")),
+                        var_centre_m2=(1e-5, 1e-10, 2e-5), var_normal_rad2=4e-5, var_distance_m2=1e-5,
+                        curvature_tangent_1_m=0.4, var_curvature_1_m2=0.01, speed_m_s=1.0, force_tick=3,
+                        force_tangent_n=(0.5, -2.0), force_valid=True),
         Telemetry(robot_id=0, tick=5, t_us=100_000, mode="follow",
                   estimates={"d_c_m": 3.6, "s": [1.0, 1.0, 1.047]},
                   loops={"control": {"runs": 5, "overruns": 0}}, counters={"peer_lost": 2}),
@@ -60,10 +63,10 @@ def test_every_message_round_trips_exactly(msg):
     assert d.counters["decoded"] == 1
 
 
-def test_every_message_class_is_registered_with_version_1():
+def test_every_message_class_is_registered_with_its_version():
     assert set(MESSAGE_TYPES) == {"scan", "speed", "force_command", "peer_observation", "telemetry", "clock",
                                   "ground_truth", "run_control"}
-    assert all(c.VERSION == 1 for c in MESSAGE_TYPES.values())
+    assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 2}
 
 
 def test_scan_arrays_are_float32_int8_read_only_and_inf_survives():
@@ -84,10 +87,10 @@ def test_scan_wire_format_is_little_endian_float32_bytes():
     assert len(env["body"]["labels"]) == 8
 
 
-def test_peer_observation_int_keys_round_trip_as_ints():
+def test_peer_observation_nan_positions_of_unseen_robots_round_trip():
     p = samples()[4]
     out = Decoder().decode(encode(p, "agent/1", 0)).msg
-    assert list(out.beta_rad) == [0, 2] and all(type(k) is int for k in out.normal_rad)
+    assert math.isnan(out.positions_tangent_m[4]) and out.positions_tangent_m[:4] == p.positions_tangent_m[:4]
 
 
 def test_numpy_scalars_are_normalised_so_messages_pack():
@@ -109,8 +112,13 @@ def test_numpy_scalars_are_normalised_so_messages_pack():
         (lambda: Scan(0, 0, 0, 0.0, 0.1, 30.0, np.zeros(4), np.array([0, 1, 200, -1])), "labels"),
         (lambda: ForceCommand(0, 0, 0, (1.0, 2.0, 3.0), "follow"), "force_body_n"),
         (lambda: ForceCommand(0, 0, 0, (1.0, 2.0), 3), "mode"),
-        (lambda: PeerObservation(0, 0, 0, 1, False, 0.0, 0.0, {}, {}, 0.0), "valid"),
-        (lambda: PeerObservation(0, 0, 0, True, False, 0.0, 0.0, {"a": 1.0}, {}, 0.0), "beta_rad"),
+        (lambda: PeerObservation(0, 0, 0, 1, False, (), (), 0.0, 0.0, 0.0, 0.0, 1.0, 0, (0.0, 0.0), False), "valid"),
+        (lambda: PeerObservation(0, 0, 0, True, False, (0.0,), (), 0.0, 0.0, 0.0, 0.0, 1.0, 0, (0.0, 0.0), False),
+         "positions_tangent_m"),
+        (lambda: PeerObservation(0, 0, 0, True, False, "ab", (), 0.0, 0.0, 0.0, 0.0, 1.0, 0, (0.0, 0.0), False),
+         "positions_tangent_m"),
+        (lambda: PeerObservation(0, 0, 0, True, False, (), (), 0.0, 0.0, 0.0, 0.0, 1.0, 0, (0.0,), False),
+         "force_tangent_n"),
         (lambda: Telemetry(0, 0, 0, "m", {"x": "y"}, {}, {}), "estimates"),
         (lambda: Telemetry(0, 0, 0, "m", {}, {"control": 3}, {}), "loops"),
         (lambda: Telemetry(0, 0, 0, "m", {}, {}, {"n": 1.5}), "counters"),
@@ -155,9 +163,11 @@ def envelope(**over):
                         "body": {**msgpack.unpackb(encode(make_scan(8), "w", 0))["body"], "labels": b"\x00" * 3}}),
          "malformed", "labels"),
         (msgpack.packb({"type": "peer_observation", "v": 1, "src": "a", "seq": 0,
-                        "body": {**msgpack.unpackb(encode(samples()[4], "a", 0), strict_map_key=False)["body"],
-                                 "beta_rad": {"x": 0.0}}}),
-         "malformed", "beta_rad"),
+                        "body": msgpack.unpackb(encode(samples()[4], "a", 0))["body"]}),
+         "malformed", "version 1"),
+        (msgpack.packb({"type": "peer_observation", "v": 2, "src": "a", "seq": 0,
+                        "body": {**msgpack.unpackb(encode(samples()[4], "a", 0))["body"], "var_centre_m2": [1.0]}}),
+         "malformed", "positions_tangent_m"),
     ],
 )
 def test_decoder_rejects_bad_input_without_raising(data, counter, words):
