@@ -76,9 +76,7 @@ def frame_measurement(obs: Observation, tick: int, cfg: CoreConfig) -> FrameMeas
             if j != cfg.robot_id:
                 hits = max(int(np.count_nonzero(obs.labels == j)), 1)
                 var_c[j] += 2.0 * var_r / hits
-    # the COM is the mean of the centres: its error moves the distance too
-    var_d = fix.var_distance_m2 + float(np.sum(var_c)) / n ** 2
-    return FrameMeasurement(cfg.robot_id, tick, q, kappa, var_c, fix.var_normal_rad2, var_d,
+    return FrameMeasurement(cfg.robot_id, tick, q, kappa, var_c, fix.var_normal_rad2, fix.var_distance_m2,
                             fix.var_curvature_1_m2)
 
 
@@ -137,6 +135,7 @@ class AgentCore:
         self.fused: FusedEstimate | None = None
         self.axes_body: np.ndarray | None = None
         self._applied: tuple[int, np.ndarray] | None = None   # (tick, force_o) of the last own force
+        self.counters = {"own_frames": 0, "own_frames_missing": 0}
 
     # -- 1. perceive ------------------------------------------------------------------------------
     def perceive(self, tick: int, t_us: int, ranges_m, labels, angle_min_rad: float, angle_increment_rad: float,
@@ -150,6 +149,9 @@ class AgentCore:
             fm = frame_measurement(obs, tick, self.cfg)
             if fm is not None:
                 self.filter.add_frame(fm)
+                self.counters["own_frames"] += 1
+            else:
+                self.counters["own_frames_missing"] += 1
             occluded = bool(obs.own_fix is not None and obs.own_fix.occluded)
         sp = float("nan") if speed_m_s is None else float(speed_m_s)
         self.filter.add_speed(tick, self.me, sp)

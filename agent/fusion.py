@@ -94,6 +94,8 @@ class FilterConfig:
     diverge_ticks: int = 10            # consecutive ticks with every frame measurement rejected
     max_position_sigma_m: float = 0.5
     history_ticks: int = 25            # how late a message may be and still be fused (ticks)
+    root_switch_llr: float = 15.0      # take the other along-track root when its speeds' LLR exceeds this
+    root_test_ticks: int = 100         # ... within this many ticks of the start
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,8 @@ class _Post:
     status: str
     age: int                      # ticks since (re)initialisation
     rejected_run: int             # consecutive ticks with every frame measurement rejected
+    alt: tuple[np.ndarray, np.ndarray] | None = None   # the other along-track root's (x, P)
+    llr: float = 0.0              # log-likelihood ratio of the speeds, alt against the main hypothesis
 
 
 @dataclass(frozen=True)
@@ -171,9 +175,11 @@ def frame_covariance(q: np.ndarray, seen: np.ndarray, var_centre: np.ndarray, va
                      var_dist: float, floor_m2: float = 1e-10) -> np.ndarray:
     """Covariance (2m × 2m over the seen robots, in robot order, x/y interleaved) of a frame measurement.
 
-    Centres: independent, var_centre[j] each (the observer's own, at its origin, only a floor).
-    Boundary fit: a rotation δθ of the view about the COM, Δq_j = δθ·E(q_j − q_c), and a shift δd
-    along y_o common to all robots."""
+    Centres: independent errors e_j, var_centre[j] each (the observer's own, at its origin, only a
+    floor). The frame's origin is the foot of the COM = mean of the centres, so along x_o every robot
+    moves with the mean error: Δq_j = (e_j,x − ē_x, e_j,y), with ē over the seen robots (a frame
+    measurement sees them all). Boundary fit: a rotation δθ of the view about the COM,
+    Δq_j = δθ·E(q_j − q_c), and a shift δd along y_o common to all robots."""
     idx = np.flatnonzero(seen)
     m = idx.size
     qc = np.array([0.0, float(np.mean(q[seen, 1]))])
@@ -181,7 +187,12 @@ def frame_covariance(q: np.ndarray, seen: np.ndarray, var_centre: np.ndarray, va
     g = g.reshape(-1)
     h = np.tile([0.0, 1.0], m)
     R = var_angle * np.outer(g, g) + var_dist * np.outer(h, h)
-    R[np.diag_indices_from(R)] += np.repeat(np.asarray(var_centre, dtype=float)[idx], 2) + floor_m2
+    vc = np.asarray(var_centre, dtype=float)[idx]
+    A = np.eye(m) - 1.0 / m                    # x components: e_x − ē_x
+    Rx = (A * vc) @ A.T
+    R[0::2, 0::2] += Rx
+    R[1::2, 1::2] += np.diag(vc)
+    R[np.diag_indices_from(R)] += floor_m2
     return R
 
 
@@ -243,7 +254,7 @@ class FormationFilter:
         self.head: int | None = None          # newest tick with a posterior
         self._dirty: int | None = None        # oldest tick whose inputs changed since processed
         self.counters = {"frames": 0, "frames_rejected": 0, "speeds": 0, "speeds_rejected": 0,
-                         "too_late": 0, "resets": 0, "replayed_ticks": 0}
+                         "too_late": 0, "resets": 0, "replayed_ticks": 0, "root_switches": 0}
         self._gate = {d: chi2_quantile(d, cfg.gate_prob) for d in range(1, 2 * self.n + 2)}
         # finite-difference steps for the prediction Jacobian
         self._fd = np.concatenate([np.full(2 * self.n, 1e-6), np.full(2 * self.n, 1e-6), [1e-7]])
@@ -334,15 +345,15 @@ class FormationFilter:
                     F[j] = f
         return F
 
-    def _predict(self, prev: _Post, F_new: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _predict(self, x: np.ndarray, P0: np.ndarray, held_f: np.ndarray, F_new: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """x, P at the next tick and the held force in the new axes."""
         cfg, n = self.cfg, self.n
         dt = cfg.tick_s
-        x = prev.x
         X = np.vstack([x[None, :], x[None, :] + np.diag(self._fd)])
         phase = cfg.actuation_phase
         if phase > 0.0:
-            X1, th1 = _propagate(X, prev.held_f[None], phase * dt, n)
+            X1, th1 = _propagate(X, held_f[None], phase * dt, n)
             c, s = np.cos(th1), np.sin(th1)
             Fn = np.empty((X.shape[0], n, 2))
             Fn[:, :, 0] = c[:, None] * F_new[None, :, 0] + s[:, None] * F_new[None, :, 1]
@@ -353,7 +364,7 @@ class FormationFilter:
             X2, th = _propagate(X, F_new[None], dt, n)
         xn = X2[0]
         J = ((X2[1:] - xn[None, :]) / self._fd[:, None]).T
-        P = J @ prev.P @ J.T
+        P = J @ P0 @ J.T
         # white acceleration noise per robot axis
         sa2 = cfg.accel_sigma_m_s2 ** 2
         qpp, qpv, qvv = sa2 * dt ** 3 / 3.0, sa2 * dt ** 2 / 2.0, sa2 * dt
@@ -367,47 +378,51 @@ class FormationFilter:
         held = _rotate_into(F_new, float(th[0]))
         return xn, 0.5 * (P + P.T), held
 
-    def _update(self, x, P, H_idx, z, R, dof_key) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Linear update on the components H_idx; NIS-gated."""
+    def _update(self, x, P, H_idx, z, R, dof_key) -> tuple[np.ndarray, np.ndarray, bool, float]:
+        """Linear update on the components H_idx; NIS-gated. Also the measurement's log-likelihood."""
         nu = z - x[H_idx]
         S = P[np.ix_(H_idx, H_idx)] + R
         try:
             L = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
-            return x, P, False
+            return x, P, False, -1e9
         y = np.linalg.solve(L, nu)
-        if float(y @ y) > self._gate[min(dof_key, max(self._gate))]:
-            return x, P, False
+        nis = float(y @ y)
+        ll = -0.5 * nis - float(np.sum(np.log(np.diag(L))))
+        if nis > self._gate[min(dof_key, max(self._gate))]:
+            return x, P, False, ll
         PHt = P[:, H_idx]
         K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T
         x = x + K @ nu
         P = P - K @ PHt.T
-        return x, 0.5 * (P + P.T), True
+        return x, 0.5 * (P + P.T), True, ll
 
-    def _update_speed(self, x, P, j, gamma, var) -> tuple[np.ndarray, np.ndarray, bool]:
+    def _update_speed(self, x, P, j, gamma, var) -> tuple[np.ndarray, np.ndarray, bool, float]:
+        """EKF update with |w_j| = γ_j; also the reading's log-likelihood under the prior."""
         n = self.n
         iw = 2 * n + 2 * j
         wj = x[iw:iw + 2]
         sp = float(np.hypot(wj[0], wj[1]))
         if sp < 1e-3:
-            return x, P, True
+            return x, P, True, 0.0
         h = wj / sp
         idx = np.array([iw, iw + 1])
         Ph = P[:, idx] @ h
         S = float(h @ Ph[idx]) + var
         nu = gamma - sp
+        ll = -0.5 * (nu * nu / S + math.log(S))
         if nu * nu / S > self._gate[1]:
-            return x, P, False
+            return x, P, False, ll
         K = Ph / S
         x = x + K * nu
         P = P - np.outer(K, Ph)
-        return x, 0.5 * (P + P.T), True
+        return x, 0.5 * (P + P.T), True, ll
 
-    def _frame_update(self, x, P, m: FrameMeasurement) -> tuple[np.ndarray, np.ndarray, bool]:
+    def _frame_update(self, x, P, m: FrameMeasurement) -> tuple[np.ndarray, np.ndarray, bool, float]:
         n = self.n
         seen = np.all(np.isfinite(m.q_m), axis=1)
         if not seen.any():
-            return x, P, True
+            return x, P, True, 0.0
         R = frame_covariance(m.q_m, seen, m.var_centre_m2, m.var_angle_rad2, m.var_dist_m2)
         idx = np.flatnonzero(seen)
         H_idx = np.concatenate([np.column_stack([2 * idx, 2 * idx + 1]).reshape(-1), [4 * n]])
@@ -449,42 +464,78 @@ class FormationFilter:
 
     def _choose_along_track(self, x: np.ndarray, P: np.ndarray, speeds: dict) -> tuple[np.ndarray, np.ndarray]:
         """Set the one mode positions cannot see, a common along-track motion w_j += δ b_j with
-        b_j = (1 − κ q_j,y, κ q_j,x), from the speed equations |w_j + δ b_j| = γ_j: per robot the
-        larger (forward) root, weighted by its sensitivity; its variance from the same."""
+        b_j = (1 − κ q_j,y, κ q_j,x), from the speed equations |w_j + δ b_j| = γ_j.
+
+        Per robot: the larger (forward) root, and the interval of δ over which |w_j + δ b_j| stays
+        within 2σ of γ_j (σ² = the reading's variance + that of |w_j| from P). Head-on (w_j ⟂ b_j) the
+        interval is wide: the speed says little, and the variance says so. The robots' roots are
+        combined by their precisions."""
         n = self.n
         q = x[:2 * n].reshape(n, 2)
         w = x[2 * n:4 * n].reshape(n, 2)
         k = x[4 * n]
         b = np.column_stack([1.0 - k * q[:, 1], k * q[:, 0]])
-        num = den = 0.0
-        for j in sorted(speeds):
-            gamma, var = speeds[j]
-            bb = float(b[j] @ b[j])
-            ab = float(w[j] @ b[j])
-            c = float(w[j] @ w[j]) - gamma * gamma
+
+        def top_root(wj, bj, g):
+            bb, ab, c = float(bj @ bj), float(wj @ bj), float(wj @ wj) - g * g
             disc = ab * ab - bb * c
-            if disc <= 0.0:
-                delta, sens = -ab / bb, 0.0
-            else:
-                delta = (-ab + math.sqrt(disc)) / bb
-                wj = w[j] + delta * b[j]
-                sens = abs(float(wj @ b[j])) / max(float(np.hypot(*wj)), 1e-9)
-            wt = sens * sens / var
-            num += wt * delta
-            den += wt
+            return (-ab + math.sqrt(max(disc, 0.0))) / bb
+
+        num = num_b = den = 0.0
+        for j in sorted(speeds):
+            if not 0 <= j < n:
+                continue
+            gamma, var = speeds[j]
+            iw = 2 * n + 2 * j
+            sp = float(np.hypot(*w[j]))
+            h = w[j] / sp if sp > 1e-9 else np.zeros(2)
+            sig = math.sqrt(var + float(h @ P[iw:iw + 2, iw:iw + 2] @ h))
+            delta = top_root(w[j], b[j], gamma)
+            # the backward root: mirror of the forward one about the vertex −(w·b)/|b|²
+            vertex = -float(w[j] @ b[j]) / float(b[j] @ b[j])
+            hi = top_root(w[j], b[j], gamma + 2.0 * sig)
+            lo = top_root(w[j], b[j], max(gamma - 2.0 * sig, 0.0))
+            var_j = max((0.5 * (hi - lo)) ** 2, 1e-8)
+            num += delta / var_j
+            num_b += (2.0 * vertex - delta) / var_j
+            den += 1.0 / var_j
         if den <= 0.0:
-            # no speed says anything: take the sensitivity-free mean root, keep it uncertain
-            delta, var_d = 0.0, 1.0
+            delta, delta_b, var_d = 0.0, 0.0, 1.0
         else:
-            delta, var_d = num / den, max(1.0 / den, 1e-6)
+            delta, delta_b, var_d = num / den, num_b / den, 1.0 / den
         v = np.zeros(self.dim)
         v[2 * n:4 * n] = b.reshape(-1)
-        x = x + delta * v
         # the covariance along v becomes var_d·|v|² (x moved by δ·v), decorrelated from the rest
         u = v / np.linalg.norm(v)
         Pi = np.eye(self.dim) - np.outer(u, u)
         P = Pi @ P @ Pi + var_d * float(v @ v) * np.outer(u, u)
-        return x, 0.5 * (P + P.T)
+        P = 0.5 * (P + P.T)
+        alt = None
+        if abs(delta - delta_b) > 4.0 * math.sqrt(var_d):
+            alt = (x + delta_b * v, P)
+        return x + delta * v, P, alt
+
+    def _filter_tick(self, x, P, held, F, slot: _Slot, speeds: bool):
+        """Predict with the forces F, fuse the tick's frames (and speeds): x, P, held, frames offered,
+        frames accepted, the measurements' log-likelihood."""
+        x, P, held = self._predict(x, P, held, F)
+        offered = accepted = 0
+        ll = 0.0
+        for j in sorted(slot.frames):
+            x, P, ok, lj = self._frame_update(x, P, slot.frames[j])
+            ll += lj
+            offered += 1
+            accepted += ok
+            self.counters["frames"] += 1
+            self.counters["frames_rejected"] += not ok
+        if speeds:
+            for j in sorted(slot.speeds):
+                if 0 <= j < self.n:
+                    x, P, ok, lj = self._update_speed(x, P, j, *slot.speeds[j])
+                    ll += lj
+                    self.counters["speeds"] += 1
+                    self.counters["speeds_rejected"] += not ok
+        return x, P, held, offered, accepted, ll
 
     def _process(self, k: int, prev: _Post | None) -> _Post | None:
         cfg, n = self.cfg, self.n
@@ -495,28 +546,28 @@ class FormationFilter:
                 return init
             return _Post(None, None, np.zeros((n, 2)), prev.status if prev is not None else NO_DATA, 0, 0)
         F = self._forces(k - 1, prev.x)
-        x, P, held = self._predict(prev, F)
+        x, P, held, offered, accepted, ll = self._filter_tick(prev.x, prev.P, prev.held_f, F, slot, prev.status == OK)
         age = prev.age + 1
-        offered = accepted = 0
-        for j in sorted(slot.frames):
-            x, P, ok = self._frame_update(x, P, slot.frames[j])
-            offered += 1
-            accepted += ok
-            self.counters["frames"] += 1
-            self.counters["frames_rejected"] += not ok
+        alt, llr = prev.alt, prev.llr
+        if alt is not None:
+            # the other along-track root, run on the same inputs until the measurements tell the two
+            # apart: the speeds' response to the applied forces, and the turning of the tangent frame
+            # (κσ̇, opposite for the two) seen in the positions
+            xa, Pa, _, _, _, lla = self._filter_tick(alt[0], alt[1], prev.held_f, F, slot, True)
+            alt, llr = (xa, Pa), llr + lla - ll
+            if llr > cfg.root_switch_llr:
+                (x, P), alt, llr = alt, (x, P), -llr
+                self.counters["root_switches"] += 1
+            elif llr < -cfg.root_switch_llr or age > cfg.root_test_ticks:
+                alt, llr = None, 0.0
         status = prev.status
         if status == WARMING and age >= cfg.init_ticks and slot.speeds:
-            x, P = self._choose_along_track(x, P, slot.speeds)
+            x, P, alt = self._choose_along_track(x, P, slot.speeds)
+            llr = 0.0
             status = OK
-        elif status == OK:
-            for j in sorted(slot.speeds):
-                if 0 <= j < n:
-                    x, P, ok = self._update_speed(x, P, j, *slot.speeds[j])
-                    self.counters["speeds"] += 1
-                    self.counters["speeds_rejected"] += not ok
         run = prev.rejected_run + 1 if (offered and not accepted) else 0
         pos_sigma = math.sqrt(max(float(np.max(np.diag(P)[:2 * n])), 0.0))
         if run >= cfg.diverge_ticks or pos_sigma > cfg.max_position_sigma_m or not np.all(np.isfinite(x)):
             self.counters["resets"] += 1
             return _Post(None, None, np.zeros((n, 2)), DIVERGED, 0, 0)
-        return _Post(x, P, held, status, age, run)
+        return _Post(x, P, held, status, age, run, alt, llr)

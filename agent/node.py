@@ -167,16 +167,16 @@ class Firmware:
         src = m.robot_id
         if src == self.me or src >= self.p.n_robots:
             return
+        if m.tick >= 0:   # (tick < 0: a readiness hello)
+            sent = m.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
+            # the link model's per-message key is the sender's tick, not the envelope seq: the number of
+            # readiness hellos before the start (hence the seq) depends on process timing, the tick does
+            # not. Offered before it counts as heard: a tick that waited for it must find it in the link.
+            with self._link_lock:
+                self.link.offer(src, m.tick, sent, m)
         with self._heard_cond:
             self.heard[src] = max(self.heard.get(src, -10), m.tick)
             self._heard_cond.notify_all()
-        if m.tick < 0:
-            return  # a readiness hello
-        sent = m.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
-        # the link model's per-message key is the sender's tick, not the envelope seq: the number of
-        # readiness hellos before the start (hence the seq) depends on process timing, the tick does not
-        with self._link_lock:
-            self.link.offer(src, m.tick, sent, m)
 
     def _on_control(self, d: Decoded) -> None:
         if d.msg.command == "stop":
@@ -271,6 +271,7 @@ class Firmware:
         counters.update({f"est_{k}": v for k, v in self.est_status.items()})
         counters.update({f"link_{k}": v for k, v in self.link.counters.items()})
         counters.update({f"filter_{k}": v for k, v in self.core.filter.counters.items()})
+        counters.update(self.core.counters)
         counters["rejected"] = self.bus.rejected_total()
         self._tel_pub.put(Telemetry(robot_id=self.me, tick=self.tick, t_us=now_us, mode=self.sup.mode,
                                     estimates=e, loops=self.sched.stats(), counters=counters))

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from protocol.scenario import Scenario
 
-COLUMNS = ("run", "overrides", "exit_code", "max_dc_err_pct", "max_s_err_pct", "max_dc_settle_s",
+COLUMNS = ("run", "overrides", "exit_code", "max_dc_err_pct", "max_s_err_pct", "max_pair_err_pct", "max_dc_settle_s",
            "min_dc_minus_Z_m", "collisions", "lyapunov_monotone", "link_lost", "link_delivered", "wall_s")
 
 
@@ -52,6 +52,7 @@ def outcome(run_dir: Path, exit_code: int, overrides: list[str], name: str) -> d
 
     row["max_dc_err_pct"] = worst(lambda g: 100 * abs(g["dc_final"] - g["dc_desired"]) / g["dc_desired"])
     row["max_s_err_pct"] = worst(lambda g: max(100 * abs(a - b) / abs(b) for a, b in zip(g["s_final"], g["s_desired"])))
+    row["max_pair_err_pct"] = worst(lambda g: 100 * g["pair_error_final"])
     settles = [g["dc_settle_s"] for g in segs]
     row["max_dc_settle_s"] = None if any(x is None for x in settles) else max(settles)
     row["min_dc_minus_Z_m"] = s.get("min_dc_minus_Z")
@@ -93,6 +94,6 @@ def format_row(row: dict) -> str:
     def f(x, spec=".2f"):
         return "-" if x is None else (format(x, spec) if isinstance(x, float) else str(x))
     return (f"{row['run']}  {row['overrides'] or '(base)':40s}  dc err {f(row.get('max_dc_err_pct'))} %  "
-            f"s err {f(row.get('max_s_err_pct'))} %  settle {f(row.get('max_dc_settle_s'))} s  "
+            f"s err {f(row.get('max_s_err_pct'))} %  pair err {f(row.get('max_pair_err_pct'))} %  settle {f(row.get('max_dc_settle_s'))} s  "
             f"min dc-Z {f(row.get('min_dc_minus_Z_m'), '.3f')} m  coll {f(row.get('collisions'))}  "
             f"lost {f(row.get('link_lost'))}/{f((row.get('link_lost') or 0) + (row.get('link_delivered') or 0))}")

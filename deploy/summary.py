@@ -21,6 +21,8 @@ and per segment::
     t_start, t_end      s; t_end = next segment's start (the run's end for the last one)
     dc_desired, s_desired   the plan's d⁰ (m) and s⁰ (m / rad)
     dc_final, s_final       truth at the last sample of the segment
+    pair_error_final        worst relative error of all pairwise robot distances there against the
+                            desired configuration ρ(s⁰)
     dc_settle_s, s_settle_s time after t_start from which the value stays within SETTLE_REL (2 %) of
                             the desired one until the segment's end (s: every component, angles too);
                             null if it is not within the band at the segment's last sample
@@ -42,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.shape import body_positions
 from deploy.oracle import lyapunov_series, obstacle_from_scenario, truth_series
 
 SETTLE_REL = 0.02
@@ -59,7 +62,7 @@ TRUTH_CSV = "truth.csv"
 SUMMARY_JSON = "summary.json"
 TOP_KEYS = ("segments", "min_dc_minus_Z", "min_robot_robot", "min_robot_boundary", "collisions",
             "lyapunov_monotone", "sim_s", "wall_s", "mode", "seed")
-SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_final", "dc_settle_s",
+SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_final", "pair_error_final", "dc_settle_s",
                 "s_settle_s", "lyapunov_monotone", "lyapunov_max_increase")
 
 
@@ -146,6 +149,16 @@ def lyapunov_rise(v, rtol: float = LYAPUNOV_RTOL, atol: float = LYAPUNOV_ATOL) -
     return ok, float(rise.max())
 
 
+def pair_distance_error(positions: np.ndarray, s_desired) -> float:
+    """Worst relative error of the robots' pairwise distances against the desired configuration's
+    (the formation ρ(s⁰)): every pair, not only those the shape variables name."""
+    rho, _ = body_positions(np.asarray(s_desired, dtype=float))
+    i, j = np.triu_indices(rho.shape[0], 1)
+    d = np.hypot(*(positions[i] - positions[j]).T)
+    d0 = np.hypot(*(rho[i] - rho[j]).T)
+    return float(np.max(np.abs(d - d0) / d0))
+
+
 def _min_pair_distance(P: np.ndarray) -> float:
     """Min centre distance over all pairs and samples; one pair block at a time (N up to 128)."""
     best = math.inf
@@ -215,12 +228,13 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
         s0 = np.asarray(seg.s, dtype=float)
         idx = np.flatnonzero(ts.segment == k)
         entry = {"t_start": t0, "t_end": t1, "dc_desired": float(seg.dc_m), "s_desired": s0.tolist(),
-                 "dc_final": None, "s_final": None, "dc_settle_s": None, "s_settle_s": None,
-                 "lyapunov_monotone": None, "lyapunov_max_increase": None}
+                 "dc_final": None, "s_final": None, "pair_error_final": None, "dc_settle_s": None,
+                 "s_settle_s": None, "lyapunov_monotone": None, "lyapunov_max_increase": None}
         if idx.size:
             last = idx[-1]
             mono, rise = lyapunov_rise(va[idx], lyapunov_rtol, lyapunov_atol)
             entry.update(dc_final=float(ts.d_c_m[last]), s_final=ts.s[last].tolist(),
+                         pair_error_final=pair_distance_error(P[last], s0),
                          dc_settle_s=settle_time(t[idx], ts.d_c_m[idx], seg.dc_m, t0),
                          s_settle_s=settle_time(t[idx], ts.s[idx], s0, t0),
                          lyapunov_monotone=mono, lyapunov_max_increase=rise)

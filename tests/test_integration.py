@@ -280,15 +280,18 @@ def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
 
 def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
     """N = 4 (5 shape variables, one added pair barrier). Robot 3 starts behind the others, its own
-    closest-point fix occluded: it estimates from its peers' Algorithm-1 messages (same-tick exchange)."""
+    closest-point fix occluded: it has no frame measurement of its own and steers on the shared
+    filter's estimate, fed by its peers' measurements (same-tick exchange)."""
     s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"))
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
     for seg in s["segments"]:
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
         assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
     tel = [json.loads(x) for x in (tmp_path / "run" / "telemetry.jsonl").read_text().splitlines()]
-    sources = {r["estimates"]["source"] for r in tel if r["robot"] == 3 and "source" in r["estimates"]}
-    assert sources - {3.0}, "robot 3 never used a peer's closest point"
+    r3 = [r for r in tel if r["robot"] == 3]
+    blind_and_active = [r for r in r3 if r["mode"] == "active" and r["counters"]["own_frames_missing"] > 0]
+    assert blind_and_active, "robot 3 never steered without a frame measurement of its own"
+    assert r3[-1]["counters"]["filter_frames"] > r3[-1]["counters"]["own_frames"], "no peer measurement fused"
 
 
 def test_study_sweeps_a_link_grid_and_tabulates_each_run(tmp_path):
