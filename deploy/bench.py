@@ -1,13 +1,15 @@
 """Per-tick cost of every stage, measured side by side in one process (``python -m deploy.bench``).
 
 Prints median and p90 wall time per call for: the world's ray cast and physics tick, the codec on a
-360-ray scan, the agent's perception (observe), estimation, control law and the whole agent tick, for
-N = 3 and a larger formation. The budget to compare against is the 20 ms tick at 50 Hz, shared by N + 1
+360-ray scan and on a peer message, the agent's perception with its frame measurement, the shared
+filter's tick (in order, and with one late tick replayed as in real time) and the control law, for
+N = 3 (paper) and N = 10 (ring10), with σ = 1 cm range noise. The budget to compare against is the 20 ms tick at 50 Hz, shared by N + 1
 processes on this machine's cores. Figures, not assertions: these machines are noisy.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 from pathlib import Path
@@ -25,54 +27,110 @@ def _time(fn, n: int) -> tuple[float, float]:
     return statistics.median(samples), samples[int(0.9 * (len(samples) - 1))]
 
 
-def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
-    from agent.control import control_law
-    from agent.estimator import EstimatorConfig, FormationEstimator
-    from deploy.cli import agent_params, load_scenario_file
-    from protocol.codec import Decoder, encode
-    from protocol.messages import Scan
+def _record_messages(sc, ticks: int):
+    """Run the in-process loop for ``ticks`` ticks; every robot's outgoing message and speed per tick."""
+    from agent.core import AgentCore
+    from deploy.inprocess import core_config
     from world.node import sim_from_scenario
-
-    sc = load_scenario_file(scenario)
     sim = sim_from_scenario(sc)
     N = sc.n_robots
-    p = agent_params(sc, 0, "bench", "lockstep")
-    est = FormationEstimator(EstimatorConfig(0, N, sc.robots.radius_m, p.direction, p.diff_window))
+    cores = [AgentCore(core_config(sc, k)) for k in range(N)]
+    dt = 1.0 / sc.physics.tick_hz
+    scans, msgs = [], []
+    for tick in range(ticks):
+        t_us = sim.t_us
+        sc_t = [sim.scan(k) for k in range(N)]
+        out = [c.perceive(tick, t_us, *sc_t[k], sim.speed(k)) for k, c in enumerate(cores)]
+        for k, c in enumerate(cores):
+            for j in range(N):
+                if j != k:
+                    c.receive(j, tick, out[j])
+            fe = c.estimate(tick)
+            sim.set_force_body(k, *c.control(tick, t_us, t_us, fe.ok).force_body_n)
+        scans.append((t_us, sc_t[0]))
+        msgs.append(out)
+        sim.step(dt)
+    return sim, cores, scans, msgs
+
+
+def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
+    from agent.core import AgentCore
+    from agent.fusion import FrameMeasurement
+    from deploy.cli import load_scenario_file
+    from deploy.inprocess import core_config
+    from protocol.codec import Decoder, encode
+    from protocol.messages import PeerObservation, Scan
+
+    sc = load_scenario_file(scenario, ["sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01"])
+    N = sc.n_robots
+    warm = 40
+    sim, cores, scans, msgs = _record_messages(sc, warm + 2 * n + 2)
     tick = 1.0 / sc.physics.tick_hz
-    history = []
-    for _ in range(max(n, p.diff_window + 2)):
-        history.append((sim.t_us, *sim.scan(0), sim.speed(0)))
-        sim.step(tick)
     rows = []
     rows.append((f"world: scan 1 robot ({sc.sensor.rays} rays)", *_time(lambda: sim.scan(0), n)))
     rows.append((f"world: physics tick ({sc.steps_per_tick} substeps, N={N})", *_time(lambda: sim.step(tick), n)))
-    t_us, r, lab, a0, inc, sp = history[0]
+    t_us, (r, lab, a0, inc) = scans[0]
     msg = Scan(0, 0, t_us, a0, inc, sc.sensor.max_range_m, r, lab)
     dec = Decoder(expect=Scan)
     rows.append(("codec: encode + decode a scan", *_time(lambda: dec.decode(encode(msg, "w", 0)), n)))
-    obs = [est.observe(h[0], h[1].astype(float), h[2].astype(int), h[3], h[4]) for h in history]
-    rows.append(("agent: perception (observe)",
-                 *_time(lambda: est.observe(t_us, r.astype(float), lab.astype(int), a0, inc), n)))
-    it = iter(range(10 ** 9))
+    pdec = Decoder(expect=PeerObservation)
+    rows.append(("codec: build + encode + decode a peer message",
+                 *_time(lambda: pdec.decode(encode(PeerObservation(robot_id=1, tick=warm, t_us=0,
+                                                                   **dataclasses.asdict(msgs[warm][1])), "a", 0)), n)))
+    core = AgentCore(core_config(sc, 0))
+    rows.append(("agent: perception + frame measurement (perceive)",
+                 *_time(lambda: core.perceive(0, t_us, r, lab, a0, inc, 1.0), n)))
 
-    def estimate():
-        k = next(it) % len(obs)
-        return est.estimate(obs[k], history[k][5], {})
+    def fresh_core(upto: int) -> AgentCore:
+        c = AgentCore(core_config(sc, 0))
+        for k in range(upto):
+            feed(c, k, late=False)
+            c.estimate(k)
+            c.control(k, 0, 0, True)
+        return c
 
-    rows.append(("agent: estimation (Alg. 1 step 8-10, Alg. 2, eq. 7)", *_time(estimate, n)))
-    fresh = FormationEstimator(est.cfg)
-    for o, h in zip(obs, history):
-        e = fresh.estimate(o, h[5], {})
-    if e.state is not None:
-        _, target = p.target_at(0.0)
-        rows.append(("agent: control law (19), all N forces", *_time(lambda: control_law(e.state, target, p.gains), n)))
+    def feed(c, k, late):
+        """Tick k's messages of every robot; with ``late`` the peers' arrive one tick late."""
+        own = msgs[k][0]
+        for j in range(1, N):
+            if late:
+                if k >= 1:
+                    c.receive(j, k - 1, msgs[k - 1][j])
+            else:
+                c.receive(j, k, msgs[k][j])
+        _file_own(c, k, own)
+
+    def _file_own(c, k, own):
+        """This robot's own message, as perceive files it."""
+        if own.valid:
+            c.filter.add_frame(FrameMeasurement(0, k, np.asarray(own.positions_tangent_m).reshape(N, 2),
+                                                own.curvature_tangent_1_m, np.asarray(own.var_centre_m2),
+                                                own.var_normal_rad2, own.var_distance_m2, own.var_curvature_1_m2))
+        c.filter.add_speed(k, 0, own.speed_m_s)
+
+    for label, late in (("agent: shared filter, 1 tick (N frames + N speeds)", False),
+                        ("agent: shared filter, 1 tick + replay of 1 late tick (real time)", True)):
+        c = fresh_core(warm)
+        ks = iter(range(warm, warm + 2 * n + 2))
+
+        def step():
+            k = next(ks)
+            feed(c, k, late)
+            return c.estimate(k)
+
+        rows.append((label, *_time(step, n)))
+    c = fresh_core(warm + 1)
+    c.axes_body = np.eye(2)     # (set by perceive in the product)
+    fe = c.fused
+    if fe is not None and fe.state is not None:
+        rows.append(("agent: control law (19), all N forces, + prediction", *_time(lambda: c.control(warm, 0, 0, True), n)))
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.bench", description=__doc__.splitlines()[0])
     root = Path(__file__).resolve().parent / "scenarios"
-    ap.add_argument("scenarios", nargs="*", type=Path, default=[root / "paper.toml", root / "square4.toml"])
+    ap.add_argument("scenarios", nargs="*", type=Path, default=[root / "paper.toml", root / "ring10.toml"])
     ap.add_argument("-n", type=int, default=200, help="calls per stage")
     args = ap.parse_args(argv)
     for path in args.scenarios:

@@ -115,12 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
-    st.add_argument("--vary", action="append", required=True, metavar="SECTION.KEY=V1,V2,...",
+    st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
                     help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid)")
     st.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a fixed override for every run (repeatable)")
     st.add_argument("--out", type=Path, default=None, help="study directory (default: a new folder under runs/)")
     st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
+    st.add_argument("--seeds", type=int, default=None, metavar="N",
+                    help="run every grid point with run.seed = 1..N; study_summary.csv aggregates over seeds")
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO)
@@ -154,7 +156,15 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("shoreline agent: give --id K (with --scenario) or --params FILE")
         if args.cmd == "study":
             from deploy.study import parse_vary, grid
+            if not args.vary and args.seeds is None:
+                raise UsageError("shoreline study: give --vary SECTION.KEY=V1,V2,... or --seeds N")
             vary = parse_vary(args.vary)
+            if args.seeds is not None:
+                if args.seeds < 1:
+                    raise UsageError(f"--seeds: must be >= 1, got {args.seeds}")
+                if any(k == "run.seed" for k, _ in vary):
+                    raise UsageError("--seeds: run.seed is already varied")
+                vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
             for point in grid(vary):   # every grid point validated before anything starts
                 load_scenario_file(args.scenario, args.overrides + point)
         if args.cmd != "agent-params":

@@ -7,6 +7,10 @@ ports and run id); ``study.csv`` gets one row per run with the overrides and the
 the worst final d_c and shape errors over the plan's segments, the slowest d_c settling, min(d_c − Z),
 collisions, V_A monotonicity, and the agents' link counters. Runs are sequential (one formation at a
 time keeps the machine's timing honest) and, in lockstep, reproducible from the seed.
+
+``--seeds N`` runs every grid point with ``run.seed`` = 1 … N; ``study_summary.csv`` then has one row
+per grid point over its seeds: success rate (no collision, exit 0, every final d_c and pairwise
+distance within 2 %), mean and worst final errors and settling time, min(d_c − Z), collisions.
 """
 from __future__ import annotations
 
@@ -87,7 +91,69 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
             w.writerow(row)
             f.flush()
             print(format_row(row), flush=True)
+    agg = write_aggregate(out, rows)
+    if any(a["runs"] > 1 for a in agg):
+        print(format_aggregate(agg), flush=True)
     return rows
+
+
+SUMMARY_COLUMNS = ("point", "runs", "success", "dc_err_pct_mean", "dc_err_pct_worst", "pair_err_pct_mean",
+                   "pair_err_pct_worst", "settle_s_mean", "settle_s_worst", "min_dc_minus_Z_m", "collisions")
+PLAN_MET_PCT = 2.0   # a run "succeeds" with no collision, exit 0 and every final d_c and pair distance within this
+
+
+def _point(overrides: str) -> str:
+    """A row's grid point: its overrides without the seed."""
+    return " ".join(o for o in overrides.split() if not o.startswith("run.seed=")) or "(base)"
+
+
+def aggregate(rows: list[dict]) -> list[dict]:
+    """One entry per grid point over its seeds: success rate, mean and worst of the final errors and the
+    settling time (a run that never settles counts as infinitely slow), min(d_c − Z), collisions."""
+    points: dict[str, list[dict]] = {}
+    for r in rows:
+        points.setdefault(_point(r["overrides"]), []).append(r)
+    out = []
+    for name, rs in points.items():
+        def vals(key):
+            return [float("inf") if r.get(key) is None else float(r[key]) for r in rs]
+
+        def ok(r):
+            return (r["exit_code"] == 0 and r.get("collisions") == 0 and r.get("max_dc_err_pct") is not None
+                    and r["max_dc_err_pct"] <= PLAN_MET_PCT and r.get("max_pair_err_pct") is not None
+                    and r["max_pair_err_pct"] <= PLAN_MET_PCT)
+        dc, pair, settle = vals("max_dc_err_pct"), vals("max_pair_err_pct"), vals("max_dc_settle_s")
+        mins = [r["min_dc_minus_Z_m"] for r in rs if r.get("min_dc_minus_Z_m") is not None]
+        out.append({"point": name, "runs": len(rs), "success": sum(ok(r) for r in rs) / len(rs),
+                    "dc_err_pct_mean": sum(dc) / len(dc), "dc_err_pct_worst": max(dc),
+                    "pair_err_pct_mean": sum(pair) / len(pair), "pair_err_pct_worst": max(pair),
+                    "settle_s_mean": sum(settle) / len(settle), "settle_s_worst": max(settle),
+                    "min_dc_minus_Z_m": min(mins) if mins else None,
+                    "collisions": sum(r.get("collisions") or 0 for r in rs)})
+    return out
+
+
+def write_aggregate(out: Path, rows: list[dict]) -> list[dict]:
+    agg = aggregate(rows)
+    with open(out / "study_summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+        w.writeheader()
+        w.writerows(agg)
+    return agg
+
+
+def format_aggregate(agg: list[dict]) -> str:
+    def f(x, spec=".2f"):
+        return "-" if x is None else format(x, spec)
+    lines = [f"{'point':40s}  runs  success  dc err % mean/worst  pair err % mean/worst  settle s mean/worst  "
+             f"min dc-Z m  coll"]
+    for a in agg:
+        lines.append(f"{a['point']:40s}  {a['runs']:4d}  {100 * a['success']:6.0f}%  "
+                     f"{f(a['dc_err_pct_mean']):>8s} / {f(a['dc_err_pct_worst']):<8s}  "
+                     f"{f(a['pair_err_pct_mean']):>8s} / {f(a['pair_err_pct_worst']):<10s}  "
+                     f"{f(a['settle_s_mean']):>7s} / {f(a['settle_s_worst']):<9s}  "
+                     f"{f(a['min_dc_minus_Z_m'], '.3f'):>9s}  {a['collisions']}")
+    return "\n".join(lines)
 
 
 def format_row(row: dict) -> str:

@@ -80,16 +80,39 @@ def test_paper_demo_rerun_with_the_same_seed_gives_byte_identical_truth(paper_lo
     assert (again / "truth.csv").read_bytes() == (paper_lockstep_run / "truth.csv").read_bytes()
 
 
-def test_paper_demo_with_a_lossy_delayed_link_is_reproducible(tmp_path):
-    """The paper demo twice with 50 ms delay and 20 % loss on every agent link: byte-identical truth."""
+NOISE_1CM = ("--set", "sensor.range_noise_m=0.01", "--set", "sensor.speed_noise_m_s=0.01")
+
+
+def assert_pairs_within(summary: dict, rel: float) -> None:
+    for seg in summary["segments"]:
+        assert seg["pair_error_final"] <= rel, seg
+
+
+def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_reproducible(tmp_path):
+    """The paper demo twice with σ = 1 cm range and 1 cm/s speed noise, 50 ms delay and 20 % loss on
+    every agent link: the plan met to 2 % on ground truth, and byte-identical truth."""
     link = ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")
     outs = [tmp_path / "a", tmp_path / "b"]
     for out in outs:
-        res = shoreline("run", *link, "--out", str(out), "--no-progress")
+        res = shoreline("run", *link, *NOISE_1CM, "--out", str(out), "--no-progress")
         assert res.returncode == 0, res.stderr
     assert (outs[0] / "truth.csv").read_bytes() == (outs[1] / "truth.csv").read_bytes()
     tel = [json.loads(x) for x in (outs[0] / "telemetry.jsonl").read_text().splitlines()]
     assert max(r["counters"].get("link_lost", 0) for r in tel) > 0
+    assert max(r["counters"].get("filter_replayed_ticks", 0) for r in tel) > 0   # late frames fused at their tick
+    s = json.loads((outs[0] / "summary.json").read_text())
+    assert_meets_table_ii(s, rel=0.02, angle_tol=0.04)
+    assert_pairs_within(s, 0.02)
+
+
+def test_four_robots_with_centimetre_noise_100ms_delay_and_30_percent_loss(tmp_path):
+    """square4 (robot 3's own view occluded) with σ = 1 cm, 100 ms delay and 30 % loss on every link."""
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"), *NOISE_1CM,
+                     "--set", "link.delay_s=0.1", "--set", "link.loss=0.3")
+    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
+    for seg in s["segments"]:
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.02 * seg["dc_desired"], seg
+    assert_pairs_within(s, 0.02)
 
 
 def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
