@@ -211,7 +211,10 @@ class AgentCore:
         norms = np.hypot(forces[:, 0], forces[:, 1])
         if not np.all(np.isfinite(norms)):
             forces, norms = np.zeros_like(forces), np.zeros(n)
-        forces = forces * np.minimum(1.0, self.cfg.max_force_n / np.maximum(norms, 1e-12))[:, None]
+        # saturation: all rows scaled by one factor, so the formation-level force Jᵀf keeps its direction
+        # (clipping rows one by one makes a force nobody designed: from a violent start at 50 Hz that
+        # drove robots into each other, while the common scale kept every pair ≥ 0.74 m)
+        forces = forces * min(1.0, self.cfg.max_force_n / max(float(norms.max()), 1e-12))
         self._record(tick, forces, all_rows=True)
         f_body = self.axes_body @ forces[self.me]
         return ControlResult((float(f_body[0]), float(f_body[1])), forces, seg)

@@ -8,26 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.shape import body_positions
 from deploy.cli import load_scenario_file
 from deploy.inprocess import run_inprocess
 from deploy.summary import summarize_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
-
-
-def _pair_errors(P_final: np.ndarray, s0) -> float:
-    """Worst relative error of the pairwise distances against the desired configuration's."""
-    rho, _ = body_positions(np.asarray(s0, float))
-    n = P_final.shape[0]
-    worst = 0.0
-    for i in range(n):
-        for j in range(i + 1, n):
-            d = np.hypot(*(P_final[i] - P_final[j]))
-            d0 = np.hypot(*(rho[i] - rho[j]))
-            worst = max(worst, abs(d - d0) / d0)
-    return worst
 
 
 @pytest.mark.parametrize("noise_m", [0.0, 0.01], ids=["noise-free", "1cm"])
@@ -39,9 +25,49 @@ def test_paper_plan_met_in_process_with_and_without_range_noise(noise_m):
     for k, seg in enumerate(summ["segments"]):
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], (k, seg)
         assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, (k, seg)
-        idx = np.searchsorted(r.t, seg["t_end"] - 1e-9) - 1
-        assert _pair_errors(r.P[idx], seg["s_desired"]) <= 0.01, k
+        assert seg["pair_error_final"] <= 0.01, (k, seg)
     assert r.status_counts.get("diverged", 0) == 0
     if noise_m == 0.0:
         # noise-free, every frame measurement is consistent with the filter's model
         assert all(c["frames_rejected"] == 0 for c in r.filter_counters)
+
+
+RANDOM_START = ROOT / "tests" / "scenarios" / "random_start.toml"
+
+
+def _random_admissible_start(rng, obstacle, max_speed_m_s: float):
+    """A random triangle 2–5 m off the ellipse (COM), pairs ≥ 0.4 m apart, d_c − Z ≥ 0.2 m, and each
+    robot's velocity random in direction and in [0.2, max_speed] m/s: Table I is one start among many."""
+    while True:
+        th = rng.uniform(0.0, 2.0 * np.pi)
+        foot = np.array([10.0 * np.cos(th), 5.0 * np.sin(th)])
+        normal = np.array([5.0 * np.cos(th), 10.0 * np.sin(th)])
+        com = foot + normal / np.hypot(*normal) * rng.uniform(2.0, 5.0)
+        P = rng.uniform(-1.2, 1.2, size=(3, 2))
+        P += com - P.mean(axis=0)
+        pairs = [np.hypot(*(P[i] - P[j])) for i in range(3) for j in range(i + 1, 3)]
+        z = float(np.sqrt(((P - com) ** 2).sum()))
+        if min(pairs) < 0.4 or float(obstacle.distances(com[None])[0]) < z + 0.2:
+            continue
+        ang = rng.uniform(0.0, 2.0 * np.pi, 3)
+        V = rng.uniform(0.2, max_speed_m_s, 3)[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
+        return P, V
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_random_admissible_starts_with_centimetre_noise_reach_the_plan(seed):
+    """Any triangle with d_c > Z and any velocity directions (speeds up to 1 m/s, as in Table I): no
+    contact, d_c − Z > 0 throughout, and the formation on plan at the end (σ = 1 cm, 1 cm/s)."""
+    import json
+    from world.geometry import Obstacle
+    P, V = _random_admissible_start(np.random.default_rng(seed), Obstacle.ellipse([0.0, 0.0], [10.0, 5.0]), 1.0)
+    sc = load_scenario_file(RANDOM_START, [f"robots.positions_m={json.dumps(P.tolist())}",
+                                           f"robots.velocities_m_s={json.dumps(V.tolist())}",
+                                           "sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01",
+                                           f"run.seed={seed}"])
+    r = run_inprocess(sc)
+    summ = summarize_arrays(r.t, r.P, r.V, sc, collisions=r.collisions)
+    seg = summ["segments"][0]
+    assert summ["collisions"] == 0 and summ["min_dc_minus_Z"] > 0.0, summ
+    assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.02 * seg["dc_desired"], seg
+    assert seg["pair_error_final"] <= 0.02, seg
