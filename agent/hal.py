@@ -12,6 +12,7 @@ import threading
 import time
 from typing import Protocol
 
+from protocol.auth import Senders
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
@@ -37,8 +38,9 @@ class EmulatorHAL:
         self._scan: Scan | None = None
         self._speed: Speed | None = None
         self.received = {"scan": 0, "speed": 0}
-        bus.subscribe(keys.scan(robot_id), Scan, self._on_scan)
-        bus.subscribe(keys.speed(robot_id), Speed, self._on_speed)
+        world_only = Senders.only("world")
+        bus.subscribe(keys.scan(robot_id), Scan, self._on_scan, world_only)
+        bus.subscribe(keys.speed(robot_id), Speed, self._on_speed, world_only)
         self._cmd = bus.publisher(keys.cmd(robot_id))
 
     def _store(self, kind: str, d: Decoded) -> None:

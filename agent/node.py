@@ -34,6 +34,7 @@ from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
 from agent.supervisor import ACTIVE, STOPPED, WAIT, Inputs, Supervisor
 from agent.tasks import Scheduler, task_table
+from protocol.auth import KeyRing, Senders
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
@@ -158,8 +159,10 @@ class Firmware:
         self._peer_pub = bus.publisher(self.keys.peer(self.me))
         self._tel_pub = bus.publisher(self.keys.telemetry(self.me))
         self.live = bus.liveliness(self.keys.alive_all)
-        bus.subscribe(self.keys.peer_all, PeerObservation, self._on_peer)
-        bus.subscribe(self.keys.control, RunControl, self._on_control)
+        n = p.n_robots
+        bus.subscribe(self.keys.peer_all, PeerObservation, self._on_peer,
+                      lambda src, m: 0 <= m.robot_id < n and src == f"agent/{m.robot_id}")
+        bus.subscribe(self.keys.control, RunControl, self._on_control, Senders.only("launcher"))
 
     # -- inputs (zenoh callback threads: store only) -------------------------------------------
     def _on_peer(self, d: Decoded) -> None:
@@ -367,13 +370,13 @@ class Firmware:
         log.info("stopped at tick %d; tick processing ms p50 %.2f p99 %.2f max %.2f; loops %s; counters %s", self.tick,
                  np.percentile(busy, 50), np.percentile(busy, 99), busy.max(), self.sched.stats(), self.counters)
         log.info("rejected messages: %s", json.dumps({"total": self.bus.rejected_total(), "by_key": self.bus.rejected,
-                                                      "last": self.bus.last_reject}))
+                                                      "by_reason": self.bus.reasons, "last": self.bus.last_reject}))
         return 0
 
 
-def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0) -> int:
+def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: KeyRing | None = None) -> int:
     """Open the session, run the firmware until stop, close everything in the main flow."""
-    bus = Bus(config, f"agent/{p.robot_id}")
+    bus = Bus(config, f"agent/{p.robot_id}", keyring)
     fw = None
     try:
         fw = Firmware(p, bus)

@@ -113,6 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--run-id", default=None, help="the run's id, first segment of every key (default: random)")
+    r.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="the world's listen endpoint, e.g. tcp/127.0.0.1:7447, so that others can join the run "
+                        "(default: a free loopback port)")
+    r.add_argument("--no-auth", action="store_true",
+                   help="send messages without authentication tags (for measuring what authentication costs)")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
@@ -130,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
         s.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
         add_cli_arguments(s)
+        s.add_argument("--key-dir", type=Path, default=None,
+                       help="the run's key directory (from `shoreline keygen`); without it, messages are not "
+                            "authenticated")
         if name == "world":
             s.add_argument("--out", type=Path, default=Path("runs/world"), help="where truth.csv and logs go")
             s.add_argument("--autostart", action="store_true",
@@ -138,12 +147,29 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--id", type=int, default=None, help="robot index 0..N-1 (with --scenario)")
             s.add_argument("--params", type=Path, default=None,
                            help="the firmware's parameter file (written by `shoreline run`), instead of --scenario")
+    kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
+    kg.add_argument("key_dir", type=Path, help="directory for the key files")
+    kg.add_argument("--robots", type=int, required=True, help="number of agents N")
     return p
+
+
+def _keyring(key_dir: Path | None, me: str):
+    if key_dir is None:
+        logging.getLogger("shoreline").warning("no --key-dir: messages are not authenticated")
+        return None
+    from protocol.auth import KeyRing
+    return KeyRing.load(key_dir, me)
 
 
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if args.cmd == "keygen":
+            from protocol.auth import generate_keys
+            if args.robots < 1:
+                raise UsageError(f"--robots: must be >= 1, got {args.robots}")
+            print(f"keys in {generate_keys(args.key_dir, args.robots)}")
+            return 0
         if args.cmd == "agent" and args.params is not None:
             from agent.node import AgentParams
             try:
@@ -174,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
             params = agent_params(sc, args.id, args.run_id, clock)
         if args.cmd in ("world", "agent"):
             zconf = config_from_args(args)
+        if args.cmd in ("world", "agent", "agent-params"):
+            keyring = _keyring(args.key_dir, "world" if args.cmd == "world" else f"agent/{params.robot_id}")
     except (UsageError, ScenarioError, ValueError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(msg if msg.startswith("shoreline") else f"shoreline: error: {msg}", file=sys.stderr)
@@ -188,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         from deploy.launcher import launch
         from deploy.report import format_report
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-        res = launch(sc, out, progress=not args.no_progress, clock=clock)
+        res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
+                     world_listen=args.listen, auth=not args.no_auth)
         if res.summary is not None:
             print(format_report(res.summary))
         print(f"run directory: {res.run_dir}")
@@ -196,10 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "world":
         _logging("world")
         from world.node import run_world
-        return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart)
+        return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart, keyring=keyring)
     _logging(f"agent{params.robot_id}")
     from agent.node import run_agent
-    return run_agent(params, zconf)
+    return run_agent(params, zconf, keyring=keyring)
 
 
 if __name__ == "__main__":

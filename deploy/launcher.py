@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from protocol.auth import KeyRing, Senders, generate_keys
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
@@ -95,20 +96,28 @@ def _end(procs: list[subprocess.Popen], timeout_s: float) -> None:
             p.wait()
 
 
-def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None) -> RunResult:
-    """Run the scenario with one world and N agent processes; returns when all have ended."""
+def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
+           world_listen: str | None = None, auth: bool = True) -> RunResult:
+    """Run the scenario with one world and N agent processes; returns when all have ended.
+
+    ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
+    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message."""
     run_dir.mkdir(parents=True, exist_ok=True)
     scen_path = run_dir / "scenario.json"
     scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
-    run_id = f"run-{secrets.token_hex(4)}"
+    run_id = run_id or f"run-{secrets.token_hex(4)}"
     keys = Keys(run_id)
-    port = free_tcp_port()
-    hub = f"tcp/127.0.0.1:{port}"
+    hub = world_listen or f"tcp/127.0.0.1:{free_tcp_port()}"
     mode = clock or sc.run.clock
-    common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode]
+    keyring, key_args = None, []
+    if auth:
+        key_dir = generate_keys(run_dir / "keys", sc.n_robots)
+        keyring = KeyRing.load(key_dir, "launcher")
+        key_args = ["--key-dir", str(key_dir)]
+    common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode, *key_args]
     world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
     agents: list[subprocess.Popen] = []
-    bus = Bus(make_config(listen=["tcp/127.0.0.1:0"], connect=[hub]), "launcher")
+    bus = Bus(make_config(listen=["tcp/127.0.0.1:0"], connect=[hub]), "launcher", keyring)
     telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
     tel_lock = threading.Lock()
     last_tel: dict[int, dict] = {}
@@ -128,8 +137,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
 
     try:
         live = bus.liveliness(keys.alive_all)
-        bus.subscribe(keys.clock, Clock, prog.on_clock)
-        bus.subscribe(keys.telemetry_all, Telemetry, on_tel)
+        bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
+        bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())
         control = bus.publisher(keys.control)
         try:
             if not live.wait_for([keys.alive_world], WORLD_UP_TIMEOUT_S):
@@ -139,7 +148,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
                 params = run_dir / f"agent-{k}.params.json"
                 params.write_text(agent_params(sc, k, run_id, mode).to_json())
-                agents.append(_spawn(["agent", "--params", str(params), "--connect", hub], run_dir / f"agent-{k}.log"))
+                agents.append(_spawn(["agent", "--params", str(params), "--connect", hub, *key_args],
+                                     run_dir / f"agent-{k}.log"))
             if not live.wait_for([keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S):
                 dead = [k for k, p in enumerate(agents) if p.poll() is not None]
                 raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"

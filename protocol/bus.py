@@ -3,9 +3,14 @@
 * ``Bus.publisher(key)`` encodes messages in the versioned envelope with a per-key sequence number.
   Publishers use congestion control DROP (a slow subscriber never stalls a control loop: see
   ZENOH-NOTES, "never BLOCK on a control path").
-* ``Bus.subscribe(key, expect, handler)`` decodes in the Zenoh callback thread and hands the message to
-  ``handler``; handlers must only store/queue (no Zenoh calls, no blocking). Bytes that do not decode
-  are counted per subscription (``Bus.rejected``) with the last reason kept, never raised.
+* ``Bus.subscribe(key, expect, handler, allow)`` decodes in the Zenoh callback thread and hands the
+  message to ``handler``; handlers must only store/queue (no Zenoh calls, no blocking). Bytes that do
+  not decode are counted per subscription (``Bus.rejected``) with the last reason kept, never raised.
+* With a :class:`protocol.auth.KeyRing` every message sent is tagged (HMAC-SHA256, this process's key)
+  and every message received must carry a valid tag of its sender, come from a sender ``allow`` admits
+  on that key expression, and have a sequence number above that sender's last one (replays). Each
+  rejection is counted by reason (``Bus.reasons``). Sequence numbers start at the wall clock in µs, so
+  a restarted process is not taken for a replay.
 * ``Bus.liveliness(key)`` tracks which tokens under a key expression are alive, with a condition
   variable so that callers can wait for a set of peers with a deadline.
 * ``Bus.close()`` undeclares everything and closes the session: call it in the main flow (try/finally),
@@ -19,22 +24,27 @@ from typing import Callable, Iterable
 
 import zenoh
 
+from .auth import KeyRing, ReplayGuard, split
 from .codec import Decoded, Decoder, encode
 from .messages import Message
+
+Allow = Callable[[str, object], bool]
 
 
 class Publisher:
     def __init__(self, bus: "Bus", key: str):
         self._pub = bus.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
         self._src = bus.src
-        self._seq = 0
+        self._seq = time.time_ns() // 1000
+        self._keyring = bus.keyring
         self.key = key
 
     def put(self, msg: Message) -> int:
         """Publish ``msg``; returns the sequence number used."""
         seq = self._seq
         self._seq += 1
-        self._pub.put(encode(msg, self._src, seq))
+        data = encode(msg, self._src, seq)
+        self._pub.put(data if self._keyring is None else self._keyring.sign(data))
         return seq
 
     def undeclare(self) -> None:
@@ -80,35 +90,63 @@ class Liveliness:
 class Bus:
     """One Zenoh session plus the declarations made on it."""
 
-    def __init__(self, config: zenoh.Config, src: str):
+    def __init__(self, config: zenoh.Config, src: str, keyring: KeyRing | None = None):
         self.src = src
+        self.keyring = keyring
         self.session = zenoh.open(config)
         self._decl: list = []
         self.rejected: dict[str, int] = {}
+        self.reasons: dict[str, int] = {}
         self.last_reject: dict[str, str] = {}
         self._lock = threading.Lock()
+        self._replay = ReplayGuard()
 
     def publisher(self, key: str) -> Publisher:
         pub = Publisher(self, key)
         self._decl.append(pub)
         return pub
 
-    def subscribe(self, key: str, expect: type[Message] | None, handler: Callable[[Decoded], None]):
+    def subscribe(self, key: str, expect: type[Message] | None, handler: Callable[[Decoded], None],
+                  allow: Allow | None = None):
+        """``allow(src, msg)``: may this sender publish this message here (checked with or without keys;
+        only authenticated senders are known to be who they say)."""
         decoder = Decoder(expect=expect)
+        keyring = self.keyring
+
+        def reject(reason: str, detail: str) -> None:
+            with self._lock:
+                self.rejected[key] = self.rejected.get(key, 0) + 1
+                self.reasons[reason] = self.reasons.get(reason, 0) + 1
+                self.last_reject[key] = f"{reason}: {detail}"
 
         def on_sample(sample: zenoh.Sample) -> None:
-            d = decoder.decode(sample.payload.to_bytes())
-            if d is None:
-                with self._lock:
-                    self.rejected[key] = self.rejected.get(key, 0) + 1
-                    self.last_reject[key] = decoder.last_error or "undecodable"
+            raw = sample.payload.to_bytes()
+            env = raw if keyring is None else split(raw)
+            if env is None:
+                reject("unauthenticated", f"{len(raw)} bytes without a tag")
                 return
+            d = decoder.decode(env)
+            if d is None:
+                reject("malformed", decoder.last_error or "undecodable")
+                return
+            if keyring is not None:
+                why = keyring.verify(raw, d.src)
+                if why is not None:
+                    reject(why, f"{d.type} from {d.src!r}")
+                    return
+            if allow is not None and not allow(d.src, d.msg):
+                reject("not_allowed", f"{d.type} from {d.src!r}")
+                return
+            if keyring is not None:
+                with self._lock:
+                    fresh = self._replay.fresh(str(sample.key_expr), d.src, d.seq)
+                if not fresh:
+                    reject("replay", f"{d.type} from {d.src!r} seq {d.seq}")
+                    return
             try:
                 handler(d)
             except Exception as exc:  # a handler bug must not kill the zenoh callback thread
-                with self._lock:
-                    self.rejected[key] = self.rejected.get(key, 0) + 1
-                    self.last_reject[key] = f"handler error: {exc!r}"
+                reject("handler_error", repr(exc))
 
         sub = self.session.declare_subscriber(key, on_sample)
         self._decl.append(sub)

@@ -219,8 +219,21 @@ class Observer:
 def test_malformed_messages_to_world_and_agents_are_counted_and_the_run_completes(tmp_path):
     run = ByHand(tmp_path, SHORT)
     obs = Observer(run, "fuzzer")
+    heard, cond = set(), threading.Condition()
+
+    def on_peer(d: Decoded) -> None:
+        with cond:
+            heard.add(d.msg.robot_id)
+            cond.notify_all()
+
+    obs.bus.subscribe(run.keys.peer_all, PeerObservation, on_peer)
     try:
         obs.wait_tick(20, 60)
+        # the junk must reach every agent: wait for a message from each of them (in peer mode that
+        # proves a direct link, hence a route for our puts), and for their liveliness tokens here
+        with cond:
+            assert cond.wait_for(lambda: heard >= {0, 1, 2}, 60), f"heard only {sorted(heard)}"
+        assert obs.bus.liveliness(run.keys.alive_all).wait_for([run.keys.alive_agent(k) for k in range(3)], 60)
         junk = [b"", b"\xff\x00garbage", b"\x93\x01\x02\x03", b'\x85\xa4type\xa4scan\xa1v\x05\xa3src\xa1x\xa3seq\x00\xa4body\x80']
         for key in (run.keys.scan(0), run.keys.speed(1), run.keys.peer(2), run.keys.cmd(0), run.keys.control):
             for j in junk:

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.auth import Senders
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
@@ -91,8 +92,8 @@ class WorldNode:
         self.clock_pub = bus.publisher(self.keys.clock)
         self.truth_pub = bus.publisher(self.keys.truth)
         self.live = bus.liveliness(self.keys.alive_agents)
-        bus.subscribe(self.keys.cmd_all, ForceCommand, self._on_cmd)
-        bus.subscribe(self.keys.control, RunControl, self._on_control)
+        bus.subscribe(self.keys.cmd_all, ForceCommand, self._on_cmd, Senders.robot_agent())
+        bus.subscribe(self.keys.control, RunControl, self._on_control, Senders.only("launcher"))
         bus.token(self.keys.alive_world)
         self.events = open(self.out / "events.jsonl", "w", encoding="utf-8")
         self._n_collisions_logged = 0
@@ -283,7 +284,8 @@ class WorldNode:
                         self.sim.step_substeps(1)
                 self.log_collisions()
         wall_s = (time.monotonic_ns() - wall0) / 1e9
-        info = {"rejected_messages": self.bus.rejected_total(), "rejected_last": self.bus.last_reject,
+        info = {"rejected_messages": self.bus.rejected_total(), "rejected_by_reason": dict(self.bus.reasons),
+                "authenticated": self.bus.keyring is not None, "rejected_last": self.bus.last_reject,
                 "sim_s": self.sim.t_s, "wall_s": wall_s, "mode": self.mode, "seed": self.sc.run.seed,
                 "collisions": len(self.sim.collisions), "min_robot_robot_m": self.sim.min_robot_robot_m,
                 "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
@@ -301,9 +303,9 @@ class WorldNode:
 
 
 def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | None = None,
-              autostart: bool = False) -> int:
+              autostart: bool = False, keyring=None) -> int:
     import signal
-    bus = Bus(config, "world")
+    bus = Bus(config, "world", keyring)
     node = None
     try:
         node = WorldNode(sc, run_id, out_dir, bus, clock)
