@@ -36,6 +36,8 @@ NOISE_SLOPE_STD = 0.01  # with range noise σ the window is widened until the sl
 MAX_TURN_RAD = 0.35      # the window is shrunk so that the tangent turns at most this much over a half-window
 JUMP_FACTOR = 8.0        # consecutive boundary hits further apart than this × (range × increment) are not contiguous
 MIN_POINTS = 5           # fewer usable boundary points than this → no fix
+OCCLUSION_GUARD_FRACTION = 0.35  # a fix is occluded when its run is cut within this fraction of the half-window
+OCCLUSION_GUARD_RAYS = 3.5       # ... or within this many ray spacings
 CENTRE_STEP_TOL_M = 1e-12  # the centre fits stop at a step this small (quadratic convergence: exact to round-off)
 # Model-error floors of the fit's variances (noise-free errors measured on the 10 × 5 ellipse, ×2):
 FIT_FLOOR_DISTANCE_M = 5e-5
@@ -216,8 +218,8 @@ class BoundaryFix:
       radius R); a concave stretch (bay) has κ > 0. With this sign the paper's "1 ± |κ| d" is
       ``1 − κ d`` (PAPER-NOTES.md).
     * ``occluded``: the boundary is hidden (by a robot, a no-return ray, or a depth jump) next to the
-      discrete minimum or inside the fit window on either side: the fix may be biased, and the true
-      closest point may lie in the hidden part.
+      fix: within ``OCCLUSION_GUARD_FRACTION`` of the fit's half-window or ``OCCLUSION_GUARD_RAYS`` ray
+      spacings on either side. The true closest point may then lie in the hidden part.
     * ``n_points``: boundary points in the final fit.
     * ``ray_index``: index of the discrete minimum ray ``α_min`` of eq. (2).
     * ``var_distance_m2``, ``var_normal_rad2``, ``var_curvature_1_m2``: the fit's variances of the
@@ -491,7 +493,10 @@ def closest_boundary_point(
     ex = np.array([normal[1], -normal[0]])
     x_run = (run_pts - point) @ ex
     x_lo_end, x_hi_end = x_run[0], x_run[-1]
-    occluded = (blocked_lo and abs(x_lo_end) < half) or (blocked_hi and abs(x_hi_end) < half)
+    # a cut far out in a noise-widened window only thins one side of the fit; near the fix it may hide
+    # the true closest point
+    guard = max(OCCLUSION_GUARD_FRACTION * half, OCCLUSION_GUARD_RAYS * spacing[m0])
+    occluded = (blocked_lo and abs(x_lo_end) < guard) or (blocked_hi and abs(x_hi_end) < guard)
     distance = float(np.hypot(*(q - point)))
     var_r = range_noise_m**2
     return BoundaryFix(
