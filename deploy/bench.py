@@ -58,6 +58,7 @@ def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
     from agent.fusion import FrameMeasurement
     from deploy.cli import load_scenario_file
     from deploy.inprocess import core_config
+    from protocol.auth import KeyRing
     from protocol.codec import Decoder, encode
     from protocol.messages import PeerObservation, Scan
 
@@ -77,6 +78,11 @@ def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
     rows.append(("codec: build + encode + decode a peer message",
                  *_time(lambda: pdec.decode(encode(PeerObservation(robot_id=1, tick=warm, t_us=0,
                                                                    **dataclasses.asdict(msgs[warm][1])), "a", 0)), n)))
+    keyring = KeyRing("agent/1", b"k" * 32, {"agent/1": b"k" * 32})
+    env = encode(PeerObservation(robot_id=1, tick=warm, t_us=0, **dataclasses.asdict(msgs[warm][1])), "agent/1", 0)
+    tagged = keyring.sign(env)
+    rows.append(("auth: tag a peer message (HMAC-SHA256)", *_time(lambda: keyring.sign(env), n)))
+    rows.append(("auth: check a peer message's tag", *_time(lambda: keyring.verify(tagged, "agent/1"), n)))
     core = AgentCore(core_config(sc, 0))
     rows.append(("agent: perception + frame measurement (perceive)",
                  *_time(lambda: core.perceive(0, t_us, r, lab, a0, inc, 1.0), n)))
@@ -127,16 +133,43 @@ def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
     return rows
 
 
+def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
+    """The lockstep run with and without message authentication, alternated (side by side in one
+    session: the machine's load drifts): (label, wall s) per run."""
+    import json
+    import tempfile
+    from deploy.cli import load_scenario_file
+    from deploy.launcher import launch
+    sc = load_scenario_file(scenario)
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(pairs):
+            for auth in (True, False):
+                res = launch(sc, Path(tmp) / f"run{i}-{auth}", progress=False, auth=auth)
+                summary = json.loads((res.run_dir / "summary.json").read_text())
+                out.append(("auth" if auth else "no auth", float(summary["wall_s"])))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.bench", description=__doc__.splitlines()[0])
     root = Path(__file__).resolve().parent / "scenarios"
     ap.add_argument("scenarios", nargs="*", type=Path, default=[root / "paper.toml", root / "ring10.toml"])
     ap.add_argument("-n", type=int, default=200, help="calls per stage")
+    ap.add_argument("--auth-runs", type=int, default=0, metavar="PAIRS",
+                    help="also run the first scenario in lockstep PAIRS times with and without authentication")
     args = ap.parse_args(argv)
     for path in args.scenarios:
         print(f"\n{path.name}  (median / p90 µs per call; tick budget 20000 µs)")
         for name, med, p90 in bench(path, args.n):
             print(f"  {name:55s} {med:9.1f} {p90:9.1f}")
+    if args.auth_runs:
+        runs = auth_runs(args.scenarios[0], args.auth_runs)
+        for label, wall in runs:
+            print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s")
+        a = [w for lab, w in runs if lab == "auth"]
+        b = [w for lab, w in runs if lab == "no auth"]
+        print(f"  authentication cost: {100 * (sum(a) / sum(b) - 1):+.1f} % of the lockstep wall time")
     return 0
 
 

@@ -121,3 +121,11 @@ def test_keys_are_private_and_a_foreign_key_is_refused(tmp_path):
     assert ring.verify(ring.sign(env), "agent/1") is None
     assert ring.verify(other.sign(env), "agent/1") == "bad_mac"
     assert ring.verify(ring.sign(env), "agent/9") == "unknown_sender"
+
+
+def test_the_acl_example_opens_a_router():
+    """deploy/zenoh/acl-example.json5 is a config Zenoh accepts (its access_control block included)."""
+    conf = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / "acl-example.json5"))
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    with zenoh.open(conf):
+        pass
