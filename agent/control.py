@@ -18,23 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.formation import FormationState
+from protocol.scenario import GainsConfig as Gains  # noqa: F401  (declared once: the scenario's [gains])
 from agent.shape import TWO_PI, ShapeGeometry, body_positions, is_angle, jacobian, size, unprotected_pairs
 
 MIN_DENOM = 0.05  # floor on 1 − κ n (only reached far inside a concave bend)
-
-
-@dataclass(frozen=True)
-class Gains:
-    """k1 speed (1/s), k2 steering (1/m), k3 damping (1/s), k_w boundary barrier, k_s shape potential,
-    k_pair added pair barriers (N ≥ 4). Defaults: the values tuned for the paper's plan at 50 Hz
-    (README, "Gains"); the scenario's [gains] table has the same defaults."""
-
-    k1: float = 2.0
-    k2: float = 8.0
-    k3: float = 3.0
-    k_w: float = 3.0
-    k_s: float = 3.0
-    k_pair: float = 1.0
 
 
 @dataclass(frozen=True)

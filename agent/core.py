@@ -31,6 +31,7 @@ from agent.estimator import EstimatorConfig, FormationEstimator, Observation
 from agent.formation import predict_state, tangent_axes
 from agent.fusion import FilterConfig, FormationFilter, FrameMeasurement, FusedEstimate
 from agent.perception import LABEL_BOUNDARY, closest_boundary_point
+from protocol.scenario import segment_index
 
 CENTRE_FLOOR_M = 2e-5   # model-error floor of a fitted robot centre (noise-free error ≈ 1e-13 m)
 
@@ -51,10 +52,7 @@ class CoreConfig:
     accel_sigma_m_s2: float = 0.15
 
     def target_at(self, t_s: float) -> tuple[int, Target]:
-        idx = 0
-        for i, (ts, _, _) in enumerate(self.plan):
-            if ts <= t_s + 1e-9:
-                idx = i
+        idx = segment_index([ts for ts, _, _ in self.plan], t_s)
         _, s0, d0 = self.plan[idx]
         return idx, Target(np.asarray(s0, dtype=float), float(d0))
 

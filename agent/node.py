@@ -75,7 +75,7 @@ class AgentParams:
     link_delay_s: float = 0.0
     link_jitter_s: float = 0.0
     link_loss: float = 0.0
-    seed: int = 0
+    link_seed: int = 0                  # the link model's seed (derived from the run seed, not it)
     max_force_n: float = 50.0           # actuator saturation (norm), N
     diff_order: int = 2
     range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
@@ -106,13 +106,6 @@ class AgentParams:
         except TypeError as exc:
             raise ValueError(f"agent parameters: {exc}") from None
 
-    def target_at(self, t_s: float) -> tuple[int, Target]:
-        idx = 0
-        for i, (ts, _, _) in enumerate(self.plan):
-            if ts <= t_s + 1e-9:
-                idx = i
-        _, s0, d0 = self.plan[idx]
-        return idx, Target(np.asarray(s0, dtype=float), float(d0))
 
 
 class Firmware:
@@ -132,7 +125,7 @@ class Firmware:
         self.sched = Scheduler(task_table(p.sensor_hz, p.estimator_hz, p.peer_hz, p.control_hz, p.telemetry_hz), {
             "sensor": self._task_sensor, "estimator": self._task_estimator, "peer": self._task_peer,
             "control": self._task_control, "telemetry": self._task_telemetry})
-        self.link = LinkReceiver(LinkModel(p.link_delay_s, p.link_jitter_s, p.link_loss, p.seed), self.me,
+        self.link = LinkReceiver(LinkModel(p.link_delay_s, p.link_jitter_s, p.link_loss, p.link_seed), self.me,
                                  clock=p.clock, tick_hz=p.tick_hz)
         self._link_lock = threading.Lock()
         self.heard: dict[int, int] = {}          # peer → newest tick seen arriving (before the link model)
@@ -254,7 +247,7 @@ class Firmware:
         est = self.est
         if res.forces_o is None or est is None or est.state is None:
             return
-        seg, target = self.p.target_at(now_us * 1e-6)
+        seg, target = self.core.cfg.target_at(now_us * 1e-6)
         v = lyapunov(est.state, target, self.p.gains)
         if self._v_prev is not None and self._v_prev[0] == seg and v > self._v_prev[1] + 1e-3 * max(1.0, abs(v)):
             self.counters["lyapunov_increase"] += 1

@@ -56,7 +56,7 @@ def _record_messages(sc, ticks: int):
 def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
     from agent.core import AgentCore
     from agent.fusion import FrameMeasurement
-    from deploy.cli import load_scenario_file
+    from deploy.params import load_scenario_file
     from deploy.inprocess import core_config
     from protocol.auth import KeyRing
     from protocol.codec import Decoder, encode
@@ -138,7 +138,7 @@ def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
     session: the machine's load drifts): (label, wall s) per run."""
     import json
     import tempfile
-    from deploy.cli import load_scenario_file
+    from deploy.params import load_scenario_file
     from deploy.launcher import launch
     sc = load_scenario_file(scenario)
     out = []

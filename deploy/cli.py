@@ -11,17 +11,15 @@ Invalid scenarios and flags get a one-line error naming the problem and exit sta
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
-import tomllib
 from pathlib import Path
 
-from protocol.scenario import Scenario, ScenarioError, parse_scenario
+from deploy.params import PAPER_SCENARIO, agent_params, load_scenario_file  # noqa: F401 (re-exported)
+from protocol.scenario import ScenarioError
 from protocol.zenoh_config import add_cli_arguments, config_from_args
 
-PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"
 
 
 class UsageError(Exception):
@@ -33,68 +31,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):  # noqa: D401 - argparse API
         raise UsageError(f"{self.prog}: {message}")
-
-
-def _apply_override(data: dict, assignment: str) -> None:
-    if "=" not in assignment:
-        raise UsageError(f"--set {assignment!r}: expected section.key=value")
-    path, raw = assignment.split("=", 1)
-    parts = path.strip().split(".")
-    if len(parts) != 2 or not all(parts):
-        raise UsageError(f"--set {assignment!r}: the key must be section.key, e.g. link.delay_s")
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw  # a bare word: a string such as realtime
-    data.setdefault(parts[0], {})
-    if not isinstance(data[parts[0]], dict):
-        raise UsageError(f"--set {assignment!r}: {parts[0]} is not a table")
-    data[parts[0]][parts[1]] = value
-
-
-def load_scenario_file(path: Path, overrides: list[str] = ()) -> Scenario:
-    """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, validate."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror})") from None
-    try:
-        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ScenarioError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {exc}") from None
-    for o in overrides:
-        _apply_override(data, o)
-    sc = parse_scenario(data)
-    check_plan_feasible(sc)
-    return sc
-
-
-def check_plan_feasible(sc: Scenario) -> None:
-    """Theorem 4.1 needs Z(s⁰) < d⁰ for every plan segment."""
-    from agent.shape import size
-    import numpy as np
-    for i, seg in enumerate(sc.plan):
-        z = size(np.asarray(seg.s, dtype=float))
-        if not z < seg.dc_m:
-            raise ScenarioError(f"plan[{i}].dc_m: must exceed the formation size Z(s) = {z:.3f} m, got {seg.dc_m}")
-
-
-def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
-    """The firmware's parameters: formation-level only — no lab-frame position, heading or obstacle."""
-    from agent.control import Gains
-    from agent.node import AgentParams
-    if not 0 <= robot_id < sc.n_robots:
-        raise ScenarioError(f"--id: must be in 0..{sc.n_robots - 1}, got {robot_id}")
-    g, a = sc.gains, sc.agent
-    return AgentParams(
-        run_id=run_id, robot_id=robot_id, n_robots=sc.n_robots, radius_m=sc.robots.radius_m,
-        direction=1 if sc.run.direction == "ccw" else -1, clock=clock, tick_hz=sc.physics.tick_hz,
-        sensor_hz=sc.sensor.scan_hz, estimator_hz=a.estimator_hz, peer_hz=a.peer_hz, control_hz=a.control_hz,
-        telemetry_hz=a.telemetry_hz, diff_window=a.diff_window, peer_timeout_s=a.peer_timeout_s,
-        scan_timeout_s=a.scan_timeout_s, gains=Gains(g.k1, g.k2, g.k3, g.k_w, g.k_s, g.k_pair),
-        plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
-        link_delay_s=sc.link.delay_s, link_jitter_s=sc.link.jitter_s, link_loss=sc.link.loss, seed=sc.run.seed,
-        range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s, diff_order=a.diff_order)
 
 
 def _logging(name: str) -> None:

@@ -143,7 +143,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         try:
             if not live.wait_for([keys.alive_world], WORLD_UP_TIMEOUT_S):
                 raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
-            from deploy.cli import agent_params
+            from deploy.params import agent_params
             for k in range(sc.n_robots):
                 # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
                 params = run_dir / f"agent-{k}.params.json"

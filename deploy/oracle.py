@@ -7,8 +7,9 @@ COM (exact curve, not the physics polyline), its outward normal and curvature, t
 ``tests.closed_loop.exact_state``.
 
 Plan timing: segment k is in force on [t_start_k, t_start_{k+1}); a sample whose time is within
-``T_EPS_S`` of a start already belongs to the new segment (recorded times are float and may read
-7.9999999999 for tick 400 at 50 Hz).
+``protocol.scenario.SEGMENT_TIME_TOL_S`` of a start already belongs to the new segment (recorded
+times are float and may read 7.9999999999 for tick 400 at 50 Hz): ``protocol.scenario.segment_indices``,
+the rule the firmware uses too.
 """
 from __future__ import annotations
 
@@ -19,9 +20,10 @@ import numpy as np
 from agent.control import Gains, Target, lyapunov
 from agent.formation import FormationState, state_from_frame, tangent_axes
 from agent.shape import n_shape, shape_from_positions, size
+from protocol.scenario import segment_indices as plan_segment_indices
 from world.geometry import Obstacle
+from world.node import obstacle_from_scenario  # noqa: F401  (the world's: one definition of the scene)
 
-T_EPS_S = 1e-9
 """Tolerance (s) when assigning a sample time to a plan segment."""
 
 _DIRECTIONS = {"ccw": 1, "cw": -1}
@@ -40,22 +42,9 @@ def direction_sign(direction) -> int:
     return d
 
 
-def obstacle_from_scenario(sc) -> Obstacle:
-    """The scenario's ``[obstacle]`` as a lab-frame :class:`world.geometry.Obstacle`."""
-    o = sc.obstacle
-    if o.kind == "ellipse":
-        return Obstacle.ellipse(o.center_m, o.semi_axes_m, o.rotation_rad, segments=o.segments)
-    if o.kind == "curve":
-        return Obstacle.curve(o.points_m, segments=o.segments)
-    if o.kind == "polygon":
-        return Obstacle.polygon(o.points_m)
-    raise ValueError(f"obstacle.kind: unknown kind {o.kind!r}")
-
-
 def gains_from_scenario(sc) -> Gains:
-    """``agent.control.Gains`` from the scenario's ``[gains]`` (fields matched by name)."""
-    names = {f.name for f in fields(Gains)}
-    return Gains(**{k: float(getattr(sc.gains, k)) for k in names if hasattr(sc.gains, k)})
+    """The law's gains: the scenario's ``[gains]`` (one class, ``protocol.scenario.GainsConfig``)."""
+    return sc.gains
 
 
 def targets_from_scenario(sc) -> list[Target]:
@@ -66,9 +55,7 @@ def targets_from_scenario(sc) -> list[Target]:
 def segment_indices(t, sc) -> np.ndarray:
     """Index (T,) of the plan segment in force at each time of ``t`` (s); times before the first
     start belong to segment 0."""
-    starts = np.array([seg.t_start_s for seg in sc.plan], dtype=float)
-    k = np.searchsorted(starts, np.asarray(t, dtype=float) + T_EPS_S, side="right") - 1
-    return np.clip(k, 0, len(starts) - 1)
+    return plan_segment_indices([seg.t_start_s for seg in sc.plan], t)
 
 
 def truth_state(obstacle: Obstacle, positions, velocities, direction) -> FormationState:

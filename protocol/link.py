@@ -59,6 +59,13 @@ class LinkModel:
         a, b = _U.unpack(h)
         return a / _TWO64, b / _TWO64
 
+    @staticmethod
+    def derive_seed(run_seed: int) -> int:
+        """The link model's own seed, derived from the run seed (BLAKE2b, 63 bits): the agents get this,
+        never the run seed, from which the world draws lab-frame quantities (sensor headings)."""
+        h = hashlib.blake2b(struct.pack("<q", run_seed), digest_size=8, person=b"shoreline-lseed").digest()
+        return int.from_bytes(h, "little") >> 1
+
     def fate(self, src: int, dst: int, seq: int) -> tuple[bool, float]:
         """(lost, delay_s) of message ``seq`` from agent ``src`` to agent ``dst``.
 

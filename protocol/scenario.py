@@ -20,7 +20,7 @@ import math
 import tomllib
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -51,6 +51,37 @@ MAX_ROBOTS = 128
 DEFAULT_LAST_SEGMENT_S = 4.0
 """Length of the last plan segment when ``run.duration_s`` is not given (the paper's 26-30 s)."""
 TWO_PI = 2.0 * math.pi
+
+
+SEGMENT_TIME_TOL_S = 1e-9
+"""Plan switches are taken this early: tick times are sums and products of floats."""
+
+
+def segment_indices(starts: Sequence[float], t_s) -> np.ndarray:
+    """Index of the plan segment in force at each time of ``t_s`` (s, array): the last segment whose
+    start is ≤ t (with ``SEGMENT_TIME_TOL_S``); times before the first start belong to segment 0.
+    The one definition of "which segment is active", used by the firmware, the oracles and the plots."""
+    k = np.searchsorted(np.asarray(starts, dtype=float), np.asarray(t_s, dtype=float) + SEGMENT_TIME_TOL_S,
+                        side="right") - 1
+    return np.clip(k, 0, len(starts) - 1)
+
+
+def segment_index(starts: Sequence[float], t_s: float) -> int:
+    """:func:`segment_indices` of one time."""
+    return int(segment_indices(starts, t_s))
+
+
+def formation_size(s: Sequence[float]) -> float:
+    """Z(s) = √Σ|r_j − r_c|² of the fan shape variables (Table II's "Size"; equal to
+    ``agent.shape.size``, tested): what a plan's d⁰ must exceed (Theorem 4.1)."""
+    s = np.asarray(s, dtype=float)
+    n = (s.size + 3) // 2
+    r = np.zeros((n, 2))
+    r[1, 0] = s[0]
+    for k in range(2, n):
+        d, a = s[2 * k - 3], s[2 * k - 2]
+        r[k] = d * np.cos(a), d * np.sin(a)
+    return float(np.sqrt(np.sum((r - r.mean(axis=0)) ** 2)))
 
 
 class ScenarioError(ValueError):
@@ -223,13 +254,7 @@ class Scenario:
 
     def segment_index_at(self, t_s: float) -> int:
         """Index of the plan segment in force at time ``t_s`` (the first one before 0)."""
-        idx = 0
-        for i, seg in enumerate(self.plan):
-            if seg.t_start_s <= t_s:
-                idx = i
-            else:
-                break
-        return idx
+        return segment_index([seg.t_start_s for seg in self.plan], t_s)
 
     def segment_at(self, t_s: float) -> Segment:
         """The plan segment in force at time ``t_s`` (segments hold until the next one starts)."""
@@ -561,7 +586,11 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
             else:
                 s.append(_check_float(f"plan[{i}].s[{j}]", x, gt=0.0, lt=TWO_PI, what="a shape angle",
                                         range_text="in (0, 2π) rad"))
-        plan.append(Segment(t0, tuple(s), st.float("dc_m", gt=0.0)))
+        dc = st.float("dc_m", gt=0.0)
+        z = formation_size(s)
+        if not z < dc:
+            raise ScenarioError(f"plan[{i}].dc_m: must exceed the formation size Z(s) = {z:.3f} m, got {dc}")
+        plan.append(Segment(t0, tuple(s), dc))
     if duration_s is not None and duration_s <= plan[-1].t_start_s:
         raise ScenarioError(
             f"run.duration_s: must be > the last plan segment's t_start_s = {plan[-1].t_start_s:g}, got {duration_s:g}")

@@ -11,6 +11,7 @@ import numpy as np
 
 from agent.control import Gains, Target, control_law, lyapunov
 from agent.formation import FormationState, state_from_frame, tangent_axes
+from protocol.scenario import segment_index
 
 
 class Ellipse:
@@ -75,7 +76,7 @@ def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, rec
     starts = [p[0] for p in plan]
 
     def target_at(t):
-        k = int(np.searchsorted(starts, t + 1e-9, side="right")) - 1
+        k = segment_index(starts, t)
         return Target(np.asarray(plan[k][1], float), float(plan[k][2]))
 
     def accel(r, v, tgt):

@@ -55,7 +55,7 @@ class _RecordingBus:
         self.liveliness_keys: list[str] = []
         self.src = "agent/test"
 
-    def subscribe(self, key, expect, handler):
+    def subscribe(self, key, expect, handler, allow=None):
         self.subscribed.append(key)
 
     def liveliness(self, key):
@@ -95,10 +95,10 @@ def test_firmware_subscribes_only_to_its_sensors_peers_and_run_control():
             assert not zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(keys.scan(other))), key
 
 
-def test_gain_defaults_of_the_law_and_of_the_scenario_schema_agree():
+def test_the_law_takes_the_scenario_schema_gains_declared_once():
     from agent.control import Gains
     from protocol.scenario import GainsConfig
-    assert dataclasses.asdict(Gains()) == dataclasses.asdict(GainsConfig())
+    assert Gains is GainsConfig and dataclasses.asdict(Gains())["k2"] == 8.0
 
 
 def test_agent_parameter_file_round_trips_and_names_a_bad_field():
@@ -107,7 +107,7 @@ def test_agent_parameter_file_round_trips_and_names_a_bad_field():
     p = agent_params(load_scenario_file(PAPER_SCENARIO), 2, "arch", "lockstep")
     text = p.to_json()
     assert AgentParams.from_json(text) == p
-    for word in ("position", "velocit", "heading", "semi_axes", "center_m"):
+    for word in ("position", "velocit", "heading", "semi_axes", "center_m", '"seed"'):
         assert word not in text, word
     with pytest.raises(ValueError, match="unknown field 'positions_m'"):
         AgentParams.from_json(text[:-2] + ', "positions_m": [[0, 0]]}')
@@ -116,3 +116,17 @@ def test_agent_parameter_file_round_trips_and_names_a_bad_field():
         d = json.loads(text)
         del d["gains"]
         AgentParams.from_json(json.dumps(d))
+
+
+def test_the_firmware_never_gets_the_run_seed_that_draws_the_lab_frame_headings():
+    """Sensor headings left out of a scenario are drawn from run.seed: an agent holding it could
+    recompute its own lab heading. It gets the link model's derived seed instead."""
+    import json
+    from deploy.cli import PAPER_SCENARIO, agent_params, load_scenario_file
+    from protocol.link import LinkModel
+    for seed in (7, 8, 123456789):
+        sc = load_scenario_file(PAPER_SCENARIO, [f"run.seed={seed}"])
+        d = json.loads(agent_params(sc, 0, "arch", "lockstep").to_json())
+        values = [v for v in d.values() if isinstance(v, int) and not isinstance(v, bool)]
+        assert seed not in values or seed in (d["robot_id"], d["n_robots"]), d
+        assert d["link_seed"] == LinkModel.derive_seed(seed) != seed

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.cli import load_scenario_file
+from deploy.params import load_scenario_file
 from deploy.inprocess import run_inprocess
 from deploy.summary import summarize_arrays
 

@@ -239,7 +239,7 @@ def test_invalid_field_raises_one_line_error_naming_it(path, value, words):
 
 def test_duration_not_after_last_segment_start_raises():
     d = minimal()
-    d["plan"].append({"t_start_s": 8.0, "s": [1.0, 1.0, PI3], "dc_m": 1.0})
+    d["plan"].append({"t_start_s": 8.0, "s": [1.0, 1.0, PI3], "dc_m": 1.5})
     d["run"] = {"duration_s": 8.0}
     with pytest.raises(ScenarioError, match=r"run.duration_s: must be > the last plan segment's t_start_s = 8"):
         parse_scenario(d)
@@ -247,8 +247,8 @@ def test_duration_not_after_last_segment_start_raises():
 
 def test_unsorted_plan_raises_naming_the_segment():
     d = minimal()
-    d["plan"] += [{"t_start_s": 8.0, "s": [1.0, 1.0, PI3], "dc_m": 1.0},
-                  {"t_start_s": 8.0, "s": [1.0, 1.0, PI3], "dc_m": 1.0}]
+    d["plan"] += [{"t_start_s": 8.0, "s": [1.0, 1.0, PI3], "dc_m": 1.5},
+                  {"t_start_s": 8.0, "s": [1.0, 1.0, PI3], "dc_m": 1.5}]
     with pytest.raises(ScenarioError, match=r"plan\[2\].t_start_s: segments must be sorted"):
         parse_scenario(d)
 
@@ -300,3 +300,23 @@ def test_scenario_is_frozen():
     sc = load_scenario(PAPER)
     with pytest.raises(AttributeError):
         sc.run.seed = 3
+
+
+def test_a_plan_with_z_not_below_dc_is_rejected_by_the_schema_itself():
+    """Theorem 4.1 needs Z(s⁰) < d⁰: checked in parse_scenario, so every entry point gets it."""
+    d = minimal()
+    d["plan"][0]["s"] = [2.0, 2.0, PI3]       # Z = 2
+    d["plan"][0]["dc_m"] = 1.9
+    with pytest.raises(ScenarioError, match=r"plan\[0\].dc_m: must exceed the formation size Z\(s\) = 2.000 m"):
+        parse_scenario(d)
+
+
+def test_the_schema_formation_size_is_the_shape_theory_size():
+    from agent.shape import size
+    from protocol.scenario import formation_size
+    rng = np.random.default_rng(0)
+    for n in (3, 4, 6, 10):
+        for _ in range(20):
+            s = rng.uniform(0.3, 3.0, 2 * n - 3)
+            s[2::2] = rng.uniform(0.1, 6.2, n - 2)
+            assert formation_size(s) == pytest.approx(size(s), rel=1e-12)

@@ -1,0 +1,63 @@
+"""Scenario files in, firmware parameters out: shared by the command line, the launcher and the studies
+(kept apart from ``deploy.cli`` so that the launcher does not import the command line)."""
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+from protocol.link import LinkModel
+from protocol.scenario import Scenario, ScenarioError, parse_scenario
+
+PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"
+
+
+def apply_override(data: dict, assignment: str) -> None:
+    """``section.key=value`` (a TOML value, or a bare word as a string) into the raw scenario table."""
+    if "=" not in assignment:
+        raise ScenarioError(f"--set {assignment!r}: expected section.key=value")
+    path, raw = assignment.split("=", 1)
+    parts = path.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ScenarioError(f"--set {assignment!r}: the key must be section.key, e.g. link.delay_s")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word: a string such as realtime
+    data.setdefault(parts[0], {})
+    if not isinstance(data[parts[0]], dict):
+        raise ScenarioError(f"--set {assignment!r}: {parts[0]} is not a table")
+    data[parts[0]][parts[1]] = value
+
+
+def load_scenario_file(path: Path, overrides: list[str] = ()) -> Scenario:
+    """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, validate."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror})") from None
+    try:
+        data = json.loads(text) if Path(path).suffix == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ScenarioError(f"{path}: not valid {'JSON' if Path(path).suffix == '.json' else 'TOML'}: {exc}") from None
+    for o in overrides:
+        apply_override(data, o)
+    return parse_scenario(data)
+
+
+def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
+    """The firmware's parameters: formation-level only — no lab-frame position, heading or obstacle."""
+    from agent.node import AgentParams
+    if not 0 <= robot_id < sc.n_robots:
+        raise ScenarioError(f"--id: must be in 0..{sc.n_robots - 1}, got {robot_id}")
+    g, a = sc.gains, sc.agent
+    return AgentParams(
+        run_id=run_id, robot_id=robot_id, n_robots=sc.n_robots, radius_m=sc.robots.radius_m,
+        direction=1 if sc.run.direction == "ccw" else -1, clock=clock, tick_hz=sc.physics.tick_hz,
+        sensor_hz=sc.sensor.scan_hz, estimator_hz=a.estimator_hz, peer_hz=a.peer_hz, control_hz=a.control_hz,
+        telemetry_hz=a.telemetry_hz, diff_window=a.diff_window, peer_timeout_s=a.peer_timeout_s,
+        scan_timeout_s=a.scan_timeout_s, gains=g,
+        plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
+        link_delay_s=sc.link.delay_s, link_jitter_s=sc.link.jitter_s, link_loss=sc.link.loss,
+        link_seed=LinkModel.derive_seed(sc.run.seed),
+        range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s, diff_order=a.diff_order)
