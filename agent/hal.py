@@ -20,9 +20,30 @@ from protocol.messages import ForceCommand, Scan, Speed
 
 
 class RobotHAL(Protocol):
-    def latest_scan(self) -> Scan | None: ...
-    def latest_speed(self) -> Speed | None: ...
-    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> None: ...
+    """Everything the firmware asks of a robot's drivers (``agent.node.Firmware`` uses nothing else).
+
+    Time: the speedometer's reading of world tick k carries the clock (tick, t_us): PTP-synchronised
+    on a real robot, the world's timestamps in the emulator."""
+
+    def latest_scan(self) -> Scan | None:
+        """The newest 360° scan (sensor frame), or None before the first."""
+        ...
+
+    def latest_speed(self) -> Speed | None:
+        """The newest speedometer reading (|v| only), or None before the first."""
+        ...
+
+    def wait_speed_after(self, tick: int, timeout_s: float) -> Speed | None:
+        """Block until a reading newer than ``tick`` arrives (the tick's start); None on timeout."""
+        ...
+
+    def wait_scan(self, tick: int, timeout_s: float) -> bool:
+        """Block until the scan of ``tick`` (announced by its Speed) has arrived; False on timeout."""
+        ...
+
+    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> None:
+        """Command the motors: a force in the body frame (N), held until the next command."""
+        ...
 
 
 class EmulatorHAL:

@@ -73,6 +73,10 @@ def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
     t_us, (r, lab, a0, inc) = scans[0]
     msg = Scan(0, 0, t_us, a0, inc, sc.sensor.max_range_m, r, lab)
     dec = Decoder(expect=Scan)
+    from world.node import obstacle_from_scenario
+    obstacle = obstacle_from_scenario(sc)
+    pts = np.random.default_rng(4).uniform(-15, 15, size=(1500 * (N + 1), 2))
+    rows.append((f"oracle: distances of {len(pts)} points (30 s of truth)", *_time(lambda: obstacle.distances(pts), 3)))
     rows.append(("codec: encode + decode a scan", *_time(lambda: dec.decode(encode(msg, "w", 0)), n)))
     pdec = Decoder(expect=PeerObservation)
     rows.append(("codec: build + encode + decode a peer message",

@@ -130,3 +130,16 @@ def test_the_firmware_never_gets_the_run_seed_that_draws_the_lab_frame_headings(
         values = [v for v in d.values() if isinstance(v, int) and not isinstance(v, bool)]
         assert seed not in values or seed in (d["robot_id"], d["n_robots"]), d
         assert d["link_seed"] == LinkModel.derive_seed(seed) != seed
+
+
+def test_the_firmware_uses_only_what_the_hal_declares():
+    """A real robot's drivers implement agent.hal.RobotHAL: every hal call in the firmware is declared."""
+    import ast
+    import inspect
+    from agent import node
+    from agent.hal import EmulatorHAL, RobotHAL
+    declared = {n for n in vars(RobotHAL) if not n.startswith("_")}
+    used = {n.attr for n in ast.walk(ast.parse(inspect.getsource(node)))
+            if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute) and n.value.attr == "hal"}
+    assert used and used <= declared, used - declared
+    assert declared <= {n for n in dir(EmulatorHAL) if not n.startswith("_")}

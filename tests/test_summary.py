@@ -295,14 +295,11 @@ def test_figures_written_and_non_empty(loop_run_dir):
     _assert_pngs(write_figures(run_dir, t, P, V, sc), run_dir)
 
 
-def test_figures_for_thirty_seconds_at_50_hz_take_under_three_seconds(tmp_path):
+def test_figures_for_thirty_seconds_at_50_hz(tmp_path):
     t, P, V = _rigid_formation_around_ellipse(3, 30.0)
     sc = _scenario([(0.0, [1.0, 1.0, PI / 3], 1.3), (8.0, [0.6, 1.2, PI / 3], 1.28)], 30.0,
                    positions=P[0].tolist(), velocities=V[0].tolist())
-    t0 = time.perf_counter()
-    paths = write_figures(tmp_path, t, P, V, sc)
-    assert time.perf_counter() - t0 < 3.0
-    _assert_pngs(paths, tmp_path)
+    _assert_pngs(write_figures(tmp_path, t, P, V, sc), tmp_path)
 
 
 def test_figures_for_many_robots_limit_shape_panels(tmp_path):

@@ -134,11 +134,13 @@ def test_polygon_reflex_vertex_curvature_is_plus_inf_from_inside():
     assert d == pytest.approx(1.0) and k == 0.0
 
 
-def test_distances_benchmark_for_the_recorder():
+def test_vectorised_distances_equal_a_brute_force_search_of_the_exact_ellipse():
+    """What the recorder uses for 30 s of samples at once (timed in deploy.bench) against the minimum
+    over 400 000 points of the exact curve."""
     rng = np.random.default_rng(4)
-    P = rng.uniform(-15, 15, size=(1500 * 4, 2))  # 30 s at 50 Hz, COM + 3 robots
-    for name, ob in (("ellipse", Obstacle.ellipse([0, 0], [10, 5], 0.0, 2000)), ("curve", _star_curve())):
-        t0 = time.perf_counter()
-        ob.distances(P)
-        dt = time.perf_counter() - t0
-        print(f"\n[bench] {name}.distances of {len(P)} points: {dt * 1e3:.1f} ms")
+    P = rng.uniform(-15, 15, size=(300, 2))
+    ob = Obstacle.ellipse([0, 0], [10, 5], 0.0, 2000)
+    th = np.linspace(0.0, 2 * np.pi, 400_000, endpoint=False)
+    curve = np.column_stack([10 * np.cos(th), 5 * np.sin(th)])
+    brute = np.array([np.min(np.hypot(*(curve - p).T)) for p in P])
+    np.testing.assert_allclose(ob.distances(P), brute, rtol=0, atol=2e-6)

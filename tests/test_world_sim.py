@@ -293,25 +293,3 @@ def test_default_sensor_headings_are_drawn_from_the_seed():
     assert np.array_equal(mk(1).headings(), mk(1).headings())
     assert not np.array_equal(mk(1).headings(), mk(2).headings())
 
-
-def test_micro_benchmark_scan_and_step():
-    ob = Obstacle.ellipse([0.0, 0.0], [A, B], 0.0, 2000)
-    sim = _sim(ob, [[-14.0, 1.0], [-14.0, -1.0], [-13.0, 0.0]], [[1.0, 0.0]] * 3)
-    for k in range(3):
-        sim.set_force_body(k, 0.1, 0.0)
-    n = 200
-    t0 = time.perf_counter()
-    for i in range(n):
-        sim.scan(i % 3)
-    t_scan = (time.perf_counter() - t0) / n
-    t0 = time.perf_counter()
-    for _ in range(n):
-        sim.step(0.002)
-    t_sub = (time.perf_counter() - t0) / n
-    t0 = time.perf_counter()
-    for _ in range(n // 4):
-        sim.step(0.02)
-    t_tick = (time.perf_counter() - t0) / (n // 4)
-    print(f"\n[bench] scan 360 rays, 3 robots, 2000-segment ellipse: {t_scan * 1e6:.0f} us "
-          f"({t_scan / 360 * 1e6:.2f} us/ray)")
-    print(f"[bench] step: {t_sub * 1e6:.1f} us per 2 ms substep, {t_tick * 1e6:.0f} us per 20 ms tick")

@@ -39,6 +39,8 @@ TRUTH_PUBLISH_EVERY = 5   # ticks between GroundTruth messages to the recorder
 
 
 def obstacle_from_scenario(sc: Scenario) -> Obstacle:
+    """The scenario's ``[obstacle]`` as a lab-frame :class:`world.geometry.Obstacle` (the one
+    definition: the physics, the ray cast and the oracles all use it)."""
     o = sc.obstacle
     if o.kind == "ellipse":
         return Obstacle.ellipse(o.center_m, o.semi_axes_m, o.rotation_rad, o.segments)
