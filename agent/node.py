@@ -91,21 +91,81 @@ class AgentParams:
         """Parse a parameter file; a missing or unknown field raises ValueError naming it."""
         try:
             d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"agent parameters: not valid JSON ({exc})") from None
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise ValueError(f"agent parameters: not valid JSON ({str(exc).splitlines()[0]})") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"agent parameters: must be a JSON object, got {type(d).__name__}")
+        fields_ = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(fields_))
         if unknown:
-            raise ValueError(f"agent parameters: unknown field {unknown[0]!r}")
-        try:
-            d["gains"] = Gains(**d["gains"])
-            d["plan"] = tuple((float(t), tuple(float(x) for x in s0), float(dc)) for t, s0, dc in d["plan"])
-            return cls(**d)
-        except KeyError as exc:
-            raise ValueError(f"agent parameters: missing field {exc.args[0]!r}") from None
-        except TypeError as exc:
-            raise ValueError(f"agent parameters: {exc}") from None
+            raise ValueError(f"agent parameters: unknown field {str(unknown[0])[:40]!r}")
+        for name, f in fields_.items():
+            if name not in d:
+                if f.default is dataclasses.MISSING:
+                    raise ValueError(f"agent parameters: missing field {name!r}")
+                continue
+            d[name] = _check_param(name, d[name])
+        p = cls(**d)
+        if not 0 <= p.robot_id < p.n_robots or p.n_robots < 3:
+            raise ValueError(f"agent parameters: robot_id {p.robot_id} of n_robots {p.n_robots} (N >= 3)")
+        if any(len(s0) != 2 * p.n_robots - 3 for _, s0, _ in p.plan):
+            raise ValueError(f"agent parameters: plan: every s must have 2N-3 = {2 * p.n_robots - 3} entries")
+        return p
 
+
+
+_INT_PARAMS = {"robot_id": 0, "n_robots": 3, "diff_window": 2, "diff_order": 1, "link_seed": 0}
+_POSITIVE_PARAMS = {"radius_m", "tick_hz", "sensor_hz", "estimator_hz", "peer_hz", "control_hz", "telemetry_hz",
+                    "peer_timeout_s", "scan_timeout_s", "max_force_n"}
+
+
+def _number(name: str, v, ge: float | None = None, gt: float | None = None, lt: float | None = None) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"agent parameters: {name}: must be a finite number, got {str(v)[:40]!r}")
+    if (ge is not None and v < ge) or (gt is not None and v <= gt) or (lt is not None and v >= lt):
+        raise ValueError(f"agent parameters: {name}: out of range, got {v!r}")
+    return float(v)
+
+
+def _check_param(name: str, v):
+    """One firmware parameter's value, type- and range-checked (ValueError naming the field)."""
+    if name in _INT_PARAMS:
+        if isinstance(v, bool) or not isinstance(v, int) or v < _INT_PARAMS[name]:
+            raise ValueError(f"agent parameters: {name}: must be an int >= {_INT_PARAMS[name]}, got {str(v)[:40]!r}")
+        return v
+    if name == "run_id":
+        if not isinstance(v, str) or not v:
+            raise ValueError(f"agent parameters: run_id: must be a non-empty str, got {str(v)[:40]!r}")
+        return v
+    if name == "clock":
+        if v not in ("lockstep", "realtime"):
+            raise ValueError(f"agent parameters: clock: must be 'lockstep' or 'realtime', got {str(v)[:40]!r}")
+        return v
+    if name == "direction":
+        if isinstance(v, bool) or v not in (1, -1):
+            raise ValueError(f"agent parameters: direction: must be 1 or -1, got {str(v)[:40]!r}")
+        return int(v)
+    if name == "gains":
+        if not isinstance(v, dict):
+            raise ValueError("agent parameters: gains: must be an object")
+        names = {f.name for f in dataclasses.fields(Gains)}
+        if set(v) != names:
+            raise ValueError(f"agent parameters: gains: must have exactly {sorted(names)}")
+        return Gains(**{k: _number(f"gains.{k}", x, ge=0.0) for k, x in v.items()})
+    if name == "plan":
+        if not isinstance(v, list) or not v:
+            raise ValueError("agent parameters: plan: must be a non-empty list of [t_start_s, s, dc_m]")
+        out = []
+        for i, seg in enumerate(v):
+            if not isinstance(seg, list) or len(seg) != 3 or not isinstance(seg[1], list):
+                raise ValueError(f"agent parameters: plan[{i}]: must be [t_start_s, [s...], dc_m]")
+            out.append((_number(f"plan[{i}].t_start_s", seg[0], ge=0.0),
+                        tuple(_number(f"plan[{i}].s", x, gt=0.0) for x in seg[1]),
+                        _number(f"plan[{i}].dc_m", seg[2], gt=0.0)))
+        return tuple(out)
+    if name == "link_loss":
+        return _number(name, v, ge=0.0, lt=1.0)
+    return _number(name, v, gt=0.0) if name in _POSITIVE_PARAMS else _number(name, v, ge=0.0)
 
 
 class Firmware:
