@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.control import Gains, Target, lyapunov
+from agent.control import Gains, lyapunov
 from agent.core import AgentCore, CoreConfig, Outgoing
 from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
@@ -40,6 +40,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.link import LinkModel, LinkReceiver
 from protocol.messages import REALTIME_ACTUATION_PHASE, PeerObservation, RunControl, Telemetry
+from protocol.scenario import AgentConfig, LinkConfig
 
 log = logging.getLogger("shoreline.agent")
 
@@ -63,21 +64,12 @@ class AgentParams:
     clock: str                          # "lockstep" | "realtime"
     tick_hz: float
     sensor_hz: float
-    estimator_hz: float
-    peer_hz: float
-    control_hz: float
-    telemetry_hz: float
-    diff_window: int
-    peer_timeout_s: float
-    scan_timeout_s: float
-    gains: Gains
+    agent: AgentConfig                  # the scenario's [agent] table as it is: rates and timeouts
+    gains: Gains                        # the scenario's [gains]
+    link: LinkConfig                    # the scenario's [link]: delay, jitter, loss
     plan: tuple[tuple[float, tuple[float, ...], float], ...]   # (t_start_s, s⁰, d⁰)
-    link_delay_s: float = 0.0
-    link_jitter_s: float = 0.0
-    link_loss: float = 0.0
     link_seed: int = 0                  # the link model's seed (derived from the run seed, not it)
     max_force_n: float = 50.0           # actuator saturation (norm), N
-    diff_order: int = 2
     range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
     speed_noise_m_s: float = 0.0        # the speedometer's datasheet noise (σ): weights its readings
 
@@ -114,9 +106,10 @@ class AgentParams:
 
 
 
-_INT_PARAMS = {"robot_id": 0, "n_robots": 3, "diff_window": 2, "diff_order": 1, "link_seed": 0}
-_POSITIVE_PARAMS = {"radius_m", "tick_hz", "sensor_hz", "estimator_hz", "peer_hz", "control_hz", "telemetry_hz",
-                    "peer_timeout_s", "scan_timeout_s", "max_force_n"}
+_INT_PARAMS = {"robot_id": 0, "n_robots": 3, "link_seed": 0}
+_POSITIVE_PARAMS = {"radius_m", "tick_hz", "sensor_hz", "max_force_n", "agent.control_hz", "agent.estimator_hz",
+                    "agent.peer_hz", "agent.telemetry_hz", "agent.peer_timeout_s", "agent.scan_timeout_s"}
+_TABLES = {"gains": Gains, "agent": AgentConfig, "link": LinkConfig}
 
 
 def _number(name: str, v, ge: float | None = None, gt: float | None = None, lt: float | None = None) -> float:
@@ -145,13 +138,12 @@ def _check_param(name: str, v):
         if isinstance(v, bool) or v not in (1, -1):
             raise ValueError(f"agent parameters: direction: must be 1 or -1, got {str(v)[:40]!r}")
         return int(v)
-    if name == "gains":
-        if not isinstance(v, dict):
-            raise ValueError("agent parameters: gains: must be an object")
-        names = {f.name for f in dataclasses.fields(Gains)}
-        if set(v) != names:
-            raise ValueError(f"agent parameters: gains: must have exactly {sorted(names)}")
-        return Gains(**{k: _number(f"gains.{k}", x, ge=0.0) for k, x in v.items()})
+    if name in _TABLES:
+        cls = _TABLES[name]
+        names = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(v, dict) or set(v) != names:
+            raise ValueError(f"agent parameters: {name}: must be an object with exactly {sorted(names)}")
+        return cls(**{k: _check_param(f"{name}.{k}", x) for k, x in v.items()})
     if name == "plan":
         if not isinstance(v, list) or not v:
             raise ValueError("agent parameters: plan: must be a non-empty list of [t_start_s, s, dc_m]")
@@ -163,7 +155,7 @@ def _check_param(name: str, v):
                         tuple(_number(f"plan[{i}].s", x, gt=0.0) for x in seg[1]),
                         _number(f"plan[{i}].dc_m", seg[2], gt=0.0)))
         return tuple(out)
-    if name == "link_loss":
+    if name == "link.loss":
         return _number(name, v, ge=0.0, lt=1.0)
     return _number(name, v, gt=0.0) if name in _POSITIVE_PARAMS else _number(name, v, ge=0.0)
 
@@ -180,12 +172,12 @@ class Firmware:
             tick_s=1.0 / p.tick_hz, actuation_phase=0.0 if p.clock == "lockstep" else REALTIME_ACTUATION_PHASE,
             gains=p.gains, plan=p.plan, max_force_n=p.max_force_n, range_noise_m=p.range_noise_m,
             speed_noise_m_s=p.speed_noise_m_s))
-        t_us = int(p.scan_timeout_s * 1e6)
+        t_us = int(p.agent.scan_timeout_s * 1e6)
         self.sup = Supervisor(scan_timeout_us=t_us, speed_timeout_us=t_us, estimate_timeout_us=t_us)
-        self.sched = Scheduler(task_table(p.sensor_hz, p.estimator_hz, p.peer_hz, p.control_hz, p.telemetry_hz), {
+        self.sched = Scheduler(task_table(p.sensor_hz, p.agent.estimator_hz, p.agent.peer_hz, p.agent.control_hz, p.agent.telemetry_hz), {
             "sensor": self._task_sensor, "estimator": self._task_estimator, "peer": self._task_peer,
             "control": self._task_control, "telemetry": self._task_telemetry})
-        self.link = LinkReceiver(LinkModel(p.link_delay_s, p.link_jitter_s, p.link_loss, p.link_seed), self.me,
+        self.link = LinkReceiver(LinkModel(p.link.delay_s, p.link.jitter_s, p.link.loss, p.link_seed), self.me,
                                  clock=p.clock, tick_hz=p.tick_hz)
         self._link_lock = threading.Lock()
         self.heard: dict[int, int] = {}          # peer → newest tick seen arriving (before the link model)
@@ -356,7 +348,7 @@ class Firmware:
     def _wait_peers(self, tick: int, timeout_s: float) -> None:
         """Wait until every live peer's newest message that can be due at ``tick`` has arrived: with the
         link model's minimum delay of d ticks, the one sent at the last peer tick ≤ tick − d."""
-        period = max(1, int(round(self.p.tick_hz / self.p.peer_hz)))
+        period = max(1, int(round(self.p.tick_hz / self.p.agent.peer_hz)))
         expect = ((tick - self.link.min_delay_ticks()) // period) * period
         if expect < 0:
             return

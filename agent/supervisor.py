@@ -34,9 +34,11 @@ class Inputs:
 
 @dataclass
 class Supervisor:
-    scan_timeout_us: int = 200_000
-    speed_timeout_us: int = 200_000
-    estimate_timeout_us: int = 200_000
+    """Timeouts (µs) come from the firmware parameters (``[agent].scan_timeout_s``): no defaults here."""
+
+    scan_timeout_us: int
+    speed_timeout_us: int
+    estimate_timeout_us: int
     mode: str = BOOT
     events: list[tuple[int, str, str, str]] = field(default_factory=list)
 

@@ -54,10 +54,7 @@ def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
     return AgentParams(
         run_id=run_id, robot_id=robot_id, n_robots=sc.n_robots, radius_m=sc.robots.radius_m,
         direction=1 if sc.run.direction == "ccw" else -1, clock=clock, tick_hz=sc.physics.tick_hz,
-        sensor_hz=sc.sensor.scan_hz, estimator_hz=a.estimator_hz, peer_hz=a.peer_hz, control_hz=a.control_hz,
-        telemetry_hz=a.telemetry_hz, diff_window=a.diff_window, peer_timeout_s=a.peer_timeout_s,
-        scan_timeout_s=a.scan_timeout_s, gains=g,
+        sensor_hz=sc.sensor.scan_hz, agent=a, gains=g, link=sc.link,
         plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
-        link_delay_s=sc.link.delay_s, link_jitter_s=sc.link.jitter_s, link_loss=sc.link.loss,
         link_seed=LinkModel.derive_seed(sc.run.seed),
-        range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s, diff_order=a.diff_order)
+        range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s)

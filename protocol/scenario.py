@@ -162,15 +162,13 @@ class PhysicsConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """``[agent]``: loop rates (each must divide ``physics.tick_hz``), the sliding-window
-    differentiator length in samples, and input timeouts (s)."""
+    """``[agent]``: the firmware's loop rates (each must divide ``physics.tick_hz``) and input
+    timeouts (s). The firmware's parameter file carries this table as it is."""
 
     control_hz: float = 50.0
     estimator_hz: float = 50.0
     peer_hz: float = 50.0
     telemetry_hz: float = 10.0
-    diff_window: int = 5
-    diff_order: int = 2       # 1 or 2: polynomial order of the (input-compensated) differentiator
     peer_timeout_s: float = 0.2
     scan_timeout_s: float = 0.2
 
@@ -377,6 +375,12 @@ def _check_points(path: str, v: Any, n: int | None = None, min_len: int | None =
     return tuple(_check_xy(f"{path}[{i}]", p) for i, p in enumerate(v))
 
 
+def _key_text(k: Any) -> str:
+    """A key as it may appear in a one-line error: plain if it is a plain name, else its repr (cut)."""
+    k = str(k)
+    return k if k.isidentifier() else repr(k[:40])
+
+
 class _Table:
     """A TOML table being read: typed getters with defaults, and a check for unknown keys."""
 
@@ -390,7 +394,7 @@ class _Table:
         self.allowed = allowed
         for k in data:
             if k not in allowed:
-                raise ScenarioError(f"{path}.{k}: unknown key (allowed: {', '.join(allowed)})")
+                raise ScenarioError(f"{path}.{_key_text(k)}: unknown key (allowed: {', '.join(allowed)})")
 
     def p(self, key: str) -> str:
         return f"{self.path}.{key}"
@@ -432,12 +436,6 @@ def _check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
 _SECTIONS = ("run", "obstacle", "robots", "sensor", "physics", "agent", "gains", "link", "plan")
 
 
-def _check_order(order: int) -> int:
-    if order not in (1, 2):
-        raise ScenarioError(f"agent.diff_order: must be 1 or 2, got {order}")
-    return order
-
-
 def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     """Validate a scenario mapping (as loaded from TOML) and return the :class:`Scenario`.
     Raises :class:`ScenarioError` (one line naming the field) on the first problem found."""
@@ -445,7 +443,7 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
         raise ScenarioError(f"scenario: must be a table, got {type(data).__name__}")
     for k in data:
         if k not in _SECTIONS:
-            raise ScenarioError(f"{k}: unknown section (allowed: {', '.join(_SECTIONS)})")
+            raise ScenarioError(f"{_key_text(k)}: unknown section (allowed: {', '.join(_SECTIONS)})")
 
     # [run]
     t = _Table("run", data.get("run"), ("seed", "clock", "direction", "duration_s"))
@@ -538,15 +536,12 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
 
     # [agent]
     t = _Table("agent", data.get("agent"),
-               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "diff_window", "diff_order", "peer_timeout_s",
-                "scan_timeout_s"))
+               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "peer_timeout_s", "scan_timeout_s"))
     rates = {}
     for k in ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz"):
         rates[k] = t.float(k, getattr(AgentConfig, k), gt=0.0)
         _check_rate_divides(f"agent.{k}", rates[k], tick_hz)
     agent = AgentConfig(**rates,
-                        diff_window=t.int("diff_window", AgentConfig.diff_window, ge=2),
-                        diff_order=_check_order(t.int("diff_order", AgentConfig.diff_order, ge=1)),
                         peer_timeout_s=t.float("peer_timeout_s", AgentConfig.peer_timeout_s, gt=0.0),
                         scan_timeout_s=t.float("scan_timeout_s", AgentConfig.scan_timeout_s, gt=0.0))
 

@@ -81,9 +81,10 @@ def test_firmware_subscribes_only_to_its_sensors_peers_and_run_control():
     from agent.control import Gains
     from agent.node import AgentParams, Firmware
     keys = Keys("arch")
+    from protocol.scenario import AgentConfig, LinkConfig
     p = AgentParams(run_id="arch", robot_id=1, n_robots=3, radius_m=0.1, direction=1, clock="lockstep", tick_hz=50,
-                    sensor_hz=50, estimator_hz=50, peer_hz=50, control_hz=50, telemetry_hz=10, diff_window=5,
-                    peer_timeout_s=0.2, scan_timeout_s=0.2, gains=Gains(), plan=((0.0, (1.0, 1.0, 1.0), 1.3),))
+                    sensor_hz=50, agent=AgentConfig(), gains=Gains(), link=LinkConfig(),
+                    plan=((0.0, (1.0, 1.0, 1.0), 1.3),))
     bus = _RecordingBus()
     Firmware(p, bus)
     allowed = set(keys.agent_subscriptions(1))

@@ -126,7 +126,7 @@ def _inp(now, *, world=True, peers=True, ticking=True, stop=False, scan=0, speed
 
 
 def _active_supervisor() -> Supervisor:
-    sup = Supervisor()
+    sup = Supervisor(200_000, 200_000, 200_000)
     sup.step(_inp(T0))                                     # boot → wait → warmup
     sup.step(_inp(T0 + 20_000))                            # fresh estimate → active
     assert sup.mode == ACTIVE
@@ -135,7 +135,7 @@ def _active_supervisor() -> Supervisor:
 
 
 def test_boot_wait_warmup_active_sequence():
-    sup = Supervisor()
+    sup = Supervisor(200_000, 200_000, 200_000)
     assert sup.mode == BOOT and not sup.may_actuate
     assert sup.step(_inp(T0, world=False, scan=None, speed=None, est=None)) == WAIT
     assert sup.step(_inp(T0 + 1, peers=False, scan=None, speed=None, est=None)) == WAIT
@@ -180,7 +180,7 @@ def test_failsafe_recovers_to_active_only_with_fresh_estimate_and_fresh_inputs()
 
 @pytest.mark.parametrize("setup", ["boot", "wait", "warmup", "active", "failsafe"])
 def test_stop_command_stops_from_any_mode_and_is_final(setup):
-    sup = Supervisor()
+    sup = Supervisor(200_000, 200_000, 200_000)
     if setup != "boot":
         sup.step(_inp(T0, world=setup != "wait"))
     if setup in ("active", "failsafe"):
@@ -196,7 +196,7 @@ def test_stop_command_stops_from_any_mode_and_is_final(setup):
 
 @pytest.mark.parametrize("setup", ["warmup", "active", "failsafe"])
 def test_world_gone_stops_after_wait(setup):
-    sup = Supervisor()
+    sup = Supervisor(200_000, 200_000, 200_000)
     sup.step(_inp(T0))
     if setup in ("active", "failsafe"):
         sup.step(_inp(T0 + 1))
@@ -209,13 +209,13 @@ def test_world_gone_stops_after_wait(setup):
 
 
 def test_world_not_yet_alive_in_wait_is_not_world_gone():
-    sup = Supervisor()
+    sup = Supervisor(200_000, 200_000, 200_000)
     for k in range(3):
         assert sup.step(_inp(T0 + k, world=False)) == WAIT
 
 
 def test_may_actuate_only_in_active():
-    sup = Supervisor()
+    sup = Supervisor(200_000, 200_000, 200_000)
     seen = {}
     script = [_inp(T0, world=False), _inp(T0 + 1, est=None), _inp(T0 + 2), _inp(T0 + 3, scan=None),
               _inp(T0 + 4), _inp(T0 + 5, stop=True)]
@@ -319,7 +319,7 @@ def test_predict_state_near_circle_matches_exact_closest_point(direction, inside
 
 
 def test_warmup_does_not_activate_with_stale_speed():
-    sup = Supervisor()
+    sup = Supervisor(200_000, 200_000, 200_000)
     sup.step(_inp(T0))
     assert sup.mode == WARMUP
     sup.step(_inp(T0 + 20_000, speed=500_000, est=0))      # speed 0.5 s old, estimate fresh

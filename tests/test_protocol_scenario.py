@@ -50,7 +50,7 @@ def test_defaults_are_those_of_design_md():
     assert sc.obstacle.segments == 2000 and sc.robots.radius_m == 0.1 and sc.robots.sensor_spin_rad_s == (0.0,) * 3
     assert (sc.sensor.rays, sc.sensor.scan_hz, sc.sensor.max_range_m, sc.sensor.min_range_m) == (360, 50.0, 30.0, 0.1)
     assert (sc.physics.step_s, sc.physics.tick_hz, sc.physics.command_timeout_s) == (0.002, 50.0, 0.2)
-    assert (sc.agent.control_hz, sc.agent.telemetry_hz, sc.agent.diff_window) == (50.0, 10.0, 5)
+    assert (sc.agent.control_hz, sc.agent.telemetry_hz, sc.agent.scan_timeout_s) == (50.0, 10.0, 0.2)
     assert (sc.gains.k1, sc.gains.k2, sc.gains.k3, sc.gains.k_w, sc.gains.k_s, sc.gains.k_pair) == (2, 8, 3, 3, 3, 1)
 
 
@@ -191,7 +191,6 @@ ERRORS = [
     (("agent", "estimator_hz"), 0.0, ["agent.estimator_hz", "> 0"]),
     (("agent", "peer_hz"), 75.0, ["agent.peer_hz", "physics.tick_hz"]),
     (("agent", "telemetry_hz"), 3.0, ["agent.telemetry_hz", "physics.tick_hz"]),
-    (("agent", "diff_window"), 1, ["agent.diff_window", "integer >= 2"]),
     (("agent", "peer_timeout_s"), 0.0, ["agent.peer_timeout_s", "> 0"]),
     (("agent", "scan_timeout_s"), -1.0, ["agent.scan_timeout_s", "> 0"]),
     (("gains", "k1"), 0.0, ["gains.k1", "> 0"]),
