@@ -26,8 +26,7 @@ from numpy.typing import NDArray
 TWO_PI = 2.0 * np.pi
 E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
 
-LABEL_NO_RETURN = -1
-LABEL_BOUNDARY = -2
+from protocol.messages import LABEL_BOUNDARY, LABEL_NONE as LABEL_NO_RETURN  # noqa: E402  (one definition)
 
 # Fit-window defaults (see closest_boundary_point).
 HALF_WINDOW_RAYS = 6.0   # half-width of the fit window, in ray spacings (range × increment) at the minimum
