@@ -193,4 +193,9 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                                                                           for k, p in enumerate(agents)}})
     if interrupted:
         code = 130
+    elif code == 0 and summary is not None:
+        from deploy.summary import verdict
+        code, reason = verdict(summary)
+        if code:
+            sys.stderr.write(f"shoreline run: {reason}\n")
     return RunResult(run_dir, code, wall_s, summary)

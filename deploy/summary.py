@@ -22,7 +22,7 @@ and per segment::
     dc_desired, s_desired   the plan's d⁰ (m) and s⁰ (m / rad)
     dc_final, s_final       truth at the last sample of the segment
     pair_error_final        worst relative error of all pairwise robot distances there against the
-                            desired configuration ρ(s⁰)
+                            desired configuration ρ(s⁰); pair_deviation_final_m the same in metres
     dc_settle_s, s_settle_s time after t_start from which the value stays within SETTLE_REL (2 %) of
                             the desired one until the segment's end (s: every component, angles too);
                             null if it is not within the band at the segment's last sample
@@ -62,7 +62,8 @@ TRUTH_CSV = "truth.csv"
 SUMMARY_JSON = "summary.json"
 TOP_KEYS = ("segments", "min_dc_minus_Z", "min_robot_robot", "min_robot_boundary", "collisions",
             "lyapunov_monotone", "sim_s", "wall_s", "mode", "seed")
-SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_final", "pair_error_final", "dc_settle_s",
+SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_final", "pair_error_final",
+                "pair_deviation_final_m", "dc_settle_s",
                 "s_settle_s", "lyapunov_monotone", "lyapunov_max_increase")
 
 
@@ -149,14 +150,34 @@ def lyapunov_rise(v, rtol: float = LYAPUNOV_RTOL, atol: float = LYAPUNOV_ATOL) -
     return ok, float(rise.max())
 
 
-def pair_distance_error(positions: np.ndarray, s_desired) -> float:
+LOST_M = 10.0   # a run whose final d_c or a pair distance is this far off its plan lost the formation
+
+
+def verdict(summary: dict) -> tuple[int, str]:
+    """How the run went, as the exit status of ``shoreline run``: (0, "") when no body touched another
+    or the boundary and the formation is still there at the end; (3, one-line reason) for a collision,
+    or for a final d_c or pairwise distance more than ``LOST_M`` from the plan (formation lost)."""
+    n = summary.get("collisions") or 0
+    if n:
+        return 3, f"{n} collision(s) (see events.jsonl)"
+    last = [g for g in summary["segments"] if g.get("dc_final") is not None]
+    if last:
+        g = last[-1]
+        if abs(g["dc_final"] - g["dc_desired"]) > LOST_M:
+            return 3, f"formation lost: final d_c {g['dc_final']:.1f} m against {g['dc_desired']:.2f} m planned"
+        if g.get("pair_deviation_final_m") is not None and g["pair_deviation_final_m"] > LOST_M:
+            return 3, f"formation lost: a pair distance is {g['pair_deviation_final_m']:.1f} m off the plan at the end"
+    return 0, ""
+
+
+def pair_distance_error(positions: np.ndarray, s_desired, absolute: bool = False) -> float:
     """Worst relative error of the robots' pairwise distances against the desired configuration's
     (the formation ρ(s⁰)): every pair, not only those the shape variables name."""
     rho, _ = body_positions(np.asarray(s_desired, dtype=float))
     i, j = np.triu_indices(rho.shape[0], 1)
     d = np.hypot(*(positions[i] - positions[j]).T)
     d0 = np.hypot(*(rho[i] - rho[j]).T)
-    return float(np.max(np.abs(d - d0) / d0))
+    return float(np.max(np.abs(d - d0))) if absolute else float(np.max(np.abs(d - d0) / d0))
 
 
 def _min_pair_distance(P: np.ndarray) -> float:
@@ -228,13 +249,15 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
         s0 = np.asarray(seg.s, dtype=float)
         idx = np.flatnonzero(ts.segment == k)
         entry = {"t_start": t0, "t_end": t1, "dc_desired": float(seg.dc_m), "s_desired": s0.tolist(),
-                 "dc_final": None, "s_final": None, "pair_error_final": None, "dc_settle_s": None,
+                 "dc_final": None, "s_final": None, "pair_error_final": None, "pair_deviation_final_m": None,
+                 "dc_settle_s": None,
                  "s_settle_s": None, "lyapunov_monotone": None, "lyapunov_max_increase": None}
         if idx.size:
             last = idx[-1]
             mono, rise = lyapunov_rise(va[idx], lyapunov_rtol, lyapunov_atol)
             entry.update(dc_final=float(ts.d_c_m[last]), s_final=ts.s[last].tolist(),
                          pair_error_final=pair_distance_error(P[last], s0),
+                         pair_deviation_final_m=pair_distance_error(P[last], s0, absolute=True),
                          dc_settle_s=settle_time(t[idx], ts.d_c_m[idx], seg.dc_m, t0),
                          s_settle_s=settle_time(t[idx], ts.s[idx], s0, t0),
                          lyapunov_monotone=mono, lyapunov_max_increase=rise)

@@ -308,3 +308,15 @@ def test_figures_for_many_robots_limit_shape_panels(tmp_path):
     s0 = shape_from_positions(P[0])
     sc = _scenario([(0.0, s0.tolist(), 1.5)], 4.0, positions=P[0].tolist(), velocities=V[0].tolist())
     _assert_pngs(write_figures(tmp_path, t, P, V, sc), tmp_path)
+
+
+def test_the_verdict_is_the_exit_status_of_a_run():
+    from deploy.summary import verdict
+    seg = {"dc_final": 1.31, "dc_desired": 1.3, "pair_deviation_final_m": 0.01}
+    assert verdict({"collisions": 0, "segments": [seg]}) == (0, "")
+    code, why = verdict({"collisions": 2, "segments": [seg]})
+    assert code == 3 and "2 collision" in why and "\n" not in why
+    code, why = verdict({"collisions": 0, "segments": [{**seg, "dc_final": 487.0}]})
+    assert code == 3 and "formation lost" in why and "487" in why
+    code, why = verdict({"collisions": 0, "segments": [{**seg, "pair_deviation_final_m": 83.0}]})
+    assert code == 3 and "pair distance" in why
