@@ -71,3 +71,20 @@ def test_random_admissible_starts_with_centimetre_noise_reach_the_plan(seed):
     assert summ["collisions"] == 0 and summ["min_dc_minus_Z"] > 0.0, summ
     assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.02 * seg["dc_desired"], seg
     assert seg["pair_error_final"] <= 0.02, seg
+
+
+def test_a_non_convex_boundary_through_its_bays_with_centimetre_noise():
+    """r(θ) = 8 + 1.5 cos 3θ: the closest point's curvature changes sign on the way (checked on the
+    truth), and the plan is met to 1 % with σ = 1 cm."""
+    from deploy.oracle import obstacle_from_scenario, truth_state
+    sc = load_scenario_file(ROOT / "tests" / "scenarios" / "bays.toml",
+                            ["sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01"])
+    r = run_inprocess(sc)
+    ob = obstacle_from_scenario(sc)
+    kappas = [truth_state(ob, r.P[i], r.V[i], 1).kappa_1_m for i in range(0, len(r.t), 25)]
+    assert min(kappas) < -0.05 and max(kappas) > 0.05, (min(kappas), max(kappas))   # bays and lobes
+    summ = summarize_arrays(r.t, r.P, r.V, sc, collisions=r.collisions)
+    assert summ["collisions"] == 0 and summ["min_dc_minus_Z"] > 0.0
+    for seg in summ["segments"]:
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
+        assert seg["pair_error_final"] <= 0.01, seg
