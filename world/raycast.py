@@ -8,37 +8,38 @@ The scene, as pymunk holds it (world/sim.py):
 
 The query, as WorldSim makes it: from the centre p of robot k to the end point e_m = p + R u_m of ray m
 (R = ``max_range_m``, u_m = (cos, sin) of the lab bearing ``bearings_rad[m] + heading``), robot k's own
-disc excluded. pymunk returns the first shape hit, with alpha in [0, 1) along p→e_m; the range is
-alpha * R. This module returns the same ranges [m] and labels (-2 boundary, j robot j, -1 nothing)
-without calling pymunk, for all M rays of a robot at once.
+disc excluded. pymunk returns the first shape hit and alpha in [0, 1) along p -> e_m; the range is
+alpha * R. This module returns the same ranges [m] and labels (-2 boundary, j robot j, -1 nothing) for
+all M rays of one or several robots at once, without pymunk.
 
-How (cost per scan ~ K + M, not K * M):
-- polyline: angular binning around the query point. The K+1 vertices' directions seen from p are
-  mapped to fractional ray indices W_i (one ``arctan2``); segment i can only be crossed by the rays
-  whose index lies between W_i and W_i+1 (the shorter way round: a segment subtends < 180 degrees from a
-  point not on it). Those few (ray, segment) pairs -- about one per ray and crossing -- are the exact
-  candidates; each is solved in closed form, t = ((v_i - p).n_i) / ((e_m - p).n_i) with n_i the
-  segment normal, and the smallest t per ray wins. The index intervals are widened by
-  ``_EPS_IDX`` (1e-8 of a ray spacing, far above the rounding of the angles): a candidate inside
-  that margin of a vertex is decided by pymunk's own end-point test (``_exact_segments``, bit for bit
-  Chipmunk's arithmetic), so rays through or grazing a vertex get the segment pymunk gets.
-- robots: closed-form ray-circle for every (ray, other robot): s = (c - p).u (projection, one small
-  matrix product), disc = s^2 - (|c - p|^2 - r^2), range = s - sqrt(disc) where disc >= 0 and s > 0.
-  Rays within ~1e-7 rad of a disc's tangent (where any two float formulas may disagree on
-  hit/miss or by more than 1e-9 m) are recomputed with Chipmunk's CircleSegmentQuery arithmetic.
+How (per scan ~ K + M work, never K * M):
+- polyline, angular binning around the query point: the vertices' directions seen from p, as
+  fractional ray indices W_i (one ``arctan2``); segment (i, i+1) can only be crossed by the rays whose
+  index lies strictly between W_i and W_i+1 (the shorter way round: a segment subtends < 180 degrees from
+  a point not on it). Those few (ray, segment) pairs -- about one per ray and crossing -- are solved in
+  closed form, t = ((v_i - p).n_i) / ((e_m - p).n_i) (n_i the segment normal), smallest t per ray.
+  A vertex direction within ``_EPS_IDX`` (1e-8 of a ray spacing, far above the rounding of the
+  angles) of a ray sends that robot's pairs through Chipmunk's own end-point and side tests, bit for
+  bit (``_exact_segments``): a ray through or grazing a vertex gets the segment pymunk gets.
+- convex polylines (the ellipse): seen from a point outside, a ray enters the obstacle through a
+  front-facing segment ((v_i - p).n_i < 0) before it can reach any other, so only the contiguous chain
+  of front-facing segments (+-2 either side, for the ties at the silhouette vertices) is binned. The
+  chain is tracked from scan to scan per robot and its ends re-verified every time.
+- robots: for each other robot, the rays of its angular window (the tangents from p, widened by
+  ``_EPS_WIN``) in closed form, s = (c - p).u_m, disc = s^2 - (|c - p|^2 - r^2),
+  range = s - sqrt(disc) if disc >= 0. Rays within ~1e-7 rad of a tangent, where any two float
+  formulas may disagree on hit or miss (or by > 1e-9 m), use Chipmunk's CircleSegmentQuery arithmetic.
 - order: pymunk queries the static segments first and keeps a robot only if strictly closer
   (``info.alpha < out->alpha``), so on an exact tie the boundary wins; here too.
 
-Agreement with pymunk: labels equal and ranges equal to ~1e-13 m (closed forms are algebraically
-pymunk's; they differ only in rounding). Known, measure-zero differences (documented in the tests):
-- a hit at range exactly max_range_m (alpha within ~1e-15 of 1): pymunk's t < 1 test may fall the
-  other way;
-- two robot discs at exactly the same range on one ray: the lowest robot index wins here, pymunk's
-  bounding-volume-tree order there;
-- the ray origin exactly on the polyline or inside another robot's disc: pymunk (Munk2D) answers
-  alpha = 0 from a point query first. The disc case is reproduced; the polyline case (a robot centre
-  ON the boundary, physically impossible for radius > 0) is not.
-Pure numpy; the per-world precomputation is the normals (Chipmunk's formula) and the vertex arrays.
+Agreement with pymunk: labels equal, ranges equal to ~1e-11 m (the closed forms are pymunk's, up to
+rounding). Known, measure-zero differences:
+- a hit at range exactly max_range_m (alpha within ~1e-15 of 1): pymunk's t < 1 may fall the other way;
+- two discs at exactly the same range on one ray: either label (pymunk: its bounding-tree order);
+- a ray origin exactly ON the polyline (a robot centre on the boundary, impossible for radius > 0):
+  Munk2D answers alpha = 0 from a point query first; not reproduced. A ray origin inside another
+  robot's disc (overlapping robots) is: every ray hits that disc at range 0.
+Pure numpy; per world it precomputes the vertex arrays, the normals (Chipmunk's formula), convexity.
 """
 
 from __future__ import annotations
@@ -53,15 +54,19 @@ LABEL_BOUNDARY = -2
 
 _TAU = 2.0 * math.pi
 _EPS_IDX = 1e-8        # candidate margin round each vertex direction [ray spacings]
+_EPS_WIN = 1e-3        # robot window margin [ray spacings]
 _TANGENT_RAD = 1e-7    # rays this close to a disc tangent are recomputed exactly [rad]
+_CHAIN_MARGIN = 2      # extra segments binned either side of a convex polyline's front chain
+_CHAIN_WALK = 48       # longest walk of a chain end from its last position before a full search
 
 
 class RayCaster:
     """Per-world precomputation + the vectorised cast (lab frame, metres, radians).
 
-    ``vertices_m`` (K,2): the closed polyline (last vertex != first). ``bearings_rad`` (M,): body
-    bearings of the rays, ``angle_min_rad + m * angle_increment_rad`` (the very array WorldSim uses, so
-    the ray end points are bit-identical to the ones it gives pymunk). ``radius_m``: robot disc radius.
+    ``vertices_m`` (K,2): the closed polyline, counter-clockwise (``Obstacle.vertices_m``).
+    ``bearings_rad`` (M,): body bearings of the rays, ``angle_min_rad + m * angle_increment_rad``, covering
+    360 degrees (the very array WorldSim uses, so the ray end points equal the ones it gives pymunk).
+    ``max_range_m``: ray length R. ``radius_m``: robot disc radius.
     """
 
     def __init__(self, vertices_m, bearings_rad, angle_min_rad: float, angle_increment_rad: float,
@@ -83,22 +88,30 @@ class RayCaster:
         self._inv_inc = 1.0 / self.angle_increment_rad
         self.n_segments = K = len(V)
         W = np.roll(V, -1, axis=0)
-        # closed vertex list: vertex K == vertex 0, so segment i runs from entry i to entry i+1
-        self._vx = np.ascontiguousarray(np.append(V[:, 0], V[0, 0]))
-        self._vy = np.ascontiguousarray(np.append(V[:, 1], V[0, 1]))
-        self._vc = self._vx + 1j * self._vy
         # segment normals exactly as Chipmunk: n = rperp(normalize(b - a)),
         # normalize(v) = v * (1 / (|v| + DBL_MIN)), rperp(x, y) = (y, -x)
         dx = W[:, 0] - V[:, 0]
         dy = W[:, 1] - V[:, 1]
         s = 1.0 / (np.sqrt(dx * dx + dy * dy) + sys.float_info.min)
-        self._nx = np.ascontiguousarray(dy * s)
-        self._ny = np.ascontiguousarray(-(dx * s))
-        self._nconj = self._nx - 1j * self._ny   # conj(n): Re(z * conj(n)) = z . n
+        self._nx = dy * s
+        self._ny = -(dx * s)
+        # vertex / segment arrays twice round (+ the closing vertex): any run of up to K segments is a
+        # slice; doubled index q <-> vertex q mod K, segment (q, q+1)
+        self._vx2 = np.concatenate([V[:, 0], V[:, 0], V[:1, 0]])
+        self._vy2 = np.concatenate([V[:, 1], V[:, 1], V[:1, 1]])
+        self._vc2 = self._vx2 + 1j * self._vy2
+        self._nx2 = np.concatenate([self._nx, self._nx])
+        self._ny2 = np.concatenate([self._ny, self._ny])
+        self._nconj2 = self._nx2 - 1j * self._ny2        # Re(z * conj(n)) = z . n
+        # convex (every turn to the left or straight, turning once round): the front-chain shortcut
+        turn = dx * np.roll(dy, -1) - dy * np.roll(dx, -1)
+        total = float(np.sum(np.arctan2(turn, dx * np.roll(dx, -1) + dy * np.roll(dy, -1))))
+        self.convex = bool(np.all(turn >= 0.0) and abs(total - _TAU) < 1e-6)
+        self._pyv = (V[:, 0].tolist(), V[:, 1].tolist(), self._nx.tolist(), self._ny.tolist())
+        self._chains: dict[int, tuple[int, int]] = {}
         self._dirs_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._batch_cache: dict[tuple, tuple] = {}
-        self._inf = np.full(M, math.inf)
-        assert K == len(self._nx)
+        self._inf_cache: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------------------ rays
     def ray_offsets(self, heading_rad: float) -> np.ndarray:
@@ -124,8 +137,8 @@ class RayCaster:
         return d
 
     def _batch(self, ks: tuple, hs: tuple, N: int):
-        """Per (robots, headings) constants: stacked ray offsets (B*M,), unit directions (B,M), the
-        index shift of each robot's ray 0 (B,), and the other robots of each (B, N-1)."""
+        """Per (robots, headings): stacked ray offsets (B*M,) and unit directions (B*M,) complex, the
+        index shift of each robot's ray 0 (B,), the other robots of each (B lists)."""
         key = (ks, hs, N)
         v = self._batch_cache.get(key)
         if v is None:
@@ -133,11 +146,20 @@ class RayCaster:
                 self._batch_cache.clear()
             dirs = [self._dirs(h) for h in hs]
             off = np.concatenate([d[0] for d in dirs])
-            unit = np.stack([d[1] for d in dirs])
-            shift = np.array([((self.angle_min_rad + h) % _TAU) * self._inv_inc + _EPS_IDX for h in hs])
-            oth = np.array([[j for j in range(N) if j != k] for k in ks], dtype=np.intp).reshape(len(ks), N - 1)
+            unit = np.concatenate([d[1] for d in dirs])
+            # W = arctan2(...) / increment - shift: the fractional ray index of a vertex direction, plus 1,
+            # less _EPS_IDX, so that floor(W) is the first ray at or above it (ray m == m mod M)
+            shift = [((self.angle_min_rad + h) % _TAU) * self._inv_inc + _EPS_IDX - 1.0 for h in hs]
+            oth = [[j for j in range(N) if j != k] for k in ks]
             v = self._batch_cache[key] = (off, unit, shift, oth)
         return v
+
+    def _inf_rows(self, B: int) -> np.ndarray:
+        """A fresh (B*M,) array of inf."""
+        t = self._inf_cache.get(B)
+        if t is None:
+            t = self._inf_cache[B] = np.full(B * self.rays, math.inf)
+        return t.copy()
 
     # ------------------------------------------------------------------ the cast
     def cast(self, centres_m, ks, headings_rad):
@@ -147,102 +169,180 @@ class RayCaster:
         Returns ``(ranges_m (B,M) float, labels (B,M) int8)``: range [m] from the robot centre to the first
         hit along each ray (inf = nothing within max_range_m), label -2 boundary, j robot j (the scanning
         robot's own disc excluded), -1 nothing. No blind zone, no noise (WorldSim adds those).
-        The result for a robot does not depend on which other robots are cast with it (elementwise
-        arithmetic only), so one batched call equals B single calls bit for bit.
+        A robot's result does not depend on which other robots are cast with it (elementwise arithmetic
+        only): one call for B robots equals B calls for one, bit for bit.
         """
-        C = np.asarray(centres_m, dtype=float).reshape(-1, 2)
+        C = np.ascontiguousarray(centres_m, dtype=float).reshape(-1, 2)
         N = len(C)
-        ks = tuple(int(k) for k in ks)
-        hs = tuple(float(h) for h in headings_rad)
+        Cc = C.view(np.complex128).reshape(N)                     # robot centres as complex
+        ks = tuple(map(int, ks))
+        hs = tuple(map(float, headings_rad))
         B = len(ks)
         M = self.rays
-        K = self.n_segments
         off, unit, shift, oth = self._batch(ks, hs, N)
-        P = C[ks, :]
-        pc = P[:, 0] + 1j * P[:, 1]                               # (B,) scan origins
-        alpha = np.full(B * M, math.inf)
-        # ---- polyline: fractional ray index of every vertex direction (less _EPS_IDX), all robots at once
+        pcs = [complex(Cc[k]) for k in ks]                         # scan origins
+        alpha = self._inf_rows(B)
+        # ---- polyline: each robot bins a run of vertices (doubled index a .. a + n - 1)
+        runs = [self._run(k, p) for k, p in zip(ks, pcs)]
         if B == 1:
-            W = np.arctan2(self._vy - P[0, 1], self._vx - P[0, 0])
+            (a, n), p = runs[0], pcs[0]
+            W = np.arctan2(self._vy2[a:a + n] - p.imag, self._vx2[a:a + n] - p.real)
             W *= self._inv_inc
             W -= shift[0]
+            ends = [n]
         else:
-            W = np.arctan2(self._vy - P[:, 1:2], self._vx - P[:, 0:1])     # (B, K+1)
+            ns = [n for _, n in runs]
+            starts = [0] * B
+            for b in range(1, B):
+                starts[b] = starts[b - 1] + ns[b - 1]
+            ends = starts[1:] + [starts[-1] + ns[-1]]
+            rx = np.empty(ends[-1])
+            ry = np.empty(ends[-1])
+            for (a, n), q0, q1, p in zip(runs, starts, ends, pcs):
+                np.subtract(self._vx2[a:a + n], p.real, out=rx[q0:q1])
+                np.subtract(self._vy2[a:a + n], p.imag, out=ry[q0:q1])
+            W = np.arctan2(ry, rx)
             W *= self._inv_inc
-            W -= shift[:, None]
-        lo = np.floor(W)
-        D = lo[..., 1:] - lo[..., :-1]
+            for q0, q1, sh in zip(starts, ends, shift):
+                W[q0:q1] -= sh
+        lo = np.floor(W)                          # the first ray at or above each vertex direction
+        D = lo[1:] - lo[:-1]                      # the segment from flat vertex q to q+1 holds |D_q| rays
+        chg = D != 0.0
+        if B == 1:
+            starts = [0]
+        else:
+            chg[np.array(ends[:-1]) - 1] = False  # no segment across robots
         # a vertex within 2 * _EPS_IDX below an integer is within _EPS_IDX of that ray's direction:
-        # that robot's candidates get pymunk's end-point test, in exact arithmetic
-        near = np.atleast_1d((W - lo).max(axis=-1) >= 1.0 - 2.0 * _EPS_IDX)
-        if near.any():
-            D = D.reshape(B, K)
-            for b in near.nonzero()[0]:
-                cand = self._near_candidates(W.reshape(B, -1)[b], lo.reshape(B, -1)[b])
-                if cand is not None:
-                    self._exact_segments(alpha[b * M:(b + 1) * M], P[b, 0], P[b, 1], hs[b], *cand)
-                D[b] = 0.0
-        f = (D.reshape(-1) != 0.0).nonzero()[0]
+        # that robot's pairs get pymunk's end-point test, in exact arithmetic
+        if (W - lo).max() >= 1.0 - 2.0 * _EPS_IDX:
+            for b in range(B):
+                q0, q1 = starts[b], ends[b]
+                if (W[q0:q1] - lo[q0:q1]).max() >= 1.0 - 2.0 * _EPS_IDX:
+                    cand = self._near_candidates(W[q0:q1], lo[q0:q1])
+                    if cand is not None:
+                        seg, ray = cand
+                        self._exact_segments(alpha[b * M:(b + 1) * M], pcs[b], hs[b], seg + runs[b][0], ray)
+                    chg[q0:q1 - 1] = False
+        f = chg.nonzero()[0]
         if f.size:
-            self._lean_segments(alpha, W.reshape(-1), lo.reshape(-1), D.reshape(-1), f, pc, off, B)
-        ranges = alpha.reshape(B, M)
-        ranges *= self.max_range_m                                 # alpha -> metres (inf stays inf)
-        labels = np.subtract(-1, np.isfinite(ranges).view(np.int8))  # -2 boundary, -1 nothing
+            self._lean_segments(alpha, W, lo, D, f, pcs, runs, starts, off, B)
+        alpha *= self.max_range_m                                  # alpha -> metres (inf stays inf)
+        labels = np.subtract(-1, np.isfinite(alpha).view(np.int8))  # -2 boundary, -1 nothing
         if N > 1:
-            self._robots(ranges, labels, C, pc, oth, unit, ks, hs)
-        return ranges, labels
+            self._robots(alpha, labels, Cc, pcs, oth, unit, hs)
+        return alpha.reshape(B, M), labels.reshape(B, M)
 
     # ------------------------------------------------------------------ polyline
-    def _lean_segments(self, alpha, W, lo, D, f, pc, off, B):
-        """Candidates away from every vertex direction: segment i holds the rays strictly between its end
-        points' indices, D_i = lo_i+1 - lo_i of them; the hit of each is t = ((v_i - p).n_i) / ((e_m - p).n_i),
-        kept if 0 < t < 1 (pymunk: strictly before the ray end). Flat index f = b*K + i over the robots."""
-        M = self.rays
+    def _run(self, k: int, p: complex) -> tuple[int, int]:
+        """The vertices robot k bins, as (first doubled index, count): the whole closed polyline, or for a
+        convex one seen from outside its front chain -- segments with d = (v_i - p).n_i < 0 (Chipmunk's
+        d), contiguous -- widened by _CHAIN_MARGIN. The chain's ends are walked from robot k's last
+        chain and re-verified (d < 0 inside, d >= 0 just outside); a full search when that fails."""
         K = self.n_segments
-        if B == 1:
-            b = 0
-            i = f
-            v = f                                    # vertex index in the flat (B, K+1) arrays
-        else:
-            b, i = np.divmod(f, K)
-            v = f + b
+        full = (0, K + 1)
+        if not self.convex:
+            return full
+        vx, vy, nx, ny = self._pyv
+        px, py = p.real, p.imag
+        chain = self._chains.get(k)
+        if chain is not None:                        # walk the ends from the last scan's chain
+            s, e = chain
+            i = s % K
+            ds = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+            i = (s - 1) % K
+            dp = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]        # d(s - 1)
+            steps = 0
+            while not (ds < 0.0 <= dp) and steps < _CHAIN_WALK:
+                if ds < 0.0:                         # s - 1 is front too: the chain starts earlier
+                    s -= 1
+                    ds = dp
+                    i = (s - 1) % K
+                    dp = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+                else:                                # s is not front: the chain starts later
+                    s += 1
+                    dp = ds
+                    i = s % K
+                    ds = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+                steps += 1
+            i = e % K
+            de = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+            i = (e + 1) % K
+            dn = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]        # d(e + 1)
+            while not (de < 0.0 <= dn) and steps < 2 * _CHAIN_WALK:
+                if de < 0.0:                         # e + 1 is front too: the chain ends later
+                    e += 1
+                    de = dn
+                    i = (e + 1) % K
+                    dn = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+                else:                                # e is not front: the chain ends earlier
+                    e -= 1
+                    dn = de
+                    i = e % K
+                    de = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+                steps += 1
+            if not (ds < 0.0 <= dp and de < 0.0 <= dn and s <= e < s + K - 1):
+                chain = None
+        if chain is None:
+            dd = (self._vx2[:K] - px) * self._nx + (self._vy2[:K] - py) * self._ny
+            front = dd < 0.0
+            first = (front & ~np.roll(front, 1)).nonzero()[0]
+            if len(first) != 1:                      # inside (no front chain), or not one chain
+                self._chains.pop(k, None)
+                return full
+            s = int(first[0])
+            e = s + int(np.count_nonzero(front)) - 1
+        self._chains[k] = (s % K, s % K + (e - s))
+        n_seg = e - s + 1 + 2 * _CHAIN_MARGIN
+        if n_seg >= K:
+            return full
+        return (s - _CHAIN_MARGIN) % K, n_seg + 1
+
+    def _lean_segments(self, alpha, W, lo, D, f, pcs, runs, starts, off, B):
+        """Pairs away from every vertex direction (``f``: flat vertex indices of the segments that hold
+        rays): the segment from flat vertex q to q+1 holds the rays min(lo_q, lo_q+1) .. max(...) - 1 (mod M),
+        |D_q| of them, or -- across the arctan2 cut -- the rays from the larger index up through M. The hit
+        of each pair is t = ((v - p).n) / ((e_m - p).n) > 0, kept if t < 1 (pymunk: strictly before the ray
+        end); the smallest per ray goes into ``alpha`` (B*M,)."""
+        M = self.rays
         Df = D[f]
-        first = lo[v] + np.minimum(Df, 0.0)          # min(lo_i, lo_i+1); the rays are first+1 ...
+        first = lo[f] + np.minimum(Df, 0.0)          # min(lo_q, lo_q+1): the first ray of the segment
         cnt = np.abs(Df)
         cmax = cnt.max()
-        if cmax >= M / 2 - 2:                        # across the arctan2 cut (direction -x from p)
+        single = cmax == 1.0                         # every candidate segment holds one ray
+        if cmax >= M / 2 - 2:                        # across the arctan2 cut (direction -x from p)?
+            single = False
             big = (cnt >= M / 2 - 2).nonzero()[0]
-            vb = v[big] if B > 1 else f[big]
+            vb = f[big]
             cut = np.abs(W[vb + 1] - W[vb]) > M / 2
-            if cut.any():
+            if cut.any():                            # its rays run from the larger index up through M
                 vb = vb[cut]
                 idx = big[cut]
                 top = np.maximum(lo[vb], lo[vb + 1])
                 first[idx] = top
-                cnt[idx] = np.minimum(lo[vb], lo[vb + 1]) + M - top
-            cmax = cnt.max()
+                cnt[idx] = np.minimum(lo[vb], lo[vb + 1]) + M - top     # may be 0
         first = first.astype(np.intp)
-        if cmax != 1.0:                              # segments holding several rays: one pair per ray
+        if not single:                               # one pair per (segment, ray)
             ci = cnt.astype(np.intp)
-            i = np.repeat(i, ci)
-            if B > 1:
-                b = np.repeat(b, ci)
-            first = np.repeat(first - np.cumsum(ci) + ci, ci) + np.arange(len(i))
-        ray = (first + 1) % M
-        if B > 1:
-            ray += b * M
-            z = self._vc[i] - pc[b]
+            f = np.repeat(f, ci)
+            first = np.repeat(first - np.cumsum(ci) + ci, ci) + np.arange(len(f))
+        ray = first % M
+        if B == 1:
+            q = f + runs[0][0]                       # doubled vertex index
+            z = self._vc2[q] - pcs[0]
         else:
-            z = self._vc[i] - pc[0]
-        nc = self._nconj[i]
-        t = (z * nc).real / (off[ray] * nc).real
-        t[~(t < 1.0)] = math.inf          # at or beyond the ray end (pymunk: alpha < 1)
-        t[t <= 0.0] = math.inf            # behind the origin
+            sa = np.array(starts)
+            b = np.searchsorted(sa, f, side="right") - 1
+            q = f + (np.array([a for a, _ in runs]) - sa)[b]
+            z = self._vc2[q] - np.array(pcs)[b]
+            ray += b * M
+        nc = self._nconj2[q]
+        t = (z * nc).real / (off[ray] * nc).real     # > 0: the ray crosses the segment ahead
+        t[t >= 1.0] = math.inf                       # at or beyond the ray end (pymunk: alpha < 1)
         np.minimum.at(alpha, ray, t)
 
     def _near_candidates(self, W, lo):
-        """One robot's candidates with a margin of _EPS_IDX on both sides of every vertex direction
-        (W: its shifted fractional indices, lo = floor(W)): (segments, rays) for ``_exact_segments``."""
+        """One robot's pairs with a margin of _EPS_IDX on both sides of every vertex direction (W: its
+        shifted fractional indices, lo = floor(W)): (segments as run-relative vertex index, rays)."""
         M = self.rays
         hi = np.floor(W + 2.0 * _EPS_IDX)
         L = np.minimum(lo[:-1], lo[1:])
@@ -251,7 +351,7 @@ class RayCaster:
         f = (cnt != 0.0).nonzero()[0]
         if not f.size:
             return None
-        first = L[f]
+        first = L[f] - 1.0                           # the rays above L - 1 (the shift's +1)
         cnt = cnt[f]
         big = (cnt >= M / 2 - 2).nonzero()[0]
         if big.size:
@@ -260,29 +360,28 @@ class RayCaster:
             sg = sg[cut]
             idx = big[cut]
             top = np.maximum(lo[sg], lo[sg + 1])
-            first[idx] = top
+            first[idx] = top - 1.0
             cnt[idx] = np.minimum(hi[sg], hi[sg + 1]) + M - top
         ci = cnt.astype(np.intp)
         seg = np.repeat(f, ci)
         ray = (np.repeat(first.astype(np.intp) + 1 - np.cumsum(ci) + ci, ci) + np.arange(len(seg))) % M
         return seg, ray
 
-    def _exact_segments(self, alpha, px, py, heading, seg, ray):
-        """Chipmunk's cpSegmentShapeSegmentQuery (r = 0) on one robot's candidate pairs, bit for bit:
-        the end-point test cross(delta, a - p) * cross(delta, b - p) <= 0, the side test ad * bd < 0,
-        t = ad / (ad - bd); into ``alpha`` (M,)."""
-        px = float(px)
-        py = float(py)
+    def _exact_segments(self, alpha, p, heading, q, ray):
+        """Chipmunk's cpSegmentShapeSegmentQuery (r = 0) on one robot's pairs (doubled vertex index q,
+        ray), bit for bit: the end-point test cross(delta, a - p) * cross(delta, b - p) <= 0, the side
+        test ad * bd < 0, t = ad / (ad - bd); into ``alpha`` (M,)."""
+        px = p.real
+        py = p.imag
         off = self._dirs(heading)[0]
         ddx = (px + off.real[ray]) - px              # delta = e - p, as pymunk gets it
         ddy = (py + off.imag[ray]) - py
-        s1 = seg + 1
-        ax = self._vx[seg] - px
-        ay = self._vy[seg] - py
-        bx = self._vx[s1] - px
-        by = self._vy[s1] - py
-        nx = self._nx[seg]
-        ny = self._ny[seg]
+        ax = self._vx2[q] - px
+        ay = self._vy2[q] - py
+        bx = self._vx2[q + 1] - px
+        by = self._vy2[q + 1] - py
+        nx = self._nx2[q]
+        ny = self._ny2[q]
         d = ax * nx + ay * ny
         ad = -d
         bd = (ddx * nx + ddy * ny) - d
@@ -293,91 +392,138 @@ class RayCaster:
         np.minimum.at(alpha, ray[k], t)
 
     # ------------------------------------------------------------------ robots
-    def _robots(self, ranges, labels, C, pc, oth, unit, ks, hs):
-        """Closed-form ray-disc hits for every (scanning robot b, other robot j, ray m):
-        s = (c_j - p_b).u_m, disc = s^2 - (|c_j - p_b|^2 - r^2), range = s - sqrt(disc) if disc >= 0, s > 0.
-        A disc hit replaces the boundary hit only if strictly nearer and before max_range_m (pymunk
-        queries the static shapes first and keeps a dynamic one only if alpha < the best so far)."""
+    def _robots(self, ranges, labels, Cc, pcs, oth, unit, hs):
+        """Closed-form ray-disc hits for every (scanning robot b, other robot j) on the rays of j's angular
+        window from p_b (the tangents phi_j -+ asin(r / |c_j - p_b|), widened by _EPS_WIN):
+        s = (c_j - p_b).u_m, disc = s^2 - (|c_j - p_b|^2 - r^2), range = s - sqrt(disc) if disc >= 0 (s > 0
+        in the window). A disc hit replaces the boundary hit only if strictly nearer and before
+        max_range_m (pymunk queries the static shapes first and keeps a dynamic one only if alpha < the
+        best so far). ``ranges`` (B*M,) [m] and ``labels`` (B*M,) are updated in place."""
+        M = self.rays
         R = self.max_range_m
         r = self.radius_m
-        B, n = oth.shape
-        Cc = C[:, 0] + 1j * C[:, 1]
-        F = Cc[oth] - pc[:, None]                                   # (B, n) centre offsets c - p
-        g = F.real * F.real + F.imag * F.imag - r * r                # |c - p|^2 - r^2
-        s = (np.conj(F)[:, :, None] * unit[:, None, :]).real        # (B, n, M) projections
-        s = np.maximum(s, 0.0)                                      # behind the origin: no hit
-        disc = s * s
-        disc -= g[:, :, None]
-        # rays within ~_TANGENT_RAD of a tangent, |disc| < 2 r |c - p| _TANGENT_RAD: Chipmunk's arithmetic
-        tight = np.abs(disc).min() < (2.0 * _TANGENT_RAD * r) * math.sqrt(g.max() + r * r)
-        disc[disc < 0.0] = math.nan                                 # sqrt(nan) is quiet: no hit
-        rng = s - np.sqrt(disc)
-        if tight:
-            self._tangent_fix(rng, C, pc, oth, hs)
-        if g.min() < 1e-9:                                          # an origin (nearly) inside a disc
-            self._origin_inside(rng, C, pc, oth)
-        if n == 1:
-            rmin = rng[:, 0]
-        elif n == 2:
-            rmin = np.fmin(rng[:, 0], rng[:, 1])
-        else:
-            rmin = np.fmin.reduce(rng, axis=1)                      # (B, M), nan = no disc
-        win = (rmin < np.minimum(ranges, R)).nonzero()
-        if win[0].size:
-            ranges[win] = rmin[win]
-            if n == 1:
-                labels[win] = oth[win[0], 0]
-            else:
-                sub = rng[win[0], :, win[1]]                        # (hits, n)
-                sub[np.isnan(sub)] = math.inf
-                labels[win] = oth[win[0], sub.argmin(axis=1)]
-
-    def _tangent_fix(self, rng, C, pc, oth, hs):
-        """Recompute the rays near a disc tangent with Chipmunk's CircleSegmentQuery arithmetic:
-        da = p - c, db = e - c, qa = da.da - 2 da.db + db.db, qb = da.db - da.da,
-        det = qb^2 - qa (da.da - r^2), t = (-qb - sqrt(det)) / qa, hit if det >= 0 and 0 <= t <= 1."""
-        r = self.radius_m
-        R = self.max_range_m
-        B, n, M = rng.shape
-        for b in range(B):
-            px, py = float(pc[b].real), float(pc[b].imag)
-            off = self._dirs(hs[b])[0]
-            for jj in range(n):
-                cx, cy = float(C[oth[b, jj], 0]), float(C[oth[b, jj], 1])
-                # the two tangent directions of disc jj from p, as fractional ray indices
-                fx, fy = cx - px, cy - py
-                dist = math.hypot(fx, fy)
-                if dist <= r:
+        r2 = r * r
+        inv = self._inv_inc
+        tol = 4.0 * _TANGENT_RAD * inv              # [ray spacings]
+        asin, atan2, floor, sqrt = math.asin, math.atan2, math.floor, math.sqrt
+        cl = Cc.tolist()
+        tgt: list[int] = []                        # flat (b*M + m) ray of each (pair, window ray)
+        fc: list[complex] = []                     # per pair: conj(c - p)
+        gs: list[float] = []                       # per pair: |c - p|^2 - r^2
+        js: list[int] = []                         # per pair: the robot
+        cnts: list[int] = []                       # per pair: rays in its window
+        tangent = []                               # (b, j, m, element or -1): rays near a tangent
+        inside = []                                # (b, j): the origin inside disc j
+        shared = False                             # two windows of one scan overlap (occlusion)
+        far = False                                # a disc reaches beyond max_range_m
+        for b, p in enumerate(pcs):
+            base = self.angle_min_rad + hs[b]
+            bM = b * M
+            wins = []
+            for j in oth[b]:
+                f = cl[j] - p
+                fx, fy = f.real, f.imag
+                dd = fx * fx + fy * fy
+                dist = sqrt(dd)
+                if dist - r <= 0.0:                # cpvlength(p - c) - r <= 0: pymunk answers alpha = 0
+                    inside.append((b, j))
                     continue
-                phi = math.atan2(fy, fx)
-                half = math.asin(r / dist)
-                for th in (phi - half, phi + half):
-                    u = ((th - self.angle_min_rad - hs[b]) % _TAU) * self._inv_inc
-                    m = int(round(u)) % M
-                    if abs(u - round(u)) * self.angle_increment_rad > 4.0 * _TANGENT_RAD:
-                        continue
-                    ex, ey = px + off.real[m], py + off.imag[m]
-                    dax, day = px - cx, py - cy
-                    dbx, dby = ex - cx, ey - cy
-                    aa = dax * dax + day * day
-                    ab = dax * dbx + day * dby
-                    qa = aa - 2.0 * ab + (dbx * dbx + dby * dby)
-                    qb = ab - aa
-                    det = qb * qb - qa * (aa - r * r)
-                    v = math.nan
-                    if det >= 0.0:
-                        t = (-qb - math.sqrt(det)) / qa
-                        if 0.0 <= t <= 1.0:
-                            v = t * R
-                    rng[b, jj, m] = v
+                if dist - r >= R:                  # beyond the ray end
+                    continue
+                far = far or dist + r >= R
+                half = asin(r / dist)
+                u0 = ((atan2(fy, fx) - half - base) % _TAU) * inv     # a tangent, as a ray index
+                u1 = u0 + 2.0 * half * inv
+                m0 = floor(u0 - _EPS_WIN) + 1       # 0 <= m0 <= M
+                m1 = floor(u1 + _EPS_WIN)
+                for u in (u0, u1):
+                    if abs(u - round(u)) < tol:
+                        m = round(u)
+                        tangent.append((b, j, m % M, len(tgt) + m - m0 if m0 <= m <= m1 else -1))
+                if m1 < m0:
+                    continue
+                for w0, w1 in wins:                  # overlap mod M (windows are < M / 2 wide)
+                    if (m0 <= w1 and w0 <= m1) or m0 + M <= w1 or w0 + M <= m1:
+                        shared = True
+                wins.append((m0, m1))
+                if m1 < M:
+                    tgt.extend(range(bM + m0, bM + m1 + 1))
+                else:
+                    tgt.extend([bM + m % M for m in range(m0, m1 + 1)])
+                fc.append(f.conjugate())
+                gs.append(dd - r2)
+                js.append(j)
+                cnts.append(m1 - m0 + 1)
+        if tgt:
+            tg = np.array(tgt, dtype=np.intp)
+            s = (np.repeat(np.array(fc), cnts) * unit[tg]).real     # (T,) projections [m]
+            disc = s * s
+            disc -= np.repeat(np.array(gs), cnts)
+            rng = s - np.sqrt(np.maximum(disc, 0.0))
+            ja = np.repeat(np.array(js, dtype=np.int8), cnts)
+            if tangent:
+                tg, rng, disc, ja = self._tangent_rays(tangent, tg, rng, disc, ja, cl, pcs, hs)
+                shared = True
+            cur = ranges[tg]
+            if far:
+                np.minimum(cur, R, out=cur)
+            ok = rng < cur
+            ok &= disc >= 0.0
+            better = ok.nonzero()[0]
+            if better.size:
+                tb = tg[better]
+                rb = rng[better]
+                if shared:                                       # several discs on one ray: the nearer
+                    np.minimum.at(ranges, tb, rb)
+                    won = (rb == ranges[tb]).nonzero()[0]
+                    labels[tb[won]] = ja[better[won]]
+                else:
+                    ranges[tb] = rb
+                    labels[tb] = ja[better]
+        for b, j in inside:                  # Munk2D: a shape containing the origin is hit at alpha = 0
+            ranges[b * M:(b + 1) * M] = 0.0
+            labels[b * M:(b + 1) * M] = j
 
-    def _origin_inside(self, rng, C, pc, oth):
-        """pymunk (Munk2D) answers alpha = 0 when the ray origin is inside a shape (a point query comes
-        first): a disc that contains the scanning robot's centre is hit at range 0 by every ray."""
+    def _tangent_rays(self, tangent, tg, rng, disc, ja, cl, pcs, hs):
+        """Rays within 4 _TANGENT_RAD of a disc tangent: Chipmunk's CircleSegmentQuery arithmetic
+        (``_disc_alpha``) replaces the closed form (entry e), or adds the ray if outside the window."""
+        R = self.max_range_m
+        M = self.rays
+        add_t, add_r, add_j = [], [], []
+        for b, j, m, e in tangent:
+            v = self._disc_alpha(pcs[b], cl[j], complex(self._dirs(hs[b])[0][m])) * R
+            if e >= 0:
+                rng[e] = v
+                disc[e] = 0.0 if v < math.inf else -1.0
+            else:
+                add_t.append(b * M + m)
+                add_r.append(v)
+                add_j.append(j)
+        if add_t:
+            tg = np.concatenate([tg, np.array(add_t, dtype=np.intp)])
+            rng = np.concatenate([rng, add_r])
+            disc = np.concatenate([disc, np.where(np.isfinite(add_r), 0.0, -1.0)])
+            ja = np.concatenate([ja, np.array(add_j, dtype=np.int8)])
+        return tg, rng, disc, ja
+
+    def _disc_alpha(self, p: complex, c: complex, off: complex) -> float:
+        """Chipmunk's CircleSegmentQuery from p to e = p + off against the disc (c, r), in its arithmetic:
+        da = p - c, db = e - c, qa = da.da - 2 da.db + db.db, qb = da.db - da.da,
+        det = qb^2 - qa (da.da - r^2), t = (-qb - sqrt(det)) / qa: alpha = t if det >= 0 and 0 <= t <= 1,
+        else inf."""
         r = self.radius_m
-        for b in range(oth.shape[0]):
-            for jj in range(oth.shape[1]):
-                dx = float(pc[b].real) - float(C[oth[b, jj], 0])
-                dy = float(pc[b].imag) - float(C[oth[b, jj], 1])
-                if math.sqrt(dx * dx + dy * dy) - r <= 0.0:      # cpvlength(p - c) - r <= 0
-                    rng[b, jj, :] = 0.0
+        px, py = p.real, p.imag
+        cx, cy = c.real, c.imag
+        ex, ey = px + off.real, py + off.imag
+        dax, day = px - cx, py - cy
+        dbx, dby = ex - cx, ey - cy
+        aa = dax * dax + day * day
+        ab = dax * dbx + day * dby
+        qa = aa - 2.0 * ab + (dbx * dbx + dby * dby)
+        qb = ab - aa
+        det = qb * qb - qa * (aa - r * r)
+        if det >= 0.0:
+            t = (-qb - math.sqrt(det)) / qa
+            if 0.0 <= t <= 1.0:
+                return t
+        return math.inf

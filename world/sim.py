@@ -15,6 +15,11 @@ Model (paper: unit-mass point robots, r_ddot = f):
   (v = v0 + f T, x = x0 + v0 T + ½ f T²) — the unit-mass double integrator of the paper;
   time ``t_s = substeps * step_s`` from an integer substep counter (no float drift).
 
+Sensing: :meth:`WorldSim.scan` casts the rays analytically (world/raycast.py: closed-form ray-segment and
+ray-circle, vectorised; the same ranges and labels as pymunk's per-ray ``segment_query_first`` to ~1e-11 m);
+:meth:`WorldSim.scan_pymunk` is the per-ray pymunk query itself, kept as the reference. pymunk keeps the
+dynamics and the contacts.
+
 Randomness: one numpy Generator per robot and per noise source, all spawned from ``seed``
 (SeedSequence), so the range noise of robot k does not depend on how often speeds are read.
 """
@@ -28,6 +33,7 @@ import numpy as np
 import pymunk
 
 from world.geometry import Obstacle
+from world.raycast import RayCaster
 
 LABEL_NONE = -1
 LABEL_BOUNDARY = -2
@@ -113,6 +119,14 @@ class WorldSim:
         self.angle_min_rad = 0.0
         self.angle_increment_rad = 2.0 * math.pi / self.rays
         self._bearings_rad = self.angle_min_rad + self.angle_increment_rad * np.arange(self.rays)
+        self._caster = RayCaster(obstacle.vertices_m, self._bearings_rad, self.angle_min_rad,
+                                 self.angle_increment_rad, self.max_range_m, self.radius_m)
+        # the analytic cast of every robot at one physics state (substep), each robot's row handed out
+        # once: the world scans all robots at the same instant, one vectorised call serves them all
+        self._cast_substep = -1
+        self._cast_rows: tuple[np.ndarray, np.ndarray] | None = None
+        self._cast_centres: np.ndarray | None = None
+        self._cast_unused: set[int] = set()
 
         # ---- pymunk space
         space = pymunk.Space()
@@ -231,18 +245,52 @@ class WorldSim:
     def scan(self, k: int):
         """360-degree range scan of robot k, body frame, now.
 
-        Returns ``(ranges_m (M,), labels (M,) int8, angle_min_rad, angle_increment_rad)``.
-        Ray m has body bearing angle_min + m*inc and lab bearing that + heading_k(t). Range is from
-        the robot centre to the first hit (robot k's own disc excluded); label -2 boundary,
-        j robot j; no hit within max_range_m, or a hit closer than min_range_m (sensor blind zone),
-        gives ``inf`` and -1. Gaussian noise (sigma range_noise_m, independent per ray) is added to
-        valid returns and the result clipped to [min_range_m, max_range_m].
+        Returns ``(ranges_m (M,), labels (M,) int8, angle_min_rad, angle_increment_rad)``. Ray m has body
+        bearing angle_min + m*inc and lab bearing that + heading_k(t). Range is from the robot centre to
+        the first hit (robot k's own disc excluded); label -2 boundary, j robot j; no hit within
+        max_range_m, or a hit closer than min_range_m (sensor blind zone), gives ``inf`` and -1. Gaussian
+        noise (sigma range_noise_m, independent per ray) is added to valid returns and the result
+        clipped to [min_range_m, max_range_m].
+
+        The rays are cast analytically (world/raycast.py), for every robot at once the first time one
+        scans at a given physics state; each robot's noise-free cast is handed out once per state (a
+        repeated scan of the same robot casts again), and the cast does not depend on how it was batched.
         """
+        ranges, labels = self._cast(k)
+        return self._sensor_model(k, ranges, labels)
+
+    def scan_pymunk(self, k: int):
+        """:meth:`scan` with pymunk's per-ray ``segment_query_first`` as the ray cast (the reference the
+        analytic cast reproduces; ~2 us per ray). Same sensor model, same noise draw."""
+        ranges, labels = self._cast_pymunk(k)
+        return self._sensor_model(k, ranges, labels)
+
+    def _cast(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free analytic cast of robot k now: (ranges_m (M,) with inf = no hit, labels (M,) int8).
+        Rows of the batch are handed out once (the caller's sensor model writes into them)."""
+        if self._cast_substep == self._substeps:
+            if k in self._cast_unused:
+                self._cast_unused.discard(k)
+                return self._cast_rows[0][k], self._cast_rows[1][k]
+            if self._cast_unused:                      # k scans again while others are pending
+                r, lab = self._caster.cast(self._cast_centres, (k,), (self.heading(k),))
+                return r[0], lab[0]
+        n = self.n_robots
+        self._cast_centres = self.positions()
+        self._cast_rows = self._caster.cast(self._cast_centres, range(n), self.headings())
+        self._cast_substep = self._substeps
+        self._cast_unused = set(range(n))
+        self._cast_unused.discard(k)
+        return self._cast_rows[0][k], self._cast_rows[1][k]
+
+    def _cast_pymunk(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free cast of robot k with pymunk, one ``segment_query_first`` per ray (the range is
+        alpha * max_range_m, alpha = the fraction of the query segment before the hit)."""
         body = self._bodies[k]
         px, py = body.position
-        ang = self._bearings_rad + self.heading(k)
-        ex = (px + self.max_range_m * np.cos(ang)).tolist()
-        ey = (py + self.max_range_m * np.sin(ang)).tolist()
+        off = self._caster.ray_offsets(self.heading(k))      # max_range_m * (cos, sin) of the lab bearings
+        ex = (px + off.real).tolist()
+        ey = (py + off.imag).tolist()
         start = (px, py)
         filt = self._ray_filters[k]
         query = self.space.segment_query_first
@@ -255,13 +303,20 @@ class WorldSim:
             if info is not None:
                 alpha[m] = info.alpha
                 labels[m] = label_of[info.shape]
-        ranges = alpha * self.max_range_m
+        return alpha * self.max_range_m, labels
+
+    def _sensor_model(self, k: int, ranges: np.ndarray, labels: np.ndarray):
+        """Blind zone, range noise and clipping on a noise-free cast (modified in place); the noise of
+        robot k is drawn every scan, used or not, so the stream does not depend on the scene."""
+        M = self.rays
         noise = self._rng_range[k].standard_normal(M)  # drawn every scan: reproducible stream
-        blind = ranges < self.min_range_m
-        ranges[blind] = math.inf
-        labels[blind] = LABEL_NONE
-        hit = np.isfinite(ranges)
+        if self.min_range_m > 0.0:
+            blind = ranges < self.min_range_m
+            if blind.any():
+                ranges[blind] = math.inf
+                labels[blind] = LABEL_NONE
         if self.range_noise_m > 0.0:
+            hit = np.isfinite(ranges)
             ranges[hit] = np.clip(ranges[hit] + self.range_noise_m * noise[hit],
                                   self.min_range_m, self.max_range_m)
         return ranges, labels, self.angle_min_rad, self.angle_increment_rad
