@@ -53,7 +53,8 @@ def _record_messages(sc, ticks: int):
     return sim, cores, scans, msgs
 
 
-def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
+def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
+    """(key, label, median µs, p90 µs) per stage; keys are stable (``--json``)."""
     from agent.core import AgentCore
     from agent.fusion import FrameMeasurement
     from deploy.params import load_scenario_file
@@ -68,27 +69,30 @@ def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
     sim, cores, scans, msgs = _record_messages(sc, warm + 2 * n + 2)
     tick = 1.0 / sc.physics.tick_hz
     rows = []
-    rows.append((f"world: scan 1 robot ({sc.sensor.rays} rays)", *_time(lambda: sim.scan(0), n)))
-    rows.append((f"world: physics tick ({sc.steps_per_tick} substeps, N={N})", *_time(lambda: sim.step(tick), n)))
+    rows.append(("scan_us", f"world: scan 1 robot ({sc.sensor.rays} rays)", *_time(lambda: sim.scan(0), n)))
+    if hasattr(sim, "scan_pymunk"):
+        rows.append(("scan_pymunk_us", f"world: scan 1 robot, pymunk per-ray query ({sc.sensor.rays} rays)",
+                     *_time(lambda: sim.scan_pymunk(0), n)))
+    rows.append(("physics_tick_us", f"world: physics tick ({sc.steps_per_tick} substeps, N={N})", *_time(lambda: sim.step(tick), n)))
     t_us, (r, lab, a0, inc) = scans[0]
     msg = Scan(0, 0, t_us, a0, inc, sc.sensor.max_range_m, r, lab)
     dec = Decoder(expect=Scan)
     from world.node import obstacle_from_scenario
     obstacle = obstacle_from_scenario(sc)
     pts = np.random.default_rng(4).uniform(-15, 15, size=(1500 * (N + 1), 2))
-    rows.append((f"oracle: distances of {len(pts)} points (30 s of truth)", *_time(lambda: obstacle.distances(pts), 3)))
-    rows.append(("codec: encode + decode a scan", *_time(lambda: dec.decode(encode(msg, "w", 0)), n)))
+    rows.append(("oracle_distances_us", f"oracle: distances of {len(pts)} points (30 s of truth)", *_time(lambda: obstacle.distances(pts), 3)))
+    rows.append(("codec_scan_us", "codec: encode + decode a scan", *_time(lambda: dec.decode(encode(msg, "w", 0)), n)))
     pdec = Decoder(expect=PeerObservation)
-    rows.append(("codec: build + encode + decode a peer message",
+    rows.append(("codec_peer_us", "codec: build + encode + decode a peer message",
                  *_time(lambda: pdec.decode(encode(PeerObservation(robot_id=1, tick=warm, t_us=0,
                                                                    **dataclasses.asdict(msgs[warm][1])), "a", 0)), n)))
     keyring = KeyRing("agent/1", b"k" * 32, {"agent/1": b"k" * 32})
     env = encode(PeerObservation(robot_id=1, tick=warm, t_us=0, **dataclasses.asdict(msgs[warm][1])), "agent/1", 0)
     tagged = keyring.sign(env)
-    rows.append(("auth: tag a peer message (HMAC-SHA256)", *_time(lambda: keyring.sign(env), n)))
-    rows.append(("auth: check a peer message's tag", *_time(lambda: keyring.verify(tagged, "agent/1"), n)))
+    rows.append(("auth_sign_us", "auth: tag a peer message (HMAC-SHA256)", *_time(lambda: keyring.sign(env), n)))
+    rows.append(("auth_verify_us", "auth: check a peer message's tag", *_time(lambda: keyring.verify(tagged, "agent/1"), n)))
     core = AgentCore(core_config(sc, 0))
-    rows.append(("agent: perception + frame measurement (perceive)",
+    rows.append(("agent_perceive_us", "agent: perception + frame measurement (perceive)",
                  *_time(lambda: core.perceive(0, t_us, r, lab, a0, inc, 1.0), n)))
 
     def fresh_core(upto: int) -> AgentCore:
@@ -118,8 +122,9 @@ def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
                                                 own.var_normal_rad2, own.var_distance_m2, own.var_curvature_1_m2))
         c.filter.add_speed(k, 0, own.speed_m_s)
 
-    for label, late in (("agent: shared filter, 1 tick (N frames + N speeds)", False),
-                        ("agent: shared filter, 1 tick + replay of 1 late tick (real time)", True)):
+    for key, label, late in (("agent_filter_tick_us", "agent: shared filter, 1 tick (N frames + N speeds)", False),
+                             ("agent_filter_tick_replay_us",
+                              "agent: shared filter, 1 tick + replay of 1 late tick (real time)", True)):
         c = fresh_core(warm)
         ks = iter(range(warm, warm + 2 * n + 2))
 
@@ -128,12 +133,12 @@ def bench(scenario: Path, n: int) -> list[tuple[str, float, float]]:
             feed(c, k, late)
             return c.estimate(k)
 
-        rows.append((label, *_time(step, n)))
+        rows.append((key, label, *_time(step, n)))
     c = fresh_core(warm + 1)
     c.axes_body = np.eye(2)     # (set by perceive in the product)
     fe = c.fused
     if fe is not None and fe.state is not None:
-        rows.append(("agent: control law (19), all N forces, + prediction", *_time(lambda: c.control(warm, 0, 0, True), n)))
+        rows.append(("agent_control_us", "agent: control law (19), all N forces, + prediction", *_time(lambda: c.control(warm, 0, 0, True), n)))
     return rows
 
 
@@ -155,25 +160,54 @@ def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
     return out
 
 
+def messages_per_tick(sc) -> dict:
+    """Zenoh deliveries per tick by design: the world's N scans and N speeds, its clock (to N agents and
+    the launcher), ground truth every 5th tick; each agent's peer message to N − 1 peers, its command,
+    its telemetry every tick_hz/telemetry_hz ticks."""
+    n = sc.n_robots
+    tel = sc.physics.tick_hz / sc.agent.telemetry_hz
+    world = 2 * n + (n + 1) + 1 / 5
+    agents = n * (n - 1) + n + n / tel
+    return {"world": round(world, 2), "agents": round(agents, 2), "total": round(world + agents, 2)}
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deploy.bench", description=__doc__.splitlines()[0])
+    import json
+    ap = argparse.ArgumentParser(prog="shoreline bench", description=__doc__.splitlines()[0])
     root = Path(__file__).resolve().parent / "scenarios"
     ap.add_argument("scenarios", nargs="*", type=Path, default=[root / "paper.toml", root / "ring10.toml"])
     ap.add_argument("-n", type=int, default=200, help="calls per stage")
+    ap.add_argument("--json", action="store_true", help="print one JSON object (stable keys, µs) instead of tables")
     ap.add_argument("--auth-runs", type=int, default=0, metavar="PAIRS",
                     help="also run the first scenario in lockstep PAIRS times with and without authentication")
     args = ap.parse_args(argv)
+    from deploy.params import load_scenario_file
+    out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
     for path in args.scenarios:
-        print(f"\n{path.name}  (median / p90 µs per call; tick budget 20000 µs)")
-        for name, med, p90 in bench(path, args.n):
-            print(f"  {name:55s} {med:9.1f} {p90:9.1f}")
+        rows = bench(path, args.n)
+        d = {key: round(med, 2) for key, _, med, _ in rows}
+        if "scan_pymunk_us" in d and d.get("scan_us"):
+            d["scan_speedup_vs_pymunk"] = round(d["scan_pymunk_us"] / d["scan_us"], 1)
+        d["messages_per_tick"] = messages_per_tick(load_scenario_file(path))
+        out["scenarios"][path.stem] = d
+        if not args.json:
+            print(f"\n{path.name}  (median / p90 µs per call; tick budget 20000 µs)")
+            for _, name, med, p90 in rows:
+                print(f"  {name:62s} {med:9.1f} {p90:9.1f}")
+            if "scan_speedup_vs_pymunk" in d:
+                print(f"  scan speed-up against pymunk's per-ray query: {d['scan_speedup_vs_pymunk']}x")
+            print(f"  messages per tick: {d['messages_per_tick']}")
     if args.auth_runs:
         runs = auth_runs(args.scenarios[0], args.auth_runs)
-        for label, wall in runs:
-            print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s")
         a = [w for lab, w in runs if lab == "auth"]
         b = [w for lab, w in runs if lab == "no auth"]
-        print(f"  authentication cost: {100 * (sum(a) / sum(b) - 1):+.1f} % of the lockstep wall time")
+        out["auth_lockstep_wall_s"] = {"auth": a, "no_auth": b, "cost_pct": round(100 * (sum(a) / sum(b) - 1), 1)}
+        if not args.json:
+            for label, wall in runs:
+                print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s")
+            print(f"  authentication cost: {out['auth_lockstep_wall_s']['cost_pct']:+.1f} % of the lockstep wall time")
+    if args.json:
+        print(json.dumps(out, indent=2))
     return 0
 
 

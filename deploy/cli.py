@@ -83,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--id", type=int, default=None, help="robot index 0..N-1 (with --scenario)")
             s.add_argument("--params", type=Path, default=None,
                            help="the firmware's parameter file (written by `shoreline run`), instead of --scenario")
+    sub.add_parser("bench", help="per-stage costs measured side by side (see `shoreline bench --help`)",
+                   add_help=False)
     kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
     kg.add_argument("key_dir", type=Path, help="directory for the key files")
     kg.add_argument("--robots", type=int, required=True, help="number of agents N")
@@ -99,6 +101,10 @@ def _keyring(key_dir: Path | None, me: str):
 
 def main(argv: list[str] | None = None) -> int:
     try:
+        raw = sys.argv[1:] if argv is None else list(argv)
+        if raw[:1] == ["bench"]:
+            from deploy.bench import main as bench_main
+            return bench_main(raw[1:])
         args = build_parser().parse_args(argv)
         if args.cmd == "keygen":
             from protocol.auth import generate_keys
