@@ -220,6 +220,31 @@ def test_origin_inside_another_disc_is_hit_at_range_zero():
     assert np.all(r == 0.0) and np.all(lab == 1)
 
 
+def test_convex_front_chain_follows_the_robot_and_falls_back():
+    """The convex shortcut (only the front-facing chain binned) against pymunk while a robot jumps round
+    the ellipse (the chain's ends walk or are searched afresh), and from inside (no front chain)."""
+    ob = _paper_ellipse()
+    sim = _sim(ob, [[-14.0, 1.0], [-14.0, -1.0]], heading=[0.3, -0.2])
+    assert sim._caster.convex and not RayCaster(_trefoil().vertices_m, sim._bearings_rad, 0.0,
+                                                sim.angle_increment_rad, 30.0, 0.1).convex
+    C = sim.positions()
+    for a in np.radians(np.arange(0.0, 720.0, 7.0)):
+        C[0] = [12.0 * math.cos(a), 7.0 * math.sin(a)]
+        for k in (0, 1):
+            r_ref, l_ref = _pymunk_cast_at(sim, C, k)
+            r, lab = sim._caster.cast(C, [k], [sim.heading(k)])
+            _assert_same(r_ref, l_ref, r[0], lab[0], f"angle {a:.2f} robot {k}")
+    _compare(_sim(ob, [[0.0, 0.0], [3.0, 1.0], [-14.0, 0.0]], heading=[0.4, 1.0, 2.0]))   # two inside
+
+
+def _pymunk_cast_at(sim, C, k):
+    """pymunk's cast with the robots moved to C (bodies and their shapes' cached positions updated)."""
+    for body, (x, y) in zip(sim._bodies, C):
+        body.position = (float(x), float(y))
+        sim.space.reindex_shapes_for_body(body)
+    return sim._cast_pymunk(k)
+
+
 def test_far_obstacle_and_the_range_limit():
     far = Obstacle.ellipse([500.0, 500.0], [1.0, 1.0], 0.0, 16)
     sim = _sim(far, [[0.0, 0.0], [29.85, 0.0], [0.0, 30.5], [-20.0, -20.0]])
@@ -253,32 +278,29 @@ def test_scan_equals_scan_pymunk_with_noise_and_blind_zone():
             r2, l2, a2, i2 = s2.scan_pymunk(k)
             assert (a1, i1) == (a2, i2)
             _assert_same(r2, l2, r1, l1, f"tick {tick} robot {k}")
-            assert np.all(r1[np.isfinite(r1)] >= 0.25) and np.any(l1 == 3) is not None
+            assert np.all(r1[np.isfinite(r1)] >= 0.25)
         s1.step(0.02)
         s2.step(0.02)
 
 
 def test_timing_of_both_casts_printed():
-    """Printed, not asserted: us per 360-ray scan on the paper scene, pymunk's per-ray loop vs the analytic
-    cast -- one robot at a time, and all three at once as the world node scans them (each tick)."""
-    sim = _sim(_paper_ellipse(), [[-14.0, 1.0], [-14.0, -1.0], [-13.0, 0.0]], heading=None)
-    n = 200
-    best = {}
-    for _ in range(3):
-        t0 = time.perf_counter()
-        for i in range(n):
-            sim.scan_pymunk(i % 3)
-        best["pymunk"] = min(best.get("pymunk", 1e9), (time.perf_counter() - t0) / n)
-        t0 = time.perf_counter()
-        for i in range(n):
-            sim.scan(0)                    # the same robot again and again: a single-robot cast each
-        best["single"] = min(best.get("single", 1e9), (time.perf_counter() - t0) / n)
-        t0 = time.perf_counter()
-        for i in range(n):
-            sim.scan(i % 3)                # every robot once per state: one batched cast per 3 scans
-        best["all"] = min(best.get("all", 1e9), (time.perf_counter() - t0) / n)
+    """Printed, not asserted: us per 360-ray scan (sensor model included) on the paper scene, pymunk's
+    per-ray loop vs the analytic cast -- one robot scanned again and again (a single-robot cast each
+    time), and every robot once per state as the world node scans them (one batched cast per state).
+    240 scans each, in interleaved rounds of 12; the best round counts (this machine is shared)."""
+    sims = [_sim(_paper_ellipse(), [[-14.0, 1.0], [-14.0, -1.0], [-13.0, 0.0]], heading=None, min_range_m=0.1)
+            for _ in range(3)]
+    calls = {"pymunk": lambda i: sims[0].scan_pymunk(i % 3), "single": lambda i: sims[1].scan(0),
+             "all": lambda i: sims[2].scan(i % 3)}
+    best = dict.fromkeys(calls, math.inf)
+    for _ in range(20):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            for i in range(12):
+                call(i)
+            best[name] = min(best[name], (time.perf_counter() - t0) / 12)
     p, s, a = (best[k] * 1e6 for k in ("pymunk", "single", "all"))
-    print(f"\n[bench] 360-ray scan, 3 robots, 2000-segment ellipse: pymunk {p:.0f} us, analytic {s:.1f} us "
+    print(f"\n[bench] 360-ray scan, 3 robots, 2000-segment ellipse: pymunk {p:.0f} us; analytic {s:.1f} us "
           f"single robot ({p / s:.1f}x), {a:.1f} us per robot when all scan at once ({p / a:.1f}x)")
 
 

@@ -18,17 +18,18 @@ How (per scan ~ K + M work, never K * M):
   index lies strictly between W_i and W_i+1 (the shorter way round: a segment subtends < 180 degrees from
   a point not on it). Those few (ray, segment) pairs -- about one per ray and crossing -- are solved in
   closed form, t = ((v_i - p).n_i) / ((e_m - p).n_i) (n_i the segment normal), smallest t per ray.
-  A vertex direction within ``_EPS_IDX`` (1e-8 of a ray spacing, far above the rounding of the
-  angles) of a ray sends that robot's pairs through Chipmunk's own end-point and side tests, bit for
-  bit (``_exact_segments``): a ray through or grazing a vertex gets the segment pymunk gets.
+  A vertex direction within ``_EPS_IDX`` of a ray (1e-8 ray spacings: above the rounding of the angles,
+  ~1e-10 for vertices farther than 0.1 mm and |heading| < 1e5 rad) sends that robot's pairs through
+  Chipmunk's own end-point and side tests, bit for bit (``_exact_segments``): a ray through or
+  grazing a vertex gets the segment pymunk gets.
 - convex polylines (the ellipse): seen from a point outside, a ray enters the obstacle through a
   front-facing segment ((v_i - p).n_i < 0) before it can reach any other, so only the contiguous chain
   of front-facing segments (+-2 either side, for the ties at the silhouette vertices) is binned. The
   chain is tracked from scan to scan per robot and its ends re-verified every time.
-- robots: for each other robot, the rays of its angular window (the tangents from p, widened by
-  ``_EPS_WIN``) in closed form, s = (c - p).u_m, disc = s^2 - (|c - p|^2 - r^2),
-  range = s - sqrt(disc) if disc >= 0. Rays within ~1e-7 rad of a tangent, where any two float
-  formulas may disagree on hit or miss (or by > 1e-9 m), use Chipmunk's CircleSegmentQuery arithmetic.
+- robots: for each other robot, the rays of its angular window (between the tangents from p) in closed
+  form, s = (c - p).u_m, disc = s^2 - (|c - p|^2 - r^2), range = s - sqrt(disc). A ray within
+  4e-7 rad of a tangent, where any two float formulas may disagree on hit or miss (or by > 1e-9 m),
+  uses Chipmunk's CircleSegmentQuery arithmetic instead.
 - order: pymunk queries the static segments first and keeps a robot only if strictly closer
   (``info.alpha < out->alpha``), so on an exact tie the boundary wins; here too.
 
@@ -49,13 +50,9 @@ import sys
 
 import numpy as np
 
-LABEL_NONE = -1
-LABEL_BOUNDARY = -2
-
 _TAU = 2.0 * math.pi
 _EPS_IDX = 1e-8        # candidate margin round each vertex direction [ray spacings]
-_EPS_WIN = 1e-3        # robot window margin [ray spacings]
-_TANGENT_RAD = 1e-7    # rays this close to a disc tangent are recomputed exactly [rad]
+_TANGENT_RAD = 4e-7    # a ray this close to a disc tangent is decided in Chipmunk's arithmetic [rad]
 _CHAIN_MARGIN = 2      # extra segments binned either side of a convex polyline's front chain
 _CHAIN_WALK = 48       # longest walk of a chain end from its last position before a full search
 
@@ -327,15 +324,16 @@ class RayCaster:
             first = np.repeat(first - np.cumsum(ci) + ci, ci) + np.arange(len(f))
         ray = first % M
         if B == 1:
-            q = f + runs[0][0]                       # doubled vertex index
-            z = self._vc2[q] - pcs[0]
+            a = runs[0][0]                           # run-relative vertex index f: doubled index a + f
+            z = self._vc2[a:][f] - pcs[0]
+            nc = self._nconj2[a:][f]
         else:
             sa = np.array(starts)
             b = np.searchsorted(sa, f, side="right") - 1
             q = f + (np.array([a for a, _ in runs]) - sa)[b]
             z = self._vc2[q] - np.array(pcs)[b]
+            nc = self._nconj2[q]
             ray += b * M
-        nc = self._nconj2[q]
         t = (z * nc).real / (off[ray] * nc).real     # > 0: the ray crosses the segment ahead
         t[t >= 1.0] = math.inf                       # at or beyond the ray end (pymunk: alpha < 1)
         np.minimum.at(alpha, ray, t)
@@ -394,25 +392,26 @@ class RayCaster:
     # ------------------------------------------------------------------ robots
     def _robots(self, ranges, labels, Cc, pcs, oth, unit, hs):
         """Closed-form ray-disc hits for every (scanning robot b, other robot j) on the rays of j's angular
-        window from p_b (the tangents phi_j -+ asin(r / |c_j - p_b|), widened by _EPS_WIN):
-        s = (c_j - p_b).u_m, disc = s^2 - (|c_j - p_b|^2 - r^2), range = s - sqrt(disc) if disc >= 0 (s > 0
-        in the window). A disc hit replaces the boundary hit only if strictly nearer and before
-        max_range_m (pymunk queries the static shapes first and keeps a dynamic one only if alpha < the
-        best so far). ``ranges`` (B*M,) [m] and ``labels`` (B*M,) are updated in place."""
+        window from p_b, strictly (by _TANGENT_RAD) inside the tangents phi_j -+ asin(r / |c_j - p_b|):
+        s = (c_j - p_b).u_m > 0, disc = s^2 - (|c_j - p_b|^2 - r^2) > 0, range = s - sqrt(disc). The ray
+        nearest a tangent, if that close, gets Chipmunk's arithmetic (``_tangent_rays``). A disc hit
+        replaces the boundary hit only if strictly nearer and before max_range_m (pymunk queries the
+        static shapes first and keeps a dynamic one only if alpha < the best so far).
+        ``ranges`` (B*M,) [m] and ``labels`` (B*M,) are updated in place."""
         M = self.rays
         R = self.max_range_m
         r = self.radius_m
         r2 = r * r
         inv = self._inv_inc
-        tol = 4.0 * _TANGENT_RAD * inv              # [ray spacings]
-        asin, atan2, floor, sqrt = math.asin, math.atan2, math.floor, math.sqrt
+        tol = _TANGENT_RAD * inv                    # [ray spacings]
+        asin, atan2, floor, ceil, sqrt = math.asin, math.atan2, math.floor, math.ceil, math.sqrt
         cl = Cc.tolist()
         tgt: list[int] = []                        # flat (b*M + m) ray of each (pair, window ray)
         fc: list[complex] = []                     # per pair: conj(c - p)
         gs: list[float] = []                       # per pair: |c - p|^2 - r^2
         js: list[int] = []                         # per pair: the robot
         cnts: list[int] = []                       # per pair: rays in its window
-        tangent = []                               # (b, j, m, element or -1): rays near a tangent
+        tangent = []                               # (b, j, m): a ray within tol of a tangent
         inside = []                                # (b, j): the origin inside disc j
         shared = False                             # two windows of one scan overlap (occlusion)
         far = False                                # a disc reaches beyond max_range_m
@@ -434,12 +433,13 @@ class RayCaster:
                 half = asin(r / dist)
                 u0 = ((atan2(fy, fx) - half - base) % _TAU) * inv     # a tangent, as a ray index
                 u1 = u0 + 2.0 * half * inv
-                m0 = floor(u0 - _EPS_WIN) + 1       # 0 <= m0 <= M
-                m1 = floor(u1 + _EPS_WIN)
+                # the rays more than tol inside both tangents: disc > 0 there, robustly; a ray within
+                # tol of a tangent (at most one per tangent) is decided in Chipmunk's arithmetic
+                m0 = floor(u0 + tol) + 1            # 0 < m0 <= M + 1
+                m1 = ceil(u1 - tol) - 1
                 for u in (u0, u1):
-                    if abs(u - round(u)) < tol:
-                        m = round(u)
-                        tangent.append((b, j, m % M, len(tgt) + m - m0 if m0 <= m <= m1 else -1))
+                    if abs(u - round(u)) <= tol:
+                        tangent.append((b, j, round(u) % M))
                 if m1 < m0:
                     continue
                 for w0, w1 in wins:                  # overlap mod M (windows are < M / 2 wide)
@@ -454,22 +454,23 @@ class RayCaster:
                 gs.append(dd - r2)
                 js.append(j)
                 cnts.append(m1 - m0 + 1)
+        fixed = None
+        if tangent:
+            fixed = self._tangent_rays(tangent, tgt, fc, gs, js, cnts, cl, pcs, hs)
+            shared = True
         if tgt:
             tg = np.array(tgt, dtype=np.intp)
             s = (np.repeat(np.array(fc), cnts) * unit[tg]).real     # (T,) projections [m]
             disc = s * s
             disc -= np.repeat(np.array(gs), cnts)
-            rng = s - np.sqrt(np.maximum(disc, 0.0))
+            rng = s - np.sqrt(disc)                                 # disc > 0 in every window
+            if fixed and fixed[0]:
+                rng[fixed[0]] = fixed[1]
             ja = np.repeat(np.array(js, dtype=np.int8), cnts)
-            if tangent:
-                tg, rng, disc, ja = self._tangent_rays(tangent, tg, rng, disc, ja, cl, pcs, hs)
-                shared = True
             cur = ranges[tg]
             if far:
                 np.minimum(cur, R, out=cur)
-            ok = rng < cur
-            ok &= disc >= 0.0
-            better = ok.nonzero()[0]
+            better = (rng < cur).nonzero()[0]
             if better.size:
                 tb = tg[better]
                 rb = rng[better]
@@ -484,27 +485,25 @@ class RayCaster:
             ranges[b * M:(b + 1) * M] = 0.0
             labels[b * M:(b + 1) * M] = j
 
-    def _tangent_rays(self, tangent, tg, rng, disc, ja, cl, pcs, hs):
-        """Rays within 4 _TANGENT_RAD of a disc tangent: Chipmunk's CircleSegmentQuery arithmetic
-        (``_disc_alpha``) replaces the closed form (entry e), or adds the ray if outside the window."""
+    def _tangent_rays(self, tangent, tgt, fc, gs, js, cnts, cl, pcs, hs):
+        """Rays within tol of a disc tangent, in Chipmunk's CircleSegmentQuery arithmetic
+        (``_disc_alpha``): appended as one-ray entries (placeholders for the closed form); returns
+        (their entry indices, their ranges) to be written over it. Misses (inf) are left out."""
         R = self.max_range_m
         M = self.rays
-        add_t, add_r, add_j = [], [], []
-        for b, j, m, e in tangent:
+        idx, val = [], []
+        for b, j, m in tangent:
             v = self._disc_alpha(pcs[b], cl[j], complex(self._dirs(hs[b])[0][m])) * R
-            if e >= 0:
-                rng[e] = v
-                disc[e] = 0.0 if v < math.inf else -1.0
-            else:
-                add_t.append(b * M + m)
-                add_r.append(v)
-                add_j.append(j)
-        if add_t:
-            tg = np.concatenate([tg, np.array(add_t, dtype=np.intp)])
-            rng = np.concatenate([rng, add_r])
-            disc = np.concatenate([disc, np.where(np.isfinite(add_r), 0.0, -1.0)])
-            ja = np.concatenate([ja, np.array(add_j, dtype=np.int8)])
-        return tg, rng, disc, ja
+            if v == math.inf:
+                continue
+            idx.append(len(tgt))
+            val.append(v)
+            tgt.append(b * M + m)
+            fc.append(1.0)
+            gs.append(0.0)
+            js.append(j)
+            cnts.append(1)
+        return idx, val
 
     def _disc_alpha(self, p: complex, c: complex, off: complex) -> float:
         """Chipmunk's CircleSegmentQuery from p to e = p + off against the disc (c, r), in its arithmetic:
