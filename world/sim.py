@@ -35,8 +35,7 @@ import pymunk
 from world.geometry import Obstacle
 from world.raycast import RayCaster
 
-LABEL_NONE = -1
-LABEL_BOUNDARY = -2
+from protocol.messages import LABEL_BOUNDARY, LABEL_NONE  # noqa: E402  (the scan convention, defined once)
 
 _CT_ROBOT = 1
 _CT_BOUNDARY = 2
