@@ -10,7 +10,7 @@ A tick, for robot i:
 1. ``perceive``: Algorithm 1 steps 1–5 on i's scan (robot centres, COM, the closest boundary point
    with its fit variances), then i's *frame measurement*: every robot it sees in its own estimate of
    the tangent frame. It goes into i's filter, with i's speed reading, and out to the peers
-   (``outgoing``), with the force i applied last tick.
+   (``outgoing``: a ``PeerObservation``), with the force i applied last tick.
 2. ``receive`` (any number of times, any order): a peer's message; filed at the peer's tick.
 3. ``estimate``: the shared filter (``agent.fusion``) advanced to this tick, and i's body axes in the
    filter's tangent frame by aligning what i sees (its body-frame view of the other robots) with the
@@ -31,6 +31,7 @@ from agent.estimator import EstimatorConfig, FormationEstimator, Observation
 from agent.formation import predict_state, tangent_axes
 from agent.fusion import FilterConfig, FormationFilter, FrameMeasurement, FusedEstimate
 from agent.perception import LABEL_BOUNDARY, closest_boundary_point
+from protocol.messages import PeerObservation
 from protocol.scenario import segment_index
 
 CENTRE_FLOOR_M = 2e-5   # model-error floor of a fitted robot centre (noise-free error ≈ 1e-13 m)
@@ -95,24 +96,6 @@ def body_axes(centres_body: dict[int, np.ndarray], q_o: np.ndarray, me: int) -> 
 
 
 @dataclass(frozen=True)
-class Outgoing:
-    """This tick's message fields (``protocol.messages.PeerObservation`` without the header)."""
-
-    valid: bool
-    occluded: bool
-    positions_tangent_m: tuple[float, ...]
-    var_centre_m2: tuple[float, ...]
-    var_normal_rad2: float
-    var_distance_m2: float
-    curvature_tangent_1_m: float
-    var_curvature_1_m2: float
-    speed_m_s: float
-    force_tick: int
-    force_tangent_n: tuple[float, float]
-    force_valid: bool
-
-
-@dataclass(frozen=True)
 class ControlResult:
     force_body_n: tuple[float, float]
     forces_o: np.ndarray | None        # every robot's force, tangent axes of the estimate (N)
@@ -137,7 +120,7 @@ class AgentCore:
 
     # -- 1. perceive ------------------------------------------------------------------------------
     def perceive(self, tick: int, t_us: int, ranges_m, labels, angle_min_rad: float, angle_increment_rad: float,
-                 speed_m_s: float | None) -> Outgoing:
+                 speed_m_s: float | None) -> PeerObservation:
         """This tick's scan (``ranges_m`` None: no new scan this tick) and speed reading."""
         fm, occluded = None, False
         if ranges_m is not None:
@@ -153,9 +136,11 @@ class AgentCore:
             occluded = bool(obs.own_fix is not None and obs.own_fix.occluded)
         sp = float("nan") if speed_m_s is None else float(speed_m_s)
         self.filter.add_speed(tick, self.me, sp)
-        return self.outgoing(fm, sp, occluded)
+        return self.outgoing(tick, t_us, fm, sp, occluded)
 
-    def outgoing(self, fm: FrameMeasurement | None, speed_m_s: float, occluded: bool) -> Outgoing:
+    def outgoing(self, tick: int, t_us: int, fm: FrameMeasurement | None = None, speed_m_s: float = float("nan"),
+                 occluded: bool = False) -> PeerObservation:
+        """This robot's message of ``tick`` (tick −1: a readiness hello, with no measurement)."""
         n = self.cfg.n_robots
         ft, f = (self._applied if self._applied is not None else (-1, np.zeros(2)))
         if fm is None:
@@ -164,12 +149,12 @@ class AgentCore:
             pos = tuple(float(v) for v in fm.q_m.reshape(-1))
             var_c = tuple(float(v) for v in fm.var_centre_m2)
             vn, vd, k, vk = fm.var_angle_rad2, fm.var_dist_m2, fm.kappa_1_m, fm.var_kappa
-        return Outgoing(fm is not None, occluded, pos, var_c, vn, vd, k, vk, speed_m_s, ft,
-                        (float(f[0]), float(f[1])), self._applied is not None)
+        return PeerObservation(self.me, tick, t_us, fm is not None, occluded, pos, var_c, vn, vd, k, vk, speed_m_s,
+                               ft, (float(f[0]), float(f[1])), self._applied is not None)
 
     # -- 2. receive -------------------------------------------------------------------------------
     def receive(self, src: int, tick: int, m) -> None:
-        """A peer's message (``PeerObservation`` or ``Outgoing``-like) of tick ``tick``."""
+        """A peer's message (``PeerObservation``) of tick ``tick``."""
         n = self.cfg.n_robots
         if src == self.me or not 0 <= src < n:
             return

@@ -150,25 +150,25 @@ class FusedEstimate:
     def ok(self) -> bool:
         return self.status == OK
 
+    def _sigma_of_mean(self, first: int, last: int) -> float:
+        """1σ of the mean of state components first, first + 2, … < last (NaN without a state)."""
+        if self.P is None:
+            return float("nan")
+        g = np.zeros(self.P.shape[0])
+        g[first:last:2] = 1.0 / len(range(first, last, 2))
+        return float(np.sqrt(max(g @ self.P @ g, 0.0)))
+
     @property
     def sigma_n_c_m(self) -> float:
         """1σ of the COM's signed distance n_c = mean q_y (m)."""
-        if self.P is None:
-            return float("nan")
-        n = (self.P.shape[0] - 1) // 4
-        g = np.zeros(self.P.shape[0])
-        g[1:2 * n:2] = 1.0 / n
-        return float(np.sqrt(max(g @ self.P @ g, 0.0)))
+        n = (self.P.shape[0] - 1) // 4 if self.P is not None else 0
+        return self._sigma_of_mean(1, 2 * n)
 
     @property
     def sigma_along_m_s(self) -> float:
         """1σ of the COM's along-track velocity mean w_x (m/s): large when the speeds cannot see it."""
-        if self.P is None:
-            return float("nan")
-        n = (self.P.shape[0] - 1) // 4
-        g = np.zeros(self.P.shape[0])
-        g[2 * n:4 * n:2] = 1.0 / n
-        return float(np.sqrt(max(g @ self.P @ g, 0.0)))
+        n = (self.P.shape[0] - 1) // 4 if self.P is not None else 0
+        return self._sigma_of_mean(2 * n, 4 * n)
 
 
 def frame_covariance(q: np.ndarray, seen: np.ndarray, var_centre: np.ndarray, var_angle: float,

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.control import Gains, lyapunov
-from agent.core import AgentCore, CoreConfig, Outgoing
+from agent.core import AgentCore, CoreConfig
 from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
 from agent.supervisor import ACTIVE, STOPPED, WAIT, Inputs, Supervisor
@@ -192,7 +192,7 @@ class Firmware:
         self._scan_tick_done = -1
         self._speed_tick_done = -1
         self.est: FusedEstimate | None = None
-        self.out: Outgoing | None = None
+        self.out: PeerObservation | None = None
         self.last_ok_us: int | None = None
         self.force_body = (0.0, 0.0)
         self.tick = -1
@@ -274,8 +274,8 @@ class Firmware:
                 self.counters["est_fail"] += 1
 
     def _task_peer(self, now_us: int) -> None:
-        out = self.out if self.out is not None else self.core.outgoing(None, float("nan"), False)
-        self._peer_pub.put(PeerObservation(robot_id=self.me, tick=self.tick, t_us=now_us, **dataclasses.asdict(out)))
+        out = self.out if self.out is not None and self.out.tick == self.tick else self.core.outgoing(self.tick, now_us)
+        self._peer_pub.put(out)
 
     def _supervise(self, now_us: int) -> str:
         last_scan = self.scan.t_us if self.scan is not None else None
@@ -330,10 +330,10 @@ class Firmware:
         agent's liveliness token: the token means "ready", and the launcher starts the run when all are."""
         deadline = time.monotonic() + timeout_s
         peers = [j for j in range(self.p.n_robots) if j != self.me]
-        hello = dataclasses.asdict(self.core.outgoing(None, float("nan"), False))
+        hello = self.core.outgoing(-1, 0)
         declared = False
         while not self.stop_event.is_set():
-            self._peer_pub.put(PeerObservation(robot_id=self.me, tick=-1, t_us=0, **hello))
+            self._peer_pub.put(hello)
             if not declared and self.world_alive() and all(j in self.heard for j in peers):
                 self.bus.token(self.keys.alive_agent(self.me))
                 declared = True

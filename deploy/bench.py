@@ -9,7 +9,6 @@ processes on this machine's cores. Figures, not assertions: these machines are n
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import statistics
 import time
 from pathlib import Path
@@ -83,11 +82,10 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     rows.append(("oracle_distances_us", f"oracle: distances of {len(pts)} points (30 s of truth)", *_time(lambda: obstacle.distances(pts), 3)))
     rows.append(("codec_scan_us", "codec: encode + decode a scan", *_time(lambda: dec.decode(encode(msg, "w", 0)), n)))
     pdec = Decoder(expect=PeerObservation)
-    rows.append(("codec_peer_us", "codec: build + encode + decode a peer message",
-                 *_time(lambda: pdec.decode(encode(PeerObservation(robot_id=1, tick=warm, t_us=0,
-                                                                   **dataclasses.asdict(msgs[warm][1])), "a", 0)), n)))
+    rows.append(("codec_peer_us", "codec: encode + decode a peer message",
+                 *_time(lambda: pdec.decode(encode(msgs[warm][1], "a", 0)), n)))
     keyring = KeyRing("agent/1", b"k" * 32, {"agent/1": b"k" * 32})
-    env = encode(PeerObservation(robot_id=1, tick=warm, t_us=0, **dataclasses.asdict(msgs[warm][1])), "agent/1", 0)
+    env = encode(msgs[warm][1], "agent/1", 0)
     tagged = keyring.sign(env)
     rows.append(("auth_sign_us", "auth: tag a peer message (HMAC-SHA256)", *_time(lambda: keyring.sign(env), n)))
     rows.append(("auth_verify_us", "auth: check a peer message's tag", *_time(lambda: keyring.verify(tagged, "agent/1"), n)))

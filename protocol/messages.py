@@ -96,17 +96,6 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _int_float_map(cls_name: str, name: str, value: Any) -> dict[int, float]:
-    if not isinstance(value, Mapping):
-        raise ValueError(f"{cls_name}.{name}: must be a dict[int, float], got {type(value).__name__}")
-    out: dict[int, float] = {}
-    for k, v in value.items():
-        if isinstance(k, str) and k.lstrip("-").isdigit():  # tolerate str keys from JSON-ish peers
-            k = int(k)
-        out[_int(cls_name, f"{name} key", k, 0)] = _float(cls_name, f"{name}[{k}]", v)
-    return out
-
-
 def _float_list(cls_name: str, name: str, value: Any, size: int | None = None) -> tuple[float, ...]:
     if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__"):
         raise ValueError(f"{cls_name}.{name}: must be a list of floats, got {type(value).__name__}")
