@@ -30,7 +30,6 @@ from agent.control import Gains, Target, control_law
 from agent.estimator import EstimatorConfig, FormationEstimator, Observation
 from agent.formation import predict_state, tangent_axes
 from agent.fusion import FilterConfig, FormationFilter, FrameMeasurement, FusedEstimate
-from agent.perception import LABEL_BOUNDARY, closest_boundary_point
 from protocol.messages import PeerObservation
 from protocol.scenario import segment_index
 
@@ -116,6 +115,7 @@ class AgentCore:
         self.fused: FusedEstimate | None = None
         self.axes_body: np.ndarray | None = None
         self._applied: tuple[int, np.ndarray] | None = None   # (tick, force_o) of the last own force
+        self._commanded: dict[int, np.ndarray] = {}            # tick -> own force commanded (its axes)
         self.counters = {"own_frames": 0, "own_frames_missing": 0}
 
     # -- 1. perceive ------------------------------------------------------------------------------
@@ -202,18 +202,34 @@ class AgentCore:
         f_body = self.axes_body @ forces[self.me]
         return ControlResult((float(f_body[0]), float(f_body[1])), forces, seg)
 
+    def acknowledge(self, tick: int, applied_cmd_tick: int) -> None:
+        """The motor driver's report with the reading of ``tick``: since the last actuation instant it
+        has held this robot's command of ``applied_cmd_tick`` (-1: none, zero force; -2: no report). In
+        real time a command that missed its instant acts one instant late: the filter, and through this
+        robot's next message its peers, then predict with the force that really acted, not the one
+        intended (lockstep always confirms: the command of tick − 1)."""
+        if applied_cmd_tick < -1 or tick < 1:
+            return
+        if applied_cmd_tick < 0:
+            f = np.zeros(2)
+        elif applied_cmd_tick in self._commanded:
+            f = self._commanded[applied_cmd_tick]
+            if applied_cmd_tick != tick - 1:   # a lab-held force, expressed in tick − 1's axes
+                th = self.filter.turn_between(applied_cmd_tick, tick - 1)
+                c, s = np.cos(th), np.sin(th)
+                f = np.array([c * f[0] + s * f[1], -s * f[0] + c * f[1]])
+        else:
+            return
+        self.filter.set_force(tick - 1, self.me, f, actual=True)
+        self._applied = (tick - 1, np.asarray(f, dtype=float).copy())
+        for k in [k for k in self._commanded if k < tick - 8]:
+            del self._commanded[k]
+
     def _record(self, tick: int, forces: np.ndarray, all_rows: bool) -> None:
+        self._commanded[tick] = forces[self.me].copy()
         self.filter.set_force(tick, self.me, forces[self.me], actual=True)
         if all_rows:
             for j in range(self.cfg.n_robots):
                 if j != self.me:
                     self.filter.set_force(tick, j, forces[j], actual=False)
         self._applied = (tick, forces[self.me].copy())
-
-    def own_distance_m(self) -> float:
-        """d_i: this robot to its own closest boundary point (telemetry)."""
-        obs = self.obs
-        if obs is None or not np.any(obs.labels == LABEL_BOUNDARY):
-            return float("nan")
-        fix = closest_boundary_point(obs.points_m, obs.labels, np.zeros(2))
-        return float(fix.distance_m) if fix is not None else float("nan")

@@ -136,6 +136,7 @@ class _Post:
     rejected_run: int             # consecutive ticks with every frame measurement rejected
     alt: tuple[np.ndarray, np.ndarray] | None = None   # the other along-track root's (x, P)
     llr: float = 0.0              # log-likelihood ratio of the speeds, alt against the main hypothesis
+    turn_rad: float = 0.0         # how far the tangent axes turned since the previous tick
 
 
 @dataclass(frozen=True)
@@ -256,6 +257,7 @@ class FormationFilter:
         self.counters = {"frames": 0, "frames_rejected": 0, "speeds": 0, "speeds_rejected": 0,
                          "too_late": 0, "resets": 0, "replayed_ticks": 0, "root_switches": 0}
         self._gate = {d: chi2_quantile(d, cfg.gate_prob) for d in range(1, 2 * self.n + 2)}
+        self._turn = 0.0
         # finite-difference steps for the prediction Jacobian
         self._fd = np.concatenate([np.full(2 * self.n, 1e-6), np.full(2 * self.n, 1e-6), [1e-7]])
 
@@ -323,6 +325,11 @@ class FormationFilter:
             del self.slots[k]
         return self.estimate(tick)
 
+    def turn_between(self, tick_from: int, tick_to: int) -> float:
+        """How far the tangent axes turned from ``tick_from`` to ``tick_to`` (rad; 0 where unknown)."""
+        return sum(self.slots[k].post.turn_rad for k in range(tick_from + 1, tick_to + 1)
+                   if k in self.slots and self.slots[k].post is not None)
+
     def estimate(self, tick: int) -> FusedEstimate:
         s = self.slots.get(tick)
         post = s.post if s is not None else None
@@ -347,7 +354,7 @@ class FormationFilter:
 
     def _predict(self, x: np.ndarray, P0: np.ndarray, held_f: np.ndarray, F_new: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """x, P at the next tick and the held force in the new axes."""
+        """x, P at the next tick and the held force in the new axes (the turn is ``self._turn``)."""
         cfg, n = self.cfg, self.n
         dt = cfg.tick_s
         X = np.vstack([x[None, :], x[None, :] + np.diag(self._fd)])
@@ -376,6 +383,7 @@ class FormationFilter:
         travelled = abs(float(np.mean(xn[2 * n:4 * n:2]))) * dt
         P[4 * n, 4 * n] += cfg.kappa_walk_1_m ** 2 * travelled + 1e-10
         held = _rotate_into(F_new, float(th[0]))
+        self._turn = float(th[0])
         return xn, 0.5 * (P + P.T), held
 
     def _update(self, x, P, H_idx, z, R, dof_key) -> tuple[np.ndarray, np.ndarray, bool, float]:
@@ -570,4 +578,4 @@ class FormationFilter:
         if run >= cfg.diverge_ticks or pos_sigma > cfg.max_position_sigma_m or not np.all(np.isfinite(x)):
             self.counters["resets"] += 1
             return _Post(None, None, np.zeros((n, 2)), DIVERGED, 0, 0)
-        return _Post(x, P, held, status, age, run, alt, llr)
+        return _Post(x, P, held, status, age, run, alt, llr, self._turn)

@@ -246,6 +246,8 @@ class Firmware:
         self.speed = self.hal.latest_speed()
         sc, sp = self.scan, self.speed
         speed = sp.speed_m_s if sp is not None and sp.tick == self.tick else None
+        if sp is not None and sp.tick != self._speed_tick_done:
+            self.core.acknowledge(sp.tick, sp.applied_cmd_tick)
         if sc is not None and sc.tick != self._scan_tick_done:
             self._scan_tick_done = sc.tick
             self.out = self.core.perceive(self.tick, sc.t_us, sc.ranges_m, sc.labels, sc.angle_min_rad,
@@ -313,8 +315,7 @@ class Firmware:
             st = est.state
             e.update(s=list(map(float, st.kin.s)), s_dot=list(map(float, st.kin.s_dot)), d_c=st.d_c_m,
                      phi_c=st.phi_c_rad, kappa_c=st.kappa_1_m, gamma_c=st.gamma_c_m_s, omega=st.kin.omega,
-                     upsilon=st.kin.upsilon, sigma_n_c_m=est.sigma_n_c_m, sigma_along_m_s=est.sigma_along_m_s,
-                     d_own=(lambda d: d if np.isfinite(d) else -1.0)(self.core.own_distance_m()))
+                     upsilon=st.kin.upsilon, sigma_n_c_m=est.sigma_n_c_m, sigma_along_m_s=est.sigma_along_m_s)
         counters = dict(self.counters)
         counters.update({f"est_{k}": v for k, v in self.est_status.items()})
         counters.update({f"link_{k}": v for k, v in self.link.counters.items()})

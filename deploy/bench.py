@@ -39,6 +39,8 @@ def _record_messages(sc, ticks: int):
     for tick in range(ticks):
         t_us = sim.t_us
         sc_t = [sim.scan(k) for k in range(N)]
+        for c in cores:
+            c.acknowledge(tick, tick - 1)
         out = [c.perceive(tick, t_us, *sc_t[k], sim.speed(k)) for k, c in enumerate(cores)]
         for k, c in enumerate(cores):
             for j in range(N):

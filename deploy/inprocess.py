@@ -59,6 +59,7 @@ def run_inprocess(sc, duration_s: float | None = None) -> InprocessResult:
         out = []
         for k, core in enumerate(cores):
             ranges, labels, amin, inc = sim.scan(k)
+            core.acknowledge(tick, tick - 1)     # lockstep: last tick's command acted from its tick
             out.append(core.perceive(tick, t_us, ranges, labels, amin, inc, sim.speed(k)))
         for k in range(n):
             for j in range(n):

@@ -23,7 +23,7 @@ conversion was needed: copy the source first if you will keep mutating it).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from typing import Any, ClassVar, Mapping
 
 import numpy as np
@@ -141,7 +141,13 @@ class Message:
         far, so it is accepted as long as the fields are present.
         """
         n = cls.__name__
-        return cls(**{f.name: _get(n, body, f.name) for f in fields(cls)})  # type: ignore[arg-type]
+        values = {}
+        for f in fields(cls):  # type: ignore[arg-type]
+            if f.name in body or f.default is MISSING:
+                values[f.name] = _get(n, body, f.name)
+            else:
+                values[f.name] = f.default   # an optional field a sender from before it was added leaves out
+        return cls(**values)
 
 
 def _array_eq(a: Any, b: Any) -> bool:
@@ -269,6 +275,10 @@ class Speed(Message):
     Published by the world every tick, after the scan of the same tick, so that
     ``scan_tick`` — the tick of the newest scan published for this robot at or before ``tick``
     (-1 if none yet) — lets the agent pair a speed with the scan it belongs to.
+
+    ``applied_cmd_tick``: the motor driver's acknowledgement: the tick of the command it has held since
+    the last actuation instant before this reading (-1: none, zero force; -2: not reported). In real
+    time a command that missed its instant is applied one instant late, and the firmware must know.
     """
 
     TYPE: ClassVar[str] = "speed"
@@ -279,6 +289,7 @@ class Speed(Message):
     t_us: int
     speed_m_s: float
     scan_tick: int
+    applied_cmd_tick: int = -2
 
     def __post_init__(self) -> None:
         n = "Speed"
@@ -288,6 +299,7 @@ class Speed(Message):
         s(self, "t_us", _int(n, "t_us", self.t_us))
         s(self, "speed_m_s", _float(n, "speed_m_s", self.speed_m_s))
         s(self, "scan_tick", _int(n, "scan_tick", self.scan_tick, -1))
+        s(self, "applied_cmd_tick", _int(n, "applied_cmd_tick", self.applied_cmd_tick, -2))
 
 
 REALTIME_ACTUATION_PHASE = 0.9

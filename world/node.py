@@ -75,6 +75,7 @@ def truth_header(n_robots: int) -> list[str]:
 class WorldNode:
     def __init__(self, sc: Scenario, run_id: str, out_dir: Path, bus: Bus, clock: str | None = None):
         self.sc = sc
+        self._acked: dict[int, int] = {}   # robot -> tick of the command applied at the last actuation instant
         self.mode = clock or sc.run.clock
         self.keys = Keys(run_id)
         self.bus = bus
@@ -161,7 +162,8 @@ class WorldNode:
             if scan_now:
                 ranges, labels, amin, inc = self.sim.scan(r)
                 out.append((self.scan_pubs[r], Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges, labels)))
-            out.append((self.speed_pubs[r], Speed(r, k, t_us, float(self.sim.speed(r)), scan_tick)))
+            out.append((self.speed_pubs[r], Speed(r, k, t_us, float(self.sim.speed(r)), scan_tick,
+                                                  self._acked.get(r, -1))))
         out.append((self.clock_pub, Clock(k, t_us, self.mode)))
         return out
 
@@ -204,7 +206,9 @@ class WorldNode:
             rx = dict(self.cmd_rx_ns)
         for r in range(self.n):
             c = cmds.get(r)
+            self._acked[r] = -1 if c is None else c.tick
             if c is None or (watchdog and now - rx.get(r, 0) > timeout_ns):
+                self._acked[r] = -1
                 if c is not None and r not in self._zeroed:
                     self.counters["watchdog_zeroed"] += 1
                     self.event(self.sim.t_s, "watchdog_zero", robot=r, last_tick=c.tick)
