@@ -143,7 +143,7 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
 
 
 def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
-    """The lockstep run with and without message authentication, alternated (side by side in one
+    """The lockstep run with and without message authentication, interleaved ABBA (side by side in one
     session: the machine's load drifts): (label, wall s) per run."""
     import json
     import tempfile
@@ -153,7 +153,8 @@ def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(pairs):
-            for auth in (True, False):
+            # ABBA order (auth, none, none, auth, ...): a linear drift of the machine cancels out
+            for auth in ((True, False) if i % 2 == 0 else (False, True)):
                 res = launch(sc, Path(tmp) / f"run{i}-{auth}", progress=False, auth=auth)
                 summary = json.loads((res.run_dir / "summary.json").read_text())
                 out.append(("auth" if auth else "no auth", float(summary["wall_s"])))
