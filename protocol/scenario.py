@@ -81,7 +81,8 @@ def formation_size(s: Sequence[float]) -> float:
     for k in range(2, n):
         d, a = s[2 * k - 3], s[2 * k - 2]
         r[k] = d * np.cos(a), d * np.sin(a)
-    return float(np.sqrt(np.sum((r - r.mean(axis=0)) ** 2)))
+    with np.errstate(over="ignore", invalid="ignore"):   # absurd s (1e300) gives Z = inf: rejected, not warned
+        return float(np.sqrt(np.sum((r - r.mean(axis=0)) ** 2)))
 
 
 class ScenarioError(ValueError):
