@@ -120,8 +120,21 @@ def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
 
 
+REALTIME_OVERLOAD = 0.10   # above this fraction of commands missing their actuation instant, the host is not real time
+
+
 def test_paper_demo_in_real_time(tmp_path):
-    s = run_scenario(tmp_path, "--clock", "realtime")
+    """The plan met in real time, when the host can run real time. The world counts the commands that
+    missed their actuation instant: above 10 % (a quiet 2-core machine: 0.2–1.3 %; two copies of this
+    suite at once: ~50 %) the run says nothing about the firmware and the test skips, naming the figure."""
+    out = tmp_path / "run"
+    res = shoreline("run", "--clock", "realtime", "--out", str(out), "--no-progress")
+    world = json.loads((out / "world.json").read_text())
+    missed = world["stale_commands"] / max(1, 3 * 1500)
+    if missed > REALTIME_OVERLOAD:
+        pytest.skip(f"host could not keep real time: {100 * missed:.0f} % of commands missed their actuation instant")
+    assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+    s = json.loads((out / "summary.json").read_text())
     assert s["mode"] == "realtime"
     assert_meets_table_ii(s, rel=0.02, angle_tol=0.04)
 
