@@ -382,10 +382,16 @@ def _key_text(k: Any) -> str:
     return k if k.isidentifier() else repr(k[:40])
 
 
+RETIRED_AGENT_KEYS = ("diff_window", "diff_order")
+"""``[agent]`` keys of the sliding-window differentiator the shared filter replaced: accepted and
+ignored, so that scenario files written for earlier versions still run."""
+
+
 class _Table:
     """A TOML table being read: typed getters with defaults, and a check for unknown keys."""
 
-    def __init__(self, path: str, data: Any, allowed: tuple[str, ...]):
+    def __init__(self, path: str, data: Any, allowed: tuple[str, ...], retired: tuple[str, ...] = ()):
+        """``retired``: keys of earlier versions, still accepted (and ignored) so old files load."""
         if data is None:
             data = {}
         if not isinstance(data, Mapping):
@@ -394,7 +400,7 @@ class _Table:
         self.data = data
         self.allowed = allowed
         for k in data:
-            if k not in allowed:
+            if k not in allowed and k not in retired:
                 raise ScenarioError(f"{path}.{_key_text(k)}: unknown key (allowed: {', '.join(allowed)})")
 
     def p(self, key: str) -> str:
@@ -537,7 +543,8 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
 
     # [agent]
     t = _Table("agent", data.get("agent"),
-               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "peer_timeout_s", "scan_timeout_s"))
+               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "peer_timeout_s", "scan_timeout_s"),
+               retired=RETIRED_AGENT_KEYS)
     rates = {}
     for k in ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz"):
         rates[k] = t.float(k, getattr(AgentConfig, k), gt=0.0)

@@ -319,3 +319,12 @@ def test_the_schema_formation_size_is_the_shape_theory_size():
             s = rng.uniform(0.3, 3.0, 2 * n - 3)
             s[2::2] = rng.uniform(0.1, 6.2, n - 2)
             assert formation_size(s) == pytest.approx(size(s), rel=1e-12)
+
+
+def test_retired_differentiator_keys_of_older_files_are_accepted_and_ignored():
+    d = minimal()
+    d["agent"] = {"diff_window": 25, "diff_order": 1, "control_hz": 50.0}
+    assert parse_scenario(d).agent.control_hz == 50.0
+    d["agent"]["diff_windw"] = 5
+    with pytest.raises(ScenarioError, match="agent.diff_windw: unknown key"):
+        parse_scenario(d)
