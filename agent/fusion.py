@@ -342,7 +342,7 @@ class FormationFilter:
             st = formation_state(x[:2 * n].reshape(n, 2), x[2 * n:4 * n].reshape(n, 2), float(x[4 * n]))
         return FusedEstimate(tick, post.status, st, x, post.P)
 
-    def _forces(self, tick: int, prev_x: np.ndarray) -> np.ndarray:
+    def _forces(self, tick: int) -> np.ndarray:
         """Forces (N, 2) applied from ``tick``: heard, else guessed, else zero."""
         F = np.zeros((self.n, 2))
         s = self.slots.get(tick)
@@ -553,7 +553,7 @@ class FormationFilter:
             if init is not None:
                 return init
             return _Post(None, None, np.zeros((n, 2)), prev.status if prev is not None else NO_DATA, 0, 0)
-        F = self._forces(k - 1, prev.x)
+        F = self._forces(k - 1)
         x, P, held, offered, accepted, ll = self._filter_tick(prev.x, prev.P, prev.held_f, F, slot, prev.status == OK)
         age = prev.age + 1
         alt, llr = prev.alt, prev.llr

@@ -73,6 +73,15 @@ class AgentParams:
     range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
     speed_noise_m_s: float = 0.0        # the speedometer's datasheet noise (σ): weights its readings
 
+    def core_config(self) -> CoreConfig:
+        """What the per-tick core (``agent.core``) needs of these parameters."""
+        return CoreConfig(
+            robot_id=self.robot_id, n_robots=self.n_robots, radius_m=self.radius_m, direction=self.direction,
+            tick_s=1.0 / self.tick_hz,
+            actuation_phase=0.0 if self.clock == "lockstep" else REALTIME_ACTUATION_PHASE,
+            gains=self.gains, plan=self.plan, max_force_n=self.max_force_n, range_noise_m=self.range_noise_m,
+            speed_noise_m_s=self.speed_noise_m_s)
+
     def to_json(self) -> str:
         """The firmware's parameter file: what a robot is configured with, nothing lab-frame."""
         d = dataclasses.asdict(self)
@@ -167,11 +176,7 @@ class Firmware:
         self.keys = Keys(p.run_id)
         self.me = p.robot_id
         self.hal = EmulatorHAL(bus, self.keys, self.me)
-        self.core = AgentCore(CoreConfig(
-            robot_id=self.me, n_robots=p.n_robots, radius_m=p.radius_m, direction=p.direction,
-            tick_s=1.0 / p.tick_hz, actuation_phase=0.0 if p.clock == "lockstep" else REALTIME_ACTUATION_PHASE,
-            gains=p.gains, plan=p.plan, max_force_n=p.max_force_n, range_noise_m=p.range_noise_m,
-            speed_noise_m_s=p.speed_noise_m_s))
+        self.core = AgentCore(p.core_config())
         t_us = int(p.agent.scan_timeout_s * 1e6)
         self.sup = Supervisor(scan_timeout_us=t_us, speed_timeout_us=t_us, estimate_timeout_us=t_us)
         self.sched = Scheduler(task_table(p.sensor_hz, p.agent.estimator_hz, p.agent.peer_hz, p.agent.control_hz, p.agent.telemetry_hz), {

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.core import AgentCore, CoreConfig
-from deploy.oracle import gains_from_scenario
+from deploy.params import agent_params
 from protocol.link import LinkModel, LinkReceiver
 from world.node import sim_from_scenario
 
@@ -29,13 +29,8 @@ class InprocessResult:
 
 
 def core_config(sc, k: int, clock: str = "lockstep") -> CoreConfig:
-    from protocol.messages import REALTIME_ACTUATION_PHASE
-    return CoreConfig(
-        robot_id=k, n_robots=sc.n_robots, radius_m=sc.robots.radius_m,
-        direction=1 if sc.run.direction == "ccw" else -1, tick_s=1.0 / sc.physics.tick_hz,
-        actuation_phase=0.0 if clock == "lockstep" else REALTIME_ACTUATION_PHASE,
-        gains=gains_from_scenario(sc), plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
-        range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s)
+    """Robot k's core configuration, through the same firmware parameters the product hands its agents."""
+    return agent_params(sc, k, "inprocess", clock).core_config()
 
 
 def run_inprocess(sc, duration_s: float | None = None) -> InprocessResult:
