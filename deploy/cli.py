@@ -18,7 +18,7 @@ from pathlib import Path
 
 from deploy.params import PAPER_SCENARIO, agent_params, load_scenario_file  # noqa: F401 (re-exported)
 from protocol.scenario import ScenarioError
-from protocol.zenoh_config import add_cli_arguments, config_from_args
+from protocol.zenoh_config import add_cli_arguments, config_from_args, config_mode, load_config_file, validate_endpoint
 
 
 
@@ -53,6 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--listen", default=None, metavar="ENDPOINT",
                    help="the world's listen endpoint, e.g. tcp/127.0.0.1:7447, so that others can join the run "
                         "(default: a free loopback port)")
+    r.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="an endpoint every process of the run also connects to (a recorder's or viewer's listener, "
+                        "this host's router), repeatable")
+    r.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
+                   help="JSON5 zenoh config, the base of every process's session (peer mode; listen ports 0)")
     r.add_argument("--no-auth", action="store_true",
                    help="send messages without authentication tags (for measuring what authentication costs)")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
@@ -89,6 +94,23 @@ def build_parser() -> argparse.ArgumentParser:
     kg.add_argument("key_dir", type=Path, help="directory for the key files")
     kg.add_argument("--robots", type=int, required=True, help="number of agents N")
     return p
+
+
+def check_run_zenoh_config(path: Path) -> None:
+    """A ``shoreline run --zenoh-config`` file must give a peer (the launcher's topology: the world listens
+    on the run's endpoint, everyone connects to it) and listen on port 0 only, since every agent and the
+    launcher open a session with the file's listen endpoints. ``ValueError`` naming the problem."""
+    conf = load_config_file(path)
+    mode = config_mode(conf)
+    if mode != "peer":
+        raise ValueError(f"--zenoh-config {path}: mode {mode!r}: shoreline run starts peers; for clients of a "
+                         "router start the world and the agents by hand or use shoreline hosts")
+    import json
+    for ep in json.loads(conf.get_json("listen/endpoints") or "[]") or []:
+        validate_endpoint(f"--zenoh-config {path}: listen", ep)
+        if not ep.partition("/")[2].split("#")[0].split("?")[0].endswith(":0"):
+            raise ValueError(f"--zenoh-config {path}: listen endpoint {ep!r} must use port 0 (every process of "
+                             "the run listens with it; the world's endpoint is --listen)")
 
 
 def _keyring(key_dir: Path | None, me: str):
@@ -135,6 +157,13 @@ def main(argv: list[str] | None = None) -> int:
                 vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
             for point in grid(vary):   # every grid point validated before anything starts
                 load_scenario_file(args.scenario, args.overrides + point)
+        if args.cmd == "run":
+            for ep in [args.listen] if args.listen else []:
+                validate_endpoint("--listen", ep)
+            for ep in args.connect:
+                validate_endpoint("--connect", ep)
+            if args.zenoh_config is not None:
+                check_run_zenoh_config(args.zenoh_config)
         if args.cmd != "agent-params":
             sc = load_scenario_file(args.scenario, args.overrides)
             clock = args.clock or sc.run.clock
@@ -159,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         from deploy.report import format_report
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
-                     world_listen=args.listen, auth=not args.no_auth)
+                     world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
+                     zenoh_config=args.zenoh_config)
         if res.summary is not None:
             print(format_report(res.summary))
         print(f"run directory: {res.run_dir}")

@@ -97,11 +97,16 @@ def _end(procs: list[subprocess.Popen], timeout_s: float) -> None:
 
 
 def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
-           world_listen: str | None = None, auth: bool = True) -> RunResult:
+           world_listen: str | None = None, auth: bool = True, connect: tuple[str, ...] = (),
+           zenoh_config: Path | None = None) -> RunResult:
     """Run the scenario with one world and N agent processes; returns when all have ended.
 
     ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
-    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message."""
+    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message.
+    ``connect``: endpoints every process of the run (world, agents, launcher) also connects to, e.g. a
+    recorder's or a viewer's listener, or this host's router. ``zenoh_config``: a JSON5 file used as
+    every process's base config instead of the embedded default; the world still listens on
+    ``world_listen`` and everyone still connects to it (see ``deploy.cli.check_run_zenoh_config``)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     scen_path = run_dir / "scenario.json"
     scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
@@ -114,10 +119,15 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         key_dir = generate_keys(run_dir / "keys", sc.n_robots)
         keyring = KeyRing.load(key_dir, "launcher")
         key_args = ["--key-dir", str(key_dir)]
-    common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode, *key_args]
+    zenoh_args = [a for ep in connect for a in ("--connect", ep)]
+    if zenoh_config is not None:
+        zenoh_args += ["--zenoh-config", str(zenoh_config)]
+    common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode, *key_args, *zenoh_args]
     world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
     agents: list[subprocess.Popen] = []
-    bus = Bus(make_config(listen=["tcp/127.0.0.1:0"], connect=[hub]), "launcher", keyring)
+    # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
+    bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
+                          config_file=zenoh_config), "launcher", keyring)
     telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
     tel_lock = threading.Lock()
     last_tel: dict[int, dict] = {}
@@ -148,7 +158,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
                 params = run_dir / f"agent-{k}.params.json"
                 params.write_text(agent_params(sc, k, run_id, mode).to_json())
-                agents.append(_spawn(["agent", "--params", str(params), "--connect", hub, *key_args],
+                agents.append(_spawn(["agent", "--params", str(params), "--connect", hub, *key_args, *zenoh_args],
                                      run_dir / f"agent-{k}.log"))
             if not live.wait_for([keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S):
                 dead = [k for k, p in enumerate(agents) if p.poll() is not None]

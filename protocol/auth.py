@@ -88,7 +88,22 @@ class KeyRing:
             peers[p.stem.replace("agent-", "agent/")] = _read_key(p)
         return cls(me, _read_key(own_path), peers)
 
+    @classmethod
+    def verifier(cls, key_dir: Path) -> "KeyRing":
+        """Every sender's key of a run, for a process that only listens (a recorder, a viewer that must
+        trust what it shows): it checks tags and cannot sign. With symmetric keys the holder could still
+        forge any sender, so whoever gets the key directory is a member of the run (README, "Security")."""
+        key_dir = Path(key_dir)
+        if not key_dir.is_dir():
+            raise ValueError(f"--key-dir {key_dir}: not a directory")
+        peers = {p.stem.replace("agent-", "agent/"): _read_key(p) for p in sorted(key_dir.glob("*.key"))}
+        if "world" not in peers:
+            raise ValueError(f"--key-dir {key_dir}: no world.key")
+        return cls("listener", b"", peers)
+
     def sign(self, envelope: bytes) -> bytes:
+        if not self.own:
+            raise RuntimeError(f"{self.me}: a verifying key ring cannot sign")
         return MAGIC + hmac.new(self.own, envelope, hashlib.sha256).digest() + envelope
 
     def verify(self, data: bytes, src: str) -> str | None:

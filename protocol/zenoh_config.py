@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import socket
 from typing import Sequence
 
 import zenoh
 
-__all__ = ["make_config", "free_tcp_port", "add_cli_arguments", "config_from_args", "MODES", "DEFAULT_LISTEN"]
+__all__ = ["make_config", "validate_endpoint", "load_config_file", "config_mode", "free_tcp_port", "add_cli_arguments", "config_from_args", "MODES", "DEFAULT_LISTEN"]
 
 MODES = ("peer", "client", "router")
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
@@ -36,14 +37,54 @@ def _insert(conf: zenoh.Config, key: str, value) -> None:
     conf.insert_json5(key, json.dumps(value))
 
 
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+"""Link protocols whose address is ``host:port``."""
+OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "serial")
+_HOST_PORT = re.compile(r"(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<host>[A-Za-z0-9._-]+)):(?P<port>[0-9]{1,5})")
+
+
+def validate_endpoint(name: str, endpoint: str) -> str:
+    """``endpoint`` if it is ``PROTOCOL/ADDRESS`` (optional ``?metadata`` and ``#config`` kept) with a
+    known protocol and, for the IP ones, ``host:port`` with port 0..65535; else ``ValueError`` naming
+    ``name`` and the endpoint. Zenoh itself accepts anything at configuration time and fails only when
+    the session opens (or, for an unknown host, never), so a typo would otherwise start processes that
+    never meet."""
+    bad = f"{name}: endpoint {endpoint!r} must look like 'tcp/127.0.0.1:7447'"
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ValueError(bad)
+    proto, _, rest = endpoint.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if proto in IP_PROTOCOLS:
+        m = _HOST_PORT.fullmatch(address)
+        if m is None or int(m["port"]) > 65535:
+            raise ValueError(bad)
+    elif proto not in OTHER_PROTOCOLS or not address:
+        raise ValueError(f"{bad} (protocol {proto!r} is not one of {', '.join(IP_PROTOCOLS + OTHER_PROTOCOLS)})")
+    return endpoint
+
+
 def _endpoints(name: str, eps: Sequence[str]) -> list[str]:
     if isinstance(eps, str):
         eps = (eps,)
-    out = list(eps)
-    for e in out:
-        if not isinstance(e, str) or "/" not in e:
-            raise ValueError(f"{name}: endpoint {e!r} must look like 'tcp/127.0.0.1:7447'")
-    return out
+    return [validate_endpoint(name, e) for e in eps]
+
+
+def load_config_file(path) -> zenoh.Config:
+    """``zenoh.Config.from_file`` with a one-line ``ValueError`` naming the file when it is missing or is
+    not valid JSON5 (zenoh raises a multi-line ``ZError``)."""
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh.ZError: missing file, parse error, unknown field
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = first.split(" at /")[0]
+        if "-->" in first or not first:
+            first = "not a valid JSON5 zenoh configuration"
+        raise ValueError(f"--zenoh-config {path}: {first}") from None
+
+
+def config_mode(conf: zenoh.Config) -> str:
+    """The session mode a config will open in (zenoh's default is peer)."""
+    return json.loads(conf.get_json("mode") or "null") or "peer"
 
 
 def make_config(
@@ -64,10 +105,10 @@ def make_config(
     if mode is not None and mode not in MODES:
         raise ValueError(f"zenoh mode: {mode!r} is not one of {', '.join(map(repr, MODES))}")
     if config_file is not None:
-        conf = zenoh.Config.from_file(str(config_file))
+        conf = load_config_file(config_file)
         if mode is not None:
             _insert(conf, "mode", mode)
-        effective = mode or json.loads(conf.get_json("mode") or "null") or "peer"
+        effective = config_mode(conf)
     else:
         conf = zenoh.Config()
         effective = mode or "peer"
@@ -80,9 +121,9 @@ def make_config(
         if connect is None:
             connect = ()
     if listen is not None:
-        _insert(conf, "listen/endpoints", _endpoints("listen", listen))
+        _insert(conf, "listen/endpoints", _endpoints("--listen", listen))
     if connect is not None:
-        _insert(conf, "connect/endpoints", _endpoints("connect", connect))
+        _insert(conf, "connect/endpoints", _endpoints("--connect", connect))
     if effective == "client":
         _insert(conf, "connect/timeout_ms", -1)
     return conf
