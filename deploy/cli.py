@@ -88,6 +88,22 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--id", type=int, default=None, help="robot index 0..N-1 (with --scenario)")
             s.add_argument("--params", type=Path, default=None,
                            help="the firmware's parameter file (written by `shoreline run`), instead of --scenario")
+    ho = sub.add_parser("hosts", help="a run over several hosts, each a network namespace with its own router (root)")
+    ho.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    ho.add_argument("--hosts", type=Path, required=True, metavar="FILE.toml",
+                    help="which host runs the world and which the agents, and the links (e.g. deploy/zenoh/hosts3.toml)")
+    ho.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
+    ho.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
+    ho.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override one scenario field (repeatable)")
+    ho.add_argument("--run-id", default=None, help="the run's id (default: random)")
+    ho.add_argument("--delay-ms", type=float, default=None, help="override network.delay_ms (one way, per router hop)")
+    ho.add_argument("--rate-mbit", type=float, default=None, help="override network.rate_mbit (tbf; 0: none)")
+    ho.add_argument("--no-auth", action="store_true", help="send messages without authentication tags")
+    ho.add_argument("--timeout-s", type=float, default=600.0, help="give up when the world has not finished by then")
+    ho.add_argument("--no-progress", action="store_true", help="no phase messages on stderr")
+    ro = sub.add_parser("router", help="a Zenoh router for this host (several hosts: one per host, clients on 127.0.0.1)")
+    add_cli_arguments(ro)
     sub.add_parser("bench", help="per-stage costs measured side by side (see `shoreline bench --help`)",
                    add_help=False)
     kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
@@ -134,6 +150,18 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(f"--robots: must be >= 1, got {args.robots}")
             print(f"keys in {generate_keys(args.key_dir, args.robots)}")
             return 0
+        if args.cmd == "router":
+            if args.zenoh_mode not in (None, "router"):
+                raise UsageError(f"shoreline router: --zenoh-mode {args.zenoh_mode}: a router is in router mode")
+            args.zenoh_mode = "router"
+            zconf = config_from_args(args)
+        if args.cmd == "hosts":
+            from deploy.hosts import check_can_create_namespaces, load_hosts_file, with_network
+            from protocol.keys import validate_run_id
+            if args.run_id is not None:
+                validate_run_id(args.run_id)
+            if not args.timeout_s > 0:
+                raise UsageError(f"--timeout-s: must be > 0, got {args.timeout_s}")
         if args.cmd == "agent" and args.params is not None:
             from agent.node import AgentParams
             try:
@@ -164,11 +192,17 @@ def main(argv: list[str] | None = None) -> int:
                 validate_endpoint("--connect", ep)
             if args.zenoh_config is not None:
                 check_run_zenoh_config(args.zenoh_config)
-        if args.cmd != "agent-params":
+        if args.cmd not in ("agent-params", "router"):
             sc = load_scenario_file(args.scenario, args.overrides)
             clock = args.clock or sc.run.clock
         if args.cmd == "agent":
             params = agent_params(sc, args.id, args.run_id, clock)
+        if args.cmd == "hosts":
+            plan = with_network(load_hosts_file(args.hosts, sc.n_robots), delay_ms=args.delay_ms,
+                                rate_mbit=args.rate_mbit)
+            why = check_can_create_namespaces()
+            if why is not None:
+                raise UsageError(f"shoreline hosts: {why}")
         if args.cmd in ("world", "agent"):
             zconf = config_from_args(args)
         if args.cmd in ("world", "agent", "agent-params"):
@@ -194,6 +228,22 @@ def main(argv: list[str] | None = None) -> int:
             print(format_report(res.summary))
         print(f"run directory: {res.run_dir}")
         return res.exit_code
+    if args.cmd == "hosts":
+        import signal
+        from deploy.hosts import run_hosts
+        from deploy.report import format_report
+        signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM too ends everyone, deletes the namespaces
+        out = args.out or Path("runs") / time.strftime("hosts-%Y%m%d-%H%M%S")
+        res = run_hosts(sc, plan, out, run_id=args.run_id, clock=clock, auth=not args.no_auth,
+                        timeout_s=args.timeout_s, progress=not args.no_progress)
+        if res.summary is not None:
+            print(format_report(res.summary))
+        print(f"run directory: {res.run_dir} ({res.wall_s:.1f} s wall)")
+        return res.exit_code
+    if args.cmd == "router":
+        _logging("router")
+        from deploy.router import run_router
+        return run_router(zconf)
     if args.cmd == "world":
         _logging("world")
         from world.node import run_world

@@ -126,8 +126,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
     agents: list[subprocess.Popen] = []
     # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
-    bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
-                          config_file=zenoh_config), "launcher", keyring)
+    bus = None
     telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
     tel_lock = threading.Lock()
     last_tel: dict[int, dict] = {}
@@ -146,6 +145,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 last_tel[m.robot_id] = rec
 
     try:
+        bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
+                              config_file=zenoh_config), "launcher", keyring)
         live = bus.liveliness(keys.alive_all)
         bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
         bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())
@@ -187,12 +188,15 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         _end([world], SHUTDOWN_TIMEOUT_S)
         control.put(RunControl("stop", 0))
         _end(agents, SHUTDOWN_TIMEOUT_S)
+    except KeyboardInterrupt:   # during the session's opening or the shutdown: the finally ends everyone
+        interrupted = True
     finally:
         for p in [world, *agents]:
             if p.poll() is None:
                 p.kill()
                 p.wait()
-        bus.close()
+        if bus is not None:
+            bus.close()
         telemetry_log.close()
     wall_s = time.monotonic() - wall0
     summary = None
