@@ -104,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--no-progress", action="store_true", help="no phase messages on stderr")
     ro = sub.add_parser("router", help="a Zenoh router for this host (several hosts: one per host, clients on 127.0.0.1)")
     add_cli_arguments(ro)
+    ro.add_argument("--status-file", type=Path, default=None, metavar="FILE.json",
+                    help="keep the set of routers this one is linked to in this file (for waiting on the mesh)")
     sub.add_parser("bench", help="per-stage costs measured side by side (see `shoreline bench --help`)",
                    add_help=False)
     kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
@@ -243,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "router":
         _logging("router")
         from deploy.router import run_router
-        return run_router(zconf)
+        return run_router(zconf, args.status_file)
     if args.cmd == "world":
         _logging("world")
         from world.node import run_world

@@ -72,8 +72,12 @@ async def serve(listen: tuple[str, int], to: tuple[str, int], delay_s: float, st
             c_writer.close()
             return
         log.info("connection from %s forwarded to %s:%d", c_writer.get_extra_info("peername"), *to)
-        await asyncio.gather(_pump(c_reader, u_writer, delay_s), _pump(u_reader, c_writer, delay_s),
-                             return_exceptions=True)
+        try:
+            await asyncio.gather(_pump(c_reader, u_writer, delay_s), _pump(u_reader, c_writer, delay_s),
+                                 return_exceptions=True)
+        except asyncio.CancelledError:   # shutdown: end quietly (a cancelled handler task is logged as an error)
+            c_writer.close()
+            u_writer.close()
 
     server = await asyncio.start_server(on_client, *listen)
     log.info("delay proxy %s:%d -> %s:%d, %.1f ms each way", *listen, *to, delay_s * 1e3)

@@ -57,6 +57,7 @@ ALLOWED_NET = ipaddress.ip_network("10.77.0.0/16")
 PROXY_BASE_PORT = 7500          # inside a host namespace: the proxy towards host j listens on 127.0.0.1:PROXY_BASE_PORT+j
 HOST_NAME = re.compile(r"[a-z0-9]{1,8}")
 SHUTDOWN_TIMEOUT_S = 15.0
+MESH_TIMEOUT_S = 30.0
 POLL_S = 0.1
 
 
@@ -260,6 +261,7 @@ def process_plan(plan: HostsPlan, run_dir: Path, run_id: str, clock: str, key_di
                 "--listen", f"tcp/{h.address}:{port}", "--listen", f"tcp/127.0.0.1:{port}"]
         for ep in dial[i]:
             argv += ["--connect", ep]
+        argv += ["--status-file", str(run_dir / f"router-{h.name}.status.json")]
         procs.append(Proc(h.name, f"router-{h.name}", "router", tuple(argv)))
     client = ("--zenoh-config", str(CLIENT_CONFIG), "--connect", f"tcp/127.0.0.1:{port}")
     w = plan.world_host
@@ -326,6 +328,19 @@ def link_stats(ns: str) -> dict:
             if q.get("kind") == "tbf":
                 out.update(tbf_packets=q.get("packets"), tbf_drops=q.get("drops"), tbf_overlimits=q.get("overlimits"))
     return out
+
+
+def mesh_complete(statuses: dict[str, dict | None], n_hosts: int) -> bool:
+    """Every router's status (``deploy.router.write_status``) names all n_hosts − 1 others."""
+    return len(statuses) == n_hosts and all(st is not None and len(st.get("routers", ())) == n_hosts - 1
+                                            for st in statuses.values())
+
+
+def _read_status(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
 
 
 def _start(proc: Proc, ns: str, log_path: Path, logs: list) -> subprocess.Popen:
@@ -399,10 +414,27 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
         _say(progress, "namespaces up: " + ", ".join(
             f"{h.name} {h.address} ({'world' if h.world else ''}{' ' if h.world and h.agents else ''}"
             f"{'agents ' + ','.join(map(str, h.agents)) if h.agents else ''})" for h in plan.hosts))
-        for p in procs:
-            running[p.name] = _start(p, ns[p.host], run_dir / f"{p.name}.log", logs)
-        world = running["world"]
         deadline = wall0 + timeout_s
+        # the network first: clients start only on a complete router mesh (a route that changes under a
+        # lockstep run lost a command once: the world waited 10 s for it and the run was not reproducible)
+        for p in procs:
+            if p.role in ("proxy", "router"):
+                running[p.name] = _start(p, ns[p.host], run_dir / f"{p.name}.log", logs)
+        status = {h.name: run_dir / f"router-{h.name}.status.json" for h in plan.hosts}
+        mesh_by = time.monotonic() + MESH_TIMEOUT_S
+        while not mesh_complete({n: _read_status(f) for n, f in status.items()}, len(plan.hosts)):
+            dead = [n for n, p in running.items() if p.poll() is not None]
+            if dead:
+                raise RuntimeError(f"{dead[0]} exited ({running[dead[0]].returncode}) (see {run_dir}/{dead[0]}.log)")
+            if time.monotonic() > mesh_by:
+                raise RuntimeError(f"the routers did not all link within {MESH_TIMEOUT_S:.0f} s "
+                                   f"(see {run_dir}/router-*.log)")
+            time.sleep(POLL_S)
+        _say(progress, f"router mesh complete after {time.monotonic() - wall0:.1f} s; starting the world and the agents")
+        for p in procs:
+            if p.role not in ("proxy", "router"):
+                running[p.name] = _start(p, ns[p.host], run_dir / f"{p.name}.log", logs)
+        world = running["world"]
         while world.poll() is None:
             dead = [n for n, p in running.items() if n != "world" and p.poll() is not None and
                     not (n.startswith("agent-") and p.returncode == 0)]

@@ -10,32 +10,49 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import threading
+from pathlib import Path
 
 import zenoh
 
 log = logging.getLogger("shoreline.router")
 
-LINK_POLL_S = 0.5
+LINK_POLL_S = 0.2
 
 
-def run_router(config: zenoh.Config) -> int:
-    """Open ``config`` (its mode is forced to router) and route until a signal; returns 0."""
+def write_status(path: Path, zid: str, routers: set[str]) -> None:
+    """``{"zid": ..., "routers": [...]}`` to ``path``, replaced atomically (a reader never sees half)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"zid": zid, "routers": sorted(routers)}))
+    os.replace(tmp, path)
+
+
+def run_router(config: zenoh.Config, status_file: Path | None = None) -> int:
+    """Open ``config`` (its mode is forced to router) and route until a signal; returns 0. With
+    ``status_file``, the set of routers it is linked to is written there on every change, so that
+    whoever starts the hosts can wait for the full mesh before starting the clients (a route that
+    changes under a lockstep run can lose a command)."""
     config.insert_json5("mode", json.dumps("router"))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     session = zenoh.open(config)
     try:
-        log.info("router %s up: listen %s, connect %s", session.info.zid(), config.get_json("listen/endpoints"),
+        zid = str(session.info.zid())
+        log.info("router %s up: listen %s, connect %s", zid, config.get_json("listen/endpoints"),
                  config.get_json("connect/endpoints"))
-        linked: set[str] = set()
-        while not stop.wait(LINK_POLL_S):
+        linked: set[str] | None = None
+        while True:
             now = {str(z) for z in session.info.routers_zid()}
             if now != linked:
                 log.info("linked routers: %d %s", len(now), sorted(now))
                 linked = now
+                if status_file is not None:
+                    write_status(Path(status_file), zid, now)
+            if stop.wait(LINK_POLL_S):
+                break
         return 0
     finally:
         session.close()
