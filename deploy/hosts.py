@@ -224,7 +224,10 @@ def network_commands(plan: HostsPlan, ns: dict[str, str]) -> list[list[str]]:
                  ["ip", "-n", n, "link", "set", "eth0", "up"],
                  ["ip", "-n", n, "link", "set", "lo", "up"]]
         if net.rate_mbit > 0:
-            cmds.append(["tc", "-n", n, "qdisc", "add", "dev", "eth0", "root", "tbf", "rate", f"{net.rate_mbit:g}mbit",
+            # on the switch's port towards the host, as on a congested switch: forwarded packets that
+            # overflow the queue are lost. (On the host's own egress the sender's TCP stack backs off
+            # instead, TCP small queues: measured, 844 overlimits and no drop.)
+            cmds.append(["tc", "-n", sw, "qdisc", "add", "dev", port, "root", "tbf", "rate", f"{net.rate_mbit:g}mbit",
                          "burst", f"{int(net.burst_kb * 1024)}b", "latency", f"{net.queue_ms:g}ms"])
     return cmds
 
@@ -314,19 +317,27 @@ class Namespaces:
         return failed
 
 
-def link_stats(ns: str) -> dict:
-    """Counters of a host's link: the veth's packets and bytes, and the tbf queue's drops."""
+def _tbf_stats(ns: str, dev: str) -> dict:
+    res = subprocess.run(["tc", "-s", "-j", "-n", ns, "qdisc", "show", "dev", dev], capture_output=True, text=True)
+    if res.returncode == 0:
+        for q in json.loads(res.stdout or "[]"):
+            if q.get("kind") == "tbf":
+                return {"packets": q.get("packets"), "drops": q.get("drops"), "overlimits": q.get("overlimits")}
+    return {}
+
+
+def link_stats(ns: str, switch_ns: str, port: str) -> dict:
+    """Counters of a host's link: the veth's packets and bytes, and the tbf queue's packets, drops and
+    overlimits on the switch port towards the host (``tbf_in``)."""
     out: dict = {}
     res = subprocess.run(["ip", "-s", "-j", "-n", ns, "link", "show", "dev", "eth0"], capture_output=True, text=True)
     if res.returncode == 0:
         st = json.loads(res.stdout)[0].get("stats64", {})
         out.update({f"tx_{k}": v for k, v in st.get("tx", {}).items() if k in ("bytes", "packets", "dropped")})
         out.update({f"rx_{k}": v for k, v in st.get("rx", {}).items() if k in ("bytes", "packets", "dropped")})
-    res = subprocess.run(["tc", "-s", "-j", "-n", ns, "qdisc", "show", "dev", "eth0"], capture_output=True, text=True)
-    if res.returncode == 0:
-        for q in json.loads(res.stdout or "[]"):
-            if q.get("kind") == "tbf":
-                out.update(tbf_packets=q.get("packets"), tbf_drops=q.get("drops"), tbf_overlimits=q.get("overlimits"))
+    st = _tbf_stats(switch_ns, port)
+    if st:
+        out["tbf_in"] = st
     return out
 
 
@@ -453,7 +464,7 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
         end_by = time.monotonic() + SHUTDOWN_TIMEOUT_S
         while any(p.poll() is None for p in agents) and time.monotonic() < end_by:
             time.sleep(POLL_S)
-        record["links"] = {h.name: link_stats(ns[h.name]) for h in plan.hosts}
+        record["links"] = {h.name: link_stats(ns[h.name], ns["sw"], f"p{i}") for i, h in enumerate(plan.hosts)}
     except KeyboardInterrupt:
         interrupted, code = True, 130
         sys.stderr.write("\ninterrupted: ending every process and deleting the namespaces\n")

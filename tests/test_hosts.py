@@ -69,7 +69,7 @@ def test_network_commands_touch_only_the_runs_own_namespaces():
         else:
             assert cmd[1] == "-n" and cmd[2] in ours, cmd           # never the root namespace
     tbf = [c for c in cmds if "tbf" in c]
-    assert len(tbf) == 3 and all("10mbit" in c for c in tbf)
+    assert len(tbf) == 3 and all("10mbit" in c for c in tbf)   # the switch port towards each host
 
 
 def test_process_plan_makes_clients_of_the_local_router_and_routes_through_the_delay_proxies(tmp_path):
