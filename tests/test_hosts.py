@@ -113,6 +113,10 @@ def test_bad_hosts_input_gets_one_line_and_exit_2(tmp_path):
         lines = res.stderr.strip().splitlines()
         assert res.returncode == 2 and len(lines) == 1 and named in lines[0], (args, res.stderr)
     assert not (tmp_path / "never").exists()
+    res = _shoreline("router", "--zenoh-mode", "client")
+    assert res.returncode == 2 and "router mode" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    res = _shoreline("router", "--connect", "tcp/10.77.0.1")
+    assert res.returncode == 2 and "--connect" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
 def _namespaces_unavailable() -> str | None:
