@@ -391,79 +391,116 @@ def _say(progress: bool, text: str) -> None:
         sys.stderr.flush()
 
 
-def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, clock: str | None = None,
-              auth: bool = True, timeout_s: float = 600.0, progress: bool = True) -> HostsRun:
-    """Build the namespaces, start every process of ``process_plan`` in its host, wait for the world to
-    finish the plan (deadline ``timeout_s``), end everything, delete the namespaces, write the report.
-    ``hosts.json`` in the run directory records the plan, the namespaces, each link's counters and each
-    process's exit status."""
+class _Processes:
+    """The run's processes in their namespaces: start them by role, watch them with deadlines, end them."""
+
+    def __init__(self, run_dir: Path, ns: dict[str, str]):
+        self.run_dir, self.ns = run_dir, ns
+        self.running: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+
+    def start(self, procs: list[Proc]) -> None:
+        for p in procs:
+            self.running[p.name] = _start(p, self.ns[p.host], self.run_dir / f"{p.name}.log", self._logs)
+
+    def _died(self, ignore=lambda name, code: False) -> None:
+        for n, p in self.running.items():
+            if p.poll() is not None and not ignore(n, p.returncode):
+                raise RuntimeError(f"{n} exited ({p.returncode}) early (see {self.run_dir}/{n}.log)")
+
+    def wait_mesh(self, plan: HostsPlan, timeout_s: float) -> None:
+        """Until every router's status file names all the others (the routers must stay up meanwhile)."""
+        status = {h.name: self.run_dir / f"router-{h.name}.status.json" for h in plan.hosts}
+        by = time.monotonic() + timeout_s
+        while not mesh_complete({n: _read_status(f) for n, f in status.items()}, len(plan.hosts)):
+            self._died()
+            if time.monotonic() > by:
+                raise RuntimeError(f"the routers did not all link within {timeout_s:.0f} s (see {self.run_dir}/router-*.log)")
+            time.sleep(POLL_S)
+
+    def wait_world(self, deadline: float) -> int:
+        """Until the world exits (its status returned); an agent may end first only with status 0 (it stops
+        when the world's token goes), any other process ending first is a failure."""
+        world = self.running["world"]
+        while world.poll() is None:
+            self._died(lambda n, code: n == "world" or (n.startswith("agent-") and code == 0))
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the world did not finish in time (see {self.run_dir}/world.log)")
+            time.sleep(POLL_S)
+        return world.returncode
+
+    def wait_agents(self, timeout_s: float) -> None:
+        """The agents stop by themselves once the world's liveliness token is gone; wait for that."""
+        agents = [p for n, p in self.running.items() if n.startswith("agent-")]
+        by = time.monotonic() + timeout_s
+        while any(p.poll() is None for p in agents) and time.monotonic() < by:
+            time.sleep(POLL_S)
+
+    def end(self) -> None:
+        """Agents, world, then routers and proxies: terminate, and kill what has not exited within 5 s."""
+        rank = {"agent": 0, "world": 1}
+        order = sorted(self.running, key=lambda n: rank.get(n.split("-")[0], 2))
+        _end([self.running[n] for n in order], 5.0)
+        for log in self._logs:
+            log.close()
+
+    def exit_codes(self) -> dict[str, int | None]:
+        return {n: p.returncode for n, p in self.running.items()}
+
+
+def _write_run_files(sc, run_dir: Path, run_id: str, mode: str, auth: bool) -> Path | None:
+    """What ``shoreline run`` gives the processes: scenario.json (world), agent-K.params.json, keys/."""
     from deploy.params import agent_params
     from protocol.auth import generate_keys
     from protocol.scenario import scenario_to_dict
+    (run_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(sc), indent=2))
+    for k in range(sc.n_robots):
+        (run_dir / f"agent-{k}.params.json").write_text(agent_params(sc, k, run_id, mode).to_json())
+    return generate_keys(run_dir / "keys", sc.n_robots) if auth else None
 
+
+def _host_roles(plan: HostsPlan) -> str:
+    def roles(h: Host) -> str:
+        parts = (["world"] if h.world else []) + ([f"agents {','.join(map(str, h.agents))}"] if h.agents else [])
+        return " + ".join(parts) or "router only"
+    return ", ".join(f"{h.name} {h.address} ({roles(h)})" for h in plan.hosts)
+
+
+def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, clock: str | None = None,
+              auth: bool = True, timeout_s: float = 600.0, progress: bool = True) -> HostsRun:
+    """Build the namespaces, start the proxies and routers, wait for the router mesh, start the world and
+    the agents, wait for the world to finish the plan (deadline ``timeout_s`` from the start), end every
+    process, delete the namespaces (also on failure and Ctrl-C), write the report. ``hosts.json`` in the
+    run directory records the plan, the namespaces, every process, each link's counters and exit status."""
     run_dir = Path(run_dir).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     mode = clock or sc.run.clock
     run_id = run_id or f"run-{secrets.token_hex(4)}"
-    (run_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(sc), indent=2))
-    for k in range(sc.n_robots):
-        (run_dir / f"agent-{k}.params.json").write_text(agent_params(sc, k, run_id, mode).to_json())
-    key_dir = generate_keys(run_dir / "keys", sc.n_robots) if auth else None
-    tag = f"{os.getpid():x}{secrets.token_hex(2)}"
-    ns = namespace_names(plan, tag)
+    key_dir = _write_run_files(sc, run_dir, run_id, mode, auth)
+    ns = namespace_names(plan, f"{os.getpid():x}{secrets.token_hex(2)}")
     procs = process_plan(plan, run_dir, run_id, mode, key_dir)
     record = {"run_id": run_id, "namespaces": ns, "network": asdict(plan.network),
               "hosts": [asdict(h) for h in plan.hosts], "processes": [asdict(p) for p in procs]}
     (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
     net = Namespaces(network_commands(plan, ns))
-    running: dict[str, subprocess.Popen] = {}
-    logs: list = []
+    run = _Processes(run_dir, ns)
     code, interrupted = 0, False
     wall0 = time.monotonic()
     try:
         net.up()
-        _say(progress, "namespaces up: " + ", ".join(
-            f"{h.name} {h.address} ({'world' if h.world else ''}{' ' if h.world and h.agents else ''}"
-            f"{'agents ' + ','.join(map(str, h.agents)) if h.agents else ''})" for h in plan.hosts))
-        deadline = wall0 + timeout_s
+        _say(progress, f"namespaces up: {_host_roles(plan)}")
         # the network first: clients start only on a complete router mesh (a route that changes under a
         # lockstep run lost a command once: the world waited 10 s for it and the run was not reproducible)
-        for p in procs:
-            if p.role in ("proxy", "router"):
-                running[p.name] = _start(p, ns[p.host], run_dir / f"{p.name}.log", logs)
-        status = {h.name: run_dir / f"router-{h.name}.status.json" for h in plan.hosts}
-        mesh_by = time.monotonic() + MESH_TIMEOUT_S
-        while not mesh_complete({n: _read_status(f) for n, f in status.items()}, len(plan.hosts)):
-            dead = [n for n, p in running.items() if p.poll() is not None]
-            if dead:
-                raise RuntimeError(f"{dead[0]} exited ({running[dead[0]].returncode}) (see {run_dir}/{dead[0]}.log)")
-            if time.monotonic() > mesh_by:
-                raise RuntimeError(f"the routers did not all link within {MESH_TIMEOUT_S:.0f} s "
-                                   f"(see {run_dir}/router-*.log)")
-            time.sleep(POLL_S)
+        run.start([p for p in procs if p.role in ("proxy", "router")])
+        run.wait_mesh(plan, MESH_TIMEOUT_S)
         _say(progress, f"router mesh complete after {time.monotonic() - wall0:.1f} s; starting the world and the agents")
-        for p in procs:
-            if p.role not in ("proxy", "router"):
-                running[p.name] = _start(p, ns[p.host], run_dir / f"{p.name}.log", logs)
-        world = running["world"]
-        while world.poll() is None:
-            dead = [n for n, p in running.items() if n != "world" and p.poll() is not None and
-                    not (n.startswith("agent-") and p.returncode == 0)]
-            if dead:
-                raise RuntimeError(f"{dead[0]} exited ({running[dead[0]].returncode}) before the world finished "
-                                   f"(see {run_dir}/{dead[0]}.log)")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the world did not finish within {timeout_s:.0f} s (see {run_dir}/world.log)")
-            time.sleep(POLL_S)
-        if world.returncode != 0:
+        run.start([p for p in procs if p.role in ("world", "agent")])
+        world_code = run.wait_world(wall0 + timeout_s)
+        if world_code != 0:
             code = 1
-            sys.stderr.write(f"shoreline hosts: the world exited {world.returncode} (see {run_dir}/world.log)\n")
+            sys.stderr.write(f"shoreline hosts: the world exited {world_code} (see {run_dir}/world.log)\n")
         _say(progress, f"world done after {time.monotonic() - wall0:.1f} s; ending the agents and the routers")
-        # the agents stop by themselves once the world's liveliness token is gone
-        agents = [p for n, p in running.items() if n.startswith("agent-")]
-        end_by = time.monotonic() + SHUTDOWN_TIMEOUT_S
-        while any(p.poll() is None for p in agents) and time.monotonic() < end_by:
-            time.sleep(POLL_S)
+        run.wait_agents(SHUTDOWN_TIMEOUT_S)
         record["links"] = {h.name: link_stats(ns[h.name], ns["sw"], f"p{i}") for i, h in enumerate(plan.hosts)}
     except KeyboardInterrupt:
         interrupted, code = True, 130
@@ -472,19 +509,18 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
         code = 1
         sys.stderr.write(f"shoreline hosts: {exc}\n")
     finally:
-        order = [p for n, p in running.items() if n.startswith("agent-")] + \
-            [running[n] for n in ("world",) if n in running] + \
-            [p for n, p in running.items() if n.startswith(("router-", "proxy-"))]
-        _end(order, 5.0)
-        for log in logs:
-            log.close()
+        run.end()
         left = net.down()
         if left:
             sys.stderr.write(f"shoreline hosts: could not delete namespaces {left}\n")
     wall_s = time.monotonic() - wall0
-    record["wall_s"] = wall_s
-    record["exit_codes"] = {n: p.returncode for n, p in running.items()}
+    record.update(wall_s=wall_s, exit_codes=run.exit_codes())
     (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
+    return _report(sc, run_dir, mode, wall_s, record, code, interrupted)
+
+
+def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int, interrupted: bool) -> HostsRun:
+    """summary.json and the figures from the world's record, and the exit status as ``shoreline run``'s."""
     summary = None
     if (run_dir / "truth.csv").exists() and (run_dir / "world.json").exists():
         from deploy.report import write_report
@@ -494,6 +530,7 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
     if not interrupted and code == 0:
         if summary is None:
             code = 1
+            sys.stderr.write(f"shoreline hosts: no record of the run in {run_dir}\n")
         else:
             from deploy.summary import verdict
             code, reason = verdict(summary)

@@ -247,3 +247,37 @@ def test_the_delay_proxy_refuses_a_bad_address_with_exit_2():
     res = subprocess.run([sys.executable, "-m", "deploy.delay_proxy", "--listen", "nowhere", "--to", "127.0.0.1:1",
                           "--delay-ms", "1"], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and "--listen" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_sigterm_during_a_namespace_run_ends_every_process_and_deletes_the_namespaces(tmp_path):
+    """Interrupted once its routers are linked (the world's log exists): exit 130, nothing left behind."""
+    import time
+
+    why = _namespaces_unavailable()
+    if why:
+        pytest.skip(why)
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "hosts", str(ROOT / "tests" / "scenarios" / "short.toml"),
+                             "--hosts", str(HOSTS3), "--out", str(out)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    names: set[str] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "world.log").exists():
+            assert proc.poll() is None, proc.stdout.read()
+            assert time.monotonic() < deadline, "the world was never started"
+            time.sleep(0.05)
+        names = set(json.loads((out / "hosts.json").read_text())["namespaces"].values())
+        assert names <= _existing_namespaces()
+        proc.send_signal(signal.SIGTERM)
+        log, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for name in names & _existing_namespaces():
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    assert proc.returncode == 130, log
+    assert not names & _existing_namespaces()
+    codes = json.loads((out / "hosts.json").read_text())["exit_codes"]
+    assert set(codes) >= {"world", "router-a", "agent-2"} and all(c is not None for c in codes.values()), codes
