@@ -70,7 +70,9 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     sim, cores, scans, msgs = _record_messages(sc, warm + 2 * n + 2)
     tick = 1.0 / sc.physics.tick_hz
     rows = []
-    rows.append(("scan_us", f"world: scan 1 robot ({sc.sensor.rays} rays)", *_time(lambda: sim.scan(0), n)))
+    # the world's scan: all N robots cast together at a new physics state, per robot (sensor model included)
+    med, p90 = _time(sim.scan_all, n)
+    rows.append(("scan_us", f"world: scan per robot, all {N} in one batch ({sc.sensor.rays} rays)", med / N, p90 / N))
     if hasattr(sim, "scan_pymunk"):
         rows.append(("scan_pymunk_us", f"world: scan 1 robot, pymunk per-ray query ({sc.sensor.rays} rays)",
                      *_time(lambda: sim.scan_pymunk(0), n)))

@@ -135,7 +135,8 @@ class RayCaster:
 
     def _batch(self, ks: tuple, hs: tuple, N: int):
         """Per (robots, headings): stacked ray offsets (B*M,) and unit directions (B*M,) complex, the
-        index shift of each robot's ray 0 (B,), the other robots of each (B lists)."""
+        index shift of each robot's ray 0 (B,), and the (scanning b, other robot j) pairs with the lab
+        bearing of b's ray 0 per pair."""
         key = (ks, hs, N)
         v = self._batch_cache.get(key)
         if v is None:
@@ -148,7 +149,10 @@ class RayCaster:
             # less _EPS_IDX, so that floor(W) is the first ray at or above it (ray m == m mod M)
             shift = [((self.angle_min_rad + h) % _TAU) * self._inv_inc + _EPS_IDX - 1.0 for h in hs]
             oth = [[j for j in range(N) if j != k] for k in ks]
-            v = self._batch_cache[key] = (off, unit, shift, oth)
+            pair_b = np.array([b for b, o in enumerate(oth) for _ in o], dtype=np.intp)
+            pair_j = np.array([j for o in oth for j in o], dtype=np.intp)
+            base = self.angle_min_rad + np.asarray(hs, dtype=float)[pair_b]
+            v = self._batch_cache[key] = (off, unit, shift, (pair_b, pair_j, base))
         return v
 
     def _inf_rows(self, B: int) -> np.ndarray:
@@ -396,114 +400,92 @@ class RayCaster:
         s = (c_j - p_b).u_m > 0, disc = s^2 - (|c_j - p_b|^2 - r^2) > 0, range = s - sqrt(disc). The ray
         nearest a tangent, if that close, gets Chipmunk's arithmetic (``_tangent_rays``). A disc hit
         replaces the boundary hit only if strictly nearer and before max_range_m (pymunk queries the
-        static shapes first and keeps a dynamic one only if alpha < the best so far).
+        static shapes first and keeps a dynamic one only if alpha < the best so far); of several discs on
+        one ray the nearest wins. All pairs at once (vectorised over pairs, then over window rays).
         ``ranges`` (B*M,) [m] and ``labels`` (B*M,) are updated in place."""
         M = self.rays
         R = self.max_range_m
         r = self.radius_m
-        r2 = r * r
         inv = self._inv_inc
         tol = _TANGENT_RAD * inv                    # [ray spacings]
-        asin, atan2, floor, ceil, sqrt = math.asin, math.atan2, math.floor, math.ceil, math.sqrt
-        cl = Cc.tolist()
-        tgt: list[int] = []                        # flat (b*M + m) ray of each (pair, window ray)
-        fc: list[complex] = []                     # per pair: conj(c - p)
-        gs: list[float] = []                       # per pair: |c - p|^2 - r^2
-        js: list[int] = []                         # per pair: the robot
-        cnts: list[int] = []                       # per pair: rays in its window
-        tangent = []                               # (b, j, m): a ray within tol of a tangent
-        inside = []                                # (b, j): the origin inside disc j
-        shared = False                             # two windows of one scan overlap (occlusion)
-        far = False                                # a disc reaches beyond max_range_m
-        for b, p in enumerate(pcs):
-            base = self.angle_min_rad + hs[b]
-            bM = b * M
-            wins = []
-            for j in oth[b]:
-                f = cl[j] - p
-                fx, fy = f.real, f.imag
-                dd = fx * fx + fy * fy
-                dist = sqrt(dd)
-                if dist - r <= 0.0:                # cpvlength(p - c) - r <= 0: pymunk answers alpha = 0
-                    inside.append((b, j))
-                    continue
-                if dist - r >= R:                  # beyond the ray end
-                    continue
-                far = far or dist + r >= R
-                half = asin(r / dist)
-                u0 = ((atan2(fy, fx) - half - base) % _TAU) * inv     # a tangent, as a ray index
-                u1 = u0 + 2.0 * half * inv
-                # the rays more than tol inside both tangents: disc > 0 there, robustly; a ray within
-                # tol of a tangent (at most one per tangent) is decided in Chipmunk's arithmetic
-                m0 = floor(u0 + tol) + 1            # 0 < m0 <= M + 1
-                m1 = ceil(u1 - tol) - 1
-                for u in (u0, u1):
-                    if abs(u - round(u)) <= tol:
-                        tangent.append((b, j, round(u) % M))
-                if m1 < m0:
-                    continue
-                for w0, w1 in wins:                  # overlap mod M (windows are < M / 2 wide)
-                    if (m0 <= w1 and w0 <= m1) or m0 + M <= w1 or w0 + M <= m1:
-                        shared = True
-                wins.append((m0, m1))
-                if m1 < M:
-                    tgt.extend(range(bM + m0, bM + m1 + 1))
-                else:
-                    tgt.extend([bM + m % M for m in range(m0, m1 + 1)])
-                fc.append(f.conjugate())
-                gs.append(dd - r2)
-                js.append(j)
-                cnts.append(m1 - m0 + 1)
-        fixed = None
-        if tangent:
-            fixed = self._tangent_rays(tangent, tgt, fc, gs, js, cnts, cl, pcs, hs)
-            shared = True
-        if tgt:
-            tg = np.array(tgt, dtype=np.intp)
-            s = (np.repeat(np.array(fc), cnts) * unit[tg]).real     # (T,) projections [m]
+        pair_b, pair_j, base = oth
+        if not pair_j.size:
+            return
+        f = Cc[pair_j] - np.asarray(pcs)[pair_b]                   # c_j - p_b
+        fx, fy = f.real, f.imag
+        dd = fx * fx + fy * fy
+        dist = np.sqrt(dd)
+        inside = dist - r <= 0.0                    # cpvlength(p - c) - r <= 0: pymunk answers alpha = 0
+        keep = ~inside & (dist - r < R)             # (beyond the ray end: no hit)
+        far = bool(np.any(keep & (dist + r >= R)))
+        half = np.arcsin(np.minimum(r / np.where(keep, dist, 2.0 * r), 1.0))
+        u0 = ((np.arctan2(fy, fx) - half - base) % _TAU) * inv     # a tangent, as a ray index
+        u1 = u0 + 2.0 * half * inv
+        # the rays more than tol inside both tangents: disc > 0 there, robustly; a ray within tol of a
+        # tangent (at most one per tangent) is decided in Chipmunk's arithmetic
+        m0 = np.floor(u0 + tol).astype(np.intp) + 1                # 0 < m0 <= M + 1
+        m1 = np.ceil(u1 - tol).astype(np.intp) - 1
+        cnt = np.where(keep, np.maximum(m1 - m0 + 1, 0), 0)
+        tgt = np.repeat(m0 - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
+        tgt %= M
+        pb = np.repeat(pair_b, cnt)
+        tgt += pb * M
+        fcs = np.repeat(f.conjugate(), cnt)
+        gs = np.repeat(dd - r * r, cnt)
+        ja = np.repeat(pair_j, cnt).astype(np.int8)
+        near = keep & ((np.abs(u0 - np.round(u0)) <= tol) | (np.abs(u1 - np.round(u1)) <= tol))
+        if near.any():
+            extra = self._tangent_rays(near.nonzero()[0], u0, u1, tol, pair_b, pair_j, Cc, pcs, hs)
+        else:
+            extra = None
+        if tgt.size:
+            s = (fcs * unit[tgt]).real                              # (T,) projections [m]
             disc = s * s
-            disc -= np.repeat(np.array(gs), cnts)
+            disc -= gs
             rng = s - np.sqrt(disc)                                 # disc > 0 in every window
-            if fixed and fixed[0]:
-                rng[fixed[0]] = fixed[1]
-            ja = np.repeat(np.array(js, dtype=np.int8), cnts)
-            cur = ranges[tg]
+            if extra is not None:
+                tgt = np.concatenate([tgt, extra[0]])
+                rng = np.concatenate([rng, extra[1]])
+                ja = np.concatenate([ja, extra[2]])
+        elif extra is not None:
+            tgt, rng, ja = extra
+        else:
+            tgt = None
+        if tgt is not None and tgt.size:
+            cur = ranges[tgt]
             if far:
                 np.minimum(cur, R, out=cur)
             better = (rng < cur).nonzero()[0]
             if better.size:
-                tb = tg[better]
+                tb = tgt[better]
                 rb = rng[better]
-                if shared:                                       # several discs on one ray: the nearer
-                    np.minimum.at(ranges, tb, rb)
-                    won = (rb == ranges[tb]).nonzero()[0]
-                    labels[tb[won]] = ja[better[won]]
-                else:
-                    ranges[tb] = rb
-                    labels[tb] = ja[better]
-        for b, j in inside:                  # Munk2D: a shape containing the origin is hit at alpha = 0
+                np.minimum.at(ranges, tb, rb)                       # several discs on one ray: the nearer
+                won = (rb == ranges[tb]).nonzero()[0]
+                labels[tb[won]] = ja[better[won]]
+        for q in inside.nonzero()[0]:        # Munk2D: a shape containing the origin is hit at alpha = 0
+            b = int(pair_b[q])
             ranges[b * M:(b + 1) * M] = 0.0
-            labels[b * M:(b + 1) * M] = j
+            labels[b * M:(b + 1) * M] = pair_j[q]
 
-    def _tangent_rays(self, tangent, tgt, fc, gs, js, cnts, cl, pcs, hs):
-        """Rays within tol of a disc tangent, in Chipmunk's CircleSegmentQuery arithmetic
-        (``_disc_alpha``): appended as one-ray entries (placeholders for the closed form); returns
-        (their entry indices, their ranges) to be written over it. Misses (inf) are left out."""
+    def _tangent_rays(self, pairs, u0, u1, tol, pair_b, pair_j, Cc, pcs, hs):
+        """Rays within tol of a disc tangent (of the pairs ``pairs``), in Chipmunk's CircleSegmentQuery
+        arithmetic (``_disc_alpha``): (flat rays, ranges [m], labels); misses (inf) are left out."""
         R = self.max_range_m
         M = self.rays
-        idx, val = [], []
-        for b, j, m in tangent:
-            v = self._disc_alpha(pcs[b], cl[j], complex(self._dirs(hs[b])[0][m])) * R
-            if v == math.inf:
-                continue
-            idx.append(len(tgt))
-            val.append(v)
-            tgt.append(b * M + m)
-            fc.append(1.0)
-            gs.append(0.0)
-            js.append(j)
-            cnts.append(1)
-        return idx, val
+        idx, val, lab = [], [], []
+        for q in pairs.tolist():
+            b, j = int(pair_b[q]), int(pair_j[q])
+            for u in (float(u0[q]), float(u1[q])):
+                if abs(u - round(u)) > tol:
+                    continue
+                m = round(u) % M
+                v = self._disc_alpha(pcs[b], complex(Cc[j]), complex(self._dirs(hs[b])[0][m])) * R
+                if v == math.inf:
+                    continue
+                idx.append(b * M + m)
+                val.append(v)
+                lab.append(j)
+        return (np.asarray(idx, dtype=np.intp), np.asarray(val, dtype=float), np.asarray(lab, dtype=np.int8))
 
     def _disc_alpha(self, p: complex, c: complex, off: complex) -> float:
         """Chipmunk's CircleSegmentQuery from p to e = p + off against the disc (c, r), in its arithmetic:

@@ -258,6 +258,12 @@ class WorldSim:
         ranges, labels = self._cast(k)
         return self._sensor_model(k, ranges, labels)
 
+    def scan_all(self) -> list:
+        """:meth:`scan` of every robot at the current state, cast afresh in one batch (what the world does
+        each scan tick): a list of N ``(ranges_m, labels, angle_min_rad, angle_increment_rad)``."""
+        self._cast_substep = -1
+        return [self.scan(k) for k in range(self.n_robots)]
+
     def scan_pymunk(self, k: int):
         """:meth:`scan` with pymunk's per-ray ``segment_query_first`` as the ray cast (the reference the
         analytic cast reproduces; ~2 us per ray). Same sensor model, same noise draw."""
@@ -314,10 +320,12 @@ class WorldSim:
             if blind.any():
                 ranges[blind] = math.inf
                 labels[blind] = LABEL_NONE
-        if self.range_noise_m > 0.0:
-            hit = np.isfinite(ranges)
-            ranges[hit] = np.clip(ranges[hit] + self.range_noise_m * noise[hit],
-                                  self.min_range_m, self.max_range_m)
+        if self.range_noise_m > 0.0:             # (elementwise: the same floats as on the hits alone)
+            miss = ranges == math.inf
+            noise *= self.range_noise_m
+            ranges += noise                          # inf stays inf
+            np.clip(ranges, self.min_range_m, self.max_range_m, out=ranges)
+            ranges[miss] = math.inf
         return ranges, labels, self.angle_min_rad, self.angle_increment_rad
 
     def speed(self, k: int) -> float:
