@@ -34,6 +34,12 @@ from protocol.messages import PeerObservation
 from protocol.scenario import segment_index
 
 CENTRE_FLOOR_M = 2e-5   # model-error floor of a fitted robot centre (noise-free error ≈ 1e-13 m)
+# Keeping clear of robots outside the formation (a lost robot's body): a reflex on top of law (19), in
+# the body frame, from the seen centre alone: a repulsion K (1/g − 1/g0) and a damping of the closing
+# speed, both within a surface gap g < g0.
+AVOID_GAP_M = 0.6
+AVOID_GAIN_N_M = 2.0
+AVOID_DAMPING_N_S_M = 6.0
 
 
 @dataclass(frozen=True)
@@ -92,6 +98,27 @@ def body_axes(centres_body: dict[int, np.ndarray], q_o: np.ndarray, me: int) -> 
         return None
     th = math.atan2(s, c)
     return np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+
+
+def avoidance_force(centres_body, v_body: np.ndarray, radius_m: float) -> np.ndarray | None:
+    """Body-frame reflex force away from the robots at ``centres_body`` (not in the formation), given
+    this robot's velocity ``v_body``: for a surface gap g < AVOID_GAP_M, K (1/g − 1/g0) away from it plus
+    a damping of the closing speed; None when none is that close."""
+    f = np.zeros(2)
+    near = False
+    for p in centres_body:
+        p = np.asarray(p, dtype=float)
+        d = float(np.hypot(p[0], p[1]))
+        g = max(d - 2.0 * radius_m, 0.02)
+        if d <= 0.0 or g >= AVOID_GAP_M:
+            continue
+        near = True
+        u = p / d                                   # towards it
+        f -= AVOID_GAIN_N_M * (1.0 / g - 1.0 / AVOID_GAP_M) * u
+        closing = float(v_body @ u)
+        if closing > 0.0:
+            f -= AVOID_DAMPING_N_S_M * closing * u
+    return f if near else None
 
 
 @dataclass(frozen=True)
@@ -179,9 +206,10 @@ class AgentCore:
         return fe
 
     # -- 4. control -------------------------------------------------------------------------------
-    def control(self, tick: int, now_us: int, t_world_us: int, active: bool) -> ControlResult:
+    def control(self, tick: int, now_us: int, t_world_us: int, active: bool, avoid_body=()) -> ControlResult:
         """Law (19) at the fused state; this robot's force in its body frame (zero unless ``active``
-        and the estimate is ok)."""
+        and the estimate is ok). ``avoid_body``: body-frame centres of robots outside the formation, kept
+        clear of by a reflex added to this robot's row (:func:`avoidance_force`)."""
         fe, n = self.fused, self.cfg.n_robots
         seg, target = self.cfg.target_at(now_us * 1e-6)
         if not active or fe is None or not fe.ok or fe.state is None or self.axes_body is None:
@@ -198,6 +226,13 @@ class AgentCore:
         # (clipping rows one by one makes a force nobody designed: from a violent start at 50 Hz that
         # drove robots into each other, while the common scale kept every pair ≥ 0.74 m)
         forces = forces * min(1.0, self.cfg.max_force_n / max(float(norms.max()), 1e-12))
+        if len(avoid_body):
+            w_me = fe.x[2 * n + 2 * self.me:2 * n + 2 * self.me + 2]
+            f_av = avoidance_force(avoid_body, self.axes_body @ w_me, self.cfg.radius_m)
+            if f_av is not None:
+                own = forces[self.me] + self.axes_body.T @ f_av
+                forces = forces.copy()
+                forces[self.me] = own * min(1.0, self.cfg.max_force_n / max(float(np.hypot(*own)), 1e-12))
         self._record(tick, forces, all_rows=True)
         f_body = self.axes_body @ forces[self.me]
         return ControlResult((float(f_body[0]), float(f_body[1])), forces, seg)

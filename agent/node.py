@@ -32,6 +32,7 @@ from agent.control import Gains, lyapunov
 from agent.core import AgentCore, CoreConfig
 from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
+from agent.membership import from_wire, label_lookup, outsiders_seen, reduced_plan, to_wire
 from agent.supervisor import ACTIVE, STOPPED, WAIT, Inputs, Supervisor
 from agent.tasks import Scheduler, task_table
 from protocol.auth import KeyRing, Senders
@@ -176,7 +177,13 @@ class Firmware:
         self.keys = Keys(p.run_id)
         self.me = p.robot_id
         self.hal = EmulatorHAL(bus, self.keys, self.me)
-        self.core = AgentCore(p.core_config())
+        self.members: tuple[int, ...] = tuple(range(p.n_robots))
+        self.core: AgentCore | None = None
+        self._lut = None
+        self._set_members(self.members, tick=-1)
+        self.member_log: list[tuple[int, tuple[int, ...]]] = []
+        self._rx_wall: dict[int, float] = {}      # peer → monotonic s of its newest message
+        self._t_first_tick = 0.0
         t_us = int(p.agent.scan_timeout_s * 1e6)
         self.sup = Supervisor(scan_timeout_us=t_us, speed_timeout_us=t_us, estimate_timeout_us=t_us)
         self.sched = Scheduler(task_table(p.sensor_hz, p.agent.estimator_hz, p.agent.peer_hz, p.agent.control_hz, p.agent.telemetry_hz), {
@@ -214,6 +221,59 @@ class Firmware:
                       lambda src, m: 0 <= m.robot_id < n and src == f"agent/{m.robot_id}")
         bus.subscribe(self.keys.control, RunControl, self._on_control, Senders.only("launcher"))
 
+    # -- the formation's members -----------------------------------------------------------------
+    def _set_members(self, members: tuple[int, ...], tick: int) -> None:
+        """A new formation: the core rebuilt for these robots (reduced plan, fresh filter: it warms up
+        again); fewer than 3 members: no formation law, the robot holds (its driver brakes it)."""
+        self.members = members
+        self._lut = label_lookup(self.p.n_robots, members)
+        if len(members) < 3:
+            self.core = None
+            return
+        cfg = dataclasses.replace(self.p.core_config(), robot_id=members.index(self.me), n_robots=len(members),
+                                  plan=reduced_plan(self.p.plan, members))
+        self.core = AgentCore(cfg)
+        self._scan_tick_done = -1
+        self._speed_tick_done = -1
+        self.out = None
+        self.est = None
+
+    def _update_members(self, tick: int) -> None:
+        """At the start of a tick: a member is lost when it is gone (liveliness) or silent — in lockstep,
+        its message of the previous tick never came and its token is gone (both settled before this tick
+        could start, so every survivor decides at the same tick); in real time, no message for
+        ``agent.peer_timeout_s``. A robot that is alive and talking again rejoins."""
+        live = set(self.peers_alive())
+        lockstep = self.p.clock == "lockstep"
+        now = time.monotonic()
+        timeout = self.p.agent.peer_timeout_s
+
+        def talking(j: int) -> bool:
+            if lockstep:
+                return self.heard.get(j, -10) >= tick - 1
+            return now - max(self._rx_wall.get(j, -1e9), self._t_first_tick) <= timeout
+
+        new = []
+        for j in range(self.p.n_robots):
+            if j == self.me:
+                new.append(j)
+            elif j in self.members:
+                if lockstep:
+                    if j in live or talking(j):
+                        new.append(j)
+                elif j in live and talking(j):
+                    new.append(j)
+            elif j in live and talking(j) and self.heard.get(j, -10) >= 0:
+                new.append(j)
+        new = tuple(new)
+        if new != self.members:
+            lost = sorted(set(self.members) - set(new))
+            back = sorted(set(new) - set(self.members))
+            log.warning("tick %d: formation %s -> %s (lost %s, back %s)", tick, list(self.members), list(new), lost, back)
+            self.member_log.append((tick, new))
+            self.counters["formation_changes"] = self.counters.get("formation_changes", 0) + 1
+            self._set_members(new, tick)
+
     # -- inputs (zenoh callback threads: store only) -------------------------------------------
     def _on_peer(self, d: Decoded) -> None:
         m: PeerObservation = d.msg
@@ -229,6 +289,8 @@ class Firmware:
                 self.link.offer(src, m.tick, sent, m)
         with self._heard_cond:
             self.heard[src] = max(self.heard.get(src, -10), m.tick)
+            if m.tick >= 0:
+                self._rx_wall[src] = time.monotonic()
             self._heard_cond.notify_all()
 
     def _on_control(self, d: Decoded) -> None:
@@ -250,15 +312,21 @@ class Firmware:
         self.scan = self.hal.latest_scan()
         self.speed = self.hal.latest_speed()
         sc, sp = self.scan, self.speed
+        core = self.core
+        if core is None:
+            return
         speed = sp.speed_m_s if sp is not None and sp.tick == self.tick else None
+        if speed is not None and not math.isfinite(speed):
+            speed = None                                # the driver reported no reading
         if sp is not None and sp.tick != self._speed_tick_done:
-            self.core.acknowledge(sp.tick, sp.applied_cmd_tick)
+            core.acknowledge(sp.tick, sp.applied_cmd_tick)
         if sc is not None and sc.tick != self._scan_tick_done:
             self._scan_tick_done = sc.tick
-            self.out = self.core.perceive(self.tick, sc.t_us, sc.ranges_m, sc.labels, sc.angle_min_rad,
-                                          sc.angle_increment_rad, speed)
+            labels = self._lut[np.asarray(sc.labels, dtype=np.int64) + 2]
+            self.out = core.perceive(self.tick, sc.t_us, sc.ranges_m, labels, sc.angle_min_rad,
+                                     sc.angle_increment_rad, speed)
         elif sp is not None and sp.tick != self._speed_tick_done:
-            self.out = self.core.perceive(self.tick, sp.t_us, None, None, 0.0, 0.0, speed)
+            self.out = core.perceive(self.tick, sp.t_us, None, None, 0.0, 0.0, speed)
         if sp is not None:
             self._speed_tick_done = sp.tick
 
@@ -266,11 +334,18 @@ class Firmware:
         now = self.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
         with self._link_lock:
             due = self.link.pop_due(now)
+        if self.core is None:
+            return
         for src, _, m in due:
-            self.core.receive(src, m.tick, m)
+            local = from_wire(m, self.members, self.p.n_robots)
+            if local is not None:
+                self.core.receive(local.robot_id, m.tick, local)
 
     def _task_estimator(self, now_us: int) -> None:
         self._drain_link()
+        if self.core is None:
+            self.est = None
+            return
         est = self.core.estimate(self.tick)
         self.est = est
         if est.ok:
@@ -281,7 +356,12 @@ class Firmware:
                 self.counters["est_fail"] += 1
 
     def _task_peer(self, now_us: int) -> None:
-        out = self.out if self.out is not None and self.out.tick == self.tick else self.core.outgoing(self.tick, now_us)
+        if self.core is None:      # holding: still say that this robot is here (no measurement)
+            out = PeerObservation(self.me, self.tick, now_us, False, False, (float("nan"),) * (2 * self.p.n_robots),
+                                  (1.0,) * self.p.n_robots, 1.0, 1.0, 0.0, 1.0, float("nan"), -1, (0.0, 0.0), False)
+        else:
+            out = self.out if self.out is not None and self.out.tick == self.tick else self.core.outgoing(self.tick, now_us)
+            out = to_wire(out, self.members, self.p.n_robots)
         self._peer_pub.put(out)
 
     def _supervise(self, now_us: int) -> str:
@@ -301,7 +381,12 @@ class Firmware:
         # when the world starts applying this command: at the tick under lockstep, at the tick's
         # actuation instant in real time (the core evaluates the law for that instant)
         t_world = now_us if self.p.clock == "lockstep" else now_us + self._act_offset_us
-        res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE)
+        if self.core is None:
+            self.force_body = (0.0, 0.0)
+            return
+        obs = self.core.obs
+        avoid = [c for _, c in outsiders_seen(obs.centres_body, len(self.members))] if obs is not None else []
+        res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE, avoid_body=avoid)
         self.force_body = res.force_body_n
         est = self.est
         if res.forces_o is None or est is None or est.state is None:
@@ -324,8 +409,10 @@ class Firmware:
         counters = dict(self.counters)
         counters.update({f"est_{k}": v for k, v in self.est_status.items()})
         counters.update({f"link_{k}": v for k, v in self.link.counters.items()})
-        counters.update({f"filter_{k}": v for k, v in self.core.filter.counters.items()})
-        counters.update(self.core.counters)
+        if self.core is not None:
+            counters.update({f"filter_{k}": v for k, v in self.core.filter.counters.items()})
+            counters.update(self.core.counters)
+        e["members"] = list(self.members)
         counters["rejected"] = self.bus.rejected_total()
         self._tel_pub.put(Telemetry(robot_id=self.me, tick=self.tick, t_us=now_us, mode=self.sup.mode,
                                     estimates=e, loops=self.sched.stats(), counters=counters))
@@ -350,6 +437,25 @@ class Firmware:
             self.stop_event.wait(READY_HELLO_PERIOD_S)
         return False
 
+    def _rejoin(self, timeout_s: float) -> int:
+        """A restarted agent joins the run in progress: ready once the world's and at least one peer's
+        tokens are seen (their sessions are linked to this one), the formation = this robot and the
+        live peers; the run loop picks up at the world's current tick."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.world_alive() and self.peers_alive()):
+            if self.stop_event.is_set() or time.monotonic() > deadline:
+                log.error("rejoin: world or peers not seen within %.0f s", timeout_s)
+                return 1
+            self.stop_event.wait(0.02)
+        members = tuple(sorted({self.me, *self.peers_alive()}))
+        if members != self.members:
+            self._set_members(members, -1)
+        self.bus.token(self.keys.alive_agent(self.me))
+        log.info("rejoined: formation %s", list(members))
+        self.run_loop()
+        log.info("stopped at tick %d; counters %s", self.tick, self.counters)
+        return 0
+
     # -- main loops ------------------------------------------------------------------------------
     def _wait_peers(self, tick: int, timeout_s: float) -> None:
         """Wait until every live peer's newest message that can be due at ``tick`` has arrived: with the
@@ -361,7 +467,7 @@ class Firmware:
         deadline = time.monotonic() + timeout_s
         with self._heard_cond:
             while True:
-                live = self.peers_alive()
+                live = [j for j in self.peers_alive() if j in self.members]
                 missing = [j for j in live if self.heard.get(j, -10) < expect]
                 if not missing:
                     return
@@ -379,15 +485,19 @@ class Firmware:
         arrives while the previous one is still being processed is skipped (counted by the scheduler)."""
         lockstep = self.p.clock == "lockstep"
         last = -1
+        period_s = 1.0 / self.p.tick_hz
         while not self.stop_event.is_set():
-            sp = self.hal.wait_speed_after(last, 0.5)
+            sp = self.hal.wait_speed_after(last, period_s)
             if sp is None:
                 if self.world_seen and not self.world_alive():
-                    log.info("world gone; stopping")
+                    self._world_gone()
                     break
                 continue
             t_rx = time.monotonic_ns()
+            if not self.world_seen:
+                self._t_first_tick = time.monotonic()
             self.world_seen = True
+            self._update_members(sp.tick)
             if lockstep and last >= 0 and sp.tick != last + 1:
                 log.warning("lockstep: tick jumped %d -> %d", last, sp.tick)
             last = sp.tick
@@ -404,11 +514,27 @@ class Firmware:
                 self._wait_peers(sp.tick, LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_PEER_WAIT_S)
             ran += self.sched.run_due(sp.t_us, only=PHASE_2)
             if lockstep or "control" in ran:
-                self.hal.actuate(sp.tick, sp.t_us, self.force_body, self.sup.mode)
+                mode = self.sup.mode
+                if self.core is None and mode != STOPPED:
+                    mode = "brake"      # too few robots left for a formation: the driver brakes to rest
+                self.hal.actuate(sp.tick, sp.t_us, self.force_body, mode)
                 self.counters["ticks"] += 1
                 self._tick_busy_us.append((time.monotonic_ns() - t_rx) // 1000)
 
-    def run(self, ready_timeout_s: float = 60.0) -> int:
+    def _world_gone(self) -> None:
+        """The world's token is gone: fail safe (STOPPED: no more commands) and stop. Logs how long after
+        the token's deletion reached this process (monotonic clock, comparable across processes)."""
+        down = [t for t, what, key in list(self.live.events) if what == "down" and key == self.keys.alive_world]
+        now = time.monotonic()
+        self.sup.step(Inputs(now_us=self.now_us, world_alive=False, peers_alive=True, ticking=True,
+                             stop=False, last_scan_us=None, last_speed_us=None, last_estimate_ok_us=None))
+        log.warning("world gone: token deleted at monotonic %.6f s, stopped at %.6f s (+%.1f ms); mode %s",
+                    down[-1] if down else float("nan"), now, 1e3 * (now - down[-1]) if down else float("nan"),
+                    self.sup.mode)
+
+    def run(self, ready_timeout_s: float = 60.0, rejoin: bool = False) -> int:
+        if rejoin:
+            return self._rejoin(ready_timeout_s)
         if not self.wait_ready(ready_timeout_s):
             if self.stop_event.is_set():
                 return 0
@@ -425,7 +551,8 @@ class Firmware:
         return 0
 
 
-def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: KeyRing | None = None) -> int:
+def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: KeyRing | None = None,
+              rejoin: bool = False) -> int:
     """Open the session, run the firmware until stop, close everything in the main flow."""
     bus = Bus(config, f"agent/{p.robot_id}", keyring)
     fw = None
@@ -434,6 +561,6 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
         prev = {}
         for sig in (signal.SIGINT, signal.SIGTERM):
             prev[sig] = signal.signal(sig, lambda *_: fw.stop_event.set())
-        return fw.run(ready_timeout_s)
+        return fw.run(ready_timeout_s, rejoin=rejoin)
     finally:
         bus.close()

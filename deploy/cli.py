@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
+    r.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
+                   help="schedule a fault (repeatable), e.g. --fault kill:2:10 or --fault pause:1:10:1; "
+                        "kinds: kill pause restart scan_dropout scan_freeze speed_dropout speed_bias link_partition "
+                        "burst_loss world_kill (see [[fault]] in DESIGN.md)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--run-id", default=None, help="the run's id, first segment of every key (default: random)")
     r.add_argument("--listen", default=None, metavar="ENDPOINT",
@@ -63,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a fixed override for every run (repeatable)")
     st.add_argument("--out", type=Path, default=None, help="study directory (default: a new folder under runs/)")
     st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
+    st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
+                    help="a fault scheduled in every run (repeatable; see shoreline run --help)")
     st.add_argument("--seeds", type=int, default=None, metavar="N",
                     help="run every grid point with run.seed = 1..N; study_summary.csv aggregates over seeds")
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
@@ -83,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--id", type=int, default=None, help="robot index 0..N-1 (with --scenario)")
             s.add_argument("--params", type=Path, default=None,
                            help="the firmware's parameter file (written by `shoreline run`), instead of --scenario")
+            s.add_argument("--rejoin", action="store_true",
+                           help="join a run in progress (a restarted agent): ready once the world and the live "
+                                "peers' tokens are seen, instead of waiting for every peer's hello")
     sub.add_parser("bench", help="per-stage costs measured side by side (see `shoreline bench --help`)",
                    add_help=False)
     kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
@@ -134,9 +143,9 @@ def main(argv: list[str] | None = None) -> int:
                     raise UsageError("--seeds: run.seed is already varied")
                 vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
             for point in grid(vary):   # every grid point validated before anything starts
-                load_scenario_file(args.scenario, args.overrides + point)
+                load_scenario_file(args.scenario, args.overrides + point, getattr(args, "faults", []))
         if args.cmd != "agent-params":
-            sc = load_scenario_file(args.scenario, args.overrides)
+            sc = load_scenario_file(args.scenario, args.overrides, getattr(args, "faults", []))
             clock = args.clock or sc.run.clock
         if args.cmd == "agent":
             params = agent_params(sc, args.id, args.run_id, clock)
@@ -151,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "study":
         from deploy.study import run_study
         out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-        rows = run_study(args.scenario, args.overrides, vary, out, load_scenario_file, clock=args.clock)
+        rows = run_study(args.scenario, args.overrides, vary, out,
+                         lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock)
         print(f"study: {len(rows)} runs, table in {out / 'study.csv'}")
         return 0 if all(r["exit_code"] == 0 for r in rows) else 1
     if args.cmd == "run":
@@ -170,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart, keyring=keyring)
     _logging(f"agent{params.robot_id}")
     from agent.node import run_agent
-    return run_agent(params, zconf, keyring=keyring)
+    return run_agent(params, zconf, keyring=keyring, rejoin=getattr(args, "rejoin", False))
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import signal
 import subprocess
 import sys
 import threading
@@ -21,7 +22,7 @@ from protocol.auth import KeyRing, Senders, generate_keys
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
-from protocol.messages import Clock, RunControl, Telemetry
+from protocol.messages import Clock, FaultRequest, RunControl, Telemetry
 from protocol.scenario import Scenario, scenario_to_dict
 from protocol.zenoh_config import free_tcp_port, make_config
 
@@ -96,6 +97,76 @@ def _end(procs: list[subprocess.Popen], timeout_s: float) -> None:
             p.wait()
 
 
+class _FaultRunner:
+    """Carries out the world's FaultRequests on the processes (the launcher owns them): SIGKILL, SIGSTOP
+    for a while then SIGCONT, a fresh agent process, SIGKILL of the world. Requests arrive in a Zenoh
+    callback and are queued; ``poll`` (the launcher's main loop) executes them. Repeats are ignored.
+    Each action is appended to the run's events.jsonl (source "launcher")."""
+
+    def __init__(self, run_dir: Path, spawn_agent, procs: dict):
+        self.run_dir = run_dir
+        self.spawn_agent = spawn_agent        # robot -> Popen
+        self.procs = procs                    # "world" / robot -> Popen (updated on restart)
+        self.queue: list[FaultRequest] = []
+        self.lock = threading.Lock()
+        self.done: set[tuple] = set()
+        self.timers: list[threading.Timer] = []
+        self.restarts: dict[int, int] = {}
+
+    def on_request(self, d: Decoded) -> None:
+        with self.lock:
+            self.queue.append(d.msg)
+
+    def _event(self, name: str, **kw) -> None:
+        rec = {"wall_monotonic_s": round(time.monotonic(), 6), "source": "launcher", "event": name, **kw}
+        with open(self.run_dir / "events.jsonl", "a", encoding="utf-8") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def poll(self) -> None:
+        with self.lock:
+            todo, self.queue = self.queue, []
+        for req in todo:
+            key = (req.action, req.robot_id, req.tick)
+            if key in self.done:
+                continue
+            self.done.add(key)
+            target = self.procs.get("world" if req.action == "world_kill" else req.robot_id)
+            info = {"action": req.action, "robot": req.robot_id, "tick": req.tick, "t": req.t_us / 1e6}
+            if req.action == "start":
+                self.restarts[req.robot_id] = self.restarts.get(req.robot_id, 0) + 1
+                self.procs[req.robot_id] = self.spawn_agent(req.robot_id, self.restarts[req.robot_id])
+                self._event("fault_action", **info, pid=self.procs[req.robot_id].pid)
+                continue
+            if target is None or target.poll() is not None:
+                self._event("fault_action", **info, note="process not running")
+                continue
+            if req.action in ("kill", "world_kill"):
+                target.kill()
+            elif req.action == "pause":
+                os.kill(target.pid, signal.SIGSTOP)
+                t = threading.Timer(req.duration_s, self._resume, (target, info))
+                t.daemon = True
+                t.start()
+                self.timers.append(t)
+            self._event("fault_action", **info, pid=target.pid)
+
+    def _resume(self, proc: subprocess.Popen, info: dict) -> None:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGCONT)
+            self._event("fault_action", **{**info, "action": "resume"}, pid=proc.pid)
+
+    def resume_all(self) -> None:
+        """SIGCONT every paused process (before shutting down: a stopped process cannot exit)."""
+        for t in self.timers:
+            t.cancel()
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.kill(p.pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+
+
 def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
            world_listen: str | None = None, auth: bool = True) -> RunResult:
     """Run the scenario with one world and N agent processes; returns when all have ended.
@@ -125,6 +196,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     wall0 = time.monotonic()
     code = 0
     interrupted = False
+    procs: dict = {}
+    faults = None
 
     def on_tel(d: Decoded) -> None:
         m: Telemetry = d.msg
@@ -144,12 +217,20 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             if not live.wait_for([keys.alive_world], WORLD_UP_TIMEOUT_S):
                 raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
             from deploy.params import agent_params
-            for k in range(sc.n_robots):
+            def spawn_agent(k: int, restart: int = 0) -> subprocess.Popen:
                 # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
                 params = run_dir / f"agent-{k}.params.json"
-                params.write_text(agent_params(sc, k, run_id, mode).to_json())
-                agents.append(_spawn(["agent", "--params", str(params), "--connect", hub, *key_args],
-                                     run_dir / f"agent-{k}.log"))
+                if not restart:
+                    params.write_text(agent_params(sc, k, run_id, mode).to_json())
+                log_name = f"agent-{k}.log" if not restart else f"agent-{k}.restart{restart}.log"
+                return _spawn(["agent", "--params", str(params), "--connect", hub, *key_args,
+                               *(["--rejoin"] if restart else [])], run_dir / log_name)
+
+            for k in range(sc.n_robots):
+                agents.append(spawn_agent(k))
+            procs.update({"world": world, **dict(enumerate(agents))})
+            faults = _FaultRunner(run_dir, spawn_agent, procs)
+            bus.subscribe(keys.fault, FaultRequest, faults.on_request, Senders.only("world"))
             if not live.wait_for([keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S):
                 dead = [k for k, p in enumerate(agents) if p.poll() is not None]
                 raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
@@ -157,9 +238,10 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             control.put(RunControl("start", 0))
             while True:
                 try:
-                    world.wait(0.1)
+                    world.wait(0.02)
                     break
                 except subprocess.TimeoutExpired:
+                    faults.poll()
                     prog.draw()
             prog.draw(final=True)
             if world.returncode != 0:
@@ -173,12 +255,17 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             code = 1
             sys.stderr.write(f"shoreline run: {exc}\n")
         # shut down: world first (it writes its record), then the agents
+        if faults is not None:
+            faults.poll()
+            faults.resume_all()
+        agents = [p for k, p in sorted((k, p) for k, p in procs.items() if k != "world")] or agents
+        everyone = agents + [p for k, p in procs.items() if k != "world" and p not in agents]
         control.put(RunControl("stop", 0))
         _end([world], SHUTDOWN_TIMEOUT_S)
         control.put(RunControl("stop", 0))
-        _end(agents, SHUTDOWN_TIMEOUT_S)
+        _end(everyone, SHUTDOWN_TIMEOUT_S)
     finally:
-        for p in [world, *agents]:
+        for p in [world, *agents, *[p for k, p in procs.items() if k != "world"]]:
             if p.poll() is None:
                 p.kill()
                 p.wait()

@@ -7,7 +7,7 @@ import tomllib
 from pathlib import Path
 
 from protocol.link import LinkModel
-from protocol.scenario import Scenario, ScenarioError, parse_scenario
+from protocol.scenario import Scenario, ScenarioError, parse_fault_flag, parse_scenario
 
 PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"
 
@@ -30,8 +30,9 @@ def apply_override(data: dict, assignment: str) -> None:
     data[parts[0]][parts[1]] = value
 
 
-def load_scenario_file(path: Path, overrides: list[str] = ()) -> Scenario:
-    """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, validate."""
+def load_scenario_file(path: Path, overrides: list[str] = (), faults: list[str] = ()) -> Scenario:
+    """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, add ``--fault`` entries
+    (``KIND:ROBOT:T_S[:DURATION_S[:VALUE]]``), validate."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
@@ -42,6 +43,11 @@ def load_scenario_file(path: Path, overrides: list[str] = ()) -> Scenario:
         raise ScenarioError(f"{path}: not valid {'JSON' if Path(path).suffix == '.json' else 'TOML'}: {exc}") from None
     for o in overrides:
         apply_override(data, o)
+    if faults:
+        extra = [parse_fault_flag(f) for f in faults]
+        if data.get("fault") is not None and not isinstance(data["fault"], list):
+            raise ScenarioError("fault: must be an array of tables ([[fault]])")
+        data["fault"] = list(data.get("fault") or []) + extra
     return parse_scenario(data)
 
 

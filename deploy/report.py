@@ -17,7 +17,7 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
     world = {}
     if (run_dir / "world.json").exists():
         world = json.loads((run_dir / "world.json").read_text())
-    collisions = []
+    collisions, events = [], []
     ev = run_dir / "events.jsonl"
     if ev.exists():
         for line in ev.read_text().splitlines():
@@ -25,6 +25,7 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
                 rec = json.loads(line)
             except json.JSONDecodeError:
                 continue
+            events.append(rec)
             if rec.get("event") == "collision":
                 collisions.append(rec)
     extra = {"world": world, "exit_codes": exit_codes or {},
@@ -32,7 +33,7 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
                         for k, v in (telemetry or {}).items()}}
     obstacle = obstacle_from_scenario(sc)
     summary = write_summary(run_dir, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
-                            obstacle=obstacle)
+                            obstacle=obstacle, events=events)
     if figures:
         from deploy.plots import write_figures
         t, P, V = read_truth_csv(run_dir / "truth.csv")

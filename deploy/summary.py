@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.shape import body_positions
+from agent.shape import body_positions, shape_from_positions
 from deploy.oracle import lyapunov_series, obstacle_from_scenario, truth_series
 
 SETTLE_REL = 0.02
@@ -151,6 +151,7 @@ def lyapunov_rise(v, rtol: float = LYAPUNOV_RTOL, atol: float = LYAPUNOV_ATOL) -
 
 
 LOST_M = 10.0   # a run whose final d_c or a pair distance is this far off its plan lost the formation
+SAFE_HOLD_MIN_M = 0.3   # survivors too few for a formation hold at least this far off the boundary
 
 
 def verdict(summary: dict) -> tuple[int, str]:
@@ -160,6 +161,13 @@ def verdict(summary: dict) -> tuple[int, str]:
     n = summary.get("collisions") or 0
     if n:
         return 3, f"{n} collision(s) (see events.jsonl)"
+    deg = summary.get("degraded")
+    if deg and len(deg["members_final"]) < 3:      # too few for a formation: they must hold safely off
+        lo, hi = deg.get("survivors_min_boundary_m"), deg.get("survivors_max_boundary_m")
+        if lo is not None and not (SAFE_HOLD_MIN_M <= lo and hi <= LOST_M):
+            return 3, (f"degraded unsafely: the survivors came {lo:.2f} .. {hi:.2f} m from the boundary "
+                       f"(safe: {SAFE_HOLD_MIN_M} .. {LOST_M} m)")
+        return 0, ""
     last = [g for g in summary["segments"] if g.get("dc_final") is not None]
     if last:
         g = last[-1]
@@ -221,8 +229,55 @@ def _json_value(x):
     return x
 
 
+def membership_intervals(events, n_robots: int, t_end: float) -> list[tuple[float, float, tuple[int, ...]]]:
+    """(t_from, t_to, members) over the run, from the world's ``agent_lost`` / ``agent_back`` events
+    (records of events.jsonl): who was in the formation when."""
+    changes = sorted((float(e["t"]), e["event"], int(e["robot"])) for e in events
+                     if e.get("source") == "world" and e.get("event") in ("agent_lost", "agent_back"))
+    members = set(range(n_robots))
+    out, t0 = [], 0.0
+    for t, what, r in changes:
+        new = members - {r} if what == "agent_lost" else members | {r}
+        if new != members:
+            out.append((t0, t, tuple(sorted(members))))
+            members, t0 = new, t
+    out.append((t0, t_end, tuple(sorted(members))))
+    return [iv for iv in out if iv[1] > iv[0] or iv is out[-1]]
+
+
+def _survivor_entry(entry: dict, t, P, seg, members: tuple[int, ...], since: float, obstacle) -> dict:
+    """A segment's figures for the robots ``members`` (the formation at the segment's end, since time
+    ``since``): their COM's d_c, their shape in the reduced plan, their pair distances."""
+    from agent.membership import reduced_plan
+    (_, s_red, dc), = reduced_plan(((seg.t_start_s, seg.s, seg.dc_m),), members)
+    idx = np.flatnonzero((t >= max(since, seg.t_start_s) - 1e-9) & (t <= entry["t_end"] + 1e-9))
+    entry = dict(entry, members=list(members), lyapunov_monotone=None, lyapunov_max_increase=None,
+                 s_desired=list(s_red), dc_settle_s=None, s_settle_s=None)
+    if not idx.size:
+        return entry
+    Pm = P[idx][:, list(members)]
+    dcs = np.asarray(obstacle.distances(Pm.mean(axis=1)), dtype=float)
+    entry.update(dc_final=float(dcs[-1]), dc_settle_s=settle_time(t[idx], dcs, dc, float(t[idx[0]])))
+    if len(members) >= 2:
+        i, j = np.triu_indices(len(members), 1)
+        rho, _ = body_positions(np.asarray(seg.s, dtype=float))
+        rho = rho[list(members)]
+        d = np.hypot(*(Pm[-1][i] - Pm[-1][j]).T)
+        d0 = np.hypot(*(rho[i] - rho[j]).T)
+        entry.update(pair_error_final=float(np.max(np.abs(d - d0) / d0)),
+                     pair_deviation_final_m=float(np.max(np.abs(d - d0))))
+    if len(members) >= 3:
+        s_series = np.array([shape_from_positions(p) for p in Pm])
+        entry.update(s_final=s_series[-1].tolist(),
+                     s_settle_s=settle_time(t[idx], s_series, np.asarray(s_red), float(t[idx[0]])))
+    else:
+        entry.update(s_final=None)
+    return entry
+
+
 def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None, mode=None, extra=None,
-                     lyapunov_rtol: float = LYAPUNOV_RTOL, lyapunov_atol: float = LYAPUNOV_ATOL) -> dict:
+                     lyapunov_rtol: float = LYAPUNOV_RTOL, lyapunov_atol: float = LYAPUNOV_ATOL,
+                     events=None) -> dict:
     """The summary (JSON-ready dict, keys as in the module doc) of truth arrays t (T,), P, V (T, N, 2).
 
     ``collisions``: a count or the world's list of collision events. ``extra``: more top-level
@@ -263,6 +318,28 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
                          lyapunov_monotone=mono, lyapunov_max_increase=rise)
         segments.append(entry)
 
+    # a degraded run (robots lost): each segment that ends with robots missing is scored for the
+    # formation of its end — the survivors against the plan with the lost robots removed
+    intervals = membership_intervals(events or [], sc.n_robots, t_run_end)
+    degraded = None
+    if len(intervals) > 1:
+        for k, entry in enumerate(segments):
+            t1 = entry["t_end"]
+            t_from, _, members = next((iv for iv in intervals if iv[0] <= t1 - 1e-9 <= iv[1]), intervals[-1])
+            if len(members) < sc.n_robots:
+                segments[k] = _survivor_entry(entry, t, P, plan[k], members, t_from, obstacle)
+        lost_events = [e for e in (events or []) if e.get("event") in ("agent_lost", "agent_back")]
+        final = intervals[-1][2]
+        t_first_loss = intervals[1][0]
+        after = np.flatnonzero(t >= t_first_loss)
+        surv_bd = (_signed_boundary_distances(obstacle, P[after][:, list(final)].reshape(-1, 2))
+                   if after.size else np.zeros(0))
+        degraded = {"lost": [{"robot": int(e["robot"]), "t": float(e["t"]), "event": e["event"]} for e in lost_events],
+                    "members_final": list(final),
+                    "intervals": [{"t_from": a, "t_to": b, "members": list(m)} for a, b, m in intervals],
+                    "survivors_min_boundary_m": float(surv_bd.min()) if surv_bd.size else None,
+                    "survivors_max_boundary_m": float(surv_bd.max()) if surv_bd.size else None}
+
     monotone = [s["lyapunov_monotone"] for s in segments if s["lyapunov_monotone"] is not None]
     out = {
         "segments": segments,
@@ -275,6 +352,7 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
         "wall_s": None if wall_s is None else float(wall_s),
         "mode": sc.run.clock if mode is None else str(mode),
         "seed": int(sc.run.seed),
+        "degraded": degraded,
     }
     if extra:
         clash = sorted(set(extra) & set(out))
@@ -284,17 +362,20 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
     return _json_value(out)
 
 
-def summarize(truth_csv, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None) -> dict:
+def summarize(truth_csv, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None,
+              events=None) -> dict:
     """:func:`summarize_arrays` of a truth.csv file."""
     t, P, V = read_truth_csv(truth_csv)
-    return summarize_arrays(t, P, V, sc, obstacle, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra)
+    return summarize_arrays(t, P, V, sc, obstacle, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
+                            events=events)
 
 
-def write_summary(run_dir, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None) -> dict:
+def write_summary(run_dir, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None,
+                  events=None) -> dict:
     """Summarise ``run_dir/truth.csv`` into ``run_dir/summary.json``; returns the summary."""
     run_dir = Path(run_dir)
     summary = summarize(run_dir / TRUTH_CSV, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
-                        obstacle=obstacle)
+                        obstacle=obstacle, events=events)
     (run_dir / SUMMARY_JSON).write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return summary
 
@@ -344,4 +425,10 @@ def format_table(summary: dict) -> str:
         f"sim {_f(summary['sim_s'], '.2f')} s, wall {_f(summary['wall_s'], '.2f')} s, "
         f"mode {summary['mode']}, seed {summary['seed']}",
     ]
+    deg = summary.get("degraded")
+    if deg:
+        what = ", ".join(f"robot {e['robot']} {'lost' if e['event'] == 'agent_lost' else 'back'} at {e['t']:.2f} s"
+                         for e in deg["lost"])
+        lines.append(f"DEGRADED           {what}; formation at the end {deg['members_final']} "
+                     f"(segments ending degraded are scored for it)")
     return "\n".join(lines)

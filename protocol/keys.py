@@ -11,6 +11,7 @@ never hear each other on a shared Zenoh network. Layout::
     {run}/clock                 world -> everyone     Clock
     {run}/control               launcher -> everyone  RunControl
     {run}/truth                 world -> recorder     GroundTruth (no agent subscribes)
+    {run}/fault                 world -> launcher     FaultRequest (scheduled process faults)
     {run}/alive/world           liveliness token of the world
     {run}/alive/agent/{k}       liveliness token of agent k
 
@@ -94,6 +95,11 @@ class Keys:
     def truth(self) -> str:
         """Ground truth (lab frame) for the recorder and oracles; never for agents."""
         return f"{self.run_id}/truth"
+
+    @property
+    def fault(self) -> str:
+        """Scheduled process faults, world -> launcher (no agent subscribes)."""
+        return f"{self.run_id}/fault"
 
     # everyone
     @property

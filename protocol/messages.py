@@ -23,6 +23,8 @@ conversion was needed: copy the source first if you will keep mutating it).
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import MISSING, dataclass, fields
 from typing import Any, ClassVar, Mapping
 
@@ -590,7 +592,41 @@ class RunControl(Message):
         object.__setattr__(self, "t_us", _int(n, "t_us", self.t_us))
 
 
+FAULT_ACTIONS = ("kill", "pause", "start", "world_kill")
+
+
+@dataclass(frozen=True, slots=True)
+class FaultRequest(Message):
+    """World -> launcher: carry out a scheduled process fault now (the world applies faults at sim
+    time; the launcher owns the processes). ``action`` "kill" (SIGKILL of agent ``robot_id``),
+    "pause" (SIGSTOP for ``duration_s`` of wall time, then SIGCONT), "start" (a fresh agent process
+    for ``robot_id``: the second half of a restart), "world_kill" (SIGKILL of the world; ``robot_id``
+    -1). ``tick``/``t_us``: the world tick it belongs to."""
+
+    TYPE: ClassVar[str] = "fault_request"
+    VERSION: ClassVar[int] = 1
+
+    action: str
+    robot_id: int
+    tick: int
+    t_us: int
+    duration_s: float
+
+    def __post_init__(self) -> None:
+        n = "FaultRequest"
+        s = object.__setattr__
+        s(self, "action", _str(n, "action", self.action, FAULT_ACTIONS))
+        s(self, "robot_id", _int(n, "robot_id", self.robot_id, -1))
+        s(self, "tick", _int(n, "tick", self.tick))
+        s(self, "t_us", _int(n, "t_us", self.t_us))
+        d = _float(n, "duration_s", self.duration_s)
+        if not (d >= 0.0 and math.isfinite(d)):
+            raise ValueError(f"{n}.duration_s: must be a finite number >= 0, got {d!r}")
+        s(self, "duration_s", d)
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    c.TYPE: c for c in (Scan, Speed, ForceCommand, PeerObservation, Telemetry, Clock, GroundTruth, RunControl)
+    c.TYPE: c for c in (Scan, Speed, ForceCommand, PeerObservation, Telemetry, Clock, GroundTruth, RunControl,
+                        FaultRequest)
 }
 """Wire type name -> message class; the codec's registry."""

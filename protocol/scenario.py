@@ -37,6 +37,9 @@ __all__ = [
     "GainsConfig",
     "LinkConfig",
     "Segment",
+    "Fault",
+    "FAULT_KINDS",
+    "parse_fault_flag",
     "Scenario",
     "load_scenario",
     "parse_scenario",
@@ -154,11 +157,16 @@ class SensorConfig:
 class PhysicsConfig:
     """``[physics]``: pymunk step ``step_s``; world<->agent exchange at ``tick_hz`` (a speed is
     published and a command expected every tick); ``command_timeout_s`` (wall time) after which
-    the world zeroes a silent agent's force."""
+    the motor driver's failsafe takes a silent agent's robot over. ``failsafe``: "brake" (default:
+    the driver brakes the robot to rest at ``brake_decel_m_s2``) or "coast" (zero force: the paper's
+    frictionless point mass). The failsafe also takes over a robot whose agent is gone, and a robot
+    whose agent asks for it (a command in mode "brake")."""
 
     step_s: float = 0.002
     tick_hz: float = 50.0
     command_timeout_s: float = 0.2
+    failsafe: str = "brake"
+    brake_decel_m_s2: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -209,6 +217,82 @@ class Segment:
     dc_m: float
 
 
+FAULT_KINDS = ("kill", "pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
+               "link_partition", "burst_loss", "world_kill")
+"""Scheduled fault kinds (``[[fault]]``, DESIGN.md "Faults")."""
+_FAULT_NEEDS_ROBOT = ("kill", "pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
+                      "burst_loss")
+_FAULT_LASTS = ("pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
+                "link_partition", "burst_loss")
+PROCESS_FAULTS = ("kill", "pause", "restart", "world_kill")
+"""Faults the launcher carries out on the processes (at the world's request, at sim time)."""
+SENSOR_FAULTS = ("scan_dropout", "scan_freeze", "speed_dropout", "speed_bias")
+"""Faults the world applies to what it publishes."""
+LINK_FAULTS = ("link_partition", "burst_loss")
+"""Faults of the agent-to-agent links (the link layer, :mod:`protocol.link`)."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One ``[[fault]]``: ``kind`` (FAULT_KINDS) at sim time ``t_s`` to ``robot`` (-1: none, for
+    world_kill and link_partition), lasting ``duration_s`` (the kinds that last); ``value`` is the
+    speed_bias (m/s); ``groups`` the link_partition's robot groups; ``p_enter``/``p_exit`` the
+    burst_loss's Gilbert-Elliott per-message probabilities of entering / leaving the lossy state."""
+
+    t_s: float
+    kind: str
+    robot: int = -1
+    duration_s: float = 0.0
+    value: float = 0.0
+    groups: tuple[tuple[int, ...], ...] = ()
+    p_enter: float = 0.1
+    p_exit: float = 0.3
+
+    def ticks(self, tick_hz: float) -> tuple[int, int]:
+        """[first, end) world ticks the fault is in force (end = first + 1 for the instant kinds)."""
+        k0 = int(round(self.t_s * tick_hz))
+        return k0, (k0 + max(1, int(round(self.duration_s * tick_hz))) if self.kind in _FAULT_LASTS else k0 + 1)
+
+
+def parse_fault_flag(text: str) -> dict:
+    """``--fault KIND:ROBOT:T_S[:DURATION_S[:VALUE]]`` as a raw ``[[fault]]`` table (validated with the
+    scenario). ROBOT is empty or ``-`` for world_kill; for link_partition it is the groups, e.g.
+    ``0,1/2,3``. VALUE is the speed_bias in m/s, or ``P_ENTER,P_EXIT`` for burst_loss."""
+    parts = str(text).split(":")
+    if not 3 <= len(parts) <= 5:
+        raise ScenarioError(f"--fault {text!r}: expected KIND:ROBOT:T_S[:DURATION_S[:VALUE]]")
+    kind, robot, t = parts[0].strip(), parts[1].strip(), parts[2].strip()
+
+    def num(what: str, v: str) -> float:
+        try:
+            return float(v)
+        except ValueError:
+            raise ScenarioError(f"--fault {text!r}: {what} must be a number, got {v!r}") from None
+
+    out: dict = {"kind": kind, "t_s": num("T_S", t)}
+    if kind == "link_partition":
+        try:
+            out["groups"] = [[int(x) for x in g.split(",")] for g in robot.split("/")]
+        except ValueError:
+            raise ScenarioError(f"--fault {text!r}: link_partition groups must look like 0,1/2,3") from None
+    elif robot not in ("", "-"):
+        try:
+            out["robot"] = int(robot)
+        except ValueError:
+            raise ScenarioError(f"--fault {text!r}: ROBOT must be an integer, got {robot!r}") from None
+    if len(parts) >= 4 and parts[3].strip():
+        out["duration_s"] = num("DURATION_S", parts[3].strip())
+    if len(parts) == 5:
+        if kind == "burst_loss":
+            pe = parts[4].split(",")
+            if len(pe) != 2:
+                raise ScenarioError(f"--fault {text!r}: burst_loss VALUE must be P_ENTER,P_EXIT")
+            out["p_enter"], out["p_exit"] = num("P_ENTER", pe[0]), num("P_EXIT", pe[1])
+        else:
+            out["value"] = num("VALUE", parts[4].strip())
+    return out
+
+
 @dataclass(frozen=True)
 class Scenario:
     run: RunConfig
@@ -220,6 +304,7 @@ class Scenario:
     gains: GainsConfig
     link: LinkConfig
     plan: tuple[Segment, ...]
+    faults: tuple[Fault, ...] = ()
 
     @property
     def n_robots(self) -> int:
@@ -440,7 +525,7 @@ def _check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
         )
 
 
-_SECTIONS = ("run", "obstacle", "robots", "sensor", "physics", "agent", "gains", "link", "plan")
+_SECTIONS = ("run", "obstacle", "robots", "sensor", "physics", "agent", "gains", "link", "plan", "fault")
 
 
 def parse_scenario(data: Mapping[str, Any]) -> Scenario:
@@ -517,15 +602,18 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     robots = RobotsConfig(pos, vel, radius, heading, spin)
 
     # [physics] (before the rates that must divide tick_hz)
-    t = _Table("physics", data.get("physics"), ("step_s", "tick_hz", "command_timeout_s"))
+    t = _Table("physics", data.get("physics"), ("step_s", "tick_hz", "command_timeout_s", "failsafe",
+                                                "brake_decel_m_s2"))
     step_s = t.float("step_s", PhysicsConfig.step_s, gt=0.0)
     tick_hz = t.float("tick_hz", PhysicsConfig.tick_hz, gt=0.0)
     cmd_to = t.float("command_timeout_s", PhysicsConfig.command_timeout_s, gt=0.0)
+    failsafe = t.choice("failsafe", PhysicsConfig.failsafe, ("brake", "coast"))
+    brake = t.float("brake_decel_m_s2", PhysicsConfig.brake_decel_m_s2, gt=0.0)
     q = 1.0 / (tick_hz * step_s)
     if round(q) < 1 or abs(q - round(q)) > 1e-6 * max(1.0, q):
         raise ScenarioError(
             f"physics.step_s: the tick period 1/physics.tick_hz = {1.0 / tick_hz:g} s must be an integer multiple of step_s, got {step_s:g}")
-    physics = PhysicsConfig(step_s, tick_hz, cmd_to)
+    physics = PhysicsConfig(step_s, tick_hz, cmd_to, failsafe, brake)
 
     # [sensor]
     t = _Table("sensor", data.get("sensor"),
@@ -598,8 +686,71 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
         raise ScenarioError(
             f"run.duration_s: must be > the last plan segment's t_start_s = {plan[-1].t_start_s:g}, got {duration_s:g}")
 
-    return Scenario(RunConfig(seed, run_clock, direction, duration_s), obstacle, robots, sensor, physics,
-                    agent, gains, link, tuple(plan))
+    run_cfg = RunConfig(seed, run_clock, direction, duration_s)
+    end_s = duration_s if duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S
+    faults = _parse_faults(data.get("fault"), n, end_s)
+    return Scenario(run_cfg, obstacle, robots, sensor, physics, agent, gains, link, tuple(plan), faults)
+
+
+def _parse_faults(raw: Any, n: int, end_s: float) -> tuple[Fault, ...]:
+    """``[[fault]]`` entries, validated against N robots and the run's length; sorted by time."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, (list, tuple)):
+        raise ScenarioError(f"fault: must be an array of tables ([[fault]]), got {_fmt(raw)}")
+    out = []
+    for i, f in enumerate(raw):
+        t = _Table(f"fault[{i}]", f, ("t_s", "kind", "robot", "duration_s", "value", "groups", "p_enter", "p_exit"))
+        kind = _check_choice(t.p("kind"), t.raw("kind", hint="one of " + ", ".join(FAULT_KINDS)), FAULT_KINDS)
+        t_s = t.float("t_s", ge=0.0)
+        if t_s >= end_s:
+            raise ScenarioError(f"fault[{i}].t_s: must be before the end of the run ({end_s:g} s), got {t_s:g}")
+        robot = -1
+        if kind in _FAULT_NEEDS_ROBOT:
+            robot = t.int("robot", ge=0)
+            if robot >= n:
+                raise ScenarioError(f"fault[{i}].robot: must be in 0..{n - 1} (N = {n}), got {robot}")
+        elif t.has("robot"):
+            raise ScenarioError(f"fault[{i}].robot: not used by kind {kind!r}")
+        duration = 0.0
+        if kind in _FAULT_LASTS:
+            duration = t.float("duration_s", gt=0.0)
+        elif t.has("duration_s"):
+            raise ScenarioError(f"fault[{i}].duration_s: not used by kind {kind!r} (it does not last)")
+        value = 0.0
+        if kind == "speed_bias":
+            value = t.float("value")
+        elif t.has("value"):
+            raise ScenarioError(f"fault[{i}].value: only for kind 'speed_bias'")
+        groups: tuple[tuple[int, ...], ...] = ()
+        if kind == "link_partition":
+            g = _check_list(t.p("groups"), t.raw("groups", hint="e.g. [[0, 1], [2, 3]]"), min_len=2,
+                            what="a list of robot groups")
+            seen: set[int] = set()
+            gs = []
+            for a, grp in enumerate(g):
+                grp = _check_list(f"{t.p('groups')}[{a}]", grp, min_len=1, what="a list of robot ids")
+                ids = []
+                for b, r in enumerate(grp):
+                    r = _check_int(f"{t.p('groups')}[{a}][{b}]", r, ge=0)
+                    if r >= n or r in seen:
+                        raise ScenarioError(f"{t.p('groups')}[{a}][{b}]: robot {r} is out of 0..{n - 1} or in two groups")
+                    seen.add(r)
+                    ids.append(r)
+                gs.append(tuple(ids))
+            groups = tuple(gs)
+        elif t.has("groups"):
+            raise ScenarioError(f"fault[{i}].groups: only for kind 'link_partition'")
+        p_enter, p_exit = Fault.p_enter, Fault.p_exit
+        if kind == "burst_loss":
+            p_enter = t.float("p_enter", Fault.p_enter, gt=0.0, le=1.0)
+            p_exit = t.float("p_exit", Fault.p_exit, gt=0.0, le=1.0)
+        else:
+            for k in ("p_enter", "p_exit"):
+                if t.has(k):
+                    raise ScenarioError(f"fault[{i}].{k}: only for kind 'burst_loss'")
+        out.append(Fault(t_s, kind, robot, duration, value, groups, p_enter, p_exit))
+    return tuple(sorted(out, key=lambda f: f.t_s))
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -629,7 +780,7 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
     unset optional fields are left out."""
     out: dict[str, Any] = {}
     for f in fields(sc):
-        if f.name == "plan":
+        if f.name in ("plan", "faults"):
             continue
         sec = {k: _plain(v) for k, v in asdict(getattr(sc, f.name)).items() if v is not None}
         out[f.name] = sec
@@ -637,4 +788,21 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
         for k in ("center_m", "semi_axes_m", "rotation_rad"):
             out["obstacle"].pop(k, None)
     out["plan"] = [{"t_start_s": seg.t_start_s, "s": list(seg.s), "dc_m": seg.dc_m} for seg in sc.plan]
+    if sc.faults:
+        out["fault"] = [_fault_dict(f) for f in sc.faults]
     return out
+
+
+def _fault_dict(f: Fault) -> dict[str, Any]:
+    d: dict[str, Any] = {"t_s": f.t_s, "kind": f.kind}
+    if f.robot >= 0:
+        d["robot"] = f.robot
+    if f.kind in _FAULT_LASTS:
+        d["duration_s"] = f.duration_s
+    if f.kind == "speed_bias":
+        d["value"] = f.value
+    if f.kind == "link_partition":
+        d["groups"] = [list(g) for g in f.groups]
+    if f.kind == "burst_loss":
+        d["p_enter"], d["p_exit"] = f.p_enter, f.p_exit
+    return d

@@ -65,7 +65,7 @@ def test_every_message_round_trips_exactly(msg):
 
 def test_every_message_class_is_registered_with_its_version():
     assert set(MESSAGE_TYPES) == {"scan", "speed", "force_command", "peer_observation", "telemetry", "clock",
-                                  "ground_truth", "run_control"}
+                                  "ground_truth", "run_control", "fault_request"}
     assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 2}
 
 

@@ -27,14 +27,17 @@ from protocol.auth import Senders
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
-from protocol.messages import REALTIME_ACTUATION_PHASE, Clock, ForceCommand, GroundTruth, RunControl, Scan, Speed
-from protocol.scenario import Scenario
+from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, ForceCommand, GroundTruth, RunControl,
+                               Scan, Speed)
+from protocol.scenario import PROCESS_FAULTS, SENSOR_FAULTS, Scenario
 from world.geometry import Obstacle
 from world.sim import WorldSim
 
 log = logging.getLogger("shoreline.world")
 
 LOCKSTEP_COMMAND_DEADLINE_S = 10.0
+FAULT_EFFECT_DEADLINE_S = 30.0   # lockstep: how long the world waits for a process fault to take effect
+RESTART_DEADLINE_S = 90.0       # ... and for a restarted agent to be ready
 TRUTH_PUBLISH_EVERY = 5   # ticks between GroundTruth messages to the recorder
 
 
@@ -104,9 +107,15 @@ class WorldNode:
         self._zeroed: set[int] = set()          # robots whose force the watchdog holds at zero
         self._tick_now = -1
         self._was_alive: set[int] = set()
+        self._lost: set[int] = set()
         self._tick_wall_ns = 0
         self._latency_us: list[int] = []   # command arrival after its tick's sensors went out
         self._act_substep = int(round(REALTIME_ACTUATION_PHASE * sc.steps_per_tick))
+        hz = sc.physics.tick_hz
+        self._faults = [(f, *f.ticks(hz)) for f in sc.faults]
+        self._fault_pub = bus.publisher(self.keys.fault)
+        self._last_scan: dict[int, tuple] = {}      # robot -> (tick, ranges, labels, amin, inc) last published
+        self.fault_log: list[dict] = []               # what each fault did, for world.json
 
     # zenoh callbacks: store only
     def _on_cmd(self, d: Decoded) -> None:
@@ -141,13 +150,97 @@ class WorldNode:
         live = self.live.snapshot()
         alive = [k for k in range(self.n) if self.keys.alive_agent(k) in live]
         if self.started.is_set():
+            for k in sorted(set(alive) - self._was_alive):
+                if k in self._lost:
+                    self._lost.discard(k)
+                    self.event(self.sim.t_s, "agent_back", robot=k)
+                    log.warning("agent %d back (liveliness token)", k)
             for k in sorted(self._was_alive - set(alive)):
+                self._lost.add(k)
                 self.event(self.sim.t_s, "agent_lost", robot=k)
-                log.warning("agent %d lost (liveliness token gone); its robot coasts with zero force", k)
-                self.sim.clear_force(k)
+                log.warning("agent %d lost (liveliness token gone); motor-driver failsafe: %s", k,
+                            self.sc.physics.failsafe)
+                self.failsafe(k)
                 self.cmds.pop(k, None)
+                self._applied.pop(k, None)
             self._was_alive = set(alive)
         return alive
+
+    def failsafe(self, r: int) -> None:
+        """The motor driver's failsafe on robot r (no valid command): brake to rest or coast."""
+        if self.sc.physics.failsafe == "brake":
+            if not self.sim.braking(r):
+                self.sim.brake(r, self.sc.physics.brake_decel_m_s2)
+        else:
+            self.sim.clear_force(r)
+
+    # scheduled faults
+    def _sensor_faults(self, r: int, k: int) -> dict[str, float]:
+        """The sensor faults in force on robot r at tick k: kind -> value."""
+        out = {}
+        for f, k0, k1 in self._faults:
+            if f.kind in SENSOR_FAULTS and f.robot == r and k0 <= k < k1:
+                out[f.kind] = f.value
+        return out
+
+    def _request(self, action: str, robot: int, k: int, duration_s: float = 0.0) -> FaultRequest:
+        req = FaultRequest(action, robot, k, self.sim.t_us, duration_s)
+        self._fault_pub.put(req)
+        return req
+
+    def _wait_token(self, robot: int, alive: bool, deadline_s: float, req: FaultRequest) -> float | None:
+        """Lockstep: wait until agent ``robot``'s token is (not) alive, re-sending ``req`` every second
+        (the launcher ignores repeats); the wall seconds it took, or None past the deadline."""
+        key = self.keys.alive_agent(robot)
+        t0 = time.monotonic()
+        last = t0
+        while not self.stop.is_set():
+            if (key in self.live.snapshot()) == alive:
+                return time.monotonic() - t0
+            now = time.monotonic()
+            if now - t0 > deadline_s:
+                return None
+            if now - last > 1.0:
+                self._fault_pub.put(req)
+                last = now
+            with self.live.cond:
+                self.live.cond.wait(0.02)
+        return None
+
+    def apply_faults(self, k: int) -> None:
+        """The faults that start (or, for a restart, end) at tick k: sensor faults are logged (applied
+        in sample_sensors); process faults are requested from the launcher. In lockstep the world waits
+        for a kill to take effect (the agent's liveliness token gone) and for a restarted agent to be
+        ready, so a fault hits the same tick in every run."""
+        lockstep = self.mode == "lockstep"
+        for f, k0, k1 in self._faults:
+            if k == k0:
+                rec = {"kind": f.kind, "robot": f.robot, "tick": k, "duration_s": f.duration_s}
+                self.event(self.sim.t_s, "fault", **rec, **({"value": f.value} if f.kind == "speed_bias" else {}),
+                           **({"groups": [list(g) for g in f.groups]} if f.groups else {}))
+                log.warning("fault at t=%.3f: %s robot %d (%.3g s)", self.sim.t_s, f.kind, f.robot, f.duration_s)
+                if f.kind in ("kill", "restart"):
+                    req = self._request("kill", f.robot, k)
+                    if lockstep:
+                        took = self._wait_token(f.robot, False, FAULT_EFFECT_DEADLINE_S, req)
+                        rec["token_gone_after_ms"] = None if took is None else round(1e3 * took, 2)
+                        self.live_agents()
+                elif f.kind == "pause":
+                    self._request("pause", f.robot, k, f.duration_s)
+                elif f.kind == "world_kill":
+                    req = self._request("world_kill", -1, k)
+                    if lockstep:   # the launcher kills this process: wait for it (a deadline, then go on)
+                        self.stop.wait(FAULT_EFFECT_DEADLINE_S)
+                self.fault_log.append(rec)
+            if k == k1 and f.kind in ("restart",) + SENSOR_FAULTS + ("pause", "link_partition", "burst_loss"):
+                self.event(self.sim.t_s, "fault_end", kind=f.kind, robot=f.robot, tick=k)
+                if f.kind == "restart":
+                    req = self._request("start", f.robot, k)
+                    if lockstep:
+                        took = self._wait_token(f.robot, True, RESTART_DEADLINE_S, req)
+                        self.fault_log.append({"kind": "restart_ready", "robot": f.robot, "tick": k,
+                                               "ready_after_s": None if took is None else round(took, 3)})
+                        self.live_agents()
 
     # one tick's outputs
     def sample_sensors(self, k: int) -> list:
@@ -158,12 +251,28 @@ class WorldNode:
         scan_now = k % self.sc.ticks_per_scan == 0
         scan_tick = k if scan_now else (k // self.sc.ticks_per_scan) * self.sc.ticks_per_scan
         out = []
+        scans = self.sim.scan_all() if scan_now else None   # every robot, faults or not: one noise stream
         for r in range(self.n):
+            fx = self._sensor_faults(r, k) if self._faults else {}
+            r_scan_tick = scan_tick
             if scan_now:
-                ranges, labels, amin, inc = self.sim.scan(r)
-                out.append((self.scan_pubs[r], Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges, labels)))
-            out.append((self.speed_pubs[r], Speed(r, k, t_us, float(self.sim.speed(r)), scan_tick,
-                                                  self._acked.get(r, -1))))
+                ranges, labels, amin, inc = scans[r]
+                if "scan_dropout" in fx:
+                    r_scan_tick = self._last_scan.get(r, (-1,))[0]
+                else:
+                    if "scan_freeze" in fx and r in self._last_scan:
+                        _, ranges, labels, amin, inc = self._last_scan[r]
+                    self._last_scan[r] = (k, ranges, labels, amin, inc)
+                    out.append((self.scan_pubs[r], Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges,
+                                                        labels)))
+            elif fx.get("scan_dropout") is not None:
+                r_scan_tick = self._last_scan.get(r, (-1,))[0]
+            speed = float(self.sim.speed(r))          # (drawn every tick: the noise stream stays put)
+            if "speed_dropout" in fx:
+                speed = float("nan")                  # the driver reports no reading
+            elif "speed_bias" in fx:
+                speed += fx["speed_bias"]
+            out.append((self.speed_pubs[r], Speed(r, k, t_us, speed, r_scan_tick, self._acked.get(r, -1))))
         out.append((self.clock_pub, Clock(k, t_us, self.mode)))
         return out
 
@@ -212,17 +321,25 @@ class WorldNode:
                 if c is not None and r not in self._zeroed:
                     self.counters["watchdog_zeroed"] += 1
                     self.event(self.sim.t_s, "watchdog_zero", robot=r, last_tick=c.tick)
-                    log.warning("watchdog: robot %d command stale (last tick %d); force zeroed", r, c.tick)
+                    log.warning("watchdog: robot %d command stale (last tick %d); failsafe %s", r, c.tick,
+                                self.sc.physics.failsafe)
                     self._zeroed.add(r)
-                self.sim.clear_force(r)
+                if c is not None:
+                    self.failsafe(r)
+                else:
+                    self.sim.clear_force(r)
                 self._applied.pop(r, None)
                 continue
             self._zeroed.discard(r)
             if watchdog and c.tick < k:
                 self.counters["stale_commands"] += 1   # missed this tick's actuation instant
-            key = (c.tick, c.t_us, c.force_body_n)
+            key = (c.tick, c.t_us, c.force_body_n, c.mode)
             if self._applied.get(r) != key:
-                self.sim.set_force_body(r, *c.force_body_n)   # body frame at the moment it is applied
+                if c.mode == "brake":                          # the agent asks its driver to brake
+                    if not self.sim.braking(r):
+                        self.sim.brake(r, self.sc.physics.brake_decel_m_s2)
+                else:
+                    self.sim.set_force_body(r, *c.force_body_n)   # body frame at the moment it is applied
                 self._applied[r] = key
 
     def _pace(self, wall0_ns: int, t_us: int) -> int:
@@ -265,6 +382,8 @@ class WorldNode:
                 if self.stop.is_set():
                     self.event(self.sim.t_s, "stopped_early", tick=k)
                     break
+                if self._faults:
+                    self.apply_faults(k)
                 self.live_agents()   # logs agents that went away
                 readings = self.sample_sensors(k)
                 if self.mode == "realtime" and self._pace(wall0, k * self.tick_us) > self.tick_us:
@@ -273,6 +392,8 @@ class WorldNode:
                 self._tick_now = k
                 self.publish(readings)
                 truth.write(self.truth_row(k) + "\n")
+                if self._faults:
+                    truth.flush()    # a world_kill must not lose the record up to it
                 if k == n_ticks:
                     break
                 if self.mode == "lockstep":
@@ -295,6 +416,8 @@ class WorldNode:
                 "sim_s": self.sim.t_s, "wall_s": wall_s, "mode": self.mode, "seed": self.sc.run.seed,
                 "collisions": len(self.sim.collisions), "min_robot_robot_m": self.sim.min_robot_robot_m,
                 "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
+        if self.fault_log:
+            info["faults"] = self.fault_log
         if self._latency_us:
             lat = np.asarray(self._latency_us) / 1000.0
             info["command_latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),

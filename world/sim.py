@@ -181,6 +181,7 @@ class WorldSim:
         space.on_collision(_CT_ROBOT, _CT_BOUNDARY, begin=self._rb_begin)
 
         self._force_lab = np.zeros((n, 2))
+        self._braking: dict[int, float] = {}   # robot -> deceleration of the driver's brake [m/s²]
         self._substeps = 0
         self.min_robot_robot_m = math.inf
         self.min_robot_boundary_m = math.inf
@@ -210,6 +211,7 @@ class WorldSim:
     def set_force_body(self, k: int, fx: float, fy: float) -> None:
         """Force [N] in robot k's body frame AT THE CURRENT TIME, rotated to the lab once and then
         held (zero-order hold, lab frame) until replaced or cleared."""
+        self._braking.pop(k, None)
         th = self.heading(k)
         c, s = math.cos(th), math.sin(th)
         self._force_lab[k, 0] = c * fx - s * fy
@@ -217,6 +219,16 @@ class WorldSim:
 
     def clear_force(self, k: int) -> None:
         self._force_lab[k] = 0.0
+        self._braking.pop(k, None)
+
+    def brake(self, k: int, decel_m_s2: float) -> None:
+        """The motor driver's brake on robot k: from now on, every substep, a force against its velocity
+        that stops it at ``decel_m_s2`` (unit mass), never past rest; until a force is set or cleared."""
+        self._force_lab[k] = 0.0
+        self._braking[k] = float(decel_m_s2)
+
+    def braking(self, k: int) -> bool:
+        return k in self._braking
 
     def force_lab(self, k: int) -> np.ndarray:
         """The held lab-frame force of robot k [N] (truth, for logs)."""
@@ -233,9 +245,16 @@ class WorldSim:
         """Advance by ``n`` fixed substeps; the held lab forces are applied in every substep."""
         F = self._force_lab
         bodies = self._bodies
+        brakes = self._braking
         for _ in range(int(n)):
             for k, body in enumerate(bodies):
                 body.force = (F[k, 0], F[k, 1])  # pymunk zeroes body forces after each step
+            for k, decel in brakes.items():
+                vx, vy = self._bodies[k].velocity
+                v = math.hypot(vx, vy)
+                if v > 0.0:
+                    a = min(decel, v / self.step_s) / v      # stop within this substep at the most
+                    self._bodies[k].force = (-a * vx, -a * vy)
             self.space.step(self.step_s)
             self._substeps += 1
             self._track_min_distances()
