@@ -39,7 +39,7 @@ from protocol.auth import KeyRing, Senders
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
-from protocol.link import LinkModel, LinkReceiver
+from protocol.link import LinkFault, LinkModel, LinkReceiver
 from protocol.messages import REALTIME_ACTUATION_PHASE, PeerObservation, RunControl, Telemetry
 from protocol.scenario import AgentConfig, LinkConfig
 
@@ -49,6 +49,9 @@ LOCKSTEP_INPUT_DEADLINE_S = 5.0   # how long a lockstep tick waits for a scan or
 READY_HELLO_PERIOD_S = 0.1
 REALTIME_SCAN_WAIT_S = 0.005
 REALTIME_PEER_WAIT_S = 0.0        # real time: no wait for peers (their newest arrived message is used)
+PEER_LOST_S = 0.5     # real time: a peer silent this long (or whose token is gone) leaves the formation
+RX_GAP_S = 0.1        # ... a gap this long between its messages ends a stretch of talking
+REJOIN_HOLD_S = 0.3   # ... and it rejoins after talking again, without a gap, this long
 PHASE_1 = ("sensor", "peer")
 PHASE_2 = ("estimator", "control", "telemetry")     # real time: how long a tick waits for the scan its Speed announces
 
@@ -70,6 +73,8 @@ class AgentParams:
     link: LinkConfig                    # the scenario's [link]: delay, jitter, loss
     plan: tuple[tuple[float, tuple[float, ...], float], ...]   # (t_start_s, s⁰, d⁰)
     link_seed: int = 0                  # the link model's seed (derived from the run seed, not it)
+    link_faults: tuple = ()             # scheduled link faults (the link layer's emulation, not the firmware's):
+                                        # (kind, t_s, duration_s, robot, groups, p_enter, p_exit)
     max_force_n: float = 50.0           # actuator saturation (norm), N
     range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
     speed_noise_m_s: float = 0.0        # the speedometer's datasheet noise (σ): weights its readings
@@ -114,6 +119,16 @@ class AgentParams:
             raise ValueError(f"agent parameters: plan: every s must have 2N-3 = {2 * p.n_robots - 3} entries")
         return p
 
+
+
+def link_faults(p: AgentParams) -> tuple[LinkFault, ...]:
+    """The parameters' link faults as :class:`protocol.link.LinkFault` s (windows in ticks)."""
+    out = []
+    for kind, t_s, dur, robot, groups, pe, px in p.link_faults:
+        k0 = int(round(t_s * p.tick_hz))
+        out.append(LinkFault(kind, k0, k0 + max(1, int(round(dur * p.tick_hz))), robot,
+                             tuple(tuple(g) for g in groups), pe, px))
+    return tuple(out)
 
 
 _INT_PARAMS = {"robot_id": 0, "n_robots": 3, "link_seed": 0}
@@ -167,6 +182,22 @@ def _check_param(name: str, v):
         return tuple(out)
     if name == "link.loss":
         return _number(name, v, ge=0.0, lt=1.0)
+    if name == "link_faults":
+        if not isinstance(v, list):
+            raise ValueError("agent parameters: link_faults: must be a list")
+        out = []
+        for i, f in enumerate(v):
+            if (not isinstance(f, list) or len(f) != 7 or f[0] not in ("link_partition", "burst_loss")
+                    or not isinstance(f[4], list) or not all(isinstance(g, list) for g in f[4])):
+                raise ValueError(f"agent parameters: link_faults[{i}]: must be [kind, t_s, duration_s, robot, "
+                                 "groups, p_enter, p_exit]")
+            groups = tuple(tuple(int(_number(f"link_faults[{i}].groups", r, ge=0)) for r in g) for g in f[4])
+            out.append((f[0], _number(f"link_faults[{i}].t_s", f[1], ge=0.0),
+                        _number(f"link_faults[{i}].duration_s", f[2], gt=0.0),
+                        int(_number(f"link_faults[{i}].robot", f[3], ge=-1)), groups,
+                        _number(f"link_faults[{i}].p_enter", f[5], gt=0.0, lt=1.000001),
+                        _number(f"link_faults[{i}].p_exit", f[6], gt=0.0, lt=1.000001)))
+        return tuple(out)
     return _number(name, v, gt=0.0) if name in _POSITIVE_PARAMS else _number(name, v, ge=0.0)
 
 
@@ -184,13 +215,14 @@ class Firmware:
         self.member_log: list[tuple[int, tuple[int, ...]]] = []
         self._rx_wall: dict[int, float] = {}      # peer → monotonic s of its newest message
         self._t_first_tick = 0.0
+        self._talk_since: dict[int, float] = {}    # peer → monotonic s since it has talked without a gap
         t_us = int(p.agent.scan_timeout_s * 1e6)
         self.sup = Supervisor(scan_timeout_us=t_us, speed_timeout_us=t_us, estimate_timeout_us=t_us)
         self.sched = Scheduler(task_table(p.sensor_hz, p.agent.estimator_hz, p.agent.peer_hz, p.agent.control_hz, p.agent.telemetry_hz), {
             "sensor": self._task_sensor, "estimator": self._task_estimator, "peer": self._task_peer,
             "control": self._task_control, "telemetry": self._task_telemetry})
         self.link = LinkReceiver(LinkModel(p.link.delay_s, p.link.jitter_s, p.link.loss, p.link_seed), self.me,
-                                 clock=p.clock, tick_hz=p.tick_hz)
+                                 clock=p.clock, tick_hz=p.tick_hz, faults=link_faults(p))
         self._link_lock = threading.Lock()
         self.heard: dict[int, int] = {}          # peer → newest tick seen arriving (before the link model)
         self._heard_cond = threading.Condition()
@@ -248,10 +280,12 @@ class Firmware:
         now = time.monotonic()
         timeout = self.p.agent.peer_timeout_s
 
-        def talking(j: int) -> bool:
+        def talking(j: int, back: bool = False) -> bool:
             if lockstep:
                 return self.heard.get(j, -10) >= tick - 1
-            return now - max(self._rx_wall.get(j, -1e9), self._t_first_tick) <= timeout
+            if back:   # rejoin: talking again, without a gap, for REJOIN_HOLD_S
+                return now - self._rx_wall.get(j, -1e9) <= RX_GAP_S and now - self._talk_since.get(j, now) >= REJOIN_HOLD_S
+            return now - max(self._rx_wall.get(j, -1e9), self._t_first_tick) <= max(timeout, PEER_LOST_S)
 
         new = []
         for j in range(self.p.n_robots):
@@ -263,7 +297,7 @@ class Firmware:
                         new.append(j)
                 elif j in live and talking(j):
                     new.append(j)
-            elif j in live and talking(j) and self.heard.get(j, -10) >= 0:
+            elif j in live and talking(j, back=True) and self.heard.get(j, -10) >= 0:
                 new.append(j)
         new = tuple(new)
         if new != self.members:
@@ -290,7 +324,10 @@ class Firmware:
         with self._heard_cond:
             self.heard[src] = max(self.heard.get(src, -10), m.tick)
             if m.tick >= 0:
-                self._rx_wall[src] = time.monotonic()
+                now = time.monotonic()
+                if now - self._rx_wall.get(src, -1e9) > RX_GAP_S:
+                    self._talk_since[src] = now
+                self._rx_wall[src] = now
             self._heard_cond.notify_all()
 
     def _on_control(self, d: Decoded) -> None:

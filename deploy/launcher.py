@@ -244,7 +244,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                     faults.poll()
                     prog.draw()
             prog.draw(final=True)
-            if world.returncode != 0:
+            world_killed = faults is not None and any(a == "world_kill" for a, _, _ in faults.done)
+            if world.returncode != 0 and not world_killed:   # (a scheduled world_kill is not a failure)
                 code = 1
         except KeyboardInterrupt:
             interrupted = True

@@ -7,7 +7,7 @@ import tomllib
 from pathlib import Path
 
 from protocol.link import LinkModel
-from protocol.scenario import Scenario, ScenarioError, parse_fault_flag, parse_scenario
+from protocol.scenario import LINK_FAULTS, Scenario, ScenarioError, parse_fault_flag, parse_scenario
 
 PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"
 
@@ -63,4 +63,6 @@ def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
         sensor_hz=sc.sensor.scan_hz, agent=a, gains=g, link=sc.link,
         plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
         link_seed=LinkModel.derive_seed(sc.run.seed),
+        link_faults=tuple((f.kind, f.t_s, f.duration_s, f.robot, f.groups, f.p_enter, f.p_exit)
+                          for f in sc.faults if f.kind in LINK_FAULTS),
         range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s)

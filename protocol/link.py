@@ -20,7 +20,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["LinkModel", "LinkReceiver", "CLOCKS"]
+__all__ = ["LinkModel", "LinkReceiver", "LinkFault", "CLOCKS"]
 
 CLOCKS = ("lockstep", "realtime")
 _PACK = struct.Struct("<qqqq")
@@ -81,6 +81,38 @@ class LinkModel:
         return self.delay_s == 0.0 and self.jitter_s == 0.0 and self.loss == 0.0
 
 
+@dataclass(frozen=True, slots=True)
+class LinkFault:
+    """A scheduled fault of the links, in force for the messages *sent* at ticks ``k0 <= tick < k1``:
+
+    * ``"link_partition"``: ``groups`` of robots that cannot hear each other (a robot in no group hears
+      everyone); a message from one group to another is lost;
+    * ``"burst_loss"``: Gilbert–Elliott bursts on every link to and from ``robot``: per message the link
+      goes bad with probability ``p_enter`` and good again with ``p_exit``; a bad link loses the message.
+      The chain starts good at k0 and is a pure function of (seed, src, dst, tick).
+    """
+
+    kind: str
+    k0: int
+    k1: int
+    robot: int = -1
+    groups: tuple[tuple[int, ...], ...] = ()
+    p_enter: float = 0.1
+    p_exit: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("link_partition", "burst_loss"):
+            raise ValueError(f"LinkFault.kind: {self.kind!r} is not 'link_partition' or 'burst_loss'")
+        if not self.k1 > self.k0:
+            raise ValueError(f"LinkFault: k1 must be > k0, got {self.k0}, {self.k1}")
+
+    def group_of(self, r: int) -> int:
+        for i, g in enumerate(self.groups):
+            if r in g:
+                return i
+        return -1
+
+
 class LinkReceiver:
     """Receiving end of all links into agent ``dst``: drops lost messages, holds the others until
     they are due, and hands them out in a deterministic order.
@@ -101,9 +133,11 @@ class LinkReceiver:
     and counted as ``overflow``. Counters: ``offered``, ``lost``, ``delivered``, ``overflow``.
     """
 
-    __slots__ = ("model", "dst", "clock", "tick_hz", "capacity", "counters", "_heap", "_live", "_n")
+    __slots__ = ("model", "dst", "clock", "tick_hz", "capacity", "counters", "_heap", "_live", "_n", "faults", "_ge")
 
-    def __init__(self, model: LinkModel, dst: int, clock: str = "lockstep", tick_hz: float = 50.0, capacity: int = 1024):
+    def __init__(self, model: LinkModel, dst: int, clock: str = "lockstep", tick_hz: float = 50.0, capacity: int = 1024,
+                 faults: tuple[LinkFault, ...] = ()):
+        """``faults``: scheduled :class:`LinkFault` s, keyed by the sender's tick (``offer``'s ``tick``)."""
         if clock not in CLOCKS:
             raise ValueError(f"LinkReceiver.clock: {clock!r} is not one of 'lockstep', 'realtime'")
         if not (isinstance(tick_hz, (int, float)) and tick_hz > 0):
@@ -119,6 +153,34 @@ class LinkReceiver:
         self._heap: list[tuple[int, int, int, int]] = []  # (due, src, seq, entry id)
         self._live: OrderedDict[int, Any] = OrderedDict()  # entry id -> payload, in offer order
         self._n = 0
+        self.faults = tuple(faults)
+        self._ge: dict[tuple[int, int, int], tuple[int, bool]] = {}   # (fault, src, dst) -> (tick, bad)
+        if self.faults:
+            self.counters["fault_lost"] = 0
+
+    def fault_lost(self, src: int, tick: int) -> bool:
+        """Whether a scheduled link fault loses the message ``src`` sent at ``tick`` to this receiver."""
+        dst = self.dst
+        for i, f in enumerate(self.faults):
+            if not f.k0 <= tick < f.k1:
+                continue
+            if f.kind == "link_partition":
+                a, b = f.group_of(src), f.group_of(dst)
+                if a >= 0 and b >= 0 and a != b:
+                    return True
+            elif f.robot in (src, dst):
+                key = (i, src, dst)
+                t, bad = self._ge.get(key, (f.k0 - 1, False))
+                if tick < t:          # (an older message, out of order: replay the chain from the start)
+                    t, bad = f.k0 - 1, False
+                while t < tick:
+                    t += 1
+                    u = self.model.uniforms(src, dst, (t << 8) + 0x5E)[0]
+                    bad = (u >= f.p_exit) if bad else (u < f.p_enter)
+                self._ge[key] = (t, bad)
+                if bad:
+                    return True
+        return False
 
     def due_time(self, sent: int, delay_s: float) -> int:
         """Delivery time (tick or µs, see the class doc) of a message sent at ``sent``."""
@@ -127,10 +189,14 @@ class LinkReceiver:
         return sent + round(delay_s * 1e6)
 
     def offer(self, src: int, seq: int, sent: int, payload: Any) -> bool:
-        """Hand in a message from agent ``src`` with envelope sequence ``seq``; ``sent`` as in the
-        class doc. Returns False if the link lost it (it is then counted and forgotten)."""
+        """Hand in a message from agent ``src`` with sequence ``seq`` (the firmware passes the sender's
+        tick: link faults are scheduled by it); ``sent`` as in the class doc. Returns False if the link
+        lost it (it is then counted and forgotten)."""
         self.counters["offered"] += 1
         lost, delay_s = self.model.fate(src, self.dst, seq)
+        if self.faults and not lost and self.fault_lost(src, seq):
+            self.counters["fault_lost"] += 1
+            lost = True
         if lost:
             self.counters["lost"] += 1
             return False

@@ -101,7 +101,8 @@ class WorldNode:
         bus.subscribe(self.keys.cmd_all, ForceCommand, self._on_cmd, Senders.robot_agent())
         bus.subscribe(self.keys.control, RunControl, self._on_control, Senders.only("launcher"))
         bus.token(self.keys.alive_world)
-        self.events = open(self.out / "events.jsonl", "w", encoding="utf-8")
+        open(self.out / "events.jsonl", "w").close()   # (appended to: the launcher records its fault actions too)
+        self.events = open(self.out / "events.jsonl", "a", encoding="utf-8")
         self._n_collisions_logged = 0
         self._applied: dict[int, tuple] = {}   # robot → the command whose force is being held
         self._zeroed: set[int] = set()          # robots whose force the watchdog holds at zero
@@ -157,7 +158,8 @@ class WorldNode:
                     log.warning("agent %d back (liveliness token)", k)
             for k in sorted(self._was_alive - set(alive)):
                 self._lost.add(k)
-                self.event(self.sim.t_s, "agent_lost", robot=k)
+                self.event(self.sim.t_s, "agent_lost", robot=k, tick=self._tick_now,
+                           wall_monotonic_s=round(time.monotonic(), 6))
                 log.warning("agent %d lost (liveliness token gone); motor-driver failsafe: %s", k,
                             self.sc.physics.failsafe)
                 self.failsafe(k)

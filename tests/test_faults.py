@@ -1,0 +1,165 @@
+"""Scheduled faults, end to end: the real world and agent processes over Zenoh, faults from the scenario's
+``[[fault]]`` / ``--fault`` applied at sim time, judged on ground truth (truth.csv via summary.json).
+
+Each test is one `shoreline run` (its own run id and free loopback port: the launcher picks them) that
+waits for the processes to end with a deadline; the runs are shortened with run.duration_s to what each
+criterion needs (the last segment must have time to settle).
+"""
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.summary import read_truth_csv
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = ROOT / "deploy" / "scenarios"
+PAPER20 = str(ROOT / "tests" / "scenarios" / "paper20.toml")   # the paper's first three segments, 20 s
+SHORT = str(ROOT / "tests" / "scenarios" / "short.toml")       # 3 robots, 6 s
+RUN_TIMEOUT_S = 300
+REALTIME_OVERLOAD = 0.10     # real-time runs on a host missing more actuation instants than this say so
+
+
+def run(tmp: Path, scenario: str, *args: str, expect: int = 0) -> tuple[dict, list[dict], Path]:
+    out = tmp / "run"
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", str(SCEN / scenario), *args, "--out", str(out),
+                          "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
+    if summary is not None and "--clock" in args and "realtime" in args:
+        _skip_if_overloaded(summary)
+    assert res.returncode == expect, f"exit {res.returncode}:\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    return summary, events, out
+
+
+def _skip_if_overloaded(summary: dict) -> None:
+    """A real-time run on a host that missed over REALTIME_OVERLOAD of the actuation instants measures
+    the host, not the firmware: skipped, with the figure."""
+    w = summary["world"]
+    ticks = max(1, round(summary["sim_s"] * 50))
+    if w.get("stale_commands", 0) > REALTIME_OVERLOAD * ticks * len(summary["exit_codes"]):
+        pytest.skip(f"host overloaded: {w['stale_commands']} stale commands (> {REALTIME_OVERLOAD:.0%})")
+
+
+def assert_no_contact(summary: dict, radius_m: float = 0.1) -> None:
+    assert summary["collisions"] == 0
+    assert summary["min_robot_robot"] > 2 * radius_m
+    assert summary["min_robot_boundary"] > radius_m
+
+
+def assert_segment_met(seg: dict, rel: float = 0.02) -> None:
+    assert abs(seg["dc_final"] - seg["dc_desired"]) <= rel * seg["dc_desired"], seg
+    assert seg["pair_error_final"] <= rel, seg
+
+
+def lost_events(events: list[dict]) -> list[tuple[str, int, float]]:
+    return [(e["event"], e["robot"], e["t"]) for e in events if e.get("event") in ("agent_lost", "agent_back")]
+
+
+def test_hexagon_survives_losing_robot_5_and_re_forms(tmp_path):
+    """N − 1 = 5: the survivors target their places in the hexagon without robot 5 (lost within the tick
+    it was killed); its braked body stays in the world and nobody touches it."""
+    s, ev, _ = run(tmp_path, "hexagon6.toml", "--fault", "kill:5:6")
+    assert lost_events(ev) == [("agent_lost", 5, 6.0)]
+    assert s["degraded"]["members_final"] == [0, 1, 2, 3, 4]
+    assert_no_contact(s)
+    later = [g for g in s["segments"] if g["t_start"] > 6.0]
+    assert later
+    for g in later:
+        assert g["members"] == [0, 1, 2, 3, 4]
+        assert_segment_met(g)
+
+
+def test_square_survives_losing_robot_0_with_the_fan_re_rooted(tmp_path):
+    s, ev, _ = run(tmp_path, "square4.toml", "--fault", "kill:0:6", "--set", "run.duration_s=16")
+    assert lost_events(ev) == [("agent_lost", 0, 6.0)]
+    assert_no_contact(s)
+    g = s["segments"][-1]
+    assert g["members"] == [1, 2, 3] and len(g["s_desired"]) == 3
+    assert_segment_met(g)
+
+
+def test_paper_pair_left_after_a_kill_holds_safely_off_the_boundary(tmp_path):
+    """N − 1 = 2: no formation law for a pair; both brake to rest (their drivers' brake) and stay clear."""
+    s, ev, out = run(tmp_path, PAPER20, "--fault", "kill:2:10", "--set", "run.duration_s=16")
+    assert lost_events(ev) == [("agent_lost", 2, 10.0)]
+    assert_no_contact(s)
+    deg = s["degraded"]
+    assert deg["members_final"] == [0, 1]
+    assert 0.3 <= deg["survivors_min_boundary_m"] and deg["survivors_max_boundary_m"] <= 10.0
+    t, P, V = read_truth_csv(out / "truth.csv")
+    assert np.hypot(*V[-1, :2].T).max() < 1e-6          # at rest by the end
+    assert np.hypot(*(P[t >= 10.0, 0] - P[t >= 10.0, 1]).T).min() > 0.3
+
+
+def test_square_restarted_agent_rejoins_and_the_full_shape_resumes(tmp_path):
+    s, ev, out = run(tmp_path, "square4.toml", "--fault", "restart:3:6:1", "--set", "run.duration_s=14")
+    assert lost_events(ev) == [("agent_lost", 3, 6.0), ("agent_back", 3, 7.0)]
+    assert_no_contact(s)
+    g = s["segments"][-1]
+    assert "members" not in g                            # scored as the full formation
+    assert_segment_met(g)
+    assert np.allclose(g["s_final"], g["s_desired"], rtol=0.02, atol=0.02), g
+    assert (out / "agent-3.restart1.log").exists()
+    assert any(e.get("source") == "launcher" and e.get("action") == "start" for e in ev)
+
+
+def test_paper_scan_dropout_of_robot_0_is_ridden_out(tmp_path):
+    s, ev, _ = run(tmp_path, PAPER20, "--fault", "scan_dropout:0:9:0.5")
+    assert [e["kind"] for e in ev if e["event"] == "fault"] == ["scan_dropout"]
+    assert s["degraded"] is None
+    assert_no_contact(s)
+    assert_segment_met(s["segments"][-1])
+
+
+def test_square_link_partition_is_ridden_out(tmp_path, capsys):
+    s, ev, out = run(tmp_path, "square4.toml", "--fault", "link_partition:0,1/2,3:4:1", "--set", "run.duration_s=14")
+    assert s["degraded"] is None
+    assert_no_contact(s)
+    assert_segment_met(s["segments"][-1])
+    tel = [json.loads(x) for x in (out / "telemetry.jsonl").read_text().splitlines()]
+    last = {r["robot"]: r["counters"] for r in tel if r["tick"] >= 0}
+    # 50 ticks × 2 peers across the cut
+    assert all(c.get("link_fault_lost", 0) == 100 for c in last.values()), {k: c.get("link_fault_lost") for k, c in last.items()}
+
+
+def test_pause_in_real_time_is_ridden_out(tmp_path):
+    """SIGSTOP of agent 1 for 1 s at 10 s, real time: its driver brakes it, the others hold (a pair),
+    it comes back and the full formation meets the plan by the end."""
+    s, ev, _ = run(tmp_path, PAPER20, "--clock", "realtime", "--fault", "pause:1:10:1")
+    assert any(e.get("action") == "pause" for e in ev) and any(e.get("action") == "resume" for e in ev)
+    assert_no_contact(s)
+    assert_segment_met(s["segments"][-1])
+
+
+def test_world_kill_in_real_time_agents_fail_safe_and_exit_and_the_record_is_kept(tmp_path):
+    s, ev, out = run(tmp_path, SHORT, "--clock", "realtime", "--fault", "world_kill::3")
+    kill = [e for e in ev if e.get("source") == "launcher" and e.get("action") == "world_kill"]
+    assert len(kill) == 1
+    t, P, V = read_truth_csv(out / "truth.csv")
+    assert 2.5 < t[-1] < 3.5                                # the record up to the kill
+    assert s["exit_codes"]["world"] == -9
+    for k in range(3):
+        assert s["exit_codes"][f"agent{k}"] == 0
+        log = (out / f"agent-{k}.log").read_text()
+        m = re.search(r"world gone: token deleted at monotonic ([\d.]+) s, stopped at ([\d.]+) s", log)
+        assert m, log[-2000:]
+        stopped = float(m.group(2))
+        assert stopped - kill[0]["wall_monotonic_s"] <= 3 * 0.02 + 0.05, (stopped, kill[0])
+
+
+def test_kill_is_detected_within_a_tick_in_lockstep_and_50ms_in_real_time(tmp_path):
+    s, ev, _ = run(tmp_path / "ls", SHORT, "--fault", "kill:2:3")
+    assert lost_events(ev) == [("agent_lost", 2, 3.0)]      # the tick of the kill
+    s, ev, _ = run(tmp_path / "rt", SHORT, "--clock", "realtime", "--fault", "kill:2:3")
+    kill = [e for e in ev if e.get("source") == "launcher" and e.get("action") == "kill"][0]
+    lost = [e for e in ev if e.get("event") == "agent_lost"][0]
+    detect_ms = 1e3 * (lost["wall_monotonic_s"] - kill["wall_monotonic_s"])
+    print(f"kill -9 detection in real time: {detect_ms:.1f} ms")
+    assert detect_ms <= 50.0
