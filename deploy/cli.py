@@ -62,11 +62,14 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
-                    help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid)")
+                    help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid); "
+                         "--vary scenario=paper,square4,hexagon6 sweeps scenario files (bundled names or paths)")
     st.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a fixed override for every run (repeatable)")
     st.add_argument("--out", type=Path, default=None, help="study directory (default: a new folder under runs/)")
     st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
+    st.add_argument("--jobs", type=int, default=1, metavar="J",
+                    help="grid points run at a time (each with its own run id and ports; default 1)")
     st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
                     help="a fault scheduled in every run (repeatable; see shoreline run --help)")
     st.add_argument("--seeds", type=int, default=None, metavar="N",
@@ -136,14 +139,17 @@ def main(argv: list[str] | None = None) -> int:
             if not args.vary and args.seeds is None:
                 raise UsageError("shoreline study: give --vary SECTION.KEY=V1,V2,... or --seeds N")
             vary = parse_vary(args.vary)
+            if args.jobs < 1:
+                raise UsageError(f"--jobs: must be >= 1, got {args.jobs}")
             if args.seeds is not None:
                 if args.seeds < 1:
                     raise UsageError(f"--seeds: must be >= 1, got {args.seeds}")
                 if any(k == "run.seed" for k, _ in vary):
                     raise UsageError("--seeds: run.seed is already varied")
                 vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
+            from deploy.study import split_point
             for point in grid(vary):   # every grid point validated before anything starts
-                load_scenario_file(args.scenario, args.overrides + point, getattr(args, "faults", []))
+                load_scenario_file(*split_point(args.scenario, args.overrides + point), getattr(args, "faults", []))
         if args.cmd != "agent-params":
             sc = load_scenario_file(args.scenario, args.overrides, getattr(args, "faults", []))
             clock = args.clock or sc.run.clock
@@ -160,8 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "study":
         from deploy.study import run_study
         out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-        rows = run_study(args.scenario, args.overrides, vary, out,
-                         lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock)
+        from deploy.study import StudyMismatch
+        try:
+            rows = run_study(args.scenario, args.overrides, vary, out,
+                             lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
+                             jobs=args.jobs, faults=args.faults)
+        except StudyMismatch as exc:
+            print(f"shoreline study: {exc}", file=sys.stderr)
+            return 2
         print(f"study: {len(rows)} runs, table in {out / 'study.csv'}")
         return 0 if all(r["exit_code"] == 0 for r in rows) else 1
     if args.cmd == "run":

@@ -64,5 +64,7 @@ def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
         plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
         link_seed=LinkModel.derive_seed(sc.run.seed),
         link_faults=tuple((f.kind, f.t_s, f.duration_s, f.robot, f.groups, f.p_enter, f.p_exit)
-                          for f in sc.faults if f.kind in LINK_FAULTS),
+                          for f in sc.faults if f.kind in LINK_FAULTS)
+        + ((("burst_loss", 0.0, sc.duration_s + 1.0, -1, (), sc.link.burst_p_enter, sc.link.burst_p_exit),)
+           if sc.link.burst_p_enter > 0 else ()),
         range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s)

@@ -11,6 +11,11 @@ time keeps the machine's timing honest) and, in lockstep, reproducible from the 
 ``--seeds N`` runs every grid point with ``run.seed`` = 1 … N; ``study_summary.csv`` then has one row
 per grid point over its seeds: success rate (no collision, exit 0, every final d_c and pairwise
 distance within 2 %), mean and worst final errors and settling time, min(d_c − Z), collisions.
+
+``--jobs J`` runs J grid points at a time (each its own run id and ports); an interrupted study run
+again with the same ``--out`` skips the grid points already finished (resume); the figures
+(``study_<field>.png``: final d_c error, worst pairwise error, settle time and success rate against each
+varied field, mean and 95 % interval over seeds) come from ``deploy.study_plots``.
 """
 from __future__ import annotations
 
@@ -34,6 +39,29 @@ def parse_vary(items: list[str]) -> list[tuple[str, list[str]]]:
         key, vals = item.split("=", 1)
         out.append((key.strip(), [v.strip() for v in vals.split(",") if v.strip()]))
     return out
+
+
+SCENARIO_KEY = "scenario"
+"""A pseudo-field of ``--vary``: scenario files (or bundled names such as ``square4``), e.g. to sweep N."""
+
+
+def scenario_path_of(value: str) -> Path:
+    """A ``--vary scenario=`` value as a file: a path, or the name of a bundled scenario."""
+    p = Path(value)
+    if p.suffix in (".toml", ".json") or p.exists():
+        return p
+    return Path(__file__).resolve().parent / "scenarios" / f"{value}.toml"
+
+
+def split_point(scenario_path: Path, assignments: list[str]) -> tuple[Path, list[str]]:
+    """(scenario file, ``--set`` overrides) of a grid point: a ``scenario=`` assignment picks the file."""
+    rest = []
+    for a in assignments:
+        if a.startswith(SCENARIO_KEY + "="):
+            scenario_path = scenario_path_of(a.split("=", 1)[1])
+        else:
+            rest.append(a)
+    return scenario_path, rest
 
 
 def grid(vary: list[tuple[str, list[str]]]) -> list[list[str]]:
@@ -72,34 +100,85 @@ def outcome(run_dir: Path, exit_code: int, overrides: list[str], name: str) -> d
     return row
 
 
+STUDY_JSON = "study.json"     # what the study is (scenario, fixed overrides, grid): a resume must match it
+DONE_JSON = "outcome.json"    # in a run directory: the run finished and this is its row
+
+
+class StudyMismatch(ValueError):
+    """The output directory holds a different study (resume refused)."""
+
+
 def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[str, list[str]]], out: Path,
-              load, clock: str | None = None) -> list[dict]:
-    """``load(path, overrides) -> Scenario`` validates every grid point before anything starts."""
+              load, clock: str | None = None, jobs: int = 1, figures: bool = True,
+              faults: list[str] = ()) -> list[dict]:
+    """``load(path, overrides) -> Scenario`` validates every grid point before anything starts.
+
+    ``jobs`` runs at a time, each with its own run id and ports (the launcher picks them). Resume: a
+    run directory with ``outcome.json`` is a finished grid point and is not run again, provided the
+    directory's ``study.json`` describes the same study (else :class:`StudyMismatch`). ``study.csv``
+    and ``study_summary.csv`` are rewritten in grid order at the end; ``figures`` draws the study
+    figures (``deploy.study_plots``)."""
+    from concurrent.futures import ThreadPoolExecutor
     from deploy.launcher import launch
     points = grid(vary)
-    scenarios: list[tuple[list[str], Scenario]] = [(p, load(scenario_path, base_overrides + p)) for p in points]
+    scenarios: list[tuple[list[str], Scenario]] = [(p, load(*split_point(scenario_path, base_overrides + p)))
+                                                   for p in points]
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    spec = {"scenario": str(Path(scenario_path).resolve()), "overrides": list(base_overrides),
+            "vary": [[k, list(v)] for k, v in vary], "clock": clock, "faults": list(faults)}
+    spec_path = out / STUDY_JSON
+    if spec_path.exists():
+        old = json.loads(spec_path.read_text())
+        if old != spec:
+            raise StudyMismatch(f"{out}: holds a different study ({spec_path}); use another --out")
+    spec_path.write_text(json.dumps(spec, indent=2))
+    rows: list[dict | None] = [None] * len(scenarios)
+    todo = []
+    for i, (over, sc) in enumerate(scenarios):
+        done = out / f"run{i:02d}" / DONE_JSON
+        if done.exists():
+            rows[i] = json.loads(done.read_text())
+            print(f"{rows[i]['run']}  (done before: not run again)", flush=True)
+        else:
+            todo.append(i)
+
+    def one(i: int) -> dict:
+        over, sc = scenarios[i]
+        name = f"run{i:02d}"
+        res = launch(sc, out / name, progress=False, clock=clock)
+        row = outcome(out / name, res.exit_code, over, name)
+        (out / name / DONE_JSON).write_text(json.dumps(row))
+        print(format_row(row), flush=True)
+        return row
+
+    with ThreadPoolExecutor(max_workers=max(1, int(jobs))) as pool:
+        for i, row in zip(todo, pool.map(one, todo)):
+            rows[i] = row
+    rows_done = [r for r in rows if r is not None]
     with open(out / "study.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
-        for i, (over, sc) in enumerate(scenarios):
-            name = f"run{i:02d}"
-            res = launch(sc, out / name, progress=False, clock=clock)
-            row = outcome(out / name, res.exit_code, over, name)
-            rows.append(row)
-            w.writerow(row)
-            f.flush()
-            print(format_row(row), flush=True)
-    agg = write_aggregate(out, rows)
+        w.writerows(rows_done)
+    agg = write_aggregate(out, rows_done)
     if any(a["runs"] > 1 for a in agg):
         print(format_aggregate(agg), flush=True)
-    return rows
+    if figures:
+        from deploy.study_plots import write_study_figures
+        for path in write_study_figures(out, rows_done, [k for k, _ in vary if k != "run.seed"]):
+            print(f"figure: {path}", flush=True)
+    return rows_done
 
 
 SUMMARY_COLUMNS = ("point", "runs", "success", "dc_err_pct_mean", "dc_err_pct_worst", "pair_err_pct_mean",
                    "pair_err_pct_worst", "settle_s_mean", "settle_s_worst", "min_dc_minus_Z_m", "collisions")
 PLAN_MET_PCT = 2.0   # a run "succeeds" with no collision, exit 0 and every final d_c and pair distance within this
+
+
+def succeeded(r: dict) -> bool:
+    """A run "succeeds": exit 0, no collision, every final d_c and pair distance within PLAN_MET_PCT."""
+    return bool(r.get("exit_code") == 0 and r.get("collisions") == 0 and r.get("max_dc_err_pct") is not None
+                and r["max_dc_err_pct"] <= PLAN_MET_PCT and r.get("max_pair_err_pct") is not None
+                and r["max_pair_err_pct"] <= PLAN_MET_PCT)
 
 
 def _point(overrides: str) -> str:
@@ -118,13 +197,9 @@ def aggregate(rows: list[dict]) -> list[dict]:
         def vals(key):
             return [float("inf") if r.get(key) is None else float(r[key]) for r in rs]
 
-        def ok(r):
-            return (r["exit_code"] == 0 and r.get("collisions") == 0 and r.get("max_dc_err_pct") is not None
-                    and r["max_dc_err_pct"] <= PLAN_MET_PCT and r.get("max_pair_err_pct") is not None
-                    and r["max_pair_err_pct"] <= PLAN_MET_PCT)
         dc, pair, settle = vals("max_dc_err_pct"), vals("max_pair_err_pct"), vals("max_dc_settle_s")
         mins = [r["min_dc_minus_Z_m"] for r in rs if r.get("min_dc_minus_Z_m") is not None]
-        out.append({"point": name, "runs": len(rs), "success": sum(ok(r) for r in rs) / len(rs),
+        out.append({"point": name, "runs": len(rs), "success": sum(succeeded(r) for r in rs) / len(rs),
                     "dc_err_pct_mean": sum(dc) / len(dc), "dc_err_pct_worst": max(dc),
                     "pair_err_pct_mean": sum(pair) / len(pair), "pair_err_pct_worst": max(pair),
                     "settle_s_mean": sum(settle) / len(settle), "settle_s_worst": max(settle),

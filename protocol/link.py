@@ -87,7 +87,7 @@ class LinkFault:
 
     * ``"link_partition"``: ``groups`` of robots that cannot hear each other (a robot in no group hears
       everyone); a message from one group to another is lost;
-    * ``"burst_loss"``: Gilbert–Elliott bursts on every link to and from ``robot``: per message the link
+    * ``"burst_loss"``: Gilbert–Elliott bursts on every link to and from ``robot`` (-1: every link): per message the link
       goes bad with probability ``p_enter`` and good again with ``p_exit``; a bad link loses the message.
       The chain starts good at k0 and is a pure function of (seed, src, dst, tick).
     """
@@ -168,7 +168,7 @@ class LinkReceiver:
                 a, b = f.group_of(src), f.group_of(dst)
                 if a >= 0 and b >= 0 and a != b:
                     return True
-            elif f.robot in (src, dst):
+            elif f.robot < 0 or f.robot in (src, dst):     # (robot -1: every link)
                 key = (i, src, dst)
                 t, bad = self._ge.get(key, (f.k0 - 1, False))
                 if tick < t:          # (an older message, out of order: replay the chain from the start)

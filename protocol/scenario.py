@@ -199,11 +199,15 @@ class GainsConfig:
 @dataclass(frozen=True)
 class LinkConfig:
     """``[link]``: agent-to-agent link model (see :mod:`protocol.link`): fixed delay (s), uniform
-    jitter in [0, jitter_s) (s), loss probability in [0, 1)."""
+    jitter in [0, jitter_s) (s), loss probability in [0, 1); ``burst_p_enter`` > 0 adds Gilbert-Elliott
+    burst loss on every link for the whole run (per message: good -> bad with ``burst_p_enter``, bad ->
+    good with ``burst_p_exit``; a bad link loses the message)."""
 
     delay_s: float = 0.0
     jitter_s: float = 0.0
     loss: float = 0.0
+    burst_p_enter: float = 0.0
+    burst_p_exit: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -647,9 +651,10 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
                         **{k: t.float(k, getattr(GainsConfig, k), ge=0.0) for k in ("k_w", "k_s", "k_pair")})
 
     # [link]
-    t = _Table("link", data.get("link"), ("delay_s", "jitter_s", "loss"))
+    t = _Table("link", data.get("link"), ("delay_s", "jitter_s", "loss", "burst_p_enter", "burst_p_exit"))
     link = LinkConfig(t.float("delay_s", 0.0, ge=0.0), t.float("jitter_s", 0.0, ge=0.0),
-                      t.float("loss", 0.0, ge=0.0, lt=1.0))
+                      t.float("loss", 0.0, ge=0.0, lt=1.0), t.float("burst_p_enter", 0.0, ge=0.0, le=1.0),
+                      t.float("burst_p_exit", LinkConfig.burst_p_exit, gt=0.0, le=1.0))
 
     # [[plan]]
     raw_plan = data.get("plan")
