@@ -15,8 +15,13 @@ the world at the control rate), through :mod:`deploy.oracle` — never from what
     wall_s              wall-clock length of the run (s), as passed by the caller
     mode                how the run was executed (defaults to ``run.clock``)
     seed                ``run.seed``
+    degraded            null, or for a run that lost robots (the world's agent_lost / agent_back
+                        events): ``lost`` (robot, t, event), ``intervals`` (who was in the formation
+                        when), ``members_final``, ``survivors_min_boundary_m`` / ``_max_`` (signed
+                        boundary distance of the final members from the first loss on)
 
-and per segment::
+and per segment (a segment that ends with robots missing is scored for the formation of its end:
+``members`` lists them, ``s_desired`` is the plan's shape with the others removed, V_A is not scored)::
 
     t_start, t_end      s; t_end = next segment's start (the run's end for the last one)
     dc_desired, s_desired   the plan's d⁰ (m) and s⁰ (m / rad)
@@ -61,7 +66,7 @@ LYAPUNOV_ATOL = 1e-6
 TRUTH_CSV = "truth.csv"
 SUMMARY_JSON = "summary.json"
 TOP_KEYS = ("segments", "min_dc_minus_Z", "min_robot_robot", "min_robot_boundary", "collisions",
-            "lyapunov_monotone", "sim_s", "wall_s", "mode", "seed")
+            "lyapunov_monotone", "sim_s", "wall_s", "mode", "seed", "degraded")
 SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_final", "pair_error_final",
                 "pair_deviation_final_m", "dc_settle_s",
                 "s_settle_s", "lyapunov_monotone", "lyapunov_max_increase")
