@@ -38,6 +38,7 @@ MIN_POINTS = 5           # fewer usable boundary points than this → no fix
 OCCLUSION_GUARD_FRACTION = 0.35  # a fix is occluded when its run is cut within this fraction of the half-window
 OCCLUSION_GUARD_RAYS = 3.5       # ... or within this many ray spacings
 CENTRE_STEP_TOL_M = 1e-12  # the centre fits stop at a step this small (quadratic convergence: exact to round-off)
+CENTRE_REJECT_TOL_M = 1e-9  # ... or when a step this small no longer lowers the cost (round-off, far below any noise)
 # Model-error floors of the fit's variances (noise-free errors measured on the 10 × 5 ellipse, ×2):
 FIT_FLOOR_DISTANCE_M = 5e-5
 FIT_FLOOR_NORMAL_RAD = 2e-5
@@ -163,6 +164,8 @@ def _fit_one_robot(
             if converged:
                 break
         else:
+            if np.hypot(*step) < CENTRE_REJECT_TOL_M:
+                break   # a rejected step this small: at the optimum up to round-off in the cost
             lam *= 10.0
             if lam > 1e6:
                 break

@@ -39,6 +39,7 @@ LOCKSTEP_COMMAND_DEADLINE_S = 10.0
 FAULT_EFFECT_DEADLINE_S = 30.0   # lockstep: how long the world waits for a process fault to take effect
 RESTART_DEADLINE_S = 90.0       # ... and for a restarted agent to be ready
 TRUTH_PUBLISH_EVERY = 5   # ticks between GroundTruth messages to the recorder
+CLOCK_EVERY = 5           # ticks between Clock messages (progress, observers: no agent needs it)
 
 
 def obstacle_from_scenario(sc: Scenario) -> Obstacle:
@@ -275,7 +276,8 @@ class WorldNode:
             elif "speed_bias" in fx:
                 speed += fx["speed_bias"]
             out.append((self.speed_pubs[r], Speed(r, k, t_us, speed, r_scan_tick, self._acked.get(r, -1))))
-        out.append((self.clock_pub, Clock(k, t_us, self.mode)))
+        if k % CLOCK_EVERY == 0:
+            out.append((self.clock_pub, Clock(k, t_us, self.mode)))
         return out
 
     @staticmethod
