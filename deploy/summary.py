@@ -7,6 +7,7 @@ the world at the control rate), through :mod:`deploy.oracle` — never from what
 
     segments            list, one entry per plan segment (below)
     min_dc_minus_Z      min over samples of d_c − Z(s) (m); > 0 is the paper's safety condition (12)
+                        (degraded runs: of the formation there was at each sample, ≥ 3 robots)
     min_robot_robot     min centre distance over all pairs and samples (m); contact at 2·radius
     min_robot_boundary  min SIGNED centre-to-exact-boundary distance (m, < 0 inside); contact at radius
     collisions          contact count reported by the world (null if the caller did not say)
@@ -49,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.shape import body_positions, shape_from_positions
+from agent.shape import body_positions, shape_from_positions, size
 from deploy.oracle import lyapunov_series, obstacle_from_scenario, truth_series
 
 SETTLE_REL = 0.02
@@ -339,6 +340,15 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
         after = np.flatnonzero(t >= t_first_loss)
         surv_bd = (_signed_boundary_distances(obstacle, P[after][:, list(final)].reshape(-1, 2))
                    if after.size else np.zeros(0))
+        # min(d_c − Z) of the formation there was: every robot before the first loss, then the members
+        margins = [ts.d_c_m[t < t_first_loss] - ts.z_m[t < t_first_loss]]
+        for a, b, m in intervals[1:]:
+            sel = np.flatnonzero((t >= a) & (t <= b))
+            if len(m) >= 3 and sel.size:
+                Pm = P[sel][:, list(m)]
+                z = np.array([size(shape_from_positions(p)) for p in Pm])
+                margins.append(np.asarray(obstacle.distances(Pm.mean(axis=1)), dtype=float) - z)
+        min_margin = float(min(np.min(x) for x in margins if x.size))
         degraded = {"lost": [{"robot": int(e["robot"]), "t": float(e["t"]), "event": e["event"]} for e in lost_events],
                     "members_final": list(final),
                     "intervals": [{"t_from": a, "t_to": b, "members": list(m)} for a, b, m in intervals],
@@ -348,7 +358,7 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
     monotone = [s["lyapunov_monotone"] for s in segments if s["lyapunov_monotone"] is not None]
     out = {
         "segments": segments,
-        "min_dc_minus_Z": float(np.min(ts.d_c_m - ts.z_m)),
+        "min_dc_minus_Z": float(np.min(ts.d_c_m - ts.z_m)) if degraded is None else min_margin,
         "min_robot_robot": _min_pair_distance(P),
         "min_robot_boundary": float(np.min(_signed_boundary_distances(obstacle, P.reshape(-1, 2)))),
         "collisions": _count(collisions),
