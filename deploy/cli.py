@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
+    r.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
+                   help="schedule a fault (repeatable), e.g. --fault kill:2:10 or --fault pause:1:10:1; "
+                        "kinds: kill pause restart scan_dropout scan_freeze speed_dropout speed_bias link_partition "
+                        "burst_loss world_kill (see [[fault]] in DESIGN.md)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--run-id", default=None, help="the run's id, first segment of every key (default: random)")
     r.add_argument("--listen", default=None, metavar="ENDPOINT",
@@ -63,11 +67,16 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
-                    help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid)")
+                    help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid); "
+                         "--vary scenario=paper,square4,hexagon6 sweeps scenario files (bundled names or paths)")
     st.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a fixed override for every run (repeatable)")
     st.add_argument("--out", type=Path, default=None, help="study directory (default: a new folder under runs/)")
     st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
+    st.add_argument("--jobs", type=int, default=1, metavar="J",
+                    help="grid points run at a time (each with its own run id and ports; default 1)")
+    st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
+                    help="a fault scheduled in every run (repeatable; see shoreline run --help)")
     st.add_argument("--seeds", type=int, default=None, metavar="N",
                     help="run every grid point with run.seed = 1..N; study_summary.csv aggregates over seeds")
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
@@ -88,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--id", type=int, default=None, help="robot index 0..N-1 (with --scenario)")
             s.add_argument("--params", type=Path, default=None,
                            help="the firmware's parameter file (written by `shoreline run`), instead of --scenario")
+            s.add_argument("--rejoin", action="store_true",
+                           help="join a run in progress (a restarted agent): ready once the world and the live "
+                                "peers' tokens are seen, instead of waiting for every peer's hello")
     ho = sub.add_parser("hosts", help="a run over several hosts, each a network namespace with its own router (root)")
     ho.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
     ho.add_argument("--hosts", type=Path, required=True, metavar="FILE.toml",
@@ -179,14 +191,17 @@ def main(argv: list[str] | None = None) -> int:
             if not args.vary and args.seeds is None:
                 raise UsageError("shoreline study: give --vary SECTION.KEY=V1,V2,... or --seeds N")
             vary = parse_vary(args.vary)
+            if args.jobs < 1:
+                raise UsageError(f"--jobs: must be >= 1, got {args.jobs}")
             if args.seeds is not None:
                 if args.seeds < 1:
                     raise UsageError(f"--seeds: must be >= 1, got {args.seeds}")
                 if any(k == "run.seed" for k, _ in vary):
                     raise UsageError("--seeds: run.seed is already varied")
                 vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
+            from deploy.study import split_point
             for point in grid(vary):   # every grid point validated before anything starts
-                load_scenario_file(args.scenario, args.overrides + point)
+                load_scenario_file(*split_point(args.scenario, args.overrides + point), getattr(args, "faults", []))
         if args.cmd == "run":
             for ep in [args.listen] if args.listen else []:
                 validate_endpoint("--listen", ep)
@@ -195,13 +210,18 @@ def main(argv: list[str] | None = None) -> int:
             if args.zenoh_config is not None:
                 check_run_zenoh_config(args.zenoh_config)
         if args.cmd not in ("agent-params", "router"):
-            sc = load_scenario_file(args.scenario, args.overrides)
+            sc = load_scenario_file(args.scenario, args.overrides, getattr(args, "faults", []))
             clock = args.clock or sc.run.clock
         if args.cmd == "agent":
             params = agent_params(sc, args.id, args.run_id, clock)
         if args.cmd == "hosts":
             plan = with_network(load_hosts_file(args.hosts, sc.n_robots), delay_ms=args.delay_ms,
                                 rate_mbit=args.rate_mbit)
+            from protocol.scenario import PROCESS_FAULTS
+            owned = [f.kind for f in sc.faults if f.kind in PROCESS_FAULTS]
+            if owned:
+                raise UsageError(f"shoreline hosts: fault {owned[0]!r} is carried out by shoreline run's launcher, which "
+                                 "a namespace run does not have (sensor and link faults work)")
             why = check_can_create_namespaces()
             if why is not None:
                 raise UsageError(f"shoreline hosts: {why}")
@@ -216,7 +236,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "study":
         from deploy.study import run_study
         out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-        rows = run_study(args.scenario, args.overrides, vary, out, load_scenario_file, clock=args.clock)
+        from deploy.study import StudyMismatch
+        try:
+            rows = run_study(args.scenario, args.overrides, vary, out,
+                             lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
+                             jobs=args.jobs, faults=args.faults)
+        except StudyMismatch as exc:
+            print(f"shoreline study: {exc}", file=sys.stderr)
+            return 2
         print(f"study: {len(rows)} runs, table in {out / 'study.csv'}")
         return 0 if all(r["exit_code"] == 0 for r in rows) else 1
     if args.cmd == "run":
@@ -252,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart, keyring=keyring)
     _logging(f"agent{params.robot_id}")
     from agent.node import run_agent
-    return run_agent(params, zconf, keyring=keyring)
+    return run_agent(params, zconf, keyring=keyring, rejoin=getattr(args, "rejoin", False))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import tomllib
 from pathlib import Path
 
 from protocol.link import LinkModel
-from protocol.scenario import Scenario, ScenarioError, parse_scenario
+from protocol.scenario import LINK_FAULTS, Scenario, ScenarioError, parse_fault_flag, parse_scenario
 
 PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"
 
@@ -30,8 +30,9 @@ def apply_override(data: dict, assignment: str) -> None:
     data[parts[0]][parts[1]] = value
 
 
-def load_scenario_file(path: Path, overrides: list[str] = ()) -> Scenario:
-    """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, validate."""
+def load_scenario_file(path: Path, overrides: list[str] = (), faults: list[str] = ()) -> Scenario:
+    """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, add ``--fault`` entries
+    (``KIND:ROBOT:T_S[:DURATION_S[:VALUE]]``), validate."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
@@ -42,6 +43,11 @@ def load_scenario_file(path: Path, overrides: list[str] = ()) -> Scenario:
         raise ScenarioError(f"{path}: not valid {'JSON' if Path(path).suffix == '.json' else 'TOML'}: {exc}") from None
     for o in overrides:
         apply_override(data, o)
+    if faults:
+        extra = [parse_fault_flag(f) for f in faults]
+        if data.get("fault") is not None and not isinstance(data["fault"], list):
+            raise ScenarioError("fault: must be an array of tables ([[fault]])")
+        data["fault"] = list(data.get("fault") or []) + extra
     return parse_scenario(data)
 
 
@@ -57,4 +63,8 @@ def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
         sensor_hz=sc.sensor.scan_hz, agent=a, gains=g, link=sc.link,
         plan=tuple((seg.t_start_s, tuple(seg.s), seg.dc_m) for seg in sc.plan),
         link_seed=LinkModel.derive_seed(sc.run.seed),
+        link_faults=tuple((f.kind, f.t_s, f.duration_s, f.robot, f.groups, f.p_enter, f.p_exit)
+                          for f in sc.faults if f.kind in LINK_FAULTS)
+        + ((("burst_loss", 0.0, sc.duration_s + 1.0, -1, (), sc.link.burst_p_enter, sc.link.burst_p_exit),)
+           if sc.link.burst_p_enter > 0 else ()),
         range_noise_m=sc.sensor.range_noise_m, speed_noise_m_s=sc.sensor.speed_noise_m_s)

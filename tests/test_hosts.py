@@ -113,6 +113,11 @@ def test_bad_hosts_input_gets_one_line_and_exit_2(tmp_path):
         lines = res.stderr.strip().splitlines()
         assert res.returncode == 2 and len(lines) == 1 and named in lines[0], (args, res.stderr)
     assert not (tmp_path / "never").exists()
+    faulty = tmp_path / "kill.toml"
+    faulty.write_text((ROOT / "tests" / "scenarios" / "short.toml").read_text()
+                      + '\n[[fault]]\nkind = "kill"\nrobot = 2\nt_s = 3.0\n')
+    res = _shoreline("hosts", str(faulty), "--hosts", str(HOSTS3), "--out", str(tmp_path / "never"))
+    assert res.returncode == 2 and "fault 'kill'" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     res = _shoreline("router", "--zenoh-mode", "client")
     assert res.returncode == 2 and "router mode" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     res = _shoreline("router", "--connect", "tcp/10.77.0.1")

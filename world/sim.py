@@ -181,6 +181,7 @@ class WorldSim:
         space.on_collision(_CT_ROBOT, _CT_BOUNDARY, begin=self._rb_begin)
 
         self._force_lab = np.zeros((n, 2))
+        self._braking: dict[int, float] = {}   # robot -> deceleration of the driver's brake [m/s²]
         self._substeps = 0
         self.min_robot_robot_m = math.inf
         self.min_robot_boundary_m = math.inf
@@ -210,6 +211,7 @@ class WorldSim:
     def set_force_body(self, k: int, fx: float, fy: float) -> None:
         """Force [N] in robot k's body frame AT THE CURRENT TIME, rotated to the lab once and then
         held (zero-order hold, lab frame) until replaced or cleared."""
+        self._braking.pop(k, None)
         th = self.heading(k)
         c, s = math.cos(th), math.sin(th)
         self._force_lab[k, 0] = c * fx - s * fy
@@ -217,6 +219,16 @@ class WorldSim:
 
     def clear_force(self, k: int) -> None:
         self._force_lab[k] = 0.0
+        self._braking.pop(k, None)
+
+    def brake(self, k: int, decel_m_s2: float) -> None:
+        """The motor driver's brake on robot k: from now on, every substep, a force against its velocity
+        that stops it at ``decel_m_s2`` (unit mass), never past rest; until a force is set or cleared."""
+        self._force_lab[k] = 0.0
+        self._braking[k] = float(decel_m_s2)
+
+    def braking(self, k: int) -> bool:
+        return k in self._braking
 
     def force_lab(self, k: int) -> np.ndarray:
         """The held lab-frame force of robot k [N] (truth, for logs)."""
@@ -233,9 +245,16 @@ class WorldSim:
         """Advance by ``n`` fixed substeps; the held lab forces are applied in every substep."""
         F = self._force_lab
         bodies = self._bodies
+        brakes = self._braking
         for _ in range(int(n)):
             for k, body in enumerate(bodies):
                 body.force = (F[k, 0], F[k, 1])  # pymunk zeroes body forces after each step
+            for k, decel in brakes.items():
+                vx, vy = self._bodies[k].velocity
+                v = math.hypot(vx, vy)
+                if v > 0.0:
+                    a = min(decel, v / self.step_s) / v      # stop within this substep at the most
+                    self._bodies[k].force = (-a * vx, -a * vy)
             self.space.step(self.step_s)
             self._substeps += 1
             self._track_min_distances()
@@ -257,6 +276,12 @@ class WorldSim:
         """
         ranges, labels = self._cast(k)
         return self._sensor_model(k, ranges, labels)
+
+    def scan_all(self) -> list:
+        """:meth:`scan` of every robot at the current state, cast afresh in one batch (what the world does
+        each scan tick): a list of N ``(ranges_m, labels, angle_min_rad, angle_increment_rad)``."""
+        self._cast_substep = -1
+        return [self.scan(k) for k in range(self.n_robots)]
 
     def scan_pymunk(self, k: int):
         """:meth:`scan` with pymunk's per-ray ``segment_query_first`` as the ray cast (the reference the
@@ -314,10 +339,12 @@ class WorldSim:
             if blind.any():
                 ranges[blind] = math.inf
                 labels[blind] = LABEL_NONE
-        if self.range_noise_m > 0.0:
-            hit = np.isfinite(ranges)
-            ranges[hit] = np.clip(ranges[hit] + self.range_noise_m * noise[hit],
-                                  self.min_range_m, self.max_range_m)
+        if self.range_noise_m > 0.0:             # (elementwise: the same floats as on the hits alone)
+            miss = ranges == math.inf
+            noise *= self.range_noise_m
+            ranges += noise                          # inf stays inf
+            np.clip(ranges, self.min_range_m, self.max_range_m, out=ranges)
+            ranges[miss] = math.inf
         return ranges, labels, self.angle_min_rad, self.angle_increment_rad
 
     def speed(self, k: int) -> float:
