@@ -26,6 +26,9 @@ class UsageError(Exception):
     pass
 
 
+_DELEGATED = {"record": "deploy.record", "plot": "deploy.plots", "replay": "deploy.replay"}
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that reports errors in one line with exit status 2."""
 
@@ -55,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: a free loopback port)")
     r.add_argument("--no-auth", action="store_true",
                    help="send messages without authentication tags (for measuring what authentication costs)")
+    r.add_argument("--no-mcap", action="store_true", help="do not record run.mcap (see `shoreline record`)")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
@@ -85,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
                            help="the firmware's parameter file (written by `shoreline run`), instead of --scenario")
     sub.add_parser("bench", help="per-stage costs measured side by side (see `shoreline bench --help`)",
                    add_help=False)
+    for name, helptext in (("record", "join a running run and record it into an MCAP file"),
+                           ("plot", "redraw Figs. 3-5 from a run directory, a run.mcap or a study directory"),
+                           ("replay", "feed one agent its recorded inputs; check its commands match the run's")):
+        sub.add_parser(name, help=f"{helptext} (see `shoreline {name} --help`)", add_help=False)
     kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
     kg.add_argument("key_dir", type=Path, help="directory for the key files")
     kg.add_argument("--robots", type=int, required=True, help="number of agents N")
@@ -105,6 +113,9 @@ def main(argv: list[str] | None = None) -> int:
         if raw[:1] == ["bench"]:
             from deploy.bench import main as bench_main
             return bench_main(raw[1:])
+        if raw[:1] and raw[0] in _DELEGATED:   # commands with their own parser (and --help)
+            import importlib
+            return importlib.import_module(_DELEGATED[raw[0]]).main(raw[1:])
         args = build_parser().parse_args(argv)
         if args.cmd == "keygen":
             from protocol.auth import generate_keys
@@ -159,9 +170,12 @@ def main(argv: list[str] | None = None) -> int:
         from deploy.report import format_report
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
-                     world_listen=args.listen, auth=not args.no_auth)
+                     world_listen=args.listen, auth=not args.no_auth, record=not args.no_mcap)
         if res.summary is not None:
             print(format_report(res.summary))
+        if res.recording is not None:
+            print(f"run.mcap: {res.recording['bytes'] / 1e6:.2f} MB, {res.recording['messages']} messages on "
+                  f"{res.recording['channels']} channels")
         print(f"run directory: {res.run_dir}")
         return res.exit_code
     if args.cmd == "world":

@@ -28,6 +28,7 @@ from protocol.zenoh_config import free_tcp_port, make_config
 WORLD_UP_TIMEOUT_S = 30.0
 AGENTS_READY_TIMEOUT_S = 60.0
 SHUTDOWN_TIMEOUT_S = 10.0
+RECORDER_ROUTE_TIMEOUT_S = 10.0
 
 
 @dataclass
@@ -36,6 +37,7 @@ class RunResult:
     exit_code: int
     wall_s: float
     summary: dict | None
+    recording: dict | None = None     # run.mcap: path, bytes, messages, channels (None with record=False)
 
 
 class _Progress:
@@ -97,11 +99,12 @@ def _end(procs: list[subprocess.Popen], timeout_s: float) -> None:
 
 
 def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
-           world_listen: str | None = None, auth: bool = True) -> RunResult:
+           world_listen: str | None = None, auth: bool = True, record: bool = True) -> RunResult:
     """Run the scenario with one world and N agent processes; returns when all have ended.
 
     ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
-    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message."""
+    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message;
+    ``record`` (default) writes ``run_dir/run.mcap`` (``deploy.record``) from this process's session."""
     run_dir.mkdir(parents=True, exist_ok=True)
     scen_path = run_dir / "scenario.json"
     scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
@@ -118,6 +121,11 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
     agents: list[subprocess.Popen] = []
     bus = Bus(make_config(listen=["tcp/127.0.0.1:0"], connect=[hub]), "launcher", keyring)
+    recorder = None
+    if record:
+        from deploy.record import Recorder
+        recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None, clock=mode)
+        recorder.listen(bus)
     telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
     tel_lock = threading.Lock()
     last_tel: dict[int, dict] = {}
@@ -148,12 +156,18 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
                 params = run_dir / f"agent-{k}.params.json"
                 params.write_text(agent_params(sc, k, run_id, mode).to_json())
+                if recorder is not None:
+                    recorder.attach(params.name, params.read_bytes())
                 agents.append(_spawn(["agent", "--params", str(params), "--connect", hub, *key_args],
                                      run_dir / f"agent-{k}.log"))
             if not live.wait_for([keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S):
                 dead = [k for k, p in enumerate(agents) if p.poll() is not None]
                 raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
                                    f" (exited: {dead}; see {run_dir}/agent-*.log)")
+            if recorder is not None and not recorder.wait_heard([f"agent/{k}" for k in range(sc.n_robots)],
+                                                                RECORDER_ROUTE_TIMEOUT_S):
+                sys.stderr.write("shoreline run: the recorder has not heard every agent; run.mcap may miss "
+                                 "their first messages\n")
             control.put(RunControl("start", 0))
             while True:
                 try:
@@ -177,6 +191,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         _end([world], SHUTDOWN_TIMEOUT_S)
         control.put(RunControl("stop", 0))
         _end(agents, SHUTDOWN_TIMEOUT_S)
+        if recorder is not None:
+            recorder.wait_quiet()   # every process has ended: let what is in flight arrive
     finally:
         for p in [world, *agents]:
             if p.poll() is None:
@@ -184,11 +200,12 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 p.wait()
         bus.close()
         telemetry_log.close()
+        recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
     wall_s = time.monotonic() - wall0
     summary = None
     if (run_dir / "truth.csv").exists():
         from deploy.report import write_report
-        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel,
+        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
                                exit_codes={"world": world.returncode, **{f"agent{k}": p.returncode
                                                                           for k, p in enumerate(agents)}})
     if interrupted:
@@ -198,4 +215,4 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         code, reason = verdict(summary)
         if code:
             sys.stderr.write(f"shoreline run: {reason}\n")
-    return RunResult(run_dir, code, wall_s, summary)
+    return RunResult(run_dir, code, wall_s, summary, recording)

@@ -167,3 +167,68 @@ def write_figures(run_dir, t, P, V, sc, obstacle=None) -> list[Path]:
     return [fig3(run_dir, t, P, sc, obstacle, series=series),
             fig4(run_dir, t, P, sc, series=series),
             fig5(run_dir, t, P, sc, obstacle, series=series)]
+
+
+# --------------------------------------------------------------------------------------------
+# ``shoreline plot RUN``: the shell that finds the truth and redraws.
+
+def _run_inputs(source: Path):
+    """(scenario, t, P, V) of a run directory (truth.csv + scenario.json) or of a run.mcap (its /truth
+    channel and scenario attachment). Raises ValueError with a one-line reason."""
+    from deploy.mcap_read import RecordingError, open_recording, scenario_of, truth_arrays
+    source = Path(source)
+    if source.is_dir() and (source / "truth.csv").is_file() and (source / "scenario.json").is_file():
+        from deploy.params import load_scenario_file
+        from deploy.summary import read_truth_csv
+        t, P, V = read_truth_csv(source / "truth.csv")
+        return load_scenario_file(source / "scenario.json"), t, P, V
+    if source.is_dir() and (source / "run.mcap").is_file():
+        source = source / "run.mcap"
+    if source.is_file():
+        try:
+            rec = open_recording(source)
+            return scenario_of(rec), *truth_arrays(rec)
+        except RecordingError as exc:
+            raise ValueError(str(exc)) from None
+    raise ValueError(f"{source}: not a run directory (truth.csv and scenario.json, or run.mcap), a run.mcap "
+                     "or a study directory (study.csv)")
+
+
+def redraw(source, out_dir=None) -> list[Path]:
+    """Figs. 3–5 of a run (directory or run.mcap) into ``out_dir`` (default: the run's directory); for a
+    study directory (study.csv), the figures of every run in it, each in its own directory."""
+    source = Path(source)
+    if source.is_dir() and (source / "study.csv").is_file():
+        runs = sorted(p for p in source.iterdir() if p.is_dir() and ((p / "truth.csv").is_file() or (p / "run.mcap").is_file()))
+        if not runs:
+            raise ValueError(f"{source}: a study directory with no run in it")
+        return [f for r in runs for f in redraw(r, None if out_dir is None else Path(out_dir) / r.name)]
+    sc, t, P, V = _run_inputs(source)
+    if len(t) == 0:
+        raise ValueError(f"{source}: no ground truth recorded")
+    out = Path(out_dir) if out_dir is not None else (source if source.is_dir() else source.parent)
+    return write_figures(out, t, P, V, sc)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import sys
+
+    class _Parser(argparse.ArgumentParser):
+        def error(self, message: str):  # one line, exit status 2
+            raise ValueError(f"{self.prog}: {message}")
+
+    ap = _Parser(prog="shoreline plot", description="redraw Figs. 3-5 of a run directory, a run.mcap or every "
+                 "run of a study directory")
+    ap.add_argument("run", type=Path, help="run directory, run.mcap, or study directory")
+    ap.add_argument("--out", type=Path, default=None, help="where the figures go (default: beside the input)")
+    try:
+        args = ap.parse_args(argv)
+        paths = redraw(args.run, args.out)
+    except ValueError as exc:
+        msg = str(exc).splitlines()[0]
+        print(msg if msg.startswith("shoreline") else f"shoreline plot: {msg}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(p)
+    return 0

@@ -8,7 +8,7 @@ from protocol.scenario import Scenario
 
 
 def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telemetry: dict | None = None,
-                 exit_codes: dict | None = None, figures: bool = True) -> dict:
+                 exit_codes: dict | None = None, figures: bool = True, recording: dict | None = None) -> dict:
     """summary.json (ground truth only) + fig3–5; the world's own counters and the agents' last telemetry
     counters go under ``extra`` for diagnosis."""
     from deploy.oracle import obstacle_from_scenario
@@ -27,7 +27,7 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
                 continue
             if rec.get("event") == "collision":
                 collisions.append(rec)
-    extra = {"world": world, "exit_codes": exit_codes or {},
+    extra = {"world": world, "exit_codes": exit_codes or {}, "recording": recording,
              "agents": {str(k): {"mode": v.get("mode"), "counters": v.get("counters"), "loops": v.get("loops")}
                         for k, v in (telemetry or {}).items()}}
     obstacle = obstacle_from_scenario(sc)

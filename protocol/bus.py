@@ -110,6 +110,30 @@ class Bus:
                   allow: Allow | None = None):
         """``allow(src, msg)``: may this sender publish this message here (checked with or without keys;
         only authenticated senders are known to be who they say)."""
+        receive = self.receiver(key, expect, handler, allow)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            receive(str(sample.key_expr), sample.payload.to_bytes())
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._decl.append(sub)
+        return sub
+
+    def subscribe_raw(self, key: str, handler: Callable[[str, bytes], None]):
+        """Every sample under ``key`` as ``handler(concrete key, payload bytes)``, unchecked (the recorder
+        keeps exactly what it heard). The handler runs in a Zenoh thread: store or queue only."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            handler(str(sample.key_expr), sample.payload.to_bytes())
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._decl.append(sub)
+        return sub
+
+    def receiver(self, key: str, expect: type[Message] | None, handler: Callable[[Decoded], None],
+                 allow: Allow | None = None) -> Callable[[str, bytes], None]:
+        """The check pipeline of one subscription, as ``receive(concrete key, bytes)``: tag, decode, sender
+        rule, replay guard, then ``handler``; each rejection counted under ``key``. ``subscribe`` feeds it
+        Zenoh's samples; an in-process bus (``deploy.replay``) feeds it recorded bytes."""
         decoder = Decoder(expect=expect)
         keyring = self.keyring
 
@@ -119,8 +143,7 @@ class Bus:
                 self.reasons[reason] = self.reasons.get(reason, 0) + 1
                 self.last_reject[key] = f"{reason}: {detail}"
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            raw = sample.payload.to_bytes()
+        def receive(key_expr: str, raw: bytes) -> None:
             env = raw if keyring is None else split(raw)
             if env is None:
                 reject("unauthenticated", f"{len(raw)} bytes without a tag")
@@ -139,7 +162,7 @@ class Bus:
                 return
             if keyring is not None:
                 with self._lock:
-                    fresh = self._replay.fresh(str(sample.key_expr), d.src, d.seq)
+                    fresh = self._replay.fresh(key_expr, d.src, d.seq)
                 if not fresh:
                     reject("replay", f"{d.type} from {d.src!r} seq {d.seq}")
                     return
@@ -148,9 +171,7 @@ class Bus:
             except Exception as exc:  # a handler bug must not kill the zenoh callback thread
                 reject("handler_error", repr(exc))
 
-        sub = self.session.declare_subscriber(key, on_sample)
-        self._decl.append(sub)
-        return sub
+        return receive
 
     def liveliness(self, key: str) -> Liveliness:
         live = Liveliness()

@@ -514,6 +514,9 @@ class GroundTruth(Message):
 
     ``positions_lab_m`` and ``velocities_lab_m_s`` are float64 arrays (N, 2), row i = robot i,
     lab frame. Wire encoding: nested lists of floats (exact for float64).
+
+    ``sensor_headings_lab_rad`` (optional, added for the recorder's sensor frames): robot i's sensor
+    x-axis angle from the lab x-axis at ``tick``, N floats; empty when the sender leaves it out.
     """
 
     TYPE: ClassVar[str] = "ground_truth"
@@ -523,6 +526,7 @@ class GroundTruth(Message):
     t_us: int
     positions_lab_m: np.ndarray
     velocities_lab_m_s: np.ndarray
+    sensor_headings_lab_rad: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         n = "GroundTruth"
@@ -542,6 +546,10 @@ class GroundTruth(Message):
             raise ValueError(f"{n}.velocities_lab_m_s: shape {arrs[1].shape} does not match positions_lab_m {arrs[0].shape}")
         s(self, "positions_lab_m", arrs[0])
         s(self, "velocities_lab_m_s", arrs[1])
+        h = _float_list(n, "sensor_headings_lab_rad", self.sensor_headings_lab_rad)
+        if h and len(h) != arrs[0].shape[0]:
+            raise ValueError(f"{n}.sensor_headings_lab_rad: must hold one float per robot ({arrs[0].shape[0]}), got {len(h)}")
+        s(self, "sensor_headings_lab_rad", h)
 
     __eq__ = _fields_eq
 
@@ -551,6 +559,7 @@ class GroundTruth(Message):
             "t_us": self.t_us,
             "positions_lab_m": self.positions_lab_m.tolist(),
             "velocities_lab_m_s": self.velocities_lab_m_s.tolist(),
+            "sensor_headings_lab_rad": list(self.sensor_headings_lab_rad),
         }
 
     @classmethod
@@ -569,6 +578,7 @@ class GroundTruth(Message):
             t_us=_get(n, body, "t_us"),
             positions_lab_m=np.array(p, dtype=np.float64).reshape(-1, 2),
             velocities_lab_m_s=np.array(v, dtype=np.float64).reshape(-1, 2),
+            sensor_headings_lab_rad=body.get("sensor_headings_lab_rad", ()),
         )
 
 

@@ -35,7 +35,8 @@ from world.sim import WorldSim
 log = logging.getLogger("shoreline.world")
 
 LOCKSTEP_COMMAND_DEADLINE_S = 10.0
-TRUTH_PUBLISH_EVERY = 5   # ticks between GroundTruth messages to the recorder
+TRUTH_PUBLISH_EVERY = 1   # ticks between GroundTruth messages: every tick, for the recorder's frames
+# (with no recorder listening a put costs its encoding and tag, ~20 µs a tick: Zenoh sends nothing)
 
 
 def obstacle_from_scenario(sc: Scenario) -> Obstacle:
@@ -175,7 +176,7 @@ class WorldNode:
     def truth_row(self, k: int) -> str:
         P, V = self.sim.positions(), self.sim.velocities()
         if k % TRUTH_PUBLISH_EVERY == 0:
-            self.truth_pub.put(GroundTruth(k, self.sim.t_us, P, V))
+            self.truth_pub.put(GroundTruth(k, self.sim.t_us, P, V, tuple(self.sim.headings())))
         vals = [repr(self.sim.t_us / 1e6)]
         for i in range(self.n):
             vals += [repr(float(P[i, 0])), repr(float(P[i, 1])), repr(float(V[i, 0])), repr(float(V[i, 1]))]
