@@ -142,9 +142,9 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     return rows
 
 
-def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
-    """The lockstep run with and without message authentication, interleaved ABBA (side by side in one
-    session: the machine's load drifts): (label, wall s) per run."""
+def ab_runs(scenario: Path, pairs: int, option: str, labels: tuple[str, str]) -> list[tuple[str, float]]:
+    """The lockstep run with the launcher option ``option`` on and off, interleaved ABBA (side by side in
+    one session: the machine's load drifts): (label, wall s) per run, ``labels`` = (on, off)."""
     import json
     import tempfile
     from deploy.params import load_scenario_file
@@ -153,21 +153,32 @@ def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(pairs):
-            # ABBA order (auth, none, none, auth, ...): a linear drift of the machine cancels out
-            for auth in ((True, False) if i % 2 == 0 else (False, True)):
-                res = launch(sc, Path(tmp) / f"run{i}-{auth}", progress=False, auth=auth)
+            # ABBA order (on, off, off, on, ...): a linear drift of the machine cancels out
+            for on in ((True, False) if i % 2 == 0 else (False, True)):
+                res = launch(sc, Path(tmp) / f"run{i}-{on}", progress=False, **{option: on})
                 summary = json.loads((res.run_dir / "summary.json").read_text())
-                out.append(("auth" if auth else "no auth", float(summary["wall_s"])))
+                out.append((labels[0] if on else labels[1], float(summary["wall_s"])))
     return out
 
 
+def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
+    """With and without message authentication (``ab_runs``)."""
+    return ab_runs(scenario, pairs, "auth", ("auth", "no auth"))
+
+
+def mcap_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
+    """With and without the run.mcap recording (``ab_runs``)."""
+    return ab_runs(scenario, pairs, "record", ("mcap", "no mcap"))
+
+
 def messages_per_tick(sc) -> dict:
-    """Zenoh deliveries per tick by design: the world's N scans and N speeds, its clock (to N agents and
-    the launcher), ground truth every 5th tick; each agent's peer message to N − 1 peers, its command,
-    its telemetry every tick_hz/telemetry_hz ticks."""
+    """Zenoh deliveries per tick by design, without the recorder: the world's N scans and N speeds, its
+    clock (to N agents and the launcher); each agent's peer message to N − 1 peers, its command, its
+    telemetry every tick_hz/telemetry_hz ticks. Recording adds one delivery of every message (and of the
+    ground truth, published every tick but sent only when someone listens)."""
     n = sc.n_robots
     tel = sc.physics.tick_hz / sc.agent.telemetry_hz
-    world = 2 * n + (n + 1) + 1 / 5
+    world = 2 * n + (n + 1)
     agents = n * (n - 1) + n + n / tel
     return {"world": round(world, 2), "agents": round(agents, 2), "total": round(world + agents, 2)}
 
@@ -181,10 +192,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object (stable keys, µs) instead of tables")
     ap.add_argument("--auth-runs", type=int, default=0, metavar="PAIRS",
                     help="also run the first scenario in lockstep PAIRS times with and without authentication")
+    ap.add_argument("--mcap-runs", type=int, default=0, metavar="PAIRS",
+                    help="also run the first scenario in lockstep PAIRS times with and without recording run.mcap")
+    ap.add_argument("--no-stages", action="store_true", help="skip the per-stage timings (only the run pairs)")
     args = ap.parse_args(argv)
     from deploy.params import load_scenario_file
     out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
-    for path in args.scenarios:
+    for path in ([] if args.no_stages else args.scenarios):
         rows = bench(path, args.n)
         d = {key: round(med, 2) for key, _, med, _ in rows}
         if "scan_pymunk_us" in d and d.get("scan_us"):
@@ -198,15 +212,19 @@ def main(argv: list[str] | None = None) -> int:
             if "scan_speedup_vs_pymunk" in d:
                 print(f"  scan speed-up against pymunk's per-ray query: {d['scan_speedup_vs_pymunk']}x")
             print(f"  messages per tick: {d['messages_per_tick']}")
-    if args.auth_runs:
-        runs = auth_runs(args.scenarios[0], args.auth_runs)
-        a = [w for lab, w in runs if lab == "auth"]
-        b = [w for lab, w in runs if lab == "no auth"]
-        out["auth_lockstep_wall_s"] = {"auth": a, "no_auth": b, "cost_pct": round(100 * (sum(a) / sum(b) - 1), 1)}
+    for pairs, fn, key, (on, off), what in (
+            (args.auth_runs, auth_runs, "auth_lockstep_wall_s", ("auth", "no auth"), "authentication"),
+            (args.mcap_runs, mcap_runs, "mcap_lockstep_wall_s", ("mcap", "no mcap"), "recording run.mcap")):
+        if not pairs:
+            continue
+        runs = fn(args.scenarios[0], pairs)
+        a = [w for lab, w in runs if lab == on]
+        b = [w for lab, w in runs if lab == off]
+        out[key] = {on.replace(" ", "_"): a, off.replace(" ", "_"): b, "cost_pct": round(100 * (sum(a) / sum(b) - 1), 1)}
         if not args.json:
             for label, wall in runs:
                 print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s")
-            print(f"  authentication cost: {out['auth_lockstep_wall_s']['cost_pct']:+.1f} % of the lockstep wall time")
+            print(f"  {what} cost: {out[key]['cost_pct']:+.1f} % of the lockstep wall time")
     if args.json:
         print(json.dumps(out, indent=2))
     return 0

@@ -130,6 +130,7 @@ class ReplayResult:
     first_mismatch: str | None = None
     not_replayed: int = 0            # recorded commands the replay produced no command for
     max_abs_diff_n: float = 0.0
+    median_abs_diff_n: float = 0.0
     rejected: dict = field(default_factory=dict)
     verified: bool = False
 
@@ -145,7 +146,8 @@ class ReplayResult:
                  f"{self.not_replayed} not replayed: {verdict}")
         else:
             s = (f"{head} (real-time recording: agreement only, not expected bit-identical): {self.compared} ticks "
-                 f"compared, {self.identical} identical, {self.mismatches} differ, max |Δf| {self.max_abs_diff_n:.3g} N, "
+                 f"compared, {self.identical} identical, {self.mismatches} differ, |Δf| median {self.median_abs_diff_n:.3g} N "
+                 f"max {self.max_abs_diff_n:.3g} N, "
                  f"{self.not_replayed} not replayed")
         if self.first_mismatch:
             s += f"; first mismatch: {self.first_mismatch}"
@@ -290,6 +292,7 @@ def compare(agent: int, clock: str, recorded: dict[int, ForceCommand], replayed:
     """Recorded against replayed commands, tick by tick (commands sent after the stop left out)."""
     res = ReplayResult(agent, clock, rejected=rejected, verified=verified)
     got: dict[int, ForceCommand] = {}
+    diffs: list[float] = []
     for c in replayed:
         got.setdefault(c.tick, c)
     for tick in sorted(recorded):
@@ -305,12 +308,15 @@ def compare(agent: int, clock: str, recorded: dict[int, ForceCommand], replayed:
         res.compared += 1
         diff = max(abs(r.force_body_n[0] - g.force_body_n[0]), abs(r.force_body_n[1] - g.force_body_n[1]))
         res.max_abs_diff_n = max(res.max_abs_diff_n, diff)
+        diffs.append(diff)
         if _same(r, g):
             res.identical += 1
         else:
             res.mismatches += 1
             if res.first_mismatch is None:
                 res.first_mismatch = _describe(r, g)
+    if diffs:
+        res.median_abs_diff_n = float(sorted(diffs)[len(diffs) // 2])
     return res
 
 
