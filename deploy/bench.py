@@ -142,9 +142,17 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     return rows
 
 
-def ab_runs(scenario: Path, pairs: int, option: str, labels: tuple[str, str]) -> list[tuple[str, float]]:
+def _cpu_s() -> float:
+    """User + system CPU of this process and of its ended, waited-for children (the run's processes), s."""
+    import resource
+    return sum(getattr(resource.getrusage(who), f) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+               for f in ("ru_utime", "ru_stime"))
+
+
+def ab_runs(scenario: Path, pairs: int, option: str, labels: tuple[str, str]) -> list[tuple[str, float, float]]:
     """The lockstep run with the launcher option ``option`` on and off, interleaved ABBA (side by side in
-    one session: the machine's load drifts): (label, wall s) per run, ``labels`` = (on, off)."""
+    one session: the machine's load drifts): (label, wall s, CPU s of every process of the run) per run,
+    ``labels`` = (on, off). The CPU figure is the firmer one on a loaded machine."""
     import json
     import tempfile
     from deploy.params import load_scenario_file
@@ -155,18 +163,20 @@ def ab_runs(scenario: Path, pairs: int, option: str, labels: tuple[str, str]) ->
         for i in range(pairs):
             # ABBA order (on, off, off, on, ...): a linear drift of the machine cancels out
             for on in ((True, False) if i % 2 == 0 else (False, True)):
+                cpu0 = _cpu_s()
                 res = launch(sc, Path(tmp) / f"run{i}-{on}", progress=False, **{option: on})
+                cpu = _cpu_s() - cpu0
                 summary = json.loads((res.run_dir / "summary.json").read_text())
-                out.append((labels[0] if on else labels[1], float(summary["wall_s"])))
+                out.append((labels[0] if on else labels[1], float(summary["wall_s"]), cpu))
     return out
 
 
-def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
+def auth_runs(scenario: Path, pairs: int) -> list[tuple[str, float, float]]:
     """With and without message authentication (``ab_runs``)."""
     return ab_runs(scenario, pairs, "auth", ("auth", "no auth"))
 
 
-def mcap_runs(scenario: Path, pairs: int) -> list[tuple[str, float]]:
+def mcap_runs(scenario: Path, pairs: int) -> list[tuple[str, float, float]]:
     """With and without the run.mcap recording (``ab_runs``)."""
     return ab_runs(scenario, pairs, "record", ("mcap", "no mcap"))
 
@@ -218,13 +228,18 @@ def main(argv: list[str] | None = None) -> int:
         if not pairs:
             continue
         runs = fn(args.scenarios[0], pairs)
-        a = [w for lab, w in runs if lab == on]
-        b = [w for lab, w in runs if lab == off]
-        out[key] = {on.replace(" ", "_"): a, off.replace(" ", "_"): b, "cost_pct": round(100 * (sum(a) / sum(b) - 1), 1)}
+        a = [w for lab, w, _ in runs if lab == on]
+        b = [w for lab, w, _ in runs if lab == off]
+        ca = [c for lab, _, c in runs if lab == on]
+        cb = [c for lab, _, c in runs if lab == off]
+        out[key] = {on.replace(" ", "_"): a, off.replace(" ", "_"): b, "cost_pct": round(100 * (sum(a) / sum(b) - 1), 1),
+                    "cpu_s": {on.replace(" ", "_"): ca, off.replace(" ", "_"): cb},
+                    "cpu_cost_pct": round(100 * (sum(ca) / sum(cb) - 1), 1)}
         if not args.json:
-            for label, wall in runs:
-                print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s")
-            print(f"  {what} cost: {out[key]['cost_pct']:+.1f} % of the lockstep wall time")
+            for label, wall, cpu in runs:
+                print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s  CPU {cpu:7.2f} s")
+            print(f"  {what} cost: {out[key]['cost_pct']:+.1f} % of the lockstep wall time, "
+                  f"{out[key]['cpu_cost_pct']:+.1f} % of the run's CPU time")
     if args.json:
         print(json.dumps(out, indent=2))
     return 0

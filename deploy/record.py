@@ -42,12 +42,12 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 import foxglove.messages as fm
-from agent.shape import body_positions, shape_from_positions, size
+from agent.shape import body_positions, shape_from_positions
 from protocol.auth import split
-from protocol.codec import Decoded, Decoder
+from protocol.codec import Decoder
 from protocol.keys import Keys
-from protocol.messages import ForceCommand, GroundTruth, PeerObservation, Scan, Telemetry
-from protocol.scenario import Scenario, scenario_to_dict, segment_index
+from protocol.messages import GroundTruth, Scan
+from protocol.scenario import Scenario, formation_size, scenario_to_dict, segment_index
 
 RAW_ENCODING = "shoreline-msgpack"
 RAW_PREFIX = "/raw/"
@@ -124,18 +124,19 @@ def static_scene(vertices_lab_m: np.ndarray, n_robots: int, radius_m: float) -> 
     return fm.SceneUpdate(entities=[outline, *discs])
 
 
-def desired_formation_lab(P_lab: np.ndarray, s0, d0_m: float, obstacle) -> np.ndarray:
+def desired_formation_lab(P_lab: np.ndarray, s0, d0_m: float, closest) -> np.ndarray:
     """Where the plan wants the robots (N, 2), lab frame: the shape ρ(s⁰) rotated onto the robots' actual
     configuration (the rotation minimising Σ|R ρ_i − (r_i − r_c)|², 2-D Kabsch; the plan fixes no
-    orientation) with its COM at d⁰ along the outward normal of the boundary point closest to the COM."""
+    orientation) with its COM at d⁰ along the outward normal of the boundary point closest to the COM.
+    ``closest``: that (point, outward normal), or the obstacle to find it on."""
     P = np.asarray(P_lab, dtype=float)
     com = P.mean(axis=0)
     rho, _ = body_positions(np.asarray(s0, dtype=float))
     q = P - com
     theta = math.atan2(float(np.sum(rho[:, 0] * q[:, 1] - rho[:, 1] * q[:, 0])), float(np.sum(rho * q)))
     c, s = math.cos(theta), math.sin(theta)
-    point, _, normal, _ = obstacle.closest_point(com)
-    return point + d0_m * normal + rho @ np.array([[c, s], [-s, c]])
+    point, normal = (closest[0], closest[1]) if isinstance(closest, tuple) else closest.closest_point(com)[::2]
+    return np.asarray(point) + d0_m * np.asarray(normal) + rho @ np.array([[c, s], [-s, c]])
 
 
 def formation_scene(t_us: int, desired_lab_m: np.ndarray, lifetime_us: int) -> fm.SceneUpdate:
@@ -240,7 +241,10 @@ class _McapFile:
 
     def json(self, topic: str, schema_name: str, obj: dict, t_us: int) -> None:
         cid = self.channel(topic, "json", (schema_name, "jsonschema", JSON_SCHEMAS[schema_name]))
-        self._add(topic, cid, t_us, json.dumps(json_safe(obj), separators=(",", ":")).encode())
+        text = json.dumps(obj, separators=(",", ":"))
+        if "NaN" in text or "Infinity" in text:      # rare (a robot not seen): strict JSON has no NaN
+            text = json.dumps(json_safe(obj), separators=(",", ":"))
+        self._add(topic, cid, t_us, text.encode())
 
     def raw(self, key: str, data: bytes, t_us: int, rx_ns: int, seq: int) -> None:
         topic = RAW_PREFIX + key
@@ -292,6 +296,7 @@ class Recorder:
             self._file.foxglove("/scene", static_scene(self._obstacle.vertices_m, scenario.n_robots,
                                                        scenario.robots.radius_m), 0)
             self.attach("scenario.json", json.dumps(scenario_to_dict(scenario), indent=2).encode())
+        self.writer_cpu_s = 0.0
         self._thread = threading.Thread(target=self._writer, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -331,61 +336,70 @@ class Recorder:
 
     # -- writer thread ----------------------------------------------------------------------------
     def _writer(self) -> None:
-        while True:
-            while self._q:
-                self._write_one(*self._q.popleft())
-            if self._stop.is_set():
-                return
-            self._stop.wait(WRITER_POLL_S)
+        try:
+            while True:
+                while self._q:
+                    self._write_one(*self._q.popleft())
+                if self._stop.is_set():
+                    return
+                self._stop.wait(WRITER_POLL_S)
+        finally:
+            self.writer_cpu_s = time.thread_time()   # this thread's CPU: decoding, converting, compressing
 
     def _write_one(self, rx_ns: int, key: str, data: bytes) -> None:
         self.counters["heard"] += 1
         env = split(data)
         tagged = env is not None
-        d = self._decoder.decode(env if tagged else data)
-        if d is not None and getattr(d.msg, "tick", -1) >= 0:
-            t_us = d.msg.t_us
-            if d.type in ("clock", "speed"):
+        e = self._decoder.envelope(env if tagged else data)   # envelope only: JSON channels take the plain body
+        body = e[4] if e is not None else {}
+        tick, t_us = body.get("tick", -1), body.get("t_us")
+        if e is not None and type(tick) is int and tick >= 0 and type(t_us) is int:
+            if e[0] in ("clock", "speed"):
                 self._t_us = max(self._t_us, t_us)
         else:
             t_us = self._t_us    # run control, hellos, junk: at the recorder's current simulated time
         self._file.raw(key, data, t_us, rx_ns, self._seq)
         self._seq += 1
         self.counters["raw"] += 1
-        if d is None:
+        if e is None:
             self.counters["undecoded"] += 1
             return
-        if self.verify is not None and (not tagged or self.verify(data, d.src) is not None):
+        typ, version, src, _, _, cls = e
+        if self.verify is not None and (not tagged or self.verify(data, src) is not None):
             self.counters["unverified"] += 1
             return
         with self._heard_cond:
-            if d.src not in self.heard_src:
-                self.heard_src.add(d.src)
+            if src not in self.heard_src:
+                self.heard_src.add(src)
                 self._heard_cond.notify_all()
         try:
-            self._derive(d)
+            self._derive(typ, body, lambda: cls.from_body(body, version))
         except Exception:  # noqa: BLE001 - a bad message must not stop the recording
             self.counters["convert_errors"] += 1
 
-    def _derive(self, d: Decoded) -> None:
-        m, f = d.msg, self._file
-        if d.type == "scan":
+    def _derive(self, typ: str, body: dict, message: Callable) -> None:
+        """Derived channels of one verified message: its ``body`` as sent for the JSON channels, the parsed
+        ``message()`` where arrays are needed (scan, truth)."""
+        f = self._file
+        if typ == "scan":
+            m = message()
             f.foxglove(f"/robot_{m.robot_id}/scan", laser_scan(m), m.t_us)
-        elif d.type == "ground_truth":
-            self._truth(m)
-        elif d.type == "force_command":
-            f.json(f"/robot_{m.robot_id}/cmd", "shoreline.ForceCommand", m.to_body(), m.t_us)
-            self._mode(m.robot_id, m.tick, m.t_us, m.mode)
-        elif d.type == "peer_observation" and m.tick >= 0:
-            f.json(f"/robot_{m.robot_id}/peer", "shoreline.PeerObservation", m.to_body(), m.t_us)
-        elif d.type == "telemetry":
-            body = m.to_body()
-            s = m.estimates.get("s")
-            if isinstance(s, list) and s:
-                body["estimates"] = dict(m.estimates, Z_m=size(np.asarray(s, dtype=float)))
-            f.json(f"/robot_{m.robot_id}/telemetry", "shoreline.Telemetry", body, m.t_us)
-            if m.tick >= 0:
-                self._mode(m.robot_id, m.tick, m.t_us, m.mode)
+        elif typ == "ground_truth":
+            self._truth(message())
+        elif typ == "force_command":
+            k = int(body["robot_id"])
+            f.json(f"/robot_{k}/cmd", "shoreline.ForceCommand", body, body["t_us"])
+            self._mode(k, body["tick"], body["t_us"], body["mode"])
+        elif typ == "peer_observation" and body["tick"] >= 0:
+            f.json(f"/robot_{int(body['robot_id'])}/peer", "shoreline.PeerObservation", body, body["t_us"])
+        elif typ == "telemetry":
+            k = int(body["robot_id"])
+            s = body["estimates"].get("s")
+            if isinstance(s, list) and len(s) >= 3:
+                body = dict(body, estimates=dict(body["estimates"], Z_m=formation_size(s)))
+            f.json(f"/robot_{k}/telemetry", "shoreline.Telemetry", body, body["t_us"])
+            if body["tick"] >= 0:
+                self._mode(k, body["tick"], body["t_us"], body["mode"])
 
     def _mode(self, k: int, tick: int, t_us: int, mode: str) -> None:
         prev = self._modes.get(k)
@@ -401,14 +415,15 @@ class Recorder:
         P = m.positions_lab_m
         if P.shape[0] >= 3:
             s = shape_from_positions(P)
-            body.update(s=s.tolist(), Z_m=size(s))
-        if self._obstacle is not None:
-            body["d_c_m"] = float(self._obstacle.distances(P.mean(axis=0))[0])
-            if m.tick % FORMATION_EVERY_TICKS == 0:
-                seg = self.sc.plan[segment_index([g.t_start_s for g in self.sc.plan], m.t_us * 1e-6)]
-                tick_us = 1e6 / self.sc.physics.tick_hz
-                f.foxglove("/scene", formation_scene(m.t_us, desired_formation_lab(P, seg.s, seg.dc_m, self._obstacle),
-                                                     int(2 * FORMATION_EVERY_TICKS * tick_us)), m.t_us)
+            body.update(s=s.tolist(), Z_m=formation_size(s))
+        if self._obstacle is not None and m.tick % FORMATION_EVERY_TICKS == 0:
+            # the exact closest point costs ~0.5 ms: true d_c and the desired formation at 10 Hz only
+            point, d_c, normal, _ = self._obstacle.closest_point(P.mean(axis=0))
+            body["d_c_m"] = d_c
+            seg = self.sc.plan[segment_index([g.t_start_s for g in self.sc.plan], m.t_us * 1e-6)]
+            tick_us = 1e6 / self.sc.physics.tick_hz
+            f.foxglove("/scene", formation_scene(m.t_us, desired_formation_lab(P, seg.s, seg.dc_m, (point, normal)),
+                                                 int(2 * FORMATION_EVERY_TICKS * tick_us)), m.t_us)
         f.json("/truth", "shoreline.Truth", body, m.t_us)
 
     # -- end (main flow) --------------------------------------------------------------------------
@@ -439,7 +454,7 @@ class Recorder:
         n_msgs = sum(f.counts.values())
         size_b = f.close()
         return {"path": str(f.path), "bytes": size_b, "messages": n_msgs, "channels": len(f._channels),
-                "counters": dict(self.counters)}
+                "writer_cpu_s": round(self.writer_cpu_s, 3), "counters": dict(self.counters)}
 
 
 # --------------------------------------------------------------------------------------------

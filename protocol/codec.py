@@ -83,6 +83,21 @@ class Decoder:
 
     def decode(self, data: bytes | bytearray | memoryview | Any) -> Decoded | None:
         """Decode envelope bytes (also accepts a ``zenoh.ZBytes`` payload). Never raises."""
+        env = self.envelope(data)
+        if env is None:
+            return None
+        t, v, src, seq, body, cls = env
+        try:
+            msg = cls.from_body(body, v)
+        except Exception as exc:  # noqa: BLE001 - ValueError expected; anything else is malformed too
+            self._fail("malformed", f"body: {exc}" if isinstance(exc, ValueError) else f"body of {t!r}: {type(exc).__name__}: {exc}")
+            return None
+        self.counters["decoded"] += 1
+        return Decoded(t, v, src, seq, msg)
+
+    def envelope(self, data: bytes | bytearray | memoryview | Any):
+        """The envelope checked but its body not parsed: ``(type, version, src, seq, body map, class)`` or
+        None (counted as for ``decode``). For readers that need the plain body (the recorder's JSON)."""
         try:
             if not isinstance(data, (bytes, bytearray, memoryview)):
                 data = bytes(data)  # zenoh.ZBytes and other buffer-likes
@@ -123,10 +138,4 @@ class Decoder:
         if v > cls.VERSION:
             self._fail("newer_version", f"envelope.v: {t!r} version {v} is newer than supported {cls.VERSION} (src {src!r})")
             return None
-        try:
-            msg = cls.from_body(body, v)
-        except Exception as exc:  # noqa: BLE001 - ValueError expected; anything else is malformed too
-            self._fail("malformed", f"body: {exc}" if isinstance(exc, ValueError) else f"body of {t!r}: {type(exc).__name__}: {exc}")
-            return None
-        self.counters["decoded"] += 1
-        return Decoded(t, v, src, seq, msg)
+        return t, v, src, seq, body, cls
