@@ -263,3 +263,14 @@ def test_desired_formation_has_the_plan_shape_at_the_plan_distance():
     D = desired_formation_lab(P, s0, 2.3, ob)
     assert np.allclose(shape_from_positions(D), s0, atol=1e-12)
     assert ob.distances(D.mean(axis=0))[0] == pytest.approx(2.3, abs=1e-9)
+
+
+def test_replay_of_a_real_time_recording_reports_agreement_labelled_as_not_bit_identical(tmp_path):
+    out = tmp_path / "rt"
+    res = shoreline("run", str(SHORT), *DURATION, "--clock", "realtime", "--out", str(out), "--no-progress",
+                    "--run-id", f"rt-{time.time_ns() % 10**9}", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}")
+    assert (out / "run.mcap").is_file(), res.stdout + res.stderr
+    rep = shoreline("replay", str(out / "run.mcap"), "--agent", "0")
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    line = rep.stdout.strip()
+    assert "real-time recording: agreement only, not expected bit-identical" in line and "ticks compared" in line, line
