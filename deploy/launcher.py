@@ -122,10 +122,6 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     agents: list[subprocess.Popen] = []
     bus = Bus(make_config(listen=["tcp/127.0.0.1:0"], connect=[hub]), "launcher", keyring)
     recorder = None
-    if record:
-        from deploy.record import Recorder
-        recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None, clock=mode)
-        recorder.listen(bus)
     telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
     tel_lock = threading.Lock()
     last_tel: dict[int, dict] = {}
@@ -144,6 +140,10 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 last_tel[m.robot_id] = rec
 
     try:
+        if record:
+            from deploy.record import Recorder
+            recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None, clock=mode)
+            recorder.listen(bus)
         live = bus.liveliness(keys.alive_all)
         bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
         bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())

@@ -18,8 +18,8 @@ Channels (log time = the message's simulated time ``t_us``, the same base for ev
   locked to ``robot_K``), and the desired formation (every ``FORMATION_EVERY_TICKS``): the plan's shape
   ρ(s⁰), best-rotated onto the robots (2-D Kabsch), at d⁰ from the boundary point closest to the COM;
 * JSON channels: ``/robot_K/cmd``, ``/robot_K/peer``, ``/robot_K/telemetry`` (estimates with Z(s) added
-  as ``Z_m``), ``/supervisor`` (mode changes), ``/truth`` (lab state, true d_c and Z: what
-  ``shoreline plot`` reads back);
+  as ``Z_m``), ``/supervisor`` (mode changes), ``/truth`` (lab state and true Z every tick: what
+  ``shoreline plot`` reads back; true d_c every ``FORMATION_EVERY_TICKS``);
 * ``/events``: ``foxglove.Log``, one per ``events.jsonl`` record;
 * ``/raw/<key>``: every sample as received (tag + msgpack envelope), ``message_encoding``
   ``shoreline-msgpack``, the key in the channel's metadata; the MCAP ``sequence`` is the arrival index
@@ -235,8 +235,10 @@ class _McapFile:
         return cid
 
     def foxglove(self, topic: str, msg, t_us: int) -> None:
-        sch = type(msg).get_schema()
-        cid = self.channel(topic, "protobuf", (sch.name, sch.encoding, bytes(sch.data)))
+        cid = self._channels.get(topic)
+        if cid is None:
+            sch = type(msg).get_schema()
+            cid = self.channel(topic, "protobuf", (sch.name, sch.encoding, bytes(sch.data)))
         self._add(topic, cid, t_us, msg.encode())
 
     def json(self, topic: str, schema_name: str, obj: dict, t_us: int) -> None:
