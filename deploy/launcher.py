@@ -29,6 +29,7 @@ from protocol.zenoh_config import free_tcp_port, make_config
 WORLD_UP_TIMEOUT_S = 30.0
 AGENTS_READY_TIMEOUT_S = 60.0
 SHUTDOWN_TIMEOUT_S = 10.0
+RECORDER_ROUTE_TIMEOUT_S = 10.0
 
 
 @dataclass
@@ -37,6 +38,7 @@ class RunResult:
     exit_code: int
     wall_s: float
     summary: dict | None
+    recording: dict | None = None     # run.mcap: path, bytes, messages, channels (None with record=False)
 
 
 class _Progress:
@@ -168,12 +170,13 @@ class _FaultRunner:
 
 
 def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
-           world_listen: str | None = None, auth: bool = True, connect: tuple[str, ...] = (),
+           world_listen: str | None = None, auth: bool = True, record: bool = True, connect: tuple[str, ...] = (),
            zenoh_config: Path | None = None) -> RunResult:
     """Run the scenario with one world and N agent processes; returns when all have ended.
 
     ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
-    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message.
+    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message;
+    ``record`` (default) writes ``run_dir/run.mcap`` (``deploy.record``) from this process's session.
     ``connect``: endpoints every process of the run (world, agents, launcher) also connects to, e.g. a
     recorder's or a viewer's listener, or this host's router. ``zenoh_config``: a JSON5 file used as
     every process's base config instead of the embedded default; the world still listens on
@@ -197,6 +200,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
     agents: list[subprocess.Popen] = []
     bus = None
+    recorder = None
     telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
     tel_lock = threading.Lock()
     last_tel: dict[int, dict] = {}
@@ -220,6 +224,10 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
         bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
                               config_file=zenoh_config), "launcher", keyring)
+        if record:
+            from deploy.record import Recorder
+            recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None, clock=mode)
+            recorder.listen(bus)
         live = bus.liveliness(keys.alive_all)
         bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
         bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())
@@ -233,6 +241,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 params = run_dir / f"agent-{k}.params.json"
                 if not restart:
                     params.write_text(agent_params(sc, k, run_id, mode).to_json())
+                    if recorder is not None:
+                        recorder.attach(params.name, params.read_bytes())
                 log_name = f"agent-{k}.log" if not restart else f"agent-{k}.restart{restart}.log"
                 return _spawn(["agent", "--params", str(params), "--connect", hub, *key_args, *zenoh_args,
                                *(["--rejoin"] if restart else [])], run_dir / log_name)
@@ -246,6 +256,10 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 dead = [k for k, p in enumerate(agents) if p.poll() is not None]
                 raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
                                    f" (exited: {dead}; see {run_dir}/agent-*.log)")
+            if recorder is not None and not recorder.wait_heard([f"agent/{k}" for k in range(sc.n_robots)],
+                                                                RECORDER_ROUTE_TIMEOUT_S):
+                sys.stderr.write("shoreline run: the recorder has not heard every agent; run.mcap may miss "
+                                 "their first messages\n")
             control.put(RunControl("start", 0))
             while True:
                 try:
@@ -276,6 +290,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         _end([world], SHUTDOWN_TIMEOUT_S)
         control.put(RunControl("stop", 0))
         _end(everyone, SHUTDOWN_TIMEOUT_S)
+        if recorder is not None:
+            recorder.wait_quiet()   # every process has ended: let what is in flight arrive
     except KeyboardInterrupt:   # during the session's opening or the shutdown: the finally ends everyone
         interrupted = True
     finally:
@@ -286,11 +302,12 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         if bus is not None:
             bus.close()
         telemetry_log.close()
+        recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
     wall_s = time.monotonic() - wall0
     summary = None
     if (run_dir / "truth.csv").exists():
         from deploy.report import write_report
-        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel,
+        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
                                exit_codes={"world": world.returncode, **{f"agent{k}": p.returncode
                                                                           for k, p in enumerate(agents)}})
     if interrupted:
@@ -300,4 +317,4 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         code, reason = verdict(summary)
         if code:
             sys.stderr.write(f"shoreline run: {reason}\n")
-    return RunResult(run_dir, code, wall_s, summary)
+    return RunResult(run_dir, code, wall_s, summary, recording)
