@@ -38,7 +38,7 @@ def shoreline(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.Complete
 
 def run_scenario(tmp: Path, *args: str) -> dict:
     out = tmp / "run"
-    res = shoreline("run", *args, "--out", str(out), "--no-progress")
+    res = shoreline("run", *args, "--out", str(out), "--no-progress", "--no-mcap")   # (recording: test_recording)
     assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
     return json.loads((out / "summary.json").read_text())
 
@@ -94,7 +94,7 @@ def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_re
     link = ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")
     outs = [tmp_path / "a", tmp_path / "b"]
     for out in outs:
-        res = shoreline("run", *link, *NOISE_1CM, "--out", str(out), "--no-progress")
+        res = shoreline("run", *link, *NOISE_1CM, "--out", str(out), "--no-progress", "--no-mcap")
         assert res.returncode == 0, res.stderr
     assert (outs[0] / "truth.csv").read_bytes() == (outs[1] / "truth.csv").read_bytes()
     tel = [json.loads(x) for x in (outs[0] / "telemetry.jsonl").read_text().splitlines()]
@@ -128,7 +128,7 @@ def test_paper_demo_in_real_time(tmp_path):
     missed their actuation instant: above 10 % (a quiet 2-core machine: 0.2–1.3 %; two copies of this
     suite at once: ~50 %) the run says nothing about the firmware and the test skips, naming the figure."""
     out = tmp_path / "run"
-    res = shoreline("run", "--clock", "realtime", "--out", str(out), "--no-progress")
+    res = shoreline("run", "--clock", "realtime", "--out", str(out), "--no-progress", "--no-mcap")
     world = json.loads((out / "world.json").read_text())
     missed = world["stale_commands"] / max(1, 3 * 1500)
     if missed > REALTIME_OVERLOAD:
@@ -391,6 +391,9 @@ def test_frozen_agent_in_real_time_is_caught_by_the_command_watchdog(tmp_path):
         run.end()
     events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     zeroed = [e for e in events if e["event"] == "watchdog_zero"]
+    world = json.loads((tmp_path / "world.json").read_text())
+    if world["stale_commands"] > REALTIME_OVERLOAD * 3 * 300:   # the live robots' commands late: the host, not us
+        pytest.skip(f"host could not keep real time: {world['stale_commands']} stale commands")
     assert [e["robot"] for e in zeroed] == [2]
     assert zeroed[0]["t"] >= 1.0
 
