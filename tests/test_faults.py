@@ -156,8 +156,10 @@ def test_world_kill_in_real_time_agents_fail_safe_and_exit_and_the_record_is_kep
 
 
 def test_kill_is_detected_within_a_tick_in_lockstep_and_50ms_in_real_time(tmp_path):
-    s, ev, _ = run(tmp_path / "ls", SHORT, "--fault", "kill:2:3")
+    s, ev, out = run(tmp_path / "ls", SHORT, "--fault", "kill:2:3")
     assert lost_events(ev) == [("agent_lost", 2, 3.0)]      # the tick of the kill
+    _, _, again = run(tmp_path / "ls2", SHORT, "--fault", "kill:2:3")   # a fault hits the same tick every run
+    assert (again / "truth.csv").read_bytes() == (out / "truth.csv").read_bytes()
     s, ev, _ = run(tmp_path / "rt", SHORT, "--clock", "realtime", "--fault", "kill:2:3")
     kill = [e for e in ev if e.get("source") == "launcher" and e.get("action") == "kill"][0]
     lost = [e for e in ev if e.get("event") == "agent_lost"][0]
