@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-auth", action="store_true",
                    help="send messages without authentication tags (for measuring what authentication costs)")
     r.add_argument("--no-mcap", action="store_true", help="do not record run.mcap (see `shoreline record`)")
+    r.add_argument("--no-figures", action="store_true",
+                   help="do not draw fig3-5.png at the end (`shoreline plot RUN` draws them later)")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
@@ -263,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
                      world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
-                     zenoh_config=args.zenoh_config, record=not args.no_mcap)
+                     zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures)
         if res.summary is not None:
             print(format_report(res.summary))
         if res.recording is not None:

@@ -171,7 +171,7 @@ class _FaultRunner:
 
 def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
            world_listen: str | None = None, auth: bool = True, record: bool = True, connect: tuple[str, ...] = (),
-           zenoh_config: Path | None = None) -> RunResult:
+           zenoh_config: Path | None = None, figures: bool = True) -> RunResult:
     """Run the scenario with one world and N agent processes; returns when all have ended.
 
     ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
@@ -308,6 +308,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     if (run_dir / "truth.csv").exists():
         from deploy.report import write_report
         summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
+                               figures=figures,
                                exit_codes={"world": world.returncode, **{f"agent{k}": p.returncode
                                                                           for k, p in enumerate(agents)}})
     if interrupted:

@@ -29,7 +29,7 @@ REALTIME_OVERLOAD = 0.10     # real-time runs on a host missing more actuation i
 def run(tmp: Path, scenario: str, *args: str, expect: int = 0) -> tuple[dict, list[dict], Path]:
     out = tmp / "run"
     res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", str(SCEN / scenario), *args, "--out", str(out),
-                          "--no-progress", "--no-mcap"],     # (recording has its own tests)
+                          "--no-progress", "--no-mcap", "--no-figures"],   # (recording and figures: own tests)
                          cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
     if summary is not None and "--clock" in args and "realtime" in args:

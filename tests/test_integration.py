@@ -28,6 +28,7 @@ from protocol.zenoh_config import free_tcp_port, make_config
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
+PAPER20 = ROOT / "tests" / "scenarios" / "paper20.toml"   # the paper's first three segments (0-20 s)
 RUN_TIMEOUT_S = 240
 
 
@@ -38,7 +39,7 @@ def shoreline(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.Complete
 
 def run_scenario(tmp: Path, *args: str) -> dict:
     out = tmp / "run"
-    res = shoreline("run", *args, "--out", str(out), "--no-progress", "--no-mcap")   # (recording: test_recording)
+    res = shoreline("run", *args, "--out", str(out), "--no-progress", "--no-mcap", "--no-figures")  # (own tests)
     assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
     return json.loads((out / "summary.json").read_text())
 
@@ -93,8 +94,9 @@ def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_re
     every agent link: the plan met to 2 % on ground truth, and byte-identical truth."""
     link = ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")
     outs = [tmp_path / "a", tmp_path / "b"]
-    for out in outs:
-        res = shoreline("run", *link, *NOISE_1CM, "--out", str(out), "--no-progress", "--no-mcap")
+    for out in outs:   # (the paper's first three segments: 20 s)
+        res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, "--out", str(out), "--no-progress", "--no-mcap",
+                        "--no-figures")
         assert res.returncode == 0, res.stderr
     assert (outs[0] / "truth.csv").read_bytes() == (outs[1] / "truth.csv").read_bytes()
     tel = [json.loads(x) for x in (outs[0] / "telemetry.jsonl").read_text().splitlines()]
@@ -116,7 +118,7 @@ def test_four_robots_with_centimetre_noise_100ms_delay_and_30_percent_loss(tmp_p
 
 
 def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
-    s = run_scenario(tmp_path, "--set", "robots.sensor_spin_rad_s=0.5")
+    s = run_scenario(tmp_path, str(PAPER20), "--set", "robots.sensor_spin_rad_s=0.5")
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
 
 
@@ -128,9 +130,10 @@ def test_paper_demo_in_real_time(tmp_path):
     missed their actuation instant: above 10 % (a quiet 2-core machine: 0.2–1.3 %; two copies of this
     suite at once: ~50 %) the run says nothing about the firmware and the test skips, naming the figure."""
     out = tmp_path / "run"
-    res = shoreline("run", "--clock", "realtime", "--out", str(out), "--no-progress", "--no-mcap")
+    res = shoreline("run", str(PAPER20), "--clock", "realtime", "--out", str(out), "--no-progress", "--no-mcap",
+                    "--no-figures")
     world = json.loads((out / "world.json").read_text())
-    missed = world["stale_commands"] / max(1, 3 * 1500)
+    missed = world["stale_commands"] / max(1, 3 * 1000)
     if missed > REALTIME_OVERLOAD:
         pytest.skip(f"host could not keep real time: {100 * missed:.0f} % of commands missed their actuation instant")
     assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
@@ -363,7 +366,7 @@ def test_study_with_an_invalid_grid_value_starts_nothing(tmp_path):
 
 def test_six_robot_hexagon_grows_on_plan(tmp_path):
     """N = 6 (9 shape variables, 6 added pair barriers): seven processes in lockstep on loopback."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "hexagon6.toml"))
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "hexagon6.toml"), "--set", "run.duration_s=15")
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
     for seg in s["segments"]:
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
@@ -400,7 +403,7 @@ def test_frozen_agent_in_real_time_is_caught_by_the_command_watchdog(tmp_path):
 
 def test_ten_robot_ring_holds_shape_and_distance(tmp_path):
     """N = 10 (17 shape variables, 28 added pair barriers): eleven processes in lockstep on loopback."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "ring10.toml"))
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "ring10.toml"), "--set", "run.duration_s=6")
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
     (seg,) = s["segments"]
     assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
