@@ -145,7 +145,7 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     def one(i: int) -> dict:
         over, sc = scenarios[i]
         name = f"run{i:02d}"
-        res = launch(sc, out / name, progress=False, clock=clock)
+        res = launch(sc, out / name, progress=False, clock=clock, record=False)   # (no run.mcap per grid point)
         row = outcome(out / name, res.exit_code, over, name)
         (out / name / DONE_JSON).write_text(json.dumps(row))
         print(format_row(row), flush=True)

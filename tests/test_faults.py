@@ -33,19 +33,24 @@ def run(tmp: Path, scenario: str, *args: str, expect: int = 0) -> tuple[dict, li
                          cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
     if summary is not None and "--clock" in args and "realtime" in args:
-        _skip_if_overloaded(summary)
+        faulted = tuple(int(a.split(":")[1]) for a in args if a.count(":") >= 2 and a.split(":")[1].isdigit())
+        _skip_if_overloaded(summary, faulted)
     assert res.returncode == expect, f"exit {res.returncode}:\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     return summary, events, out
 
 
-def _skip_if_overloaded(summary: dict) -> None:
+def _skip_if_overloaded(summary: dict, faulted: tuple[int, ...] = ()) -> None:
     """A real-time run on a host that missed over REALTIME_OVERLOAD of the actuation instants measures
-    the host, not the firmware: skipped, with the figure."""
+    the host, not the firmware: skipped, with the figure. The robots a fault hit are not counted (a
+    paused agent's commands are late by design)."""
     w = summary["world"]
     ticks = max(1, round(summary["sim_s"] * 50))
-    if w.get("stale_commands", 0) > REALTIME_OVERLOAD * ticks * len(summary["exit_codes"]):
-        pytest.skip(f"host overloaded: {w['stale_commands']} stale commands (> {REALTIME_OVERLOAD:.0%})")
+    by = w.get("stale_by_robot", {})
+    stale = sum(n for r, n in by.items() if int(r) not in faulted)
+    robots = len([k for k in summary["exit_codes"] if k.startswith("agent")]) - len(faulted)
+    if stale > REALTIME_OVERLOAD * ticks * max(1, robots):
+        pytest.skip(f"host overloaded: {stale} stale commands of the robots no fault hit (> {REALTIME_OVERLOAD:.0%})")
 
 
 def assert_no_contact(summary: dict, radius_m: float = 0.1) -> None:
@@ -135,6 +140,8 @@ def test_pause_in_real_time_is_ridden_out(tmp_path):
     it comes back and the full formation meets the plan by the end."""
     s, ev, _ = run(tmp_path, PAPER20, "--clock", "realtime", "--fault", "pause:1:10:1")
     assert any(e.get("action") == "pause" for e in ev) and any(e.get("action") == "resume" for e in ev)
+    zeroed = [e for e in ev if e["event"] == "watchdog_zero"]   # the driver took the silent robot over
+    assert [e["robot"] for e in zeroed] == [1] and 10.0 < zeroed[0]["t"] < 10.5, zeroed
     assert_no_contact(s)
     assert_segment_met(s["segments"][-1])
 

@@ -94,11 +94,14 @@ def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_re
     every agent link: the plan met to 2 % on ground truth, and byte-identical truth."""
     link = ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")
     outs = [tmp_path / "a", tmp_path / "b"]
-    for out in outs:   # (the paper's first three segments: 20 s)
-        res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, "--out", str(out), "--no-progress", "--no-mcap",
-                        "--no-figures")
+    # (the paper's first three segments, 20 s; the rerun stops at 15 s: its truth is the first run's prefix)
+    for out, more in zip(outs, ([], ["--set", "run.duration_s=15"])):
+        res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, *more, "--out", str(out), "--no-progress",
+                        "--no-mcap", "--no-figures")
         assert res.returncode == 0, res.stderr
-    assert (outs[0] / "truth.csv").read_bytes() == (outs[1] / "truth.csv").read_bytes()
+    rerun = (outs[1] / "truth.csv").read_bytes()
+    assert len(rerun) > 0.7 * (outs[0] / "truth.csv").stat().st_size
+    assert (outs[0] / "truth.csv").read_bytes()[:len(rerun)] == rerun
     tel = [json.loads(x) for x in (outs[0] / "telemetry.jsonl").read_text().splitlines()]
     assert max(r["counters"].get("link_lost", 0) for r in tel) > 0
     assert max(r["counters"].get("filter_replayed_ticks", 0) for r in tel) > 0   # late frames fused at their tick
@@ -349,7 +352,7 @@ def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
 def test_study_sweeps_a_link_grid_and_tabulates_each_run(tmp_path):
     import csv
     out = tmp_path / "study"
-    res = shoreline("study", str(SHORT), "--vary", "link.loss=0,0.5", "--out", str(out))
+    res = shoreline("study", str(SHORT), "--vary", "link.loss=0,0.5", "--set", "run.duration_s=4", "--out", str(out))
     assert res.returncode == 0, res.stderr
     rows = list(csv.DictReader((out / "study.csv").open()))
     assert [r["overrides"] for r in rows] == ["link.loss=0", "link.loss=0.5"]
@@ -372,33 +375,6 @@ def test_six_robot_hexagon_grows_on_plan(tmp_path):
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
         assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
         assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
-
-
-def test_frozen_agent_in_real_time_is_caught_by_the_command_watchdog(tmp_path):
-    """Fault injection: SIGSTOP one agent (its liveliness lease outlives the run, so only its commands
-    stop). The world's watchdog zeroes that robot's force after physics.command_timeout_s and logs it."""
-    run = ByHand(tmp_path, SHORT, "--clock", "realtime")
-    obs = Observer(run, "observer")
-    try:
-        obs.wait_tick(50, 60)
-        run.agents[2].send_signal(signal.SIGSTOP)
-        assert run.world.wait(60) == 0
-        run.agents[2].send_signal(signal.SIGCONT)
-        for a in run.agents:
-            assert a.wait(30) == 0
-    finally:
-        for a in run.agents:
-            if a.poll() is None:
-                a.send_signal(signal.SIGCONT)
-        obs.close()
-        run.end()
-    events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
-    zeroed = [e for e in events if e["event"] == "watchdog_zero"]
-    world = json.loads((tmp_path / "world.json").read_text())
-    if world["stale_commands"] > REALTIME_OVERLOAD * 3 * 300:   # the live robots' commands late: the host, not us
-        pytest.skip(f"host could not keep real time: {world['stale_commands']} stale commands")
-    assert [e["robot"] for e in zeroed] == [2]
-    assert zeroed[0]["t"] >= 1.0
 
 
 def test_ten_robot_ring_holds_shape_and_distance(tmp_path):

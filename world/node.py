@@ -119,6 +119,7 @@ class WorldNode:
         self._fault_pub = bus.publisher(self.keys.fault)
         self._last_scan: dict[int, tuple] = {}      # robot -> (tick, ranges, labels, amin, inc) last published
         self.fault_log: list[dict] = []               # what each fault did, for world.json
+        self.stale_by_robot: dict[int, int] = {}      # real time: commands that missed their instant, per robot
 
     # zenoh callbacks: store only
     def _on_cmd(self, d: Decoded) -> None:
@@ -338,6 +339,7 @@ class WorldNode:
             self._zeroed.discard(r)
             if watchdog and c.tick < k:
                 self.counters["stale_commands"] += 1   # missed this tick's actuation instant
+                self.stale_by_robot[r] = self.stale_by_robot.get(r, 0) + 1
             key = (c.tick, c.t_us, c.force_body_n, c.mode)
             if self._applied.get(r) != key:
                 if c.mode == "brake":                          # the agent asks its driver to brake
@@ -423,6 +425,8 @@ class WorldNode:
                 "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
         if self.fault_log:
             info["faults"] = self.fault_log
+        if self.stale_by_robot:
+            info["stale_by_robot"] = {str(r): n for r, n in sorted(self.stale_by_robot.items())}
         if self._latency_us:
             lat = np.asarray(self._latency_us) / 1000.0
             info["command_latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
