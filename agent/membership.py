@@ -57,7 +57,7 @@ def label_lookup(n_robots: int, members: tuple[int, ...]) -> np.ndarray:
     return lut
 
 
-def outsiders_seen(centres_body: dict, n_local: int) -> list[tuple[int, np.ndarray]]:
+def outsiders_seen(centres_body: dict) -> list[tuple[int, np.ndarray]]:
     """(run id, body-frame centre) of every non-member robot in a perception's centres."""
     return [(j - OUTSIDER_LABEL, p) for j, p in centres_body.items() if j >= OUTSIDER_LABEL]
 

@@ -422,7 +422,7 @@ class Firmware:
             self.force_body = (0.0, 0.0)
             return
         obs = self.core.obs
-        avoid = [c for _, c in outsiders_seen(obs.centres_body, len(self.members))] if obs is not None else []
+        avoid = [c for _, c in outsiders_seen(obs.centres_body)] if obs is not None else []
         res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE, avoid_body=avoid)
         self.force_body = res.force_body_n
         est = self.est

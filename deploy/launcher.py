@@ -284,18 +284,17 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         if faults is not None:
             faults.poll()
             faults.resume_all()
-        agents = [p for k, p in sorted((k, p) for k, p in procs.items() if k != "world")] or agents
-        everyone = agents + [p for k, p in procs.items() if k != "world" and p not in agents]
+        agents = [p for k, p in sorted((k, p) for k, p in procs.items() if k != "world")] or agents  # (restarts)
         control.put(RunControl("stop", 0))
         _end([world], SHUTDOWN_TIMEOUT_S)
         control.put(RunControl("stop", 0))
-        _end(everyone, SHUTDOWN_TIMEOUT_S)
+        _end(agents, SHUTDOWN_TIMEOUT_S)
         if recorder is not None:
             recorder.wait_quiet()   # every process has ended: let what is in flight arrive
     except KeyboardInterrupt:   # during the session's opening or the shutdown: the finally ends everyone
         interrupted = True
     finally:
-        for p in [world, *agents, *[p for k, p in procs.items() if k != "world"]]:
+        for p in [world, *agents]:
             if p.poll() is None:
                 p.kill()
                 p.wait()

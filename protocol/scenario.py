@@ -226,8 +226,9 @@ FAULT_KINDS = ("kill", "pause", "restart", "scan_dropout", "scan_freeze", "speed
 """Scheduled fault kinds (``[[fault]]``, DESIGN.md "Faults")."""
 _FAULT_NEEDS_ROBOT = ("kill", "pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
                       "burst_loss")
-_FAULT_LASTS = ("pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
-                "link_partition", "burst_loss")
+LASTING_FAULTS = ("pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
+                  "link_partition", "burst_loss")
+"""Fault kinds that last ``duration_s``."""
 PROCESS_FAULTS = ("kill", "pause", "restart", "world_kill")
 """Faults the launcher carries out on the processes (at the world's request, at sim time)."""
 SENSOR_FAULTS = ("scan_dropout", "scan_freeze", "speed_dropout", "speed_bias")
@@ -255,7 +256,7 @@ class Fault:
     def ticks(self, tick_hz: float) -> tuple[int, int]:
         """[first, end) world ticks the fault is in force (end = first + 1 for the instant kinds)."""
         k0 = int(round(self.t_s * tick_hz))
-        return k0, (k0 + max(1, int(round(self.duration_s * tick_hz))) if self.kind in _FAULT_LASTS else k0 + 1)
+        return k0, (k0 + max(1, int(round(self.duration_s * tick_hz))) if self.kind in LASTING_FAULTS else k0 + 1)
 
 
 def parse_fault_flag(text: str) -> dict:
@@ -718,7 +719,7 @@ def _parse_faults(raw: Any, n: int, end_s: float) -> tuple[Fault, ...]:
         elif t.has("robot"):
             raise ScenarioError(f"fault[{i}].robot: not used by kind {kind!r}")
         duration = 0.0
-        if kind in _FAULT_LASTS:
+        if kind in LASTING_FAULTS:
             duration = t.float("duration_s", gt=0.0)
         elif t.has("duration_s"):
             raise ScenarioError(f"fault[{i}].duration_s: not used by kind {kind!r} (it does not last)")
@@ -802,7 +803,7 @@ def _fault_dict(f: Fault) -> dict[str, Any]:
     d: dict[str, Any] = {"t_s": f.t_s, "kind": f.kind}
     if f.robot >= 0:
         d["robot"] = f.robot
-    if f.kind in _FAULT_LASTS:
+    if f.kind in LASTING_FAULTS:
         d["duration_s"] = f.duration_s
     if f.kind == "speed_bias":
         d["value"] = f.value

@@ -29,7 +29,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, ForceCommand, GroundTruth, RunControl,
                                Scan, Speed)
-from protocol.scenario import PROCESS_FAULTS, SENSOR_FAULTS, Scenario
+from protocol.scenario import LASTING_FAULTS, SENSOR_FAULTS, Scenario
 from world.geometry import Obstacle
 from world.sim import WorldSim
 
@@ -237,7 +237,7 @@ class WorldNode:
                     if lockstep:   # the launcher kills this process: wait for it (a deadline, then go on)
                         self.stop.wait(FAULT_EFFECT_DEADLINE_S)
                 self.fault_log.append(rec)
-            if k == k1 and f.kind in ("restart",) + SENSOR_FAULTS + ("pause", "link_partition", "burst_loss"):
+            if k == k1 and f.kind in LASTING_FAULTS:
                 self.event(self.sim.t_s, "fault_end", kind=f.kind, robot=f.robot, tick=k)
                 if f.kind == "restart":
                     req = self._request("start", f.robot, k)
