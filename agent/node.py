@@ -250,7 +250,7 @@ class Firmware:
         self.live = bus.liveliness(self.keys.alive_all)
         n = p.n_robots
         bus.subscribe(self.keys.peer_all, PeerObservation, self._on_peer,
-                      lambda src, m: 0 <= m.robot_id < n and src == f"agent/{m.robot_id}")
+                      lambda src, m: 0 <= m.robot_id < n and src == f"agent/{m.robot_id}", remote_only=True)
         bus.subscribe(self.keys.control, RunControl, self._on_control, Senders.only("launcher"))
 
     # -- the formation's members -----------------------------------------------------------------

@@ -28,6 +28,8 @@ E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
 
 from protocol.messages import LABEL_BOUNDARY, LABEL_NONE as LABEL_NO_RETURN  # noqa: E402  (one definition)
 
+from agent import kernels  # noqa: E402  (the compiled inner loops)
+
 # Fit-window defaults (see closest_boundary_point).
 HALF_WINDOW_RAYS = 6.0   # half-width of the fit window, in ray spacings (range × increment) at the minimum
 MIN_HALF_WINDOW_RAYS = 3.5  # ... but never below this many ray spacings (keeps ≥ 7 points: a cubic)
@@ -189,15 +191,11 @@ def locate_robots(
     straddling the 0/2π seam (rays 0… and …M−1) needs no special case. A robot hit by a single ray
     is put at range + radius along that ray (exact only if the ray passes through its centre).
     """
-    r = np.asarray(ranges_m, dtype=float)
-    lab = np.asarray(labels)
+    r = np.ascontiguousarray(ranges_m, dtype=float)
+    lab = np.ascontiguousarray(labels, dtype=np.int64)
     bearings = _bearings(r.size, angle_min_rad, angle_increment_rad)
-    out: dict[int, NDArray[np.float64]] = {}
-    seen = (lab >= 0) & np.isfinite(r)
-    for k in np.unique(lab[seen]):
-        sel = seen & (lab == k)
-        u = np.column_stack((np.cos(bearings[sel]), np.sin(bearings[sel])))
-        out[int(k)] = _fit_one_robot(r[sel], u, radius_m)
+    ks, centres = kernels.locate_all(r, lab, bearings, float(radius_m), CENTRE_STEP_TOL_M, CENTRE_REJECT_TOL_M)
+    out: dict[int, NDArray[np.float64]] = {int(k): centres[i] for i, k in enumerate(ks)}
     return out
 
 
@@ -364,7 +362,7 @@ def _fit_local(
     q = np.array([(query - origin) @ ex, (query - origin) @ ey])
     lo = float(x.min()) - extent
     hi = float(x.max()) + extent
-    xs = _closest_on_poly(coef, scale, q, lo, hi)
+    xs = kernels.closest_on_poly(np.ascontiguousarray(coef, dtype=float), scale, float(q[0]), float(q[1]), lo, hi)
     c0 = [float(c) for c in coef]
     c1 = [k * c0[k] for k in range(1, len(c0))]
     c2 = [k * c1[k] for k in range(1, len(c1))]
@@ -452,8 +450,8 @@ def closest_boundary_point(
             half = max(half, (1.5 * spacing[m0] * range_noise_m**2 / NOISE_SLOPE_STD**2) ** (1.0 / 3.0))
     max_degree = 2 if range_noise_m > 0.0 else 3
 
-    run, arc, blocked_lo, blocked_hi = _contiguous_run(is_b, pts, m0, 2.0 * half + 4.0 * spacing[m0],
-                                                       jump_m, wraps)
+    run, arc, blocked_lo, blocked_hi = kernels.contiguous_run(is_b, pts, m0, 2.0 * half + 4.0 * spacing[m0],
+                                                              jump_m, wraps)
     if run.size < min_points:
         return None
     run_pts = pts[run]

@@ -89,7 +89,7 @@ class ReplayBus(Bus):
             self.sent.setdefault(key, []).append(msg)
             self.sent_cond.notify_all()
 
-    def subscribe(self, key, expect, handler, allow=None):
+    def subscribe(self, key, expect, handler, allow=None, remote_only=False):
         receive = self.receiver(key, expect, handler, allow)
         self._subs.append((zenoh.KeyExpr(key), receive))
         return receive

@@ -107,15 +107,18 @@ class Bus:
         return pub
 
     def subscribe(self, key: str, expect: type[Message] | None, handler: Callable[[Decoded], None],
-                  allow: Allow | None = None):
+                  allow: Allow | None = None, remote_only: bool = False):
         """``allow(src, msg)``: may this sender publish this message here (checked with or without keys;
-        only authenticated senders are known to be who they say)."""
+        only authenticated senders are known to be who they say). ``remote_only``: this session's own
+        publications are not delivered here (Zenoh delivers them by default, synchronously inside the
+        ``put``: a cost on the publisher's critical path for a message it already has)."""
         receive = self.receiver(key, expect, handler, allow)
 
         def on_sample(sample: zenoh.Sample) -> None:
             receive(str(sample.key_expr), sample.payload.to_bytes())
 
-        sub = self.session.declare_subscriber(key, on_sample)
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        sub = self.session.declare_subscriber(key, on_sample, allowed_origin=origin)
         self._decl.append(sub)
         return sub
 

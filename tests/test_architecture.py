@@ -55,7 +55,7 @@ class _RecordingBus:
         self.liveliness_keys: list[str] = []
         self.src = "agent/test"
 
-    def subscribe(self, key, expect, handler, allow=None):
+    def subscribe(self, key, expect, handler, allow=None, remote_only=False):
         self.subscribed.append(key)
 
     def liveliness(self, key):

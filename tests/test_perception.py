@@ -383,3 +383,49 @@ def test_locate_robots_with_range_noise_is_least_squares_accurate():
           f"{np.sqrt(np.mean(np.square(naive))) * 1e3:.2f} mm)")
     assert rms < sigma
     assert errs.max() < 4 * sigma
+
+
+# -- the compiled kernels (agent/kernels.py) against the numpy reference they replaced ----------------
+
+def test_compiled_disc_fit_matches_the_numpy_reference():
+    from agent import kernels, perception as P
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        rho = 0.1
+        c = rng.uniform(0.3, 6.0) * np.array([np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a)])
+        half = np.arcsin(rho / np.hypot(*c))
+        b = np.arctan2(c[1], c[0]) + np.linspace(-0.9 * half, 0.9 * half, int(rng.integers(1, 12)))
+        u = np.column_stack((np.cos(b), np.sin(b)))
+        along, perp = u @ c, u[:, 0] * c[1] - u[:, 1] * c[0]
+        r = along - np.sqrt(rho**2 - perp**2) + rng.normal(0.0, 0.002 * (trial % 2), b.size)
+        ref = P._fit_one_robot(r, u, rho)
+        got = kernels.fit_disc(r, u[:, 0].copy(), u[:, 1].copy(), rho, P.CENTRE_STEP_TOL_M, P.CENTRE_REJECT_TOL_M)
+        # the same steps; with noise the stop test compares costs equal to round-off, so the two may stop
+        # a step apart at the optimum: within CENTRE_REJECT_TOL_M
+        assert np.allclose(got, ref, atol=P.CENTRE_REJECT_TOL_M, rtol=0), (trial, got, ref)
+
+
+def test_compiled_boundary_run_and_poly_solve_match_the_numpy_reference():
+    from agent import kernels, perception as P
+    rng = np.random.default_rng(4)
+    m = 90
+    for trial in range(40):
+        b = np.arange(m) * 2 * np.pi / m
+        r = 3.0 + 0.3 * np.sin(3 * b + trial)
+        pts = np.column_stack((r * np.cos(b), r * np.sin(b)))
+        is_b = rng.random(m) > 0.15
+        jump = np.where(is_b, P.JUMP_FACTOR * r * 2 * np.pi / m * rng.uniform(0.05, 1.0, m), np.inf)
+        m0 = int(rng.integers(m))
+        is_b[m0] = True
+        for wraps in (True, False):
+            max_arc = float(rng.uniform(0.2, 5.0))
+            ref = P._contiguous_run(is_b, pts, m0, max_arc, jump, wraps)
+            got = kernels.contiguous_run(is_b, pts, m0, max_arc, jump, wraps)
+            assert np.array_equal(got[0], ref[0]) and np.allclose(got[1], ref[1], atol=1e-12, rtol=0)
+            assert (bool(got[2]), bool(got[3])) == (ref[2], ref[3])
+        coef = rng.normal(0.0, 1.0, int(rng.integers(3, 5)))
+        q = rng.normal(0.0, 1.0, 2)
+        scale = float(rng.uniform(0.1, 2.0))
+        ref = P._closest_on_poly(coef, scale, q, -1.5, 1.5)
+        got = kernels.closest_on_poly(coef, scale, float(q[0]), float(q[1]), -1.5, 1.5)
+        assert abs(got - ref) < 1e-12, (trial, got, ref)
