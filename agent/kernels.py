@@ -286,3 +286,16 @@ def closest_on_poly(coef, scale, qx, qy, lo, hi):
             break
         x = x_new
     return x
+
+
+def warm() -> None:
+    """Compile (or load from the cache) every kernel once. The launcher calls it before it starts the
+    agents, so that a fresh checkout compiles once, not once per agent process at the run's start."""
+    r = np.array([1.0, 1.0, 1.0])
+    u = np.array([0.0, 0.1, -0.1])
+    ux, uy = np.cos(u), np.sin(u)
+    fit_disc(r, ux, uy, 0.1, 1e-12, 1e-9)
+    locate_all(r, np.array([0, 0, 0], dtype=np.int64), u, 0.1, 1e-12, 1e-9)
+    pts = np.column_stack((r * ux, r * uy))
+    contiguous_run(np.ones(3, dtype=np.bool_), pts, 1, 1.0, np.full(3, 1.0), True)
+    closest_on_poly(np.array([0.0, 0.0, 1.0]), 1.0, 0.0, 1.0, -1.0, 1.0)

@@ -53,7 +53,8 @@ PEER_LOST_S = 0.5     # real time: a peer silent this long (or whose token is go
 RX_GAP_S = 0.1        # ... a gap this long between its messages ends a stretch of talking
 REJOIN_HOLD_S = 0.3   # ... and it rejoins after talking again, without a gap, this long
 PHASE_1 = ("sensor", "peer")
-PHASE_2 = ("estimator", "control", "telemetry")     # real time: how long a tick waits for the scan its Speed announces
+PHASE_2 = ("estimator", "control")
+AFTER_ACTUATION = ("telemetry",)    # off the critical path: after the command has gone
 
 
 @dataclass(frozen=True)
@@ -239,9 +240,11 @@ class Firmware:
         self.out: PeerObservation | None = None
         self.last_ok_us: int | None = None
         self.force_body = (0.0, 0.0)
+        self._monitor = False
         self.tick = -1
         self.now_us = 0
         self._tick_busy_us: list[int] = []   # speed arrival → command sent, per tick (µs)
+        self._tick_rx_ns: list[tuple[int, int]] = []   # (tick, monotonic ns of its speed's arrival)
         self._act_offset_us = int(round(REALTIME_ACTUATION_PHASE * 1e6 / p.tick_hz))
         self._v_prev: tuple[int, float] | None = None
         self.v_a = float("nan")
@@ -418,6 +421,7 @@ class Firmware:
         # when the world starts applying this command: at the tick under lockstep, at the tick's
         # actuation instant in real time (the core evaluates the law for that instant)
         t_world = now_us if self.p.clock == "lockstep" else now_us + self._act_offset_us
+        self._monitor = False
         if self.core is None:
             self.force_body = (0.0, 0.0)
             return
@@ -425,8 +429,13 @@ class Firmware:
         avoid = [c for _, c in outsiders_seen(obs.centres_body)] if obs is not None else []
         res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE, avoid_body=avoid)
         self.force_body = res.force_body_n
+        self._monitor = res.forces_o is not None
+
+    def _monitor_lyapunov(self, now_us: int) -> None:
+        """Diagnostics of the tick's control (after its command has gone): V_A along the estimate, and a
+        count of the ticks where it rose within a plan segment."""
         est = self.est
-        if res.forces_o is None or est is None or est.state is None:
+        if not self._monitor or self.core is None or est is None or est.state is None:
             return
         seg, target = self.core.cfg.target_at(now_us * 1e-6)
         v = lyapunov(est.state, target, self.p.gains)
@@ -531,6 +540,7 @@ class Firmware:
                     break
                 continue
             t_rx = time.monotonic_ns()
+            self._tick_rx_ns.append((sp.tick, t_rx))
             if not self.world_seen:
                 self._t_first_tick = time.monotonic()
             self.world_seen = True
@@ -544,8 +554,8 @@ class Firmware:
             if sp.scan_tick == sp.tick and not self.hal.wait_scan(sp.tick, deadline):
                 self.counters["late_scan"] += 1
             # phase 1: perceive and publish this tick's Algorithm-1 message; then the peers' (lockstep:
-            # all of them, so the run is deterministic; real time: a short bounded wait); phase 2: estimate,
-            # control, telemetry
+            # all of them, so the run is deterministic; real time: a short bounded wait); phase 2: estimate
+            # and control; the command goes out; then the diagnostics and telemetry
             ran = self.sched.run_due(sp.t_us, only=PHASE_1)
             if lockstep or REALTIME_PEER_WAIT_S > 0:
                 self._wait_peers(sp.tick, LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_PEER_WAIT_S)
@@ -557,6 +567,22 @@ class Firmware:
                 self.hal.actuate(sp.tick, sp.t_us, self.force_body, mode)
                 self.counters["ticks"] += 1
                 self._tick_busy_us.append((time.monotonic_ns() - t_rx) // 1000)
+            if "control" in ran:
+                self._monitor_lyapunov(sp.t_us)
+            self.sched.run_due(sp.t_us, only=AFTER_ACTUATION)
+
+    def loop_stats(self) -> dict:
+        """The loop's figures: tick processing (speed arrival → command sent) and period jitter (the
+        spacing of consecutive ticks' arrivals against the tick period; meaningful in real time)."""
+        busy = np.asarray(self._tick_busy_us or [0]) / 1000.0
+        rx = self._tick_rx_ns
+        period_ns = 1e9 / self.p.tick_hz
+        jit = [abs((b - a) - period_ns) / 1e6 for (ka, a), (kb, b) in zip(rx, rx[1:]) if kb == ka + 1]
+        return {"robot_id": self.me, "clock": self.p.clock, "ticks": len(self._tick_busy_us),
+                "tick_busy_ms": {q: float(np.percentile(busy, v)) for q, v in (("p50", 50), ("p99", 99))}
+                | {"max": float(busy.max())},
+                "period_jitter_ms_p99": float(np.percentile(jit, 99)) if jit else None,
+                "loops": self.sched.stats(), "counters": dict(self.counters)}
 
     def _world_gone(self) -> None:
         """The world's token is gone: fail safe (STOPPED: no more commands) and stop. Logs how long after
@@ -580,17 +606,19 @@ class Firmware:
             return 1
         log.info("ready: world and %d peers", len(self.peers_alive()))
         self.run_loop()
-        busy = np.asarray(self._tick_busy_us or [0]) / 1000.0
-        log.info("stopped at tick %d; tick processing ms p50 %.2f p99 %.2f max %.2f; loops %s; counters %s", self.tick,
-                 np.percentile(busy, 50), np.percentile(busy, 99), busy.max(), self.sched.stats(), self.counters)
+        st = self.loop_stats()
+        log.info("stopped at tick %d; tick processing ms p50 %.2f p99 %.2f max %.2f; period jitter p99 %.2f ms; "
+                 "loops %s; counters %s", self.tick, st["tick_busy_ms"]["p50"], st["tick_busy_ms"]["p99"],
+                 st["tick_busy_ms"]["max"], st["period_jitter_ms_p99"] or 0.0, self.sched.stats(), self.counters)
         log.info("rejected messages: %s", json.dumps({"total": self.bus.rejected_total(), "by_key": self.bus.rejected,
                                                       "by_reason": self.bus.reasons, "last": self.bus.last_reject}))
         return 0
 
 
 def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: KeyRing | None = None,
-              rejoin: bool = False) -> int:
-    """Open the session, run the firmware until stop, close everything in the main flow."""
+              rejoin: bool = False, stats_path=None) -> int:
+    """Open the session, run the firmware until stop, close everything in the main flow; with
+    ``stats_path`` the loop's figures (``Firmware.loop_stats``) are written there as JSON at the end."""
     bus = Bus(config, f"agent/{p.robot_id}", keyring)
     fw = None
     try:
@@ -601,3 +629,8 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
         return fw.run(ready_timeout_s, rejoin=rejoin)
     finally:
         bus.close()
+        if fw is not None and stats_path is not None:
+            try:
+                stats_path.write_text(json.dumps(fw.loop_stats(), indent=1))
+            except OSError as exc:
+                log.error("loop statistics not written to %s: %s", stats_path, exc)

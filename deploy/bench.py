@@ -183,6 +183,77 @@ def mcap_runs(scenario: Path, pairs: int) -> list[tuple[str, float, float]]:
     return ab_runs(scenario, pairs, "record", ("mcap", "no mcap"))
 
 
+SCALING = (("paper", 3), ("hexagon6", 6), ("ring10", 10), ("ring20", 20))
+"""The scenarios of the lockstep and real-time runs, by N (README "Cost per tick")."""
+
+
+def _scenario(name: str, overrides: list[str] = ()):
+    from deploy.params import load_scenario_file
+    return load_scenario_file(Path(__file__).resolve().parent / "scenarios" / f"{name}.toml", list(overrides))
+
+
+def _short(name: str, sim_s: float) -> list[str]:
+    """Overrides that shorten a scenario to ``sim_s`` simulated seconds, unless its plan needs longer (the
+    paper plan's last segment starts at 26 s: it always runs in full)."""
+    sc = _scenario(name)
+    return [f"run.duration_s={sim_s}"] if sim_s > max(p.t_start_s for p in sc.plan) else []
+
+
+def _one_run(name: str, overrides: list[str], tmp: Path, record: bool) -> tuple[dict, dict, list[dict]]:
+    """One launcher run (no figures): its summary, world.json and the agents' loop statistics."""
+    import json
+    from deploy.launcher import launch
+    res = launch(_scenario(name, overrides), tmp / name, progress=False, record=record, figures=False)
+    world = json.loads((res.run_dir / "world.json").read_text())
+    summary = json.loads((res.run_dir / "summary.json").read_text())
+    stats = [json.loads(p.read_text()) for p in sorted(res.run_dir.glob("agent-*.stats.json"))]
+    return summary, world, stats
+
+
+def lockstep_runs(short_s: float) -> dict:
+    """Lockstep speed: the paper run as the README runs it (30 s, recording run.mcap), then every scenario
+    of ``SCALING`` for ``short_s`` simulated seconds without recording, for the cost per tick by N."""
+    import tempfile
+    out: dict = {"sim_s_per_wall_s": {}, "wall_ms_per_tick_by_n": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        summary, world, _ = _one_run("paper", [], Path(tmp) / "full", record=True)
+        out["paper_full_run"] = {"sim_s": world["sim_s"], "wall_s": round(world["wall_s"], 2),
+                                 "sim_s_per_wall_s": round(world["sim_s"] / world["wall_s"], 2)}
+        for name, n in SCALING:
+            sc = _scenario(name)
+            _, world, _ = _one_run(name, _short(name, short_s), Path(tmp), record=False)
+            ticks = world["sim_s"] * sc.physics.tick_hz
+            out["sim_s_per_wall_s"][name] = round(world["sim_s"] / world["wall_s"], 3)
+            out["wall_ms_per_tick_by_n"][str(n)] = round(1e3 * world["wall_s"] / ticks, 2)
+    return out
+
+
+def realtime_runs(names: list[str], duration_s: float) -> dict:
+    """Real time: missed actuation instants (stale commands / all commands), the command latency, and each
+    agent's p99 period jitter, per scenario (``duration_s`` simulated seconds, no recording)."""
+    import tempfile
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names:
+            sc = _scenario(name)
+            summary, world, stats = _one_run(name, ["run.clock=realtime", *_short(name, duration_s)], Path(tmp),
+                                             record=False)
+            instants = sc.n_robots * round(world["sim_s"] * sc.physics.tick_hz)
+            missed = world["stale_commands"] + world.get("missed_no_command", 0)
+            finals = [s.get("pair_error_final") for s in summary.get("segments", [])]
+            out[name] = {"n": sc.n_robots, "tick_hz": sc.physics.tick_hz,
+                         "stale_pct": round(100.0 * world["stale_commands"] / max(instants, 1), 3),
+                         "missed_pct": round(100.0 * missed / max(instants, 1), 3),
+                         "late_ticks": world["late_ticks"], "watchdog_zeroed": world["watchdog_zeroed"],
+                         "command_latency_ms": world.get("command_latency_ms"),
+                         "period_jitter_ms_p99": [None if s["period_jitter_ms_p99"] is None
+                                                  else round(s["period_jitter_ms_p99"], 2) for s in stats],
+                         "pair_error_final": finals[-1] if finals else None,
+                         "dc_error_final": (abs(summary["segments"][-1]["dc_final"] / summary["segments"][-1]["dc_desired"] - 1)
+                                            if summary.get("segments") else None)}
+    return out
+
+
 def messages_per_tick(sc) -> dict:
     """Zenoh deliveries per tick by design, without the recorder: the world's N scans and N speeds, its
     clock (to N agents and the launcher); each agent's peer message to N − 1 peers, its command, its
@@ -207,6 +278,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mcap-runs", type=int, default=0, metavar="PAIRS",
                     help="also run the first scenario in lockstep PAIRS times with and without recording run.mcap")
     ap.add_argument("--no-stages", action="store_true", help="skip the per-stage timings (only the run pairs)")
+    ap.add_argument("--lockstep", type=float, default=0.0, metavar="SIM_S",
+                    help="also time lockstep runs: the paper run in full, and paper/hexagon6/ring10/ring20 for SIM_S "
+                         "simulated seconds each (cost per tick by N)")
+    ap.add_argument("--floor", action="store_true",
+                    help="also measure the lockstep protocol's floor (deploy/floor.py: messages only) for N = 3 and 10")
+    ap.add_argument("--realtime", type=float, default=0.0, metavar="SIM_S",
+                    help="also run paper, ring10 and ring20 in real time for SIM_S seconds each: miss rates, jitter")
     args = ap.parse_args(argv)
     from deploy.params import load_scenario_file
     out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
@@ -242,6 +320,22 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s  CPU {cpu:7.2f} s")
             print(f"  {what} cost: {out[key]['cost_pct']:+.1f} % of the lockstep wall time, "
                   f"{out[key]['cpu_cost_pct']:+.1f} % of the run's CPU time")
+    if args.floor:
+        from deploy.floor import measure
+        out["protocol_floor"] = {str(n): measure(n, 600 if n <= 3 else 300) for n in (3, 10)}
+        if not args.json:
+            for n, d in out["protocol_floor"].items():
+                print(f"  protocol floor, N = {n}: {d['ticks_per_s']} ticks/s ({d['sim_s_per_wall_s_at_50hz']}x real "
+                      f"time at 50 Hz), CPU per tick µs {d['cpu_us_per_tick']}")
+    if args.lockstep:
+        out["lockstep"] = lockstep_runs(args.lockstep)
+        if not args.json:
+            print(f"  lockstep: {json.dumps(out['lockstep'])}")
+    if args.realtime:
+        out["realtime"] = realtime_runs(["paper", "ring10", "ring20"], args.realtime)
+        if not args.json:
+            for name, d in out["realtime"].items():
+                print(f"  real time {name}: {json.dumps(d)}")
     if args.json:
         print(json.dumps(out, indent=2))
     return 0

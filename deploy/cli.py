@@ -295,7 +295,9 @@ def main(argv: list[str] | None = None) -> int:
         return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart, keyring=keyring)
     _logging(f"agent{params.robot_id}")
     from agent.node import run_agent
-    return run_agent(params, zconf, keyring=keyring, rejoin=getattr(args, "rejoin", False))
+    # an agent started from a parameter file (the launcher's) leaves its loop statistics beside it
+    stats = args.params.with_name(f"agent-{params.robot_id}.stats.json") if getattr(args, "params", None) else None
+    return run_agent(params, zconf, keyring=keyring, rejoin=getattr(args, "rejoin", False), stats_path=stats)
 
 
 if __name__ == "__main__":

@@ -181,6 +181,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     recorder's or a viewer's listener, or this host's router. ``zenoh_config``: a JSON5 file used as
     every process's base config instead of the embedded default; the world still listens on
     ``world_listen`` and everyone still connects to it (see ``deploy.cli.check_run_zenoh_config``)."""
+    from agent import kernels
+    kernels.warm()          # a fresh checkout compiles the firmware's kernels here once, not in every agent
     run_dir.mkdir(parents=True, exist_ok=True)
     scen_path = run_dir / "scenario.json"
     scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))

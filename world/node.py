@@ -94,7 +94,8 @@ class WorldNode:
         self.cmd_rx_ns: dict[int, int] = {}
         self.started = threading.Event()
         self.stop = threading.Event()
-        self.counters = {"late_ticks": 0, "command_waits_timed_out": 0, "watchdog_zeroed": 0, "stale_commands": 0}
+        self.counters = {"late_ticks": 0, "command_waits_timed_out": 0, "watchdog_zeroed": 0, "stale_commands": 0,
+                         "missed_no_command": 0}
         self.scan_pubs = [bus.publisher(self.keys.scan(k)) for k in range(self.n)]
         self.speed_pubs = [bus.publisher(self.keys.speed(k)) for k in range(self.n)]
         self.clock_pub = bus.publisher(self.keys.clock)
@@ -324,6 +325,8 @@ class WorldNode:
             self._acked[r] = -1 if c is None else c.tick
             if c is None or (watchdog and now - rx.get(r, 0) > timeout_ns):
                 self._acked[r] = -1
+                if watchdog:
+                    self.counters["missed_no_command"] += 1   # an actuation instant with no fresh command
                 if c is not None and r not in self._zeroed:
                     self.counters["watchdog_zeroed"] += 1
                     self.event(self.sim.t_s, "watchdog_zero", robot=r, last_tick=c.tick)
