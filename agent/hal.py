@@ -64,20 +64,23 @@ class EmulatorHAL:
         bus.subscribe(keys.speed(robot_id), Speed, self._on_speed, world_only)
         self._cmd = bus.publisher(keys.cmd(robot_id))
 
-    def _store(self, kind: str, d: Decoded) -> None:
-        """Latest-value channel: keep the newest message (by tick) of this robot's scan or speed."""
+    def _store(self, kind: str, d: Decoded, also: tuple[str, object] | None = None) -> None:
+        """Latest-value channel: keep the newest message (by tick) of this robot's scan or speed (and, with
+        ``also``, a second one, under the same lock: the waiter wakes once with both)."""
         if d.msg.robot_id != self.robot_id:
             return
-        attr = "_" + kind
         with self._cond:
-            old = getattr(self, attr)
-            if old is None or d.msg.tick >= old.tick:
-                setattr(self, attr, d.msg)
-            self.received[kind] += 1
+            for kind_i, msg in ((kind, d.msg),) + ((also,) if also is not None else ()):
+                attr = "_" + kind_i
+                old = getattr(self, attr)
+                if old is None or msg.tick >= old.tick:
+                    setattr(self, attr, msg)
+                self.received[kind_i] += 1
             self._cond.notify_all()
 
     def _on_scan(self, d: Decoded) -> None:
-        self._store("scan", d)
+        sp = d.msg.speed()          # a scan that carries its tick's speed reading is that tick's Speed too
+        self._store("scan", d, None if sp is None else ("speed", sp))
 
     def _on_speed(self, d: Decoded) -> None:
         self._store("speed", d)

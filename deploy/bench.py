@@ -228,6 +228,31 @@ def lockstep_runs(short_s: float) -> dict:
     return out
 
 
+def plot_scaling(lockstep: dict, path: Path) -> Path:
+    """The README's scaling figure: lockstep wall time per tick against N, with the linear and quadratic
+    trends through N = 3 for reference."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    by_n = sorted((int(n), ms) for n, ms in lockstep["wall_ms_per_tick_by_n"].items())
+    ns = np.array([n for n, _ in by_n], dtype=float)
+    ms = np.array([m for _, m in by_n])
+    fig, ax = plt.subplots(figsize=(5.0, 3.4), dpi=120)
+    ax.plot(ns, ms, "o-", label="lockstep, measured")
+    ax.plot(ns, ms[0] * ns / ns[0], ":", label="linear in N (from N = 3)")
+    ax.plot(ns, ms[0] * (ns / ns[0]) ** 2, "--", label="quadratic in N (from N = 3)")
+    ax.set_xlabel("robots N (one agent process each)")
+    ax.set_ylabel("wall time per tick (ms)")
+    ax.set_xticks(ns)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Cost of a lockstep tick on 2 cores", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def realtime_runs(names: list[str], duration_s: float) -> dict:
     """Real time: missed actuation instants (stale commands / all commands), the command latency, and each
     agent's p99 period jitter, per scenario (``duration_s`` simulated seconds, no recording)."""
@@ -255,13 +280,15 @@ def realtime_runs(names: list[str], duration_s: float) -> dict:
 
 
 def messages_per_tick(sc) -> dict:
-    """Zenoh deliveries per tick by design, without the recorder: the world's N scans and N speeds, its
-    clock (to N agents and the launcher); each agent's peer message to N − 1 peers, its command, its
-    telemetry every tick_hz/telemetry_hz ticks. Recording adds one delivery of every message (and of the
+    """Zenoh deliveries per tick by design, without the recorder: the world's N sensor messages (a scan
+    carrying the tick's speed, or the speed alone) and its clock every ``CLOCK_EVERY`` ticks (to N agents
+    and the launcher); each agent's peer message to N − 1 peers, its command, its telemetry every
+    tick_hz/telemetry_hz ticks (to the launcher). Recording adds one delivery of every message (and of the
     ground truth, published every tick but sent only when someone listens)."""
+    from world.node import CLOCK_EVERY
     n = sc.n_robots
     tel = sc.physics.tick_hz / sc.agent.telemetry_hz
-    world = 2 * n + (n + 1)
+    world = n + (n + 1) / CLOCK_EVERY
     agents = n * (n - 1) + n + n / tel
     return {"world": round(world, 2), "agents": round(agents, 2), "total": round(world + agents, 2)}
 
@@ -281,11 +308,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep", type=float, default=0.0, metavar="SIM_S",
                     help="also time lockstep runs: the paper run in full, and paper/hexagon6/ring10/ring20 for SIM_S "
                          "simulated seconds each (cost per tick by N)")
+    ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                    help="with --lockstep: draw the cost per tick against N (the README's figure) to PNG")
     ap.add_argument("--floor", action="store_true",
                     help="also measure the lockstep protocol's floor (deploy/floor.py: messages only) for N = 3 and 10")
     ap.add_argument("--realtime", type=float, default=0.0, metavar="SIM_S",
                     help="also run paper, ring10 and ring20 in real time for SIM_S seconds each: miss rates, jitter")
     args = ap.parse_args(argv)
+    if args.plot is not None and not args.lockstep:
+        ap.error("--plot: needs --lockstep SIM_S (the runs it draws)")
     from deploy.params import load_scenario_file
     out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
     for path in ([] if args.no_stages else args.scenarios):
@@ -329,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"time at 50 Hz), CPU per tick µs {d['cpu_us_per_tick']}")
     if args.lockstep:
         out["lockstep"] = lockstep_runs(args.lockstep)
+        if args.plot is not None:
+            plot_scaling(out["lockstep"], args.plot)
         if not args.json:
             print(f"  lockstep: {json.dumps(out['lockstep'])}")
     if args.realtime:

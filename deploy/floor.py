@@ -25,7 +25,7 @@ import numpy as np
 from protocol.auth import KeyRing, Senders, generate_keys
 from protocol.bus import Bus
 from protocol.keys import Keys
-from protocol.messages import ForceCommand, PeerObservation, Scan, Speed
+from protocol.messages import ForceCommand, PeerObservation, Scan
 from protocol.zenoh_config import free_tcp_port, make_config
 
 RAYS = 360
@@ -67,7 +67,6 @@ def run_agent(run_id: str, k: int, n: int, connect: str, key_dir: str | None) ->
     try:
         inbox = _Inbox()
         bus.subscribe(keys.scan(k), Scan, lambda d: inbox.put("scan", k, d.msg.tick), Senders.only("world"))
-        bus.subscribe(keys.speed(k), Speed, lambda d: inbox.put("speed", k, d.msg.tick), Senders.only("world"))
         bus.subscribe(keys.peer_all, PeerObservation, lambda d: inbox.put("peer", d.msg.robot_id, d.msg.tick),
                       remote_only=True)
         peer = bus.publisher(keys.peer(k))
@@ -81,7 +80,7 @@ def run_agent(run_id: str, k: int, n: int, connect: str, key_dir: str | None) ->
         bus.token(keys.alive_agent(k))
         tick = 0
         while True:
-            if not inbox.wait([("speed", k), ("scan", k)], tick, 30.0):
+            if not inbox.wait([("scan", k)], tick, 30.0):
                 return 0    # the world is done
             peer.put(_peer_msg(k, n, tick))
             inbox.wait(others, tick, 30.0)
@@ -111,7 +110,6 @@ def measure(n: int, ticks: int = 1000, warmup: int = 100, auth: bool = True) -> 
         bus.subscribe(keys.cmd_all, ForceCommand, lambda d: inbox.put("cmd", d.msg.robot_id, d.msg.tick))
         live = bus.liveliness(keys.alive_agents)
         scans = [bus.publisher(keys.scan(k)) for k in range(n)]
-        speeds = [bus.publisher(keys.speed(k)) for k in range(n)]
         root = str(Path(__file__).resolve().parents[1])
         env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
         for k in range(n):
@@ -131,8 +129,7 @@ def measure(n: int, ticks: int = 1000, warmup: int = 100, auth: bool = True) -> 
                 children_cpu0 = [_cpu_of(p.pid) for p in procs]
             t_us = tick * 20_000
             for k in range(n):
-                scans[k].put(Scan(k, tick, t_us, 0.0, 2 * np.pi / RAYS, 30.0, ranges, labels))
-                speeds[k].put(Speed(k, tick, t_us, 1.0, tick, tick - 1))
+                scans[k].put(Scan(k, tick, t_us, 0.0, 2 * np.pi / RAYS, 30.0, ranges, labels, 1.0, tick - 1))
             if not inbox.wait(need, tick, 30.0):
                 raise RuntimeError(f"floor: tick {tick}: commands missing")
         wall = time.perf_counter() - t0
@@ -143,7 +140,7 @@ def measure(n: int, ticks: int = 1000, warmup: int = 100, auth: bool = True) -> 
                 "wall_us_per_tick": round(1e6 * wall / ticks, 1),
                 "cpu_us_per_tick": {"world": round(1e6 * cpu_world / ticks, 1),
                                     "agents": round(1e6 * cpu_agents / ticks, 1)},
-                "messages_per_tick": 2 * n + n + n}
+                "messages_per_tick": 3 * n}
     finally:
         bus.close()
         for p in procs:

@@ -356,7 +356,7 @@ class Recorder:
         body = e[4] if e is not None else {}
         tick, t_us = body.get("tick", -1), body.get("t_us")
         if e is not None and type(tick) is int and tick >= 0 and type(t_us) is int:
-            if e[0] in ("clock", "speed"):
+            if e[0] in ("clock", "speed", "scan"):
                 self._t_us = max(self._t_us, t_us)
         else:
             t_us = self._t_us    # run control, hellos, junk: at the recorder's current simulated time

@@ -7,14 +7,15 @@ the firmware uses of it (publishers, subscriptions with their sender rules, live
 passes every recorded sample through ``Bus.receiver``: the same tag check, decoding, sender rule and
 replay guard as over Zenoh. The recorded bytes are the raw channels of the MCAP (``deploy.record``).
 
-Lockstep recordings are fed tick by tick, as the world paces them: for tick k, the clock, robot K's scan,
-every peer message of tick k (the link model, deterministic in lockstep from the sender's tick and the
-parameter file's ``link_seed``, re-applies delay and loss), then the speed that starts the tick; the
+Lockstep recordings are fed tick by tick, as the world paces them: for tick k, the clock, every peer
+message of tick k (the link model, deterministic in lockstep from the sender's tick and the parameter
+file's ``link_seed``, re-applies delay and loss), then robot K's speed and scan (the speed, alone or
+inside the scan, starts the tick); the
 feeder then waits for the firmware's ForceCommand of tick k before going on. The commands must be
 identical to the recorded ones: tick, time, mode and both force floats bit for bit.
 
 Real-time recordings are fed in the order the recorder heard them, waiting for the firmware's command
-after each of robot K's speeds. The firmware's waits and its link model run on this process's clock,
+after each of robot K's speeds (alone or inside a scan). The firmware's waits and its link model run on this process's clock,
 so the commands are *not expected to be identical*: the result reports how well they agree.
 
 Not replayed: liveliness (every process of the run is taken as alive throughout) and commands the
@@ -177,6 +178,7 @@ class _Feed:
         dec = Decoder()
         self.scan: dict[int, list] = {}
         self.speed: dict[int, list] = {}
+        self.ticks: set[int] = set()    # ticks that a speed starts (a Speed, or a scan carrying one)
         self.peers: dict[int, list] = {}
         self.clock: dict[int, list] = {}
         self.before: list = []          # readiness hellos, run start
@@ -203,8 +205,11 @@ class _Feed:
                 continue
             if r.key == keys.scan(k):
                 self.scan.setdefault(tick, []).append(item)
+                if d.type == "scan" and d.msg.speed_m_s is not None:
+                    self.ticks.add(tick)
             elif r.key == keys.speed(k):
                 self.speed.setdefault(tick, []).append(item)
+                self.ticks.add(tick)
             elif r.key in peer_keys:
                 if tick < 0:
                     self.before.append(item)
@@ -251,7 +256,7 @@ def replay(path, agent: int, key_dir: Path | None = None) -> ReplayResult:
         except ValueError as exc:
             raise RecordingError(f"--key-dir: {exc}") from None
     feed = _Feed(raw_messages(rec), keys, agent, p.n_robots)
-    if not feed.speed:
+    if not feed.ticks:
         raise RecordingError(f"{rec.path}: no speed of robot {agent} recorded: nothing to replay")
     alive = {keys.alive_world, *(keys.alive_agent(j) for j in range(p.n_robots))}
     bus = ReplayBus(f"agent/{agent}", keyring, alive)
@@ -263,21 +268,23 @@ def replay(path, agent: int, key_dir: Path | None = None) -> ReplayResult:
     cmd_key = keys.cmd(agent)
     try:
         if p.clock == "lockstep":
-            for tick in sorted(feed.speed):
-                for group in (feed.clock, feed.scan, feed.peers, feed.speed):
+            for tick in sorted(feed.ticks):
+                for group in (feed.clock, feed.peers, feed.speed, feed.scan):
                     for key, data in group.get(tick, ()):
                         bus.deliver(key, data)
                 if not _wait_command(bus, cmd_key, tick, COMMAND_DEADLINE_S):
                     break
         else:
-            speed_key = keys.speed(agent)
+            starts = (keys.speed(agent), keys.scan(agent))
             dec = Decoder()
             for key, data in feed.ordered:
                 bus.deliver(key, data)
-                if key == speed_key:
+                if key in starts:
                     env = split(data)
                     d = dec.decode(data if env is None else env)
-                    if d is not None and not _wait_command(bus, cmd_key, d.msg.tick, COMMAND_DEADLINE_S):
+                    if d is None or (d.type == "scan" and d.msg.speed_m_s is None):
+                        continue          # (a scan without the tick's speed does not start a tick)
+                    if not _wait_command(bus, cmd_key, d.msg.tick, COMMAND_DEADLINE_S):
                         break
     finally:
         for key, data in feed.stop:

@@ -183,10 +183,15 @@ class Scan(Message):
     too: a float64 input is rounded once, here, and then round-trips exactly), ``labels`` as int8
     bytes (robot ids are therefore limited to 0..127).
     ``tick`` is the world tick at which the scan was taken, ``t_us`` its sample time.
+
+    Version 2 adds the speedometer reading of the same tick: ``speed_m_s`` (m/s; NaN: the driver
+    reported no reading) and ``applied_cmd_tick`` (as in :class:`Speed`). A scan that carries them *is*
+    that tick's :class:`Speed` (with ``scan_tick = tick``): the world sends one message per robot on a
+    tick with a scan, not two (``speed_m_s`` None: no speed inside, a version-1 sender).
     """
 
     TYPE: ClassVar[str] = "scan"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     robot_id: int
     tick: int
@@ -196,6 +201,8 @@ class Scan(Message):
     max_range_m: float
     ranges_m: np.ndarray
     labels: np.ndarray
+    speed_m_s: float | None = None
+    applied_cmd_tick: int = -2
 
     def __post_init__(self) -> None:
         n = "Scan"
@@ -206,6 +213,9 @@ class Scan(Message):
         s(self, "angle_min_rad", _float(n, "angle_min_rad", self.angle_min_rad))
         s(self, "angle_increment_rad", _float(n, "angle_increment_rad", self.angle_increment_rad))
         s(self, "max_range_m", _float(n, "max_range_m", self.max_range_m))
+        if self.speed_m_s is not None:
+            s(self, "speed_m_s", _float(n, "speed_m_s", self.speed_m_s))
+        s(self, "applied_cmd_tick", _int(n, "applied_cmd_tick", self.applied_cmd_tick, -2))
         try:
             r = np.asarray(self.ranges_m, dtype=_F32)
         except (TypeError, ValueError):
@@ -249,6 +259,8 @@ class Scan(Message):
             "max_range_m": self.max_range_m,
             "ranges_m": self.ranges_m.tobytes(),
             "labels": self.labels.tobytes(),
+            "speed_m_s": self.speed_m_s,
+            "applied_cmd_tick": self.applied_cmd_tick,
         }
 
     @classmethod
@@ -267,15 +279,23 @@ class Scan(Message):
             max_range_m=_get(n, body, "max_range_m"),
             ranges_m=np.frombuffer(rb, dtype=_F32),
             labels=np.frombuffer(lb, dtype=_I8),
+            speed_m_s=body.get("speed_m_s"),                 # (a version-1 sender leaves both out)
+            applied_cmd_tick=body.get("applied_cmd_tick", -2),
         )
+
+    def speed(self) -> "Speed | None":
+        """The speed reading this scan carries, as the :class:`Speed` of its tick (None: none inside)."""
+        if self.speed_m_s is None:
+            return None
+        return Speed(self.robot_id, self.tick, self.t_us, self.speed_m_s, self.tick, self.applied_cmd_tick)
 
 
 @dataclass(frozen=True, slots=True)
 class Speed(Message):
     """Speed of robot ``robot_id`` (what an odometer gives: the magnitude of the velocity, m/s).
 
-    Published by the world every tick, after the scan of the same tick, so that
-    ``scan_tick`` — the tick of the newest scan published for this robot at or before ``tick``
+    Published by the world on every tick whose reading no scan carries (a tick without a scan, or a
+    robot whose scan dropped out; see :class:`Scan` version 2), so that ``scan_tick`` — the tick of the newest scan published for this robot at or before ``tick``
     (-1 if none yet) — lets the agent pair a speed with the scan it belongs to.
 
     ``applied_cmd_tick``: the motor driver's acknowledgement: the tick of the command it has held since

@@ -250,9 +250,10 @@ class WorldNode:
 
     # one tick's outputs
     def sample_sensors(self, k: int) -> list:
-        """What every robot's sensors read at tick k (the physics must be at t_k): scans when due, then
-        speeds. Sampling is separate from publishing so that in real time the ray casts run as soon as
-        the physics reaches t_k, and the readings go out at t_k itself."""
+        """What every robot's sensors read at tick k (the physics must be at t_k): a scan carrying the
+        tick's speed when a scan is due, else the speed alone. Sampling is separate from publishing so
+        that in real time the ray casts run as soon as the physics reaches t_k, and the readings go out
+        at t_k itself."""
         t_us = self.sim.t_us
         scan_now = k % self.sc.ticks_per_scan == 0
         scan_tick = k if scan_now else (k // self.sc.ticks_per_scan) * self.sc.ticks_per_scan
@@ -261,6 +262,7 @@ class WorldNode:
         for r in range(self.n):
             fx = self._sensor_faults(r, k) if self._faults else {}
             r_scan_tick = scan_tick
+            scan = None
             if scan_now:
                 ranges, labels, amin, inc = scans[r]
                 if "scan_dropout" in fx:
@@ -269,8 +271,7 @@ class WorldNode:
                     if "scan_freeze" in fx and r in self._last_scan:
                         _, ranges, labels, amin, inc = self._last_scan[r]
                     self._last_scan[r] = (k, ranges, labels, amin, inc)
-                    out.append((self.scan_pubs[r], Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges,
-                                                        labels)))
+                    scan = (amin, inc, ranges, labels)
             elif fx.get("scan_dropout") is not None:
                 r_scan_tick = self._last_scan.get(r, (-1,))[0]
             speed = float(self.sim.speed(r))          # (drawn every tick: the noise stream stays put)
@@ -278,7 +279,13 @@ class WorldNode:
                 speed = float("nan")                  # the driver reports no reading
             elif "speed_bias" in fx:
                 speed += fx["speed_bias"]
-            out.append((self.speed_pubs[r], Speed(r, k, t_us, speed, r_scan_tick, self._acked.get(r, -1))))
+            acked = self._acked.get(r, -1)
+            if scan is not None:                      # one message: the scan with the tick's speed inside
+                amin, inc, ranges, labels = scan
+                out.append((self.scan_pubs[r], Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges,
+                                                    labels, speed, acked)))
+            else:
+                out.append((self.speed_pubs[r], Speed(r, k, t_us, speed, r_scan_tick, acked)))
         if k % CLOCK_EVERY == 0:
             out.append((self.clock_pub, Clock(k, t_us, self.mode)))
         return out
