@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent import kernels
 from agent.formation import FormationState, formation_state
 
 E = np.array([[0.0, -1.0], [1.0, 0.0]])
@@ -427,6 +428,18 @@ class FormationFilter:
         return x, 0.5 * (P + P.T), True, ll
 
     def _frame_update(self, x, P, m: FrameMeasurement) -> tuple[np.ndarray, np.ndarray, bool, float]:
+        """One frame measurement fused (compiled: ``agent.kernels.frame_update``; the same covariance and
+        update as ``_frame_update_reference``, which the tests hold it to)."""
+        seen = np.all(np.isfinite(m.q_m), axis=1)
+        if not seen.any():
+            return x, P, True, 0.0
+        gate = self._gate[min(2 * int(np.count_nonzero(seen)) + 1, max(self._gate))]
+        return kernels.frame_update(x, P, np.ascontiguousarray(m.q_m, dtype=float), seen,
+                                    np.ascontiguousarray(m.var_centre_m2, dtype=float), float(m.var_angle_rad2),
+                                    float(m.var_dist_m2), float(m.kappa_1_m), float(m.var_kappa), gate, 1e-10)
+
+    def _frame_update_reference(self, x, P, m: FrameMeasurement) -> tuple[np.ndarray, np.ndarray, bool, float]:
+        """The numpy frame update: ``frame_covariance``, then ``_update`` on the seen robots and κ."""
         n = self.n
         seen = np.all(np.isfinite(m.q_m), axis=1)
         if not seen.any():

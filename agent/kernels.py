@@ -299,3 +299,147 @@ def warm() -> None:
     pts = np.column_stack((r * ux, r * uy))
     contiguous_run(np.ones(3, dtype=np.bool_), pts, 1, 1.0, np.full(3, 1.0), True)
     closest_on_poly(np.array([0.0, 0.0, 1.0]), 1.0, 0.0, 1.0, -1.0, 1.0)
+    q = np.array([[0.0, -1.0], [1.0, -1.2], [np.nan, np.nan]])
+    frame_update(np.zeros(13), np.eye(13), q, np.array([True, True, False]), np.full(3, 1e-4), 1e-5, 1e-5, 0.1,
+                 1e-3, 20.0, 1e-10)
+
+
+# -- the shared filter's frame update (agent.fusion.FormationFilter._frame_update) ----------------------
+
+@njit(cache=True)
+def _cholesky(S):
+    """Lower-triangular L with L Lᵀ = S; ok False when S is not positive definite."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for j in range(m):
+        d = S[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return L, False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, m):
+            v = S[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    return L, True
+
+
+@njit(cache=True)
+def _forward(L, b):
+    """y with L y = b (b a vector or the columns of a matrix)."""
+    m = L.shape[0]
+    y = b.copy()
+    for i in range(m):
+        for k in range(i):
+            y[i] -= L[i, k] * y[k]
+        y[i] /= L[i, i]
+    return y
+
+
+@njit(cache=True)
+def _backward_t(L, b):
+    """y with Lᵀ y = b."""
+    m = L.shape[0]
+    y = b.copy()
+    for i in range(m - 1, -1, -1):
+        for k in range(i + 1, m):
+            y[i] -= L[k, i] * y[k]
+        y[i] /= L[i, i]
+    return y
+
+
+@njit(cache=True)
+def frame_update(x, P, q, seen, var_centre, var_angle, var_dist, kappa, var_kappa, gate, floor_m2):
+    """One robot's frame measurement fused into (x, P): the measurement covariance of
+    ``agent.fusion.frame_covariance`` (centres about their mean along x_o, a rotation about the COM and a
+    shift along y_o), then the NIS-gated linear update on the seen robots' positions and κ.
+    Returns (x, P, accepted, log-likelihood); x, P unchanged when rejected."""
+    n = q.shape[0]
+    idx = np.flatnonzero(seen)
+    m = idx.size
+    dim = 2 * m + 1
+    qcy = 0.0
+    for a in range(m):
+        qcy += q[idx[a], 1]
+    qcy /= m
+    # g = E (q_j − q_c) per seen robot, x/y interleaved; h = (0, 1) per robot
+    g = np.empty(2 * m)
+    for a in range(m):
+        j = idx[a]
+        g[2 * a] = -(q[j, 1] - qcy)
+        g[2 * a + 1] = q[j, 0]
+    R = np.zeros((dim, dim))
+    for a in range(2 * m):
+        for b in range(2 * m):
+            R[a, b] = var_angle * g[a] * g[b] + (var_dist if (a % 2 == 1 and b % 2 == 1) else 0.0)
+    vc = np.empty(m)
+    for a in range(m):
+        vc[a] = var_centre[idx[a]]
+    for a in range(m):
+        for b in range(m):
+            # (A diag(vc) Aᵀ)[a, b], A = I − 1/m
+            acc = 0.0
+            for c in range(m):
+                aa = (1.0 if a == c else 0.0) - 1.0 / m
+                bb = (1.0 if b == c else 0.0) - 1.0 / m
+                acc += aa * vc[c] * bb
+            R[2 * a, 2 * b] += acc
+        R[2 * a + 1, 2 * a + 1] += vc[a]
+    for a in range(2 * m):
+        R[a, a] += floor_m2
+    R[dim - 1, dim - 1] = var_kappa
+    H = np.empty(dim, dtype=np.int64)
+    z = np.empty(dim)
+    for a in range(m):
+        H[2 * a] = 2 * idx[a]
+        H[2 * a + 1] = 2 * idx[a] + 1
+        z[2 * a] = q[idx[a], 0]
+        z[2 * a + 1] = q[idx[a], 1]
+    H[dim - 1] = 4 * n
+    z[dim - 1] = kappa
+    nu = np.empty(dim)
+    S = np.empty((dim, dim))
+    for a in range(dim):
+        nu[a] = z[a] - x[H[a]]
+        for b in range(dim):
+            S[a, b] = P[H[a], H[b]] + R[a, b]
+    L, ok = _cholesky(S)
+    if not ok:
+        return x, P, False, -1e9
+    y = _forward(L, nu)
+    nis = 0.0
+    logdet = 0.0
+    for a in range(dim):
+        nis += y[a] * y[a]
+        logdet += math.log(L[a, a])
+    ll = -0.5 * nis - logdet
+    if nis > gate:
+        return x, P, False, ll
+    N = x.size
+    # K = P Hᵀ S⁻¹: solve S Kᵀ = H P (rows: the measured components of P)
+    HP = np.empty((dim, N))
+    for a in range(dim):
+        for c in range(N):
+            HP[a, c] = P[H[a], c]
+    Kt = _backward_t(L, _forward(L, HP))          # (dim, N)
+    xn = x.copy()
+    for c in range(N):
+        acc = 0.0
+        for a in range(dim):
+            acc += Kt[a, c] * nu[a]
+        xn[c] += acc
+    Pn = np.empty((N, N))
+    for r in range(N):
+        for c in range(N):
+            acc = 0.0
+            for a in range(dim):
+                acc += Kt[a, r] * HP[a, c]
+            Pn[r, c] = P[r, c] - acc
+    for r in range(N):
+        for c in range(r + 1, N):
+            v = 0.5 * (Pn[r, c] + Pn[c, r])
+            Pn[r, c] = v
+            Pn[c, r] = v
+    return xn, Pn, True, ll

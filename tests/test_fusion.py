@@ -185,3 +185,29 @@ def test_a_formation_moving_backward_along_the_track_is_recognised_from_its_spee
     # and forward stays forward
     f2, _, _ = _simulate(_cfg(), _initial_state([0.8, 0.3]), 80, np.random.default_rng(4))
     assert f2.counters["root_switches"] == 0
+
+
+@pytest.mark.parametrize("n", [3, 10])
+def test_compiled_frame_update_matches_the_numpy_reference(n):
+    """agent.kernels.frame_update (what the filter runs) against the numpy covariance + gated update."""
+    filt = FormationFilter(FilterConfig(n_robots=n, tick_s=DT, speed_sigma_m_s=SPEED_SIGMA, kappa_walk_1_m=0.0))
+    rng = np.random.default_rng(11 + n)
+    dim = 4 * n + 1
+    accepted = rejected = 0
+    for trial in range(60):
+        A = rng.normal(0.0, 0.05, (dim, dim))
+        P = A @ A.T + 1e-4 * np.eye(dim)
+        x = rng.normal(0.0, 1.0, dim)
+        q = x[:2 * n].reshape(n, 2) + rng.normal(0.0, 0.02 if trial % 3 else 2.0, (n, 2))   # some gated out
+        q[rng.random(n) < 0.2] = np.nan                          # robots this frame did not see
+        if np.all(np.isnan(q)):
+            continue
+        m = FrameMeasurement(int(rng.integers(n)), trial, q, float(x[4 * n] + rng.normal(0, 0.01)),
+                             rng.uniform(1e-6, 1e-3, n), 1e-5, 1e-5, 1e-3)
+        xr, Pr, okr, llr = filt._frame_update_reference(x, P, m)
+        xk, Pk, okk, llk = filt._frame_update(x, P, m)
+        assert okk == okr and abs(llk - llr) <= 1e-8 * max(1.0, abs(llr))
+        assert np.allclose(xk, xr, rtol=0, atol=1e-10) and np.allclose(Pk, Pr, rtol=0, atol=1e-12)
+        accepted += okr
+        rejected += not okr
+    assert accepted and rejected      # both branches exercised
