@@ -25,7 +25,7 @@ import numpy as np
 from protocol.auth import KeyRing, Senders, generate_keys
 from protocol.bus import Bus
 from protocol.keys import Keys
-from protocol.messages import ForceCommand, PeerObservation, Scan
+from protocol.messages import ForceCommand, PeerObservation, RunControl, Scan
 from protocol.zenoh_config import free_tcp_port, make_config
 
 RAYS = 360
@@ -42,6 +42,12 @@ class _Inbox:
     def __init__(self):
         self.cond = threading.Condition()
         self.tick: dict[tuple[str, int], int] = {}
+        self.stopped = False
+
+    def stop(self) -> None:
+        with self.cond:
+            self.stopped = True
+            self.cond.notify_all()
 
     def put(self, kind: str, robot: int, tick: int) -> None:
         with self.cond:
@@ -53,6 +59,8 @@ class _Inbox:
         deadline = time.monotonic() + timeout_s
         with self.cond:
             while any(self.tick.get(x, -10) < tick for x in need):
+                if self.stopped:
+                    return False
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -69,6 +77,8 @@ def run_agent(run_id: str, k: int, n: int, connect: str, key_dir: str | None) ->
         bus.subscribe(keys.scan(k), Scan, lambda d: inbox.put("scan", k, d.msg.tick), Senders.only("world"))
         bus.subscribe(keys.peer_all, PeerObservation, lambda d: inbox.put("peer", d.msg.robot_id, d.msg.tick),
                       remote_only=True)
+        bus.subscribe(keys.control, RunControl, lambda d: inbox.stop() if d.msg.command == "stop" else None,
+                      Senders.only("world"))
         peer = bus.publisher(keys.peer(k))
         cmd = bus.publisher(keys.cmd(k))
         others = [("peer", j) for j in range(n) if j != k]
@@ -81,7 +91,7 @@ def run_agent(run_id: str, k: int, n: int, connect: str, key_dir: str | None) ->
         tick = 0
         while True:
             if not inbox.wait([("scan", k)], tick, 30.0):
-                return 0    # the world is done
+                return 0    # the world is done (its stop, or silence)
             peer.put(_peer_msg(k, n, tick))
             inbox.wait(others, tick, 30.0)
             cmd.put(ForceCommand(k, tick, tick * 20_000, (0.1, -0.1), "follow"))
@@ -135,6 +145,15 @@ def measure(n: int, ticks: int = 1000, warmup: int = 100, auth: bool = True) -> 
         wall = time.perf_counter() - t0
         cpu_world = time.process_time() - c0
         cpu_agents = sum(_cpu_of(p.pid) - c for p, c in zip(procs, children_cpu0))
+        stop = bus.publisher(keys.control)
+        deadline = time.monotonic() + 10.0
+        for p in procs:                  # until every agent has heard it and gone (the finally kills the rest)
+            while p.poll() is None and time.monotonic() < deadline:
+                stop.put(RunControl("stop", 0))
+                try:
+                    p.wait(timeout=0.2)
+                except subprocess.TimeoutExpired:
+                    pass
         return {"n": n, "ticks": ticks, "ticks_per_s": round(ticks / wall, 1),
                 "sim_s_per_wall_s_at_50hz": round(ticks / wall / 50.0, 2),
                 "wall_us_per_tick": round(1e6 * wall / ticks, 1),

@@ -72,6 +72,11 @@ def test_paper_demo_lockstep_meets_table_ii(paper_lockstep_run):
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
     for name in ("truth.csv", "fig3.png", "fig4.png", "fig5.png", "world.log", "agent-0.log", "events.jsonl"):
         assert (paper_lockstep_run / name).stat().st_size > 0, name
+    for k in range(3):      # each agent's loop statistics: every tick answered, and how long it took
+        st = json.loads((paper_lockstep_run / f"agent-{k}.stats.json").read_text())
+        assert st["robot_id"] == k and st["clock"] == "lockstep" and st["ticks"] == 1501
+        assert 0 < st["tick_busy_ms"]["p50"] <= st["tick_busy_ms"]["p99"] <= st["tick_busy_ms"]["max"]
+        assert st["period_jitter_ms_p99"] is not None and st["counters"]["late_scan"] == 0
 
 
 def test_paper_demo_rerun_with_the_same_seed_gives_byte_identical_truth(paper_lockstep_run, tmp_path):
