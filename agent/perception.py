@@ -14,6 +14,10 @@ neighbour of ray ``0``; both routines below handle that seam.
 * :func:`closest_boundary_point` — steps 3–5 and 10: discrete minimum of ``|R_I(α) − query|`` over
   the boundary rays (eq. 2), then a local polynomial fit of the boundary around it giving the exact
   closest point of the fitted curve, the outward normal and the signed curvature κ.
+
+Their scalar loops run compiled (:mod:`agent.kernels`). ``_fit_one_robot``, ``_contiguous_run`` and
+``_closest_on_poly`` below are the numpy references of those loops, kept for the tests that hold the
+compiled ones to them.
 """
 from __future__ import annotations
 
