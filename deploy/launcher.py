@@ -274,6 +274,15 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             world_killed = faults is not None and any(a == "world_kill" for a, _, _ in faults.done)
             if world.returncode != 0 and not world_killed:   # (a scheduled world_kill is not a failure)
                 code = 1
+            if world_killed:
+                # the fault under test: the agents must see for themselves that the world is gone and stop;
+                # a stop from here first would hide whether they do (a loaded host is slow to tell them)
+                deadline = time.monotonic() + SHUTDOWN_TIMEOUT_S
+                for p in [p for _, p in sorted((k, p) for k, p in procs.items() if k != "world")] or agents:
+                    try:
+                        p.wait(max(0.0, deadline - time.monotonic()))
+                    except subprocess.TimeoutExpired:
+                        break
         except KeyboardInterrupt:
             interrupted = True
             code = 130

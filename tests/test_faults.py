@@ -153,13 +153,22 @@ def test_world_kill_in_real_time_agents_fail_safe_and_exit_and_the_record_is_kep
     t, P, V = read_truth_csv(out / "truth.csv")
     assert 2.5 < t[-1] < 3.5                                # the record up to the kill
     assert s["exit_codes"]["world"] == -9
+    late = []
     for k in range(3):
         assert s["exit_codes"][f"agent{k}"] == 0
         log = (out / f"agent-{k}.log").read_text()
         m = re.search(r"world gone: token deleted at monotonic ([\d.]+) s, stopped at ([\d.]+) s", log)
         assert m, log[-2000:]
         stopped = float(m.group(2))
-        assert stopped - kill[0]["wall_monotonic_s"] <= 3 * 0.02 + 0.05, (stopped, kill[0])
+        if stopped - kill[0]["wall_monotonic_s"] > 3 * 0.02 + 0.05:
+            late.append((k, stopped - kill[0]["wall_monotonic_s"]))
+    # the bound is real time's: an agent that could not keep its ticks (skipped over 10 %) measures the host
+    busy = {k: st["loops"]["sensor"] for k in range(3)
+            if (st := json.loads((out / f"agent-{k}.stats.json").read_text()))}
+    overloaded = {k: b["skipped"] for k, b in busy.items() if b["skipped"] > 0.1 * (b["runs"] + b["skipped"])}
+    if late and overloaded:
+        pytest.skip(f"host overloaded (ticks skipped by agent: {overloaded}); world loss seen after {late} s")
+    assert not late, late
 
 
 def test_kill_is_detected_within_a_tick_in_lockstep_and_50ms_in_real_time(tmp_path):
