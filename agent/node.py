@@ -24,7 +24,7 @@ import math
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,7 +33,7 @@ from agent.core import AgentCore, CoreConfig
 from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
 from agent.membership import from_wire, label_lookup, outsiders_seen, reduced_plan, to_wire
-from agent.supervisor import ACTIVE, STOPPED, WAIT, Inputs, Supervisor
+from agent.supervisor import ACTIVE, STOPPED, Inputs, Supervisor
 from agent.tasks import Scheduler, task_table
 from protocol.auth import KeyRing, Senders
 from protocol.bus import Bus
@@ -609,7 +609,7 @@ class Firmware:
         st = self.loop_stats()
         log.info("stopped at tick %d; tick processing ms p50 %.2f p99 %.2f max %.2f; period jitter p99 %.2f ms; "
                  "loops %s; counters %s", self.tick, st["tick_busy_ms"]["p50"], st["tick_busy_ms"]["p99"],
-                 st["tick_busy_ms"]["max"], st["period_jitter_ms_p99"] or 0.0, self.sched.stats(), self.counters)
+                 st["tick_busy_ms"]["max"], st["period_jitter_ms_p99"] or 0.0, st["loops"], st["counters"])
         log.info("rejected messages: %s", json.dumps({"total": self.bus.rejected_total(), "by_key": self.bus.rejected,
                                                       "by_reason": self.bus.reasons, "last": self.bus.last_reject}))
         return 0

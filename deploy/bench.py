@@ -199,15 +199,16 @@ def _short(name: str, sim_s: float) -> list[str]:
     return [f"run.duration_s={sim_s}"] if sim_s > max(p.t_start_s for p in sc.plan) else []
 
 
-def _one_run(name: str, overrides: list[str], tmp: Path, record: bool) -> tuple[dict, dict, list[dict]]:
-    """One launcher run (no figures): its summary, world.json and the agents' loop statistics."""
+def _one_run(name: str, overrides: list[str], tmp: Path, record: bool) -> tuple[object, dict, dict, list[dict]]:
+    """One launcher run (no figures): its scenario, summary, world.json and the agents' loop statistics."""
     import json
     from deploy.launcher import launch
-    res = launch(_scenario(name, overrides), tmp / name, progress=False, record=record, figures=False)
+    sc = _scenario(name, overrides)
+    res = launch(sc, tmp / name, progress=False, record=record, figures=False)
     world = json.loads((res.run_dir / "world.json").read_text())
     summary = json.loads((res.run_dir / "summary.json").read_text())
     stats = [json.loads(p.read_text()) for p in sorted(res.run_dir.glob("agent-*.stats.json"))]
-    return summary, world, stats
+    return sc, summary, world, stats
 
 
 def lockstep_runs(short_s: float) -> dict:
@@ -216,12 +217,11 @@ def lockstep_runs(short_s: float) -> dict:
     import tempfile
     out: dict = {"sim_s_per_wall_s": {}, "wall_ms_per_tick_by_n": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        summary, world, _ = _one_run("paper", [], Path(tmp) / "full", record=True)
+        _, _, world, _ = _one_run("paper", [], Path(tmp) / "full", record=True)
         out["paper_full_run"] = {"sim_s": world["sim_s"], "wall_s": round(world["wall_s"], 2),
                                  "sim_s_per_wall_s": round(world["sim_s"] / world["wall_s"], 2)}
         for name, n in SCALING:
-            sc = _scenario(name)
-            _, world, _ = _one_run(name, _short(name, short_s), Path(tmp), record=False)
+            sc, _, world, _ = _one_run(name, _short(name, short_s), Path(tmp), record=False)
             ticks = world["sim_s"] * sc.physics.tick_hz
             out["sim_s_per_wall_s"][name] = round(world["sim_s"] / world["wall_s"], 3)
             out["wall_ms_per_tick_by_n"][str(n)] = round(1e3 * world["wall_s"] / ticks, 2)
@@ -260,12 +260,11 @@ def realtime_runs(names: list[str], duration_s: float) -> dict:
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
-            sc = _scenario(name)
-            summary, world, stats = _one_run(name, ["run.clock=realtime", *_short(name, duration_s)], Path(tmp),
-                                             record=False)
+            sc, summary, world, stats = _one_run(name, ["run.clock=realtime", *_short(name, duration_s)], Path(tmp),
+                                                 record=False)
             instants = sc.n_robots * round(world["sim_s"] * sc.physics.tick_hz)
             missed = world["stale_commands"] + world.get("missed_no_command", 0)
-            finals = [s.get("pair_error_final") for s in summary.get("segments", [])]
+            last = (summary.get("segments") or [None])[-1]
             out[name] = {"n": sc.n_robots, "tick_hz": sc.physics.tick_hz,
                          "stale_pct": round(100.0 * world["stale_commands"] / max(instants, 1), 3),
                          "missed_pct": round(100.0 * missed / max(instants, 1), 3),
@@ -273,9 +272,8 @@ def realtime_runs(names: list[str], duration_s: float) -> dict:
                          "command_latency_ms": world.get("command_latency_ms"),
                          "period_jitter_ms_p99": [None if s["period_jitter_ms_p99"] is None
                                                   else round(s["period_jitter_ms_p99"], 2) for s in stats],
-                         "pair_error_final": finals[-1] if finals else None,
-                         "dc_error_final": (abs(summary["segments"][-1]["dc_final"] / summary["segments"][-1]["dc_desired"] - 1)
-                                            if summary.get("segments") else None)}
+                         "pair_error_final": last["pair_error_final"] if last else None,
+                         "dc_error_final": abs(last["dc_final"] / last["dc_desired"] - 1) if last else None}
     return out
 
 
