@@ -56,11 +56,12 @@ class CoreConfig:
     range_noise_m: float = 0.0
     speed_noise_m_s: float = 0.0
     accel_sigma_m_s2: float = 0.15
+    control_s: float = 0.0            # the command's hold period (s); 0: one tick
 
     def target_at(self, t_s: float) -> tuple[int, Target]:
         idx = segment_index([ts for ts, _, _ in self.plan], t_s)
         _, s0, d0 = self.plan[idx]
-        return idx, Target(np.asarray(s0, dtype=float), float(d0))
+        return idx, Target(np.asarray(s0, dtype=float), float(d0), 2.0 * self.radius_m)
 
 
 def frame_measurement(obs: Observation, tick: int, cfg: CoreConfig) -> FrameMeasurement | None:
@@ -217,7 +218,7 @@ class AgentCore:
             return ControlResult((0.0, 0.0), None, seg)
         held = self.filter.slots[tick].post.held_f
         state, axes_new = predict_state(fe.state, held, (t_world_us - now_us) * 1e-6)
-        out = control_law(state, target, self.cfg.gains)
+        out = control_law(state, target, self.cfg.gains, self.cfg.control_s or self.cfg.tick_s)
         forces = out.forces_n @ axes_new.T       # back to the axes of the estimate
         norms = np.hypot(forces[:, 0], forces[:, 1])
         if not np.all(np.isfinite(norms)):

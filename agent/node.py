@@ -41,7 +41,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.link import LinkFault, LinkModel, LinkReceiver
 from protocol.messages import REALTIME_ACTUATION_PHASE, PeerObservation, RunControl, Telemetry
-from protocol.scenario import AgentConfig, LinkConfig
+from protocol.scenario import SHAPE_CHARTS, SHAPE_DAMPING, AgentConfig, LinkConfig
 
 log = logging.getLogger("shoreline.agent")
 
@@ -84,7 +84,7 @@ class AgentParams:
         """What the per-tick core (``agent.core``) needs of these parameters."""
         return CoreConfig(
             robot_id=self.robot_id, n_robots=self.n_robots, radius_m=self.radius_m, direction=self.direction,
-            tick_s=1.0 / self.tick_hz,
+            tick_s=1.0 / self.tick_hz, control_s=1.0 / self.agent.control_hz,
             actuation_phase=0.0 if self.clock == "lockstep" else REALTIME_ACTUATION_PHASE,
             gains=self.gains, plan=self.plan, max_force_n=self.max_force_n, range_noise_m=self.range_noise_m,
             speed_noise_m_s=self.speed_noise_m_s)
@@ -181,6 +181,11 @@ def _check_param(name: str, v):
                         tuple(_number(f"plan[{i}].s", x, gt=0.0) for x in seg[1]),
                         _number(f"plan[{i}].dc_m", seg[2], gt=0.0)))
         return tuple(out)
+    if name in ("gains.shape_damping", "gains.shape_chart"):
+        choices = SHAPE_DAMPING if name == "gains.shape_damping" else SHAPE_CHARTS
+        if v not in choices:
+            raise ValueError(f"agent parameters: {name}: must be one of {list(choices)}, got {str(v)[:40]!r}")
+        return v
     if name == "link.loss":
         return _number(name, v, ge=0.0, lt=1.0)
     if name == "link_faults":

@@ -49,7 +49,7 @@ def gains_from_scenario(sc) -> Gains:
 
 def targets_from_scenario(sc) -> list[Target]:
     """One ``agent.control.Target`` per plan segment."""
-    return [Target(np.asarray(seg.s, dtype=float), float(seg.dc_m)) for seg in sc.plan]
+    return [Target(np.asarray(seg.s, dtype=float), float(seg.dc_m), 2.0 * sc.robots.radius_m) for seg in sc.plan]
 
 
 def segment_indices(t, sc) -> np.ndarray:

@@ -182,6 +182,10 @@ class AgentConfig:
     scan_timeout_s: float = 0.2
 
 
+SHAPE_DAMPING = ("kinetic", "euclidean")
+SHAPE_CHARTS = ("auto", "paper")
+
+
 @dataclass(frozen=True)
 class GainsConfig:
     """``[gains]``: k1, k2, k3 of the control law (paper eqs. 17-20); k_w and k_s scale the
@@ -190,10 +194,12 @@ class GainsConfig:
 
     k1: float = 2.0
     k2: float = 8.0
-    k3: float = 3.0
-    k_w: float = 3.0
+    k3: float = 6.0
+    k_w: float = 10.0
     k_s: float = 3.0
     k_pair: float = 1.0
+    shape_damping: str = "kinetic"   # "kinetic" (−k₃(vᵢ − v_c), scales) | "euclidean" (the paper's −k₃ ṡ)
+    shape_chart: str = "auto"        # "auto" (fan root/baseline chosen for conditioning) | "paper" (robots 0, 1)
 
 
 @dataclass(frozen=True)
@@ -647,9 +653,11 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
                         scan_timeout_s=t.float("scan_timeout_s", AgentConfig.scan_timeout_s, gt=0.0))
 
     # [gains]
-    t = _Table("gains", data.get("gains"), ("k1", "k2", "k3", "k_w", "k_s", "k_pair"))
+    t = _Table("gains", data.get("gains"), ("k1", "k2", "k3", "k_w", "k_s", "k_pair", "shape_damping", "shape_chart"))
     gains = GainsConfig(**{k: t.float(k, getattr(GainsConfig, k), gt=0.0) for k in ("k1", "k2", "k3")},
-                        **{k: t.float(k, getattr(GainsConfig, k), ge=0.0) for k in ("k_w", "k_s", "k_pair")})
+                        **{k: t.float(k, getattr(GainsConfig, k), ge=0.0) for k in ("k_w", "k_s", "k_pair")},
+                        shape_damping=t.choice("shape_damping", GainsConfig.shape_damping, SHAPE_DAMPING),
+                        shape_chart=t.choice("shape_chart", GainsConfig.shape_chart, SHAPE_CHARTS))
 
     # [link]
     t = _Table("link", data.get("link"), ("delay_s", "jitter_s", "loss", "burst_p_enter", "burst_p_exit"))

@@ -1,4 +1,9 @@
 """Suite-wide set-up."""
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")   # before numpy: see agent/__init__.py
+
 import pytest
 
 

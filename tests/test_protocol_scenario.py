@@ -51,7 +51,7 @@ def test_defaults_are_those_of_design_md():
     assert (sc.sensor.rays, sc.sensor.scan_hz, sc.sensor.max_range_m, sc.sensor.min_range_m) == (360, 50.0, 30.0, 0.1)
     assert (sc.physics.step_s, sc.physics.tick_hz, sc.physics.command_timeout_s) == (0.002, 50.0, 0.2)
     assert (sc.agent.control_hz, sc.agent.telemetry_hz, sc.agent.scan_timeout_s) == (50.0, 10.0, 0.2)
-    assert (sc.gains.k1, sc.gains.k2, sc.gains.k3, sc.gains.k_w, sc.gains.k_s, sc.gains.k_pair) == (2, 8, 3, 3, 3, 1)
+    assert (sc.gains.k1, sc.gains.k2, sc.gains.k3, sc.gains.k_w, sc.gains.k_s, sc.gains.k_pair) == (2, 8, 6, 10, 3, 1)
 
 
 def test_derived_rates_and_steps():
