@@ -232,10 +232,22 @@ class ControlOutput:
     w_m: float
 
 
-def control_law(st: FormationState, target: Target, gains: Gains, dt_s: float = 0.0) -> ControlOutput:
+LAUNCH_ENTER_M_S = 0.2   # below this COM speed the formation is launched, not steered by (19) ...
+LAUNCH_EXIT_M_S = 0.5    # ... until it moves along the boundary this fast (hysteresis)
+
+
+def control_law(st: FormationState, target: Target, gains: Gains, dt_s: float = 0.0,
+                launch: bool = False) -> ControlOutput:
     """Control law (19) with v_c = −k₁(γ_c − 1), in the target's chart; returns one force per robot
     (tangent frame, robot order). ``dt_s`` > 0: the force is held for that period (zero-order hold) and
-    the COM part is its sampled-data form; 0: the continuous law of the paper."""
+    the COM part is its sampled-data form; 0: the continuous law of the paper.
+
+    ``launch``: the start from rest. (19) steers the COM's velocity direction φ_c, which a formation at
+    rest does not have (and a noisy estimate of a slow one points anywhere). Launched, the COM is
+    accelerated along the boundary's tangent x_o (the direction of travel) towards 1 m/s, its normal
+    velocity damped, f_c = N k₁ ((1 − v_x) x_o − v_y y_o), while the shape and Υ parts and the boundary
+    barrier's ∇Z term act as in (19); V_A is not defined until γ_c > 0 (``agent.core`` hands over at
+    LAUNCH_EXIT_M_S)."""
     chart = target.chart(gains)
     st = in_chart(st, chart)
     kin, geo = st.kin, st.kin.geo
@@ -257,7 +269,10 @@ def control_law(st: FormationState, target: Target, gains: Gains, dt_s: float = 
     x_c = np.array([np.cos(phi), -np.sin(phi)])
     y_c = np.array([np.sin(phi), np.cos(phi)])
     gamma = st.gamma_c_m_s
-    if dt_s > 0.0:
+    if launch:
+        vc = kin.v_c
+        f_c = n * gains.k1 * np.array([1.0 - vc[0], -vc[1]])
+    elif dt_s > 0.0:
         # Sampled-data COM force: the velocity the continuous law would reach after one held period,
         # its speed changed by v_c Δt and its heading turned by γ u_c Δt (the path curvature is u_c),
         # reached exactly by a force held over Δt. The continuous form's γ² u_c y_c, held, turns the

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.control import Gains, Target, control_law
+from agent.control import LAUNCH_ENTER_M_S, LAUNCH_EXIT_M_S, Gains, Target, control_law
 from agent.estimator import EstimatorConfig, FormationEstimator, Observation
 from agent.formation import predict_state, tangent_axes
 from agent.fusion import FilterConfig, FormationFilter, FrameMeasurement, FusedEstimate
@@ -40,6 +40,10 @@ CENTRE_FLOOR_M = 2e-5   # model-error floor of a fitted robot centre (noise-free
 AVOID_GAP_M = 0.6
 AVOID_GAIN_N_M = 2.0
 AVOID_DAMPING_N_S_M = 6.0
+# The filter's positions-only start (velocities become known from positions) in seconds, not ticks:
+# 4 ticks at 50 Hz, 2 at 20 Hz (4 ticks at 20 Hz are 0.2 s of a forceless formation, taken head-on at
+# the boundary by ring20).
+FILTER_INIT_S = 0.08
 
 
 @dataclass(frozen=True)
@@ -138,13 +142,15 @@ class AgentCore:
             range_noise_m=cfg.range_noise_m))
         self.filter = FormationFilter(FilterConfig(
             n_robots=cfg.n_robots, tick_s=cfg.tick_s, actuation_phase=cfg.actuation_phase,
-            speed_sigma_m_s=cfg.speed_noise_m_s, accel_sigma_m_s2=cfg.accel_sigma_m_s2))
+            speed_sigma_m_s=cfg.speed_noise_m_s, accel_sigma_m_s2=cfg.accel_sigma_m_s2,
+            init_ticks=max(2, int(round(FILTER_INIT_S / cfg.tick_s)))))
+        self.launching = False     # the start from rest (``agent.control.control_law``'s ``launch``)
         self.obs: Observation | None = None
         self.fused: FusedEstimate | None = None
         self.axes_body: np.ndarray | None = None
         self._applied: tuple[int, np.ndarray] | None = None   # (tick, force_o) of the last own force
         self._commanded: dict[int, np.ndarray] = {}            # tick -> own force commanded (its axes)
-        self.counters = {"own_frames": 0, "own_frames_missing": 0}
+        self.counters = {"own_frames": 0, "own_frames_missing": 0, "launches": 0}
 
     # -- 1. perceive ------------------------------------------------------------------------------
     def perceive(self, tick: int, t_us: int, ranges_m, labels, angle_min_rad: float, angle_increment_rad: float,
@@ -218,7 +224,13 @@ class AgentCore:
             return ControlResult((0.0, 0.0), None, seg)
         held = self.filter.slots[tick].post.held_f
         state, axes_new = predict_state(fe.state, held, (t_world_us - now_us) * 1e-6)
-        out = control_law(state, target, self.cfg.gains, self.cfg.control_s or self.cfg.tick_s)
+        gamma = state.gamma_c_m_s
+        if self.launching and gamma >= LAUNCH_EXIT_M_S:
+            self.launching = False
+        elif not self.launching and gamma < LAUNCH_ENTER_M_S:
+            self.launching = True
+            self.counters["launches"] += 1
+        out = control_law(state, target, self.cfg.gains, self.cfg.control_s or self.cfg.tick_s, self.launching)
         forces = out.forces_n @ axes_new.T       # back to the axes of the estimate
         norms = np.hypot(forces[:, 0], forces[:, 1])
         if not np.all(np.isfinite(norms)):

@@ -432,9 +432,14 @@ class Firmware:
             return
         obs = self.core.obs
         avoid = [c for _, c in outsiders_seen(obs.centres_body)] if obs is not None else []
+        was_launching = self.core.launching
         res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE, avoid_body=avoid)
         self.force_body = res.force_body_n
-        self._monitor = res.forces_o is not None
+        if self.core.launching != was_launching:
+            log.info("t=%.3f %s", now_us * 1e-6, "start-up: formation (nearly) at rest, moving it off along the "
+                     "boundary before law (19) takes over" if self.core.launching else
+                     "start-up done: law (19) in control")
+        self._monitor = res.forces_o is not None and not self.core.launching
 
     def _monitor_lyapunov(self, now_us: int) -> None:
         """Diagnostics of the tick's control (after its command has gone): V_A along the estimate, and a

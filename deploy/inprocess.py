@@ -26,6 +26,7 @@ class InprocessResult:
     collisions: int
     status_counts: dict
     filter_counters: list[dict]
+    core_counters: list[dict]
 
 
 def core_config(sc, k: int, clock: str = "lockstep") -> CoreConfig:
@@ -69,4 +70,4 @@ def run_inprocess(sc, duration_s: float | None = None) -> InprocessResult:
             sim.set_force_body(k, *res.force_body_n)
         sim.step(tick_s)
     return InprocessResult(np.array(T), np.array(Ps), np.array(Vs), len(sim.collisions), status,
-                           [dict(c.filter.counters) for c in cores])
+                           [dict(c.filter.counters) for c in cores], [dict(c.counters) for c in cores])

@@ -69,15 +69,16 @@ class LoopResult:
     min_pair: float
 
 
-def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, record_every=5):
-    """plan: list of (t_start, s0, dc0). Returns LoopResult sampled every record_every steps."""
+def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, record_every=5, contact_m=0.2):
+    """plan: list of (t_start, s0, dc0). Returns LoopResult sampled every record_every steps.
+    ``contact_m``: the pair barriers' contact distance (2 × the scenarios' 0.1 m radius)."""
     r, v = np.array(r0, float), np.array(v0, float)
     n = r.shape[0]
     starts = [p[0] for p in plan]
 
     def target_at(t):
         k = segment_index(starts, t)
-        return Target(np.asarray(plan[k][1], float), float(plan[k][2]))
+        return Target(np.asarray(plan[k][1], float), float(plan[k][2]), contact_m)
 
     def accel(r, v, tgt):
         """Lab-frame accelerations (unit masses) commanded by law (19) at the exact state."""
@@ -112,3 +113,44 @@ def run(curve, r0, v0, plan, duration, gains=Gains(), direction=1, dt=0.002, rec
         v = v + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
     return LoopResult(np.array(T), np.array(R), np.array(Vv), np.array(VA), np.array(S), np.array(DC),
                       np.array(Zs), min_pair)
+
+
+def run_sampled(curve, r0, v0, plan, duration, gains=Gains(), direction=1, rate_hz=50.0, contact_m=0.2,
+                max_force_n=50.0, with_lyapunov=False):
+    """The sampled-data loop of the firmware on the exact state: at each control instant the law
+    (its sampled form, with the start from rest) on the exact state, forces scaled by one factor to
+    ``max_force_n``, held in the lab frame over the period, exact double integrators. Returns
+    (LoopResult sampled each period, min over time of d_c − Z)."""
+    from agent.control import LAUNCH_ENTER_M_S, LAUNCH_EXIT_M_S
+    r, v = np.array(r0, float), np.array(v0, float)
+    n = r.shape[0]
+    dt = 1.0 / rate_hz
+    starts = [p[0] for p in plan]
+    launching = False
+    T, R, Vv, VA, S, DC, Zs = [], [], [], [], [], [], []
+    min_pair, min_w = np.inf, np.inf
+    for i in range(int(round(duration / dt)) + 1):
+        t = i * dt
+        k = segment_index(starts, t)
+        tgt = Target(np.asarray(plan[k][1], float), float(plan[k][2]), contact_m)
+        pt, axes, kappa = exact_frame(curve, r, direction)
+        st = state_from_frame(r, v, pt, axes, kappa)
+        T.append(t); R.append(r.copy()); Vv.append(v.copy()); S.append(st.kin.s.copy()); DC.append(st.d_c_m)
+        Zs.append(st.kin.geo.Z); VA.append(lyapunov(st, tgt, gains) if with_lyapunov else np.nan)
+        min_w = min(min_w, st.d_c_m - st.kin.geo.Z)
+        d = r[:, None, :] - r[None, :, :]
+        min_pair = min(min_pair, float(np.hypot(d[..., 0], d[..., 1])[np.triu_indices(n, 1)].min()))
+        if i * dt >= duration - 1e-12:
+            break
+        if launching and st.gamma_c_m_s >= LAUNCH_EXIT_M_S:
+            launching = False
+        elif not launching and st.gamma_c_m_s < LAUNCH_ENTER_M_S:
+            launching = True
+        f = control_law(st, tgt, gains, dt, launching).forces_n
+        norms = np.hypot(f[:, 0], f[:, 1])
+        f = f * min(1.0, max_force_n / max(float(norms.max()), 1e-12))
+        a = f @ axes.T
+        r = r + v * dt + 0.5 * a * dt * dt
+        v = v + a * dt
+    return LoopResult(np.array(T), np.array(R), np.array(Vv), np.array(VA), np.array(S), np.array(DC),
+                      np.array(Zs), min_pair), min_w

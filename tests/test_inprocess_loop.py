@@ -88,3 +88,17 @@ def test_a_non_convex_boundary_through_its_bays_with_centimetre_noise():
     for seg in summ["segments"]:
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
         assert seg["pair_error_final"] <= 0.01, seg
+
+
+def test_paper_plan_from_rest_launches_then_meets_every_later_segment():
+    """Table I positions with zero velocities (a robot powers up still; (19) needs γ_c > 0): the
+    firmware launches the formation along the boundary, hands over to (19), and every segment after
+    the first is met to 1 % with no contact and d_c − Z > 0 throughout (noise-free)."""
+    sc = load_scenario_file(PAPER, ["robots.velocities_m_s=[[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]"])
+    r = run_inprocess(sc)
+    summ = summarize_arrays(r.t, r.P, r.V, sc, collisions=r.collisions)
+    assert summ["collisions"] == 0 and summ["min_dc_minus_Z"] > 0.0, summ
+    for k, seg in enumerate(summ["segments"][1:], start=1):
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], (k, seg)
+        assert seg["pair_error_final"] <= 0.01, (k, seg)
+    assert all(c["launches"] == 1 for c in r.core_counters), r.core_counters

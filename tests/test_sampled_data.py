@@ -80,3 +80,41 @@ def test_any_admissible_formation_in_any_robot_order_is_stable_sampled(n, seed, 
     f = _forces_at(r_now, v_now, Target(s0, dc, 0.2), Gains(), 1.0 / rate)
     fp = _forces_at(r_now[perm], v_now[perm], Target(s0p, dc, 0.2), Gains(), 1.0 / rate)
     assert np.allclose(fp, f[perm], atol=1e-8)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(3, 20), seed=st.integers(0, 2 ** 31 - 1), rate=st.sampled_from([20.0, 50.0]),
+       at_rest=st.booleans())
+def test_any_admissible_start_reaches_its_formation_sampled(n, seed, rate, at_rest):
+    """Any formation (pairs ≥ 0.3 m, numbered at random) started near its shape at any orientation,
+    anywhere round the ellipse with d_c > Z, at rest or with random velocities (each robot its own
+    direction, up to 1 m/s): the firmware's sampled law on the exact state keeps every pair apart and
+    d_c − Z > 0, and ends within 2 %. (A start far from the target shape — robots that must change
+    places — is not covered: at 20 Hz such a reorganisation can step over a barrier between two
+    samples; see the docs, "What breaks first".)"""
+    from closed_loop import Ellipse, run_sampled
+    rng = np.random.default_rng(seed)
+    curve = Ellipse(10.0, 5.0)
+    shape = _random_formation(rng, n)
+    s0 = shape_from_positions(shape)
+    rho, _ = body_positions(s0)
+    z = float(np.sqrt(np.sum(rho * rho)))
+    dc0 = z + rng.uniform(0.3, 1.0)
+    th = rng.uniform(0.0, 2.0 * np.pi)
+    foot = np.array([10.0 * np.cos(th), 5.0 * np.sin(th)])
+    normal = np.array([5.0 * np.cos(th), 10.0 * np.sin(th)])
+    start = shape - shape.mean(axis=0) + rng.uniform(-0.05, 0.05, shape.shape)   # near the shape, any turn
+    com = foot + normal / np.hypot(*normal) * (z + rng.uniform(0.3, 1.5))
+    if curve.closest(com)[1] <= np.sqrt(np.sum(start ** 2)) + 0.2:
+        return
+    r0 = com + start @ np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])
+    ang = rng.uniform(0.0, 2.0 * np.pi, n)
+    v0 = np.zeros((n, 2)) if at_rest else rng.uniform(0.0, 1.0, n)[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
+    res, min_w = run_sampled(curve, r0, v0, [(0.0, s0, dc0)], 10.0, rate_hz=rate)
+    assert res.min_pair > 0.2 and min_w > 0.0, (res.min_pair, min_w)
+    final = res.r[-1]
+    iu = np.triu_indices(n, 1)
+    d = np.hypot(*(final[:, None] - final[None]).transpose(2, 0, 1))[iu]
+    d0 = np.hypot(*(rho[:, None] - rho[None]).transpose(2, 0, 1))[iu]
+    assert np.max(np.abs(d - d0) / d0) < 0.02
+    assert abs(res.dc[-1] - dc0) < 0.02 * dc0
