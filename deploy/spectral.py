@@ -100,3 +100,38 @@ def ring_table(ns=(3, 6, 10, 20), rates=(20.0, 50.0), gains: Gains | None = None
         for hz in rates:
             out[(n, hz)] = spectral_radius(s0, dc, g, hz)
     return out
+
+
+LAWS = {
+    "paper": dict(shape_damping="euclidean", shape_chart="paper", k3=3.0, k_w=3.0),   # (19) as printed, its gains
+    "default": {},                                                                  # this firmware's law
+}
+
+
+def main(argv=None) -> int:
+    """``python -m deploy.spectral [--n 3 6 10 20] [--rate 20 50] [--json]``: the ZOH spectral radius of
+    the paper's law and of the default law about 0.5 m-spaced rings, side by side."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m deploy.spectral", description=main.__doc__)
+    ap.add_argument("--n", type=int, nargs="+", default=[3, 6, 10, 20], help="formation sizes (rings)")
+    ap.add_argument("--rate", type=float, nargs="+", default=[20.0, 50.0], help="control rates, Hz")
+    ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    a = ap.parse_args(argv)
+    if min(a.n) < 3 or min(a.rate) <= 0.0:
+        ap.error("--n must be >= 3 and --rate > 0")
+    tables = {name: ring_table(tuple(a.n), tuple(a.rate), **law) for name, law in LAWS.items()}
+    if a.json:
+        print(json.dumps({name: {f"{n}@{hz:g}Hz": round(v, 4) for (n, hz), v in t.items()} for name, t in tables.items()},
+                         indent=2))
+        return 0
+    print("N    rate Hz   paper's law (19)   default law   (ZOH spectral radius; < 1 is stable)")
+    for n in a.n:
+        for hz in a.rate:
+            print(f"{n:<4d} {hz:<9g} {tables['paper'][(n, hz)]:<18.4f} {tables['default'][(n, hz)]:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
