@@ -30,7 +30,7 @@ def test_scaling_figure_is_drawn(tmp_path):
 
 def test_short_runs_keep_a_plan_that_needs_longer():
     assert bench._short("paper", 4.0) == []                  # its last segment starts at 26 s
-    assert bench._short("ring10", 4.0) == ["run.duration_s=4.0"]
+    assert bench._short("ring10", 8.0) == ["run.duration_s=8.0"]   # its second segment starts at 6 s
 
 
 def test_plot_without_lockstep_is_a_one_line_error(capsys):
