@@ -624,7 +624,7 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
     try:
         fw = Firmware(p, bus)
         prev = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             prev[sig] = signal.signal(sig, lambda *_: fw.stop_event.set())
         return fw.run(ready_timeout_s, rejoin=rejoin)
     finally:

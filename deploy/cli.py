@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
@@ -161,9 +162,28 @@ def _keyring(key_dir: Path | None, me: str):
     return KeyRing.load(key_dir, me)
 
 
+def _exit_on_signal(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         raw = sys.argv[1:] if argv is None else list(argv)
+        if raw[:1] and raw[0] in ("world", "agent", "router") and argv is None:
+            # a process of a run: it ends with its launcher (SIGKILLed or not), and a stop signal before its
+            # own handlers are installed (imports, opening the session) exits quietly, with no traceback
+            from deploy.lifecycle import STOP_SIGNALS, die_with_parent
+            for sig in STOP_SIGNALS:
+                signal.signal(sig, _exit_on_signal)
+            die_with_parent()
+        stop = None
+        if raw[:1] and raw[0] in ("run", "study", "hosts") and argv is None:
+            # SIGINT, SIGTERM and SIGHUP stop the run: every process ends, what was recorded is summarised,
+            # the exit status is 128 + the signal (deploy.lifecycle). Installed first: a signal during the
+            # checks below still gives that (no process is started once it has come)
+            from deploy.lifecycle import StopRequest, handle_stop_signals
+            stop = StopRequest()
+            handle_stop_signals(stop)
         if raw[:1] == ["bench"]:
             from deploy.bench import main as bench_main
             return bench_main(raw[1:])
@@ -253,11 +273,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             rows = run_study(args.scenario, args.overrides, vary, out,
                              lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
-                             jobs=args.jobs, faults=args.faults)
+                             jobs=args.jobs, faults=args.faults, stop=stop)
         except StudyMismatch as exc:
             print(f"shoreline study: {exc}", file=sys.stderr)
             return 2
-        print(f"study: {len(rows)} runs, table in {out / 'study.csv'}")
+        print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''}, table in {out / 'study.csv'}")
+        if stop is not None and stop.is_set():
+            print(f"study: interrupted ({stop.name}); run it again with --out {out} to resume", file=sys.stderr)
+            return stop.exit_code
         return 0 if all(r["exit_code"] == 0 for r in rows) else 1
     if args.cmd == "run":
         from deploy.launcher import launch
@@ -265,7 +288,8 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
                      world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
-                     zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures)
+                     zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures,
+                     stop=stop)
         if res.summary is not None:
             print(format_report(res.summary))
         if res.recording is not None:
@@ -274,13 +298,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run directory: {res.run_dir}")
         return res.exit_code
     if args.cmd == "hosts":
-        import signal
         from deploy.hosts import run_hosts
         from deploy.report import format_report
-        signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM too ends everyone, deletes the namespaces
         out = args.out or Path("runs") / time.strftime("hosts-%Y%m%d-%H%M%S")
         res = run_hosts(sc, plan, out, run_id=args.run_id, clock=clock, auth=not args.no_auth,
-                        timeout_s=args.timeout_s, progress=not args.no_progress)
+                        timeout_s=args.timeout_s, progress=not args.no_progress, stop=stop)
         if res.summary is not None:
             print(format_report(res.summary))
         print(f"run directory: {res.run_dir} ({res.wall_s:.1f} s wall)")

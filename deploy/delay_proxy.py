@@ -91,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--to", required=True, metavar="HOST:PORT")
     p.add_argument("--delay-ms", type=float, required=True)
     args = p.parse_args(argv)
+    from deploy.lifecycle import die_with_parent
+    die_with_parent()                  # a proxy of `shoreline hosts` ends with it
     try:
         listen, to = parse_host_port("--listen", args.listen), parse_host_port("--to", args.to)
         if not args.delay_ms >= 0:
@@ -103,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     async def run() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             loop.add_signal_handler(sig, stop.set)
         await serve(listen, to, args.delay_ms / 1e3, stop)
 

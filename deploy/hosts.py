@@ -42,12 +42,15 @@ import os
 import re
 import secrets
 import shutil
+import signal
 import subprocess
 import sys
 import time
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+from deploy.lifecycle import StopRequest, child_env, signal_point
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = Path(__file__).resolve().parent / "zenoh"
@@ -308,13 +311,42 @@ class Namespaces:
                 self.created.append(cmd[3])
 
     def down(self) -> list[str]:
-        """Delete the namespaces (hosts first, the switch last); returns those that could not be deleted."""
+        """Delete the namespaces (hosts first, the switch last), each once no process is left inside it
+        (``ip netns pids``: what is still there is killed first); returns those that could not be deleted."""
         failed = []
         for name in reversed(self.created):
-            if subprocess.run(["ip", "netns", "del", name], capture_output=True).returncode != 0:
+            left = kill_inside(name)
+            if left:
+                sys.stderr.write(f"shoreline hosts: processes {left} still in namespace {name}\n")
+            if left or subprocess.run(["ip", "netns", "del", name], capture_output=True).returncode != 0:
                 failed.append(name)
         self.created = [n for n in self.created if n in failed]
         return failed
+
+
+def pids_inside(ns: str) -> list[int]:
+    """The processes in network namespace ``ns`` (``ip netns pids``)."""
+    res = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
+    return [int(x) for x in res.stdout.split() if x.isdigit()] if res.returncode == 0 else []
+
+
+def kill_inside(ns: str, timeout_s: float = 5.0) -> list[int]:
+    """SIGKILL every process still in ``ns`` and wait (deadline) until none is listed; returns those left."""
+    by = time.monotonic() + timeout_s
+    while True:
+        pids = pids_inside(ns)
+        if not pids or time.monotonic() > by:
+            return pids
+        for pid in pids:
+            try:
+                os.kill(pid, 9)
+            except ProcessLookupError:
+                pass
+            try:
+                os.waitpid(pid, os.WNOHANG)      # (reaps it if it is a child of ours)
+            except ChildProcessError:
+                pass
+        time.sleep(POLL_S)
 
 
 def _tbf_stats(ns: str, dev: str) -> dict:
@@ -354,13 +386,13 @@ def _read_status(path: Path) -> dict | None:
         return None
 
 
-def _start(proc: Proc, ns: str, log_path: Path, logs: list) -> subprocess.Popen:
-    # `ip netns exec` enters the namespace and execs the command: the Popen's pid is the Python process
-    log = open(log_path, "w", encoding="utf-8")
-    logs.append(log)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(["ip", "netns", "exec", ns, *proc.argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env)
+def _start(proc: Proc, ns: str, log_path: Path) -> subprocess.Popen:
+    # `ip netns exec` enters the namespace and execs the command: the Popen's pid is the Python process,
+    # a child of this one (its parent-death signal is this process's death: deploy.lifecycle)
+    with open(log_path, "w", encoding="utf-8") as log:
+        return subprocess.Popen(["ip", "netns", "exec", ns, *proc.argv], cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=child_env(),
+                                start_new_session=True)
 
 
 def _end(popens: list[subprocess.Popen], grace_s: float) -> None:
@@ -391,17 +423,28 @@ def _say(progress: bool, text: str) -> None:
         sys.stderr.flush()
 
 
-class _Processes:
-    """The run's processes in their namespaces: start them by role, watch them with deadlines, end them."""
+class _Stopped(Exception):
+    """A stop request (signal) seen between two steps of the run."""
 
-    def __init__(self, run_dir: Path, ns: dict[str, str]):
-        self.run_dir, self.ns = run_dir, ns
+
+class _Processes:
+    """The run's processes in their namespaces: start them by role, watch them with deadlines, end them.
+    Every wait polls ``stop``; a process is recorded in ``running`` the moment it is started, and none is
+    started once a stop is requested."""
+
+    def __init__(self, run_dir: Path, ns: dict[str, str], stop: StopRequest):
+        self.run_dir, self.ns, self.stop = run_dir, ns, stop
         self.running: dict[str, subprocess.Popen] = {}
-        self._logs: list = []
+
+    def _check(self) -> None:
+        if self.stop.is_set():
+            raise _Stopped
 
     def start(self, procs: list[Proc]) -> None:
         for p in procs:
-            self.running[p.name] = _start(p, self.ns[p.host], self.run_dir / f"{p.name}.log", self._logs)
+            self._check()
+            self.running[p.name] = _start(p, self.ns[p.host], self.run_dir / f"{p.name}.log")
+            signal_point(p.name)
 
     def _died(self, ignore=lambda name, code: False) -> None:
         for n, p in self.running.items():
@@ -416,7 +459,8 @@ class _Processes:
             self._died()
             if time.monotonic() > by:
                 raise RuntimeError(f"the routers did not all link within {timeout_s:.0f} s (see {self.run_dir}/router-*.log)")
-            time.sleep(POLL_S)
+            self.stop.wait(POLL_S)
+            self._check()
 
     def wait_world(self, deadline: float) -> int:
         """Until the world exits (its status returned); an agent may end first only with status 0 (it stops
@@ -426,23 +470,23 @@ class _Processes:
             self._died(lambda n, code: n == "world" or (n.startswith("agent-") and code == 0))
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the world did not finish in time (see {self.run_dir}/world.log)")
-            time.sleep(POLL_S)
+            self.stop.wait(POLL_S)
+            self._check()
         return world.returncode
 
     def wait_agents(self, timeout_s: float) -> None:
         """The agents stop by themselves once the world's liveliness token is gone; wait for that."""
         agents = [p for n, p in self.running.items() if n.startswith("agent-")]
         by = time.monotonic() + timeout_s
-        while any(p.poll() is None for p in agents) and time.monotonic() < by:
-            time.sleep(POLL_S)
+        while any(p.poll() is None for p in agents) and time.monotonic() < by and not self.stop.is_set():
+            self.stop.wait(POLL_S)
 
     def end(self) -> None:
-        """Agents, world, then routers and proxies: terminate, and kill what has not exited within 5 s."""
+        """Agents, world, then routers and proxies: terminate, and kill what has not exited within 5 s;
+        every one is waited for."""
         rank = {"agent": 0, "world": 1}
         order = sorted(self.running, key=lambda n: rank.get(n.split("-")[0], 2))
         _end([self.running[n] for n in order], 5.0)
-        for log in self._logs:
-            log.close()
 
     def exit_codes(self) -> dict[str, int | None]:
         return {n: p.returncode for n, p in self.running.items()}
@@ -467,11 +511,18 @@ def _host_roles(plan: HostsPlan) -> str:
 
 
 def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, clock: str | None = None,
-              auth: bool = True, timeout_s: float = 600.0, progress: bool = True) -> HostsRun:
+              auth: bool = True, timeout_s: float = 600.0, progress: bool = True,
+              stop: StopRequest | None = None) -> HostsRun:
     """Build the namespaces, start the proxies and routers, wait for the router mesh, start the world and
     the agents, wait for the world to finish the plan (deadline ``timeout_s`` from the start), end every
     process, delete the namespaces (also on failure and Ctrl-C), write the report. ``hosts.json`` in the
-    run directory records the plan, the namespaces, every process, each link's counters and exit status."""
+    run directory records the plan, the namespaces, every process planned, those started (``started``)
+    and each one's exit status, and each link's counters.
+
+    ``stop`` (the CLI's SIGINT/SIGTERM/SIGHUP): once set, no further process is started; every started
+    one is ended and waited for, then anything still inside a namespace is killed, then the namespaces
+    are deleted; the exit status is 128 + the signal."""
+    stop = stop if stop is not None else StopRequest()
     run_dir = Path(run_dir).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     mode = clock or sc.run.clock
@@ -483,16 +534,23 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
               "hosts": [asdict(h) for h in plan.hosts], "processes": [asdict(p) for p in procs]}
     (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
     net = Namespaces(network_commands(plan, ns))
-    run = _Processes(run_dir, ns)
+    run = _Processes(run_dir, ns, stop)
     code, interrupted = 0, False
     wall0 = time.monotonic()
     try:
-        net.up()
+        try:
+            run._check()
+            net.up()
+        finally:
+            # the namespaces made so far, for whoever cleans up after a crash of this process
+            record["namespaces_created"] = list(net.created)
+            (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
         _say(progress, f"namespaces up: {_host_roles(plan)}")
         # the network first: clients start only on a complete router mesh (a route that changes under a
         # lockstep run lost a command once: the world waited 10 s for it and the run was not reproducible)
         run.start([p for p in procs if p.role in ("proxy", "router")])
         run.wait_mesh(plan, MESH_TIMEOUT_S)
+        signal_point("routers")
         _say(progress, f"router mesh complete after {time.monotonic() - wall0:.1f} s; starting the world and the agents")
         run.start([p for p in procs if p.role in ("world", "agent")])
         world_code = run.wait_world(wall0 + timeout_s)
@@ -502,19 +560,24 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
         _say(progress, f"world done after {time.monotonic() - wall0:.1f} s; ending the agents and the routers")
         run.wait_agents(SHUTDOWN_TIMEOUT_S)
         record["links"] = {h.name: link_stats(ns[h.name], ns["sw"], f"p{i}") for i, h in enumerate(plan.hosts)}
-    except KeyboardInterrupt:
-        interrupted, code = True, 130
-        sys.stderr.write("\ninterrupted: ending every process and deleting the namespaces\n")
+    except KeyboardInterrupt:          # run_hosts called without the CLI's handlers
+        stop.set(signal.SIGINT)
+    except _Stopped:
+        pass
     except RuntimeError as exc:
         code = 1
         sys.stderr.write(f"shoreline hosts: {exc}\n")
     finally:
+        if stop.is_set():
+            sys.stderr.write(f"\ninterrupted ({stop.name}): ending every process and deleting the namespaces\n")
         run.end()
         left = net.down()
         if left:
             sys.stderr.write(f"shoreline hosts: could not delete namespaces {left}\n")
+    if stop.is_set():
+        interrupted, code = True, stop.exit_code
     wall_s = time.monotonic() - wall0
-    record.update(wall_s=wall_s, exit_codes=run.exit_codes())
+    record.update(wall_s=wall_s, started=list(run.running), exit_codes=run.exit_codes())
     (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
     return _report(sc, run_dir, mode, wall_s, record, code, interrupted)
 
@@ -522,9 +585,9 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
 def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int, interrupted: bool) -> HostsRun:
     """summary.json and the figures from the world's record, and the exit status as ``shoreline run``'s."""
     summary = None
-    if (run_dir / "truth.csv").exists() and (run_dir / "world.json").exists():
+    if interrupted or ((run_dir / "truth.csv").exists() and (run_dir / "world.json").exists()):
         from deploy.report import write_report
-        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode,
+        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, interrupted=interrupted,
                                exit_codes={n: c for n, c in record["exit_codes"].items()
                                            if n == "world" or n.startswith("agent-")})
     if not interrupted and code == 0:

@@ -26,9 +26,13 @@ from protocol.messages import Clock, FaultRequest, RunControl, Telemetry
 from protocol.scenario import Scenario, scenario_to_dict
 from protocol.zenoh_config import free_tcp_port, make_config
 
+from deploy.lifecycle import StopRequest, child_env, signal_point
+
 WORLD_UP_TIMEOUT_S = 30.0
 AGENTS_READY_TIMEOUT_S = 60.0
 SHUTDOWN_TIMEOUT_S = 10.0
+STOPPED_WORLD_S = 3.0           # after a stop signal: how long the world may take to write its record
+STOPPED_AGENTS_S = 1.0          # ... and the agents to exit on the run's stop, before SIGTERM
 RECORDER_ROUTE_TIMEOUT_S = 10.0
 
 
@@ -78,25 +82,43 @@ class _Progress:
 
 
 def _spawn(args: list[str], log_path: Path) -> subprocess.Popen:
-    log = open(log_path, "w", encoding="utf-8")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env)
+    """A child ``python -m deploy.cli ...`` in its own session (a terminal's Ctrl-C reaches the launcher,
+    which stops the children in order) that ends when the launcher dies (``lifecycle.die_with_parent``)."""
+    with open(log_path, "w", encoding="utf-8") as log:
+        return subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True)
 
 
-def _end(procs: list[subprocess.Popen], timeout_s: float) -> None:
+def _end(procs: list[subprocess.Popen], timeout_s: float, term_s: float = 3.0) -> None:
+    """Wait up to ``timeout_s`` for the processes to exit by themselves, then SIGTERM what is left, and
+    SIGKILL what has not exited ``term_s`` later; returns when every one has been waited for."""
     deadline = time.monotonic() + timeout_s
     for p in procs:
         try:
-            p.wait(max(0.1, deadline - time.monotonic()))
+            p.wait(max(0.01, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
+            break
+    for p in procs:
+        if p.poll() is None:
             p.terminate()
+    deadline = time.monotonic() + term_s
     for p in procs:
         try:
-            p.wait(3.0)
+            p.wait(max(0.01, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+def _wait_alive(live, keys: list[str], timeout_s: float, stop: StopRequest) -> bool:
+    """``live.wait_for`` in slices, so that a stop request ends the wait (False) within 0.1 s."""
+    deadline = time.monotonic() + timeout_s
+    while not stop.is_set():
+        if live.wait_for(keys, min(0.1, max(0.0, deadline - time.monotonic()))):
+            return True
+        if time.monotonic() >= deadline:
+            return False
+    return False
 
 
 class _FaultRunner:
@@ -171,7 +193,7 @@ class _FaultRunner:
 
 def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
            world_listen: str | None = None, auth: bool = True, record: bool = True, connect: tuple[str, ...] = (),
-           zenoh_config: Path | None = None, figures: bool = True) -> RunResult:
+           zenoh_config: Path | None = None, figures: bool = True, stop: StopRequest | None = None) -> RunResult:
     """Run the scenario with one world and N agent processes; returns when all have ended.
 
     ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
@@ -180,9 +202,15 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     ``connect``: endpoints every process of the run (world, agents, launcher) also connects to, e.g. a
     recorder's or a viewer's listener, or this host's router. ``zenoh_config``: a JSON5 file used as
     every process's base config instead of the embedded default; the world still listens on
-    ``world_listen`` and everyone still connects to it (see ``deploy.cli.check_run_zenoh_config``)."""
+    ``world_listen`` and everyone still connects to it (see ``deploy.cli.check_run_zenoh_config``).
+
+    ``stop`` (``deploy.lifecycle``; the CLI's signal handlers set it): checked before every process is
+    started and in every wait. Once set, no further process starts; the run is stopped (the world
+    writes its record), every started process is ended and waited for, the summary is written with
+    ``interrupted: true``, and the exit status is 128 + the signal."""
     from agent import kernels
     kernels.warm()          # a fresh checkout compiles the firmware's kernels here once, not in every agent
+    stop = stop if stop is not None else StopRequest()
     run_dir.mkdir(parents=True, exist_ok=True)
     scen_path = run_dir / "scenario.json"
     scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
@@ -199,8 +227,9 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     if zenoh_config is not None:
         zenoh_args += ["--zenoh-config", str(zenoh_config)]
     common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode, *key_args, *zenoh_args]
-    world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
-    agents: list[subprocess.Popen] = []
+    world = None
+    procs: dict = {}                  # "world" / robot -> the Popen (a restarted agent replaces its entry)
+    started: list[subprocess.Popen] = []   # every process ever started, to end and wait for
     bus = None
     recorder = None
     telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
@@ -209,8 +238,6 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     prog = _Progress(sc.duration_s, progress)
     wall0 = time.monotonic()
     code = 0
-    interrupted = False
-    procs: dict = {}
     faults = None
 
     def on_tel(d: Decoded) -> None:
@@ -222,110 +249,144 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             if m.tick >= 0:
                 last_tel[m.robot_id] = rec
 
-    try:
-        # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
-        bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
-                              config_file=zenoh_config), "launcher", keyring)
-        if record:
-            from deploy.record import Recorder
-            recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None, clock=mode)
-            recorder.listen(bus)
-        live = bus.liveliness(keys.alive_all)
-        bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
-        bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())
-        control = bus.publisher(keys.control)
-        try:
-            if not live.wait_for([keys.alive_world], WORLD_UP_TIMEOUT_S):
-                raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
-            from deploy.params import agent_params
-            def spawn_agent(k: int, restart: int = 0) -> subprocess.Popen:
-                # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
-                params = run_dir / f"agent-{k}.params.json"
-                if not restart:
-                    params.write_text(agent_params(sc, k, run_id, mode).to_json())
-                    if recorder is not None:
-                        recorder.attach(params.name, params.read_bytes())
-                log_name = f"agent-{k}.log" if not restart else f"agent-{k}.restart{restart}.log"
-                return _spawn(["agent", "--params", str(params), "--connect", hub, *key_args, *zenoh_args,
-                               *(["--rejoin"] if restart else [])], run_dir / log_name)
+    def spawn_agent(k: int, restart: int = 0) -> subprocess.Popen:
+        # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
+        params = run_dir / f"agent-{k}.params.json"
+        if not restart:
+            params.write_text(agent_params(sc, k, run_id, mode).to_json())
+            if recorder is not None:
+                recorder.attach(params.name, params.read_bytes())
+        log_name = f"agent-{k}.log" if not restart else f"agent-{k}.restart{restart}.log"
+        p = _spawn(["agent", "--params", str(params), "--connect", hub, *key_args, *zenoh_args,
+                    *(["--rejoin"] if restart else [])], run_dir / log_name)
+        started.append(p)
+        return p
 
-            for k in range(sc.n_robots):
-                agents.append(spawn_agent(k))
-            procs.update({"world": world, **dict(enumerate(agents))})
+    from deploy.params import agent_params
+    control = None
+    try:
+        try:
+            if stop.is_set():
+                raise _Stopped
+            world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
+            started.append(world)
+            procs["world"] = world
+            signal_point("world")
+            # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
+            bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
+                                  config_file=zenoh_config), "launcher", keyring)
+            if record:
+                from deploy.record import Recorder
+                recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None,
+                                    clock=mode)
+                recorder.listen(bus)
+            live = bus.liveliness(keys.alive_all)
+            bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
+            bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())
+            control = bus.publisher(keys.control)
+            if not _wait_alive(live, [keys.alive_world], WORLD_UP_TIMEOUT_S, stop):
+                if stop.is_set():
+                    raise _Stopped
+                raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
             faults = _FaultRunner(run_dir, spawn_agent, procs)
+            for k in range(sc.n_robots):
+                if stop.is_set():
+                    raise _Stopped
+                procs[k] = spawn_agent(k)
+                signal_point(f"agent-{k}")
             bus.subscribe(keys.fault, FaultRequest, faults.on_request, Senders.only("world"))
-            if not live.wait_for([keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S):
-                dead = [k for k, p in enumerate(agents) if p.poll() is not None]
+            if not _wait_alive(live, [keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S, stop):
+                if stop.is_set():
+                    raise _Stopped
+                dead = [k for k in range(sc.n_robots) if procs[k].poll() is not None]
                 raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
                                    f" (exited: {dead}; see {run_dir}/agent-*.log)")
-            if recorder is not None and not recorder.wait_heard([f"agent/{k}" for k in range(sc.n_robots)],
-                                                                RECORDER_ROUTE_TIMEOUT_S):
-                sys.stderr.write("shoreline run: the recorder has not heard every agent; run.mcap may miss "
-                                 "their first messages\n")
+            if recorder is not None:
+                by = time.monotonic() + RECORDER_ROUTE_TIMEOUT_S
+                heard = False
+                while not stop.is_set() and time.monotonic() < by and not heard:
+                    heard = recorder.wait_heard([f"agent/{k}" for k in range(sc.n_robots)], 0.1)
+                if stop.is_set():
+                    raise _Stopped
+                if not heard:
+                    sys.stderr.write("shoreline run: the recorder has not heard every agent; run.mcap may miss "
+                                     "their first messages\n")
             control.put(RunControl("start", 0))
-            while True:
+            while not stop.is_set():
                 try:
                     world.wait(0.02)
                     break
                 except subprocess.TimeoutExpired:
                     faults.poll()
                     prog.draw()
+            if stop.is_set():
+                raise _Stopped
             prog.draw(final=True)
-            world_killed = faults is not None and any(a == "world_kill" for a, _, _ in faults.done)
+            world_killed = any(a == "world_kill" for a, _, _ in faults.done)
             if world.returncode != 0 and not world_killed:   # (a scheduled world_kill is not a failure)
                 code = 1
             if world_killed:
                 # the fault under test: the agents must see for themselves that the world is gone and stop;
                 # a stop from here first would hide whether they do (a loaded host is slow to tell them)
                 deadline = time.monotonic() + SHUTDOWN_TIMEOUT_S
-                for p in [p for _, p in sorted((k, p) for k, p in procs.items() if k != "world")] or agents:
-                    try:
-                        p.wait(max(0.0, deadline - time.monotonic()))
-                    except subprocess.TimeoutExpired:
-                        break
-        except KeyboardInterrupt:
-            interrupted = True
-            code = 130
-            sys.stderr.write("\ninterrupted: stopping the world and the agents\n")
-            control.put(RunControl("stop", 0))
+                for p in _agents_of(procs):
+                    while p.poll() is None and time.monotonic() < deadline and not stop.is_set():
+                        stop.wait(0.02)
+        except KeyboardInterrupt:     # launch() called without the CLI's handlers: Ctrl-C
+            stop.set(signal.SIGINT)
+        except _Stopped:
+            pass
         except RuntimeError as exc:
             code = 1
             sys.stderr.write(f"shoreline run: {exc}\n")
-        # shut down: world first (it writes its record), then the agents
+        if stop.is_set():
+            sys.stderr.write(f"\ninterrupted ({stop.name}): stopping the world and the agents\n")
+        # shut down: world first (it writes its record), then the agents. From here on a signal only
+        # shortens the waits (no exception can cut the shutdown short).
         if faults is not None:
             faults.poll()
             faults.resume_all()
-        agents = [p for k, p in sorted((k, p) for k, p in procs.items() if k != "world")] or agents  # (restarts)
-        control.put(RunControl("stop", 0))
-        _end([world], SHUTDOWN_TIMEOUT_S)
-        control.put(RunControl("stop", 0))
-        _end(agents, SHUTDOWN_TIMEOUT_S)
+        if control is not None:
+            control.put(RunControl("stop", 0))
+        if world is not None:
+            _end([world], STOPPED_WORLD_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
+        if control is not None:
+            control.put(RunControl("stop", 0))
+        _end(_agents_of(procs), STOPPED_AGENTS_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
         if recorder is not None:
             recorder.wait_quiet()   # every process has ended: let what is in flight arrive
-    except KeyboardInterrupt:   # during the session's opening or the shutdown: the finally ends everyone
-        interrupted = True
+    except KeyboardInterrupt:   # a second Ctrl-C (no CLI handlers): the finally ends everyone
+        stop.set(signal.SIGINT)
     finally:
-        for p in [world, *agents]:
+        for p in started:       # every process ever started (also agents replaced by a restart)
             if p.poll() is None:
                 p.kill()
-                p.wait()
+            p.wait()
         if bus is not None:
             bus.close()
         telemetry_log.close()
         recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
     wall_s = time.monotonic() - wall0
-    summary = None
-    if (run_dir / "truth.csv").exists():
-        from deploy.report import write_report
-        summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
-                               figures=figures,
-                               exit_codes={"world": world.returncode, **{f"agent{k}": p.returncode
-                                                                          for k, p in enumerate(agents)}})
+    interrupted = stop.is_set()
+    exit_codes = {"world": None if world is None else world.returncode,
+                  **{f"agent{k}": procs[k].returncode for k in range(sc.n_robots) if k in procs}}
+    from deploy.report import write_report
+    summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
+                           figures=figures, exit_codes=exit_codes, interrupted=interrupted)
     if interrupted:
-        code = 130
+        code = stop.exit_code
     elif code == 0 and summary is not None:
         from deploy.summary import verdict
         code, reason = verdict(summary)
         if code:
             sys.stderr.write(f"shoreline run: {reason}\n")
     return RunResult(run_dir, code, wall_s, summary, recording)
+
+
+class _Stopped(Exception):
+    """A stop request seen during the start-up or the run (not raised by a signal handler)."""
+
+
+def _agents_of(procs: dict) -> list[subprocess.Popen]:
+    """The current agent processes, by robot (a restarted agent's newest process)."""
+    return [p for _, p in sorted((k, p) for k, p in procs.items() if k != "world")]

@@ -8,12 +8,19 @@ from protocol.scenario import Scenario
 
 
 def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telemetry: dict | None = None,
-                 exit_codes: dict | None = None, figures: bool = True, recording: dict | None = None) -> dict:
+                 exit_codes: dict | None = None, figures: bool = True, recording: dict | None = None,
+                 interrupted: bool = False) -> dict | None:
     """summary.json (ground truth only) + fig3–5; the world's own counters and the agents' last telemetry
-    counters go under ``extra`` for diagnosis."""
+    counters go under ``extra`` for diagnosis. ``interrupted``: the run was stopped by a signal (recorded
+    in the summary). With no ground truth (no ``truth.csv`` or no row in it) an interrupted run still
+    gets a summary.json saying so (``sim_s`` 0, no segment reached); another run gets none (None)."""
     from deploy.oracle import obstacle_from_scenario
-    from deploy.summary import read_truth_csv, write_summary
+    from deploy.summary import read_truth_csv, truth_rows, write_empty_summary, write_summary
     run_dir = Path(run_dir)
+    if truth_rows(run_dir / "truth.csv") == 0:
+        if not interrupted:
+            return None
+        return write_empty_summary(run_dir, sc, wall_s=wall_s, mode=mode, exit_codes=exit_codes)
     world = {}
     if (run_dir / "world.json").exists():
         world = json.loads((run_dir / "world.json").read_text())
@@ -28,13 +35,13 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
             events.append(rec)
             if rec.get("event") == "collision":
                 collisions.append(rec)
-    extra = {"world": world, "exit_codes": exit_codes or {}, "recording": recording,
+    extra = {"interrupted": bool(interrupted), "world": world, "exit_codes": exit_codes or {}, "recording": recording,
              "agents": {str(k): {"mode": v.get("mode"), "counters": v.get("counters"), "loops": v.get("loops")}
                         for k, v in (telemetry or {}).items()}}
     obstacle = obstacle_from_scenario(sc)
     summary = write_summary(run_dir, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
                             obstacle=obstacle, events=events)
-    if figures:
+    if figures and truth_rows(run_dir / "truth.csv") >= 2:
         from deploy.plots import write_figures
         t, P, V = read_truth_csv(run_dir / "truth.csv")
         write_figures(run_dir, t, P, V, sc, obstacle)

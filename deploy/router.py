@@ -36,7 +36,7 @@ def run_router(config: zenoh.Config, status_file: Path | None = None) -> int:
     changes under a lockstep run can lose a command)."""
     config.insert_json5("mode", json.dumps("router"))
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: stop.set())
     session = zenoh.open(config)
     try:

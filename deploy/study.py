@@ -110,14 +110,16 @@ class StudyMismatch(ValueError):
 
 def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[str, list[str]]], out: Path,
               load, clock: str | None = None, jobs: int = 1, figures: bool = True,
-              faults: list[str] = ()) -> list[dict]:
+              faults: list[str] = (), stop=None) -> list[dict]:
     """``load(path, overrides) -> Scenario`` validates every grid point before anything starts.
 
     ``jobs`` runs at a time, each with its own run id and ports (the launcher picks them). Resume: a
     run directory with ``outcome.json`` is a finished grid point and is not run again, provided the
     directory's ``study.json`` describes the same study (else :class:`StudyMismatch`). ``study.csv``
     and ``study_summary.csv`` are rewritten in grid order at the end; ``figures`` draws the study
-    figures (``deploy.study_plots``)."""
+    figures (``deploy.study_plots``). ``stop`` (``deploy.lifecycle.StopRequest``): once set, no further
+    grid point starts, the running ones are stopped, and an interrupted point gets no ``outcome.json``
+    (a resume runs it again); the table holds the points finished so far."""
     from concurrent.futures import ThreadPoolExecutor
     from deploy.launcher import launch
     points = grid(vary)
@@ -142,10 +144,19 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
         else:
             todo.append(i)
 
-    def one(i: int) -> dict:
+    from deploy.lifecycle import StopRequest
+    stop = stop if stop is not None else StopRequest()
+
+    def one(i: int) -> dict | None:
+        if stop.is_set():
+            return None
         over, sc = scenarios[i]
         name = f"run{i:02d}"
-        res = launch(sc, out / name, progress=False, clock=clock, record=False)   # (no run.mcap per grid point)
+        res = launch(sc, out / name, progress=False, clock=clock, record=False,   # (no run.mcap per grid point)
+                     stop=stop)
+        if stop.is_set():
+            print(f"{name}  interrupted: not counted, run again on resume", flush=True)
+            return None
         row = outcome(out / name, res.exit_code, over, name)
         (out / name / DONE_JSON).write_text(json.dumps(row))
         print(format_row(row), flush=True)
@@ -162,7 +173,7 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     agg = write_aggregate(out, rows_done)
     if any(a["runs"] > 1 for a in agg):
         print(format_aggregate(agg), flush=True)
-    if figures:
+    if figures and not stop.is_set():
         from deploy.study_plots import write_study_figures
         for path in write_study_figures(out, rows_done, [k for k, _ in vary if k != "run.seed"]):
             print(f"figure: {path}", flush=True)

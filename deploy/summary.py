@@ -377,6 +377,31 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
     return _json_value(out)
 
 
+def truth_rows(path) -> int:
+    """Data rows in a truth.csv (0 when the file is missing or has only its header)."""
+    try:
+        with Path(path).open("r", encoding="utf-8") as fh:
+            return max(0, sum(1 for line in fh if line.strip()) - 1)
+    except OSError:
+        return 0
+
+
+def write_empty_summary(run_dir, sc, *, wall_s=None, mode=None, exit_codes=None) -> dict:
+    """summary.json of a run interrupted before the world wrote any ground truth: every segment
+    unreached (None figures), ``sim_s`` 0, ``interrupted`` true."""
+    segments = [{"t_start": float(seg.t_start_s),
+                 "t_end": float(sc.plan[k + 1].t_start_s) if k + 1 < len(sc.plan) else float(sc.duration_s),
+                 "dc_desired": float(seg.dc_m), "s_desired": [float(x) for x in seg.s],
+                 **{key: None for key in SEGMENT_KEYS if key not in ("t_start", "t_end", "dc_desired", "s_desired")}}
+                for k, seg in enumerate(sc.plan)]
+    out = {"segments": segments, "min_dc_minus_Z": None, "min_robot_robot": None, "min_robot_boundary": None,
+           "collisions": None, "lyapunov_monotone": None, "sim_s": 0.0,
+           "wall_s": None if wall_s is None else float(wall_s), "mode": sc.run.clock if mode is None else str(mode),
+           "seed": int(sc.run.seed), "degraded": None, "interrupted": True, "exit_codes": exit_codes or {}}
+    Path(run_dir, SUMMARY_JSON).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    return out
+
+
 def summarize(truth_csv, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None,
               events=None) -> dict:
     """:func:`summarize_arrays` of a truth.csv file."""
@@ -436,7 +461,7 @@ def format_table(summary: dict) -> str:
         f"min robot-robot    {_f(summary['min_robot_robot'], '.4f')} m (centres)",
         f"min robot-boundary {_f(summary['min_robot_boundary'], '.4f')} m (centre, signed)",
         f"collisions         {'-' if coll is None else coll}",
-        f"V_A monotone       {'yes' if summary['lyapunov_monotone'] else 'NO'}",
+        f"V_A monotone       {'-' if summary['lyapunov_monotone'] is None else 'yes' if summary['lyapunov_monotone'] else 'NO'}",
         f"sim {_f(summary['sim_s'], '.2f')} s, wall {_f(summary['wall_s'], '.2f')} s, "
         f"mode {summary['mode']}, seed {summary['seed']}",
     ]

@@ -457,7 +457,7 @@ def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | Non
     node = None
     try:
         node = WorldNode(sc, run_id, out_dir, bus, clock)
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, lambda *_: (node.stop.set(), node.started.set()))
         return node.run(autostart=autostart)
     finally:
