@@ -14,11 +14,13 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
 import pytest
 
+from processes import kill_mentioning
 from deploy.hosts import (HostsError, load_hosts_file, mesh_complete, namespace_names, network_commands,
                           parse_hosts, process_plan, with_network)
 
@@ -254,18 +256,56 @@ def test_the_delay_proxy_refuses_a_bad_address_with_exit_2():
     assert res.returncode == 2 and "--listen" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
-def test_sigterm_during_a_namespace_run_ends_every_process_and_deletes_the_namespaces(tmp_path):
-    """Interrupted once its routers are linked (the world's log exists): exit 130, nothing left behind."""
-    import time
+def _start_hosts(out: Path, run_id: str, signal_at: str | None = None) -> subprocess.Popen:
+    from deploy.lifecycle import TEST_SIGNAL_ENV
+    env = dict(os.environ)
+    env.pop(TEST_SIGNAL_ENV, None)
+    if signal_at is not None:
+        env[TEST_SIGNAL_ENV] = signal_at      # the launcher sends itself SIGTERM right after this point
+    return subprocess.Popen([sys.executable, "-m", "deploy.cli", "hosts", str(ROOT / "tests" / "scenarios" / "short.toml"),
+                             "--hosts", str(HOSTS3), "--out", str(out), "--run-id", run_id, "--no-progress"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
+
+def _finish_interrupted(proc: subprocess.Popen, out: Path, run_id: str) -> tuple[str, dict]:
+    """After SIGTERM: what must hold at whatever moment it landed. Exit 143; hosts.json gives an exit
+    code to every process that was started (and lists no other); no process of the run is left in the
+    process table; no namespace of the run is left. (Cleans up whatever it finds left, then fails.)"""
+    names: set[str] = set()
+    try:
+        log, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        record = json.loads((out / "hosts.json").read_text()) if (out / "hosts.json").exists() else {}
+        names = set(record.get("namespaces", {}).values())
+        left_ns = names & _existing_namespaces()
+        left_pids = kill_mentioning(run_id)     # (the run id: in the world's argv, in every other's run directory)
+        for name in left_ns:
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    assert proc.returncode == 143, log
+    assert not left_pids, f"processes of the run left: {left_pids}\n{log}"
+    assert names and not left_ns, f"namespaces left: {left_ns}"
+    codes = record["exit_codes"]
+    assert list(codes) == record["started"], record
+    assert all(isinstance(c, int) for c in codes.values()), codes
+    planned = [p["name"] for p in record["processes"]]
+    assert record["started"] == planned[:len(record["started"])], record["started"]   # in start order, none skipped
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True
+    return log, record
+
+
+def test_sigterm_during_a_namespace_run_ends_every_process_and_deletes_the_namespaces(tmp_path):
+    """SIGTERM once the world has been started (its log exists; on a slow host the agents may or may not
+    be running yet): only what holds at any moment of the start-up is asserted."""
     why = _namespaces_unavailable()
     if why:
         pytest.skip(why)
-    out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "hosts", str(ROOT / "tests" / "scenarios" / "short.toml"),
-                             "--hosts", str(HOSTS3), "--out", str(out)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    names: set[str] = set()
+    run_id = f"hsig{os.getpid()}"
+    out = tmp_path / run_id
+    proc = _start_hosts(out, run_id)
     try:
         deadline = time.monotonic() + 120
         while not (out / "world.log").exists():
@@ -274,15 +314,28 @@ def test_sigterm_during_a_namespace_run_ends_every_process_and_deletes_the_names
             time.sleep(0.05)
         names = set(json.loads((out / "hosts.json").read_text())["namespaces"].values())
         assert names <= _existing_namespaces()
+    except BaseException:
         proc.send_signal(signal.SIGTERM)
-        log, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        for name in names & _existing_namespaces():
-            subprocess.run(["ip", "netns", "del", name], capture_output=True)
-    assert proc.returncode == 130, log
-    assert not names & _existing_namespaces()
-    codes = json.loads((out / "hosts.json").read_text())["exit_codes"]
-    assert set(codes) >= {"world", "router-a", "agent-2"} and all(c is not None for c in codes.values()), codes
+        try:
+            _finish_interrupted(proc, out, run_id)      # (ends and removes what is left)
+        except Exception:
+            pass
+        raise
+    proc.send_signal(signal.SIGTERM)
+    _, record = _finish_interrupted(proc, out, run_id)
+    assert {"router-a", "router-b", "router-c", "world"} <= set(record["started"])
+
+
+@pytest.mark.parametrize("point", ["routers", "world", "agent-0"])
+def test_sigterm_at_a_chosen_point_of_the_namespace_start_up_starts_nothing_more(tmp_path, point):
+    """The launcher signals itself right after the router mesh is complete, after starting the world,
+    and after starting the first agent (of three): nothing after that point is started, everything
+    before it is ended and has an exit code, and no process or namespace is left."""
+    why = _namespaces_unavailable()
+    if why:
+        pytest.skip(why)
+    run_id = f"hpt{os.getpid()}{point.replace('-', '')}"
+    out = tmp_path / run_id
+    _, record = _finish_interrupted(_start_hosts(out, run_id, signal_at=point), out, run_id)
+    last = {"routers": "router-c", "world": "world", "agent-0": "agent-0"}[point]
+    assert record["started"][-1] == last, record["started"]

@@ -24,6 +24,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import Clock, PeerObservation
 from protocol.zenoh_config import free_tcp_port, make_config
+from processes import processes_mentioning
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
@@ -300,18 +301,6 @@ def test_killed_agent_is_noticed_and_the_others_finish(tmp_path):
     assert len((tmp_path / "truth.csv").read_text().splitlines()) == 6 * 50 + 2
 
 
-def _processes_mentioning(text: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if text in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
-
-
 def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
     """SIGINT to `shoreline run` mid-run: the world stops early and still writes its record, every
     process ends, and the summary is written from what was recorded."""
@@ -330,7 +319,7 @@ def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert _processes_mentioning(str(out)) == []
+    assert processes_mentioning(str(out)) == []
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "stopped_early" for e in events) and any(e["event"] == "end" for e in events)
     summary = json.loads((out / "summary.json").read_text())
