@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
                 "(Zhang & Haq): a pymunk world process and one agent process per robot over Zenoh.")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run a scenario end to end (default: the paper's Section V experiment)")
-    r.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    r.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
+                   help="scenario TOML file or bundled name (`shoreline scenarios`; default: paper)")
     r.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
     r.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -72,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true",
                    help="do not draw fig3-5.png at the end (`shoreline plot RUN` draws them later)")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
-    st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
+                    help="scenario TOML file or bundled name (default: paper)")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
                     help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid); "
                          "--vary scenario=paper,square4,hexagon6 sweeps scenario files (bundled names or paths)")
@@ -88,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run every grid point with run.seed = 1..N; study_summary.csv aggregates over seeds")
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
         s = sub.add_parser(name, help=helptext)
-        s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO)
+        s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO,
+                       help="scenario TOML file or bundled name (default: paper)")
         s.add_argument("--run-id", default="shoreline", help="first segment of every key expression")
         s.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
         s.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
@@ -108,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="join a run in progress (a restarted agent): ready once the world and the live "
                                 "peers' tokens are seen, instead of waiting for every peer's hello")
     ho = sub.add_parser("hosts", help="a run over several hosts, each a network namespace with its own router (root)")
-    ho.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    ho.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
+                    help="scenario TOML file or bundled name (default: paper)")
     ho.add_argument("--hosts", type=Path, required=True, metavar="FILE.toml",
                     help="which host runs the world and which the agents, and the links (e.g. deploy/zenoh/hosts3.toml)")
     ho.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
@@ -121,6 +125,13 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--no-auth", action="store_true", help="send messages without authentication tags")
     ho.add_argument("--timeout-s", type=float, default=600.0, help="give up when the world has not finished by then")
     ho.add_argument("--no-progress", action="store_true", help="no phase messages on stderr")
+    sub.add_parser("scenarios", help="list the bundled scenarios (names usable wherever a scenario file is)")
+    ck = sub.add_parser("check", help="validate a scenario (file or bundled name) without running it")
+    ck.add_argument("scenario", type=Path, help="scenario TOML file or bundled name")
+    ck.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override one scenario field, as shoreline run does (repeatable)")
+    ck.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
+                    help="a fault as shoreline run takes it (repeatable)")
     ro = sub.add_parser("router", help="a Zenoh router for this host (several hosts: one per host, clients on 127.0.0.1)")
     add_cli_arguments(ro)
     ro.add_argument("--status-file", type=Path, default=None, metavar="FILE.json",
@@ -191,6 +202,18 @@ def main(argv: list[str] | None = None) -> int:
             import importlib
             return importlib.import_module(_DELEGATED[raw[0]]).main(raw[1:])
         args = build_parser().parse_args(argv)
+        if args.cmd == "scenarios":
+            from deploy.params import bundled_scenarios, describe_scenario
+            rows = [(name, load_scenario_file(path), describe_scenario(path)) for name, path in bundled_scenarios().items()]
+            print(f"{'name':10s} {'N':>3s} {'duration [s]':>12s}  description")
+            for name, sc, text in rows:
+                print(f"{name:10s} {sc.n_robots:3d} {sc.duration_s:12g}  {text}")
+            return 0
+        if args.cmd == "check":
+            sc = load_scenario_file(args.scenario, args.overrides, args.faults)
+            print(f"{args.scenario}: valid ({sc.n_robots} robots, {len(sc.plan)} plan segments, {sc.duration_s:g} s, "
+                  f"{sc.run.clock}, {len(sc.faults)} faults, plan tolerance {sc.run.plan_tolerance_pct:g} %)")
+            return 0
         if args.cmd == "keygen":
             from protocol.auth import generate_keys
             if args.robots < 1:
@@ -277,11 +300,14 @@ def main(argv: list[str] | None = None) -> int:
         except StudyMismatch as exc:
             print(f"shoreline study: {exc}", file=sys.stderr)
             return 2
-        print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''}, table in {out / 'study.csv'}")
+        from deploy.study import study_exit_code, verdict_counts
+        print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "
+              f"table in {out / 'study.csv'}")
         if stop is not None and stop.is_set():
-            print(f"study: interrupted ({stop.name}); run it again with --out {out} to resume", file=sys.stderr)
+            print(f"shoreline: interrupted ({stop.name}); run the study again with --out {out} to resume",
+                  file=sys.stderr)
             return stop.exit_code
-        return 0 if all(r["exit_code"] == 0 for r in rows) else 1
+        return study_exit_code(rows)
     if args.cmd == "run":
         from deploy.launcher import launch
         from deploy.report import format_report

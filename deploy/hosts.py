@@ -597,6 +597,6 @@ def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int
         else:
             from deploy.summary import verdict
             code, reason = verdict(summary)
-            if code:
-                sys.stderr.write(f"shoreline hosts: {reason}\n")
+            if code == 3:        # (a missed plan, 4, is the table's last line)
+                sys.stderr.write(f"shoreline: {reason}\n")
     return HostsRun(run_dir, code, wall_s, summary, record)

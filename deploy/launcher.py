@@ -378,8 +378,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     elif code == 0 and summary is not None:
         from deploy.summary import verdict
         code, reason = verdict(summary)
-        if code:
-            sys.stderr.write(f"shoreline run: {reason}\n")
+        if code == 3:            # (a missed plan, 4, is the table's last line)
+            sys.stderr.write(f"shoreline: {reason}\n")
     return RunResult(run_dir, code, wall_s, summary, recording)
 
 

@@ -9,7 +9,32 @@ from pathlib import Path
 from protocol.link import LinkModel
 from protocol.scenario import LINK_FAULTS, Scenario, ScenarioError, parse_fault_flag, parse_scenario
 
-PAPER_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"
+BUNDLED_DIR = Path(__file__).resolve().parent / "scenarios"
+PAPER_SCENARIO = BUNDLED_DIR / "paper.toml"
+
+
+def bundled_scenarios() -> dict[str, Path]:
+    """The scenarios shipped in ``deploy/scenarios``, by name (``paper``, ``hexagon6``, ...)."""
+    return {p.stem: p for p in sorted(BUNDLED_DIR.glob("*.toml"))}
+
+
+def resolve_scenario(value: str | Path) -> Path:
+    """A scenario argument as a file: an existing path, else a bundled scenario's name (``paper``), else
+    the value as given (reading it then fails with the bundled names listed)."""
+    p = Path(value)
+    if p.exists() or p.suffix in (".toml", ".json") or len(p.parts) > 1:
+        return p
+    return bundled_scenarios().get(str(value), p)
+
+
+def describe_scenario(path: Path) -> str:
+    """A scenario file's one-line description: its first comment line (each bundled file starts with one)."""
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        if line.startswith("#"):
+            return line.lstrip("#").strip()
+        if line.strip():
+            break
+    return ""
 
 
 def apply_override(data: dict, assignment: str) -> None:
@@ -32,11 +57,13 @@ def apply_override(data: dict, assignment: str) -> None:
 
 def load_scenario_file(path: Path, overrides: list[str] = (), faults: list[str] = ()) -> Scenario:
     """Read a TOML (or the launcher's JSON) scenario, apply ``--set`` overrides, add ``--fault`` entries
-    (``KIND:ROBOT:T_S[:DURATION_S[:VALUE]]``), validate."""
+    (``KIND:ROBOT:T_S[:DURATION_S[:VALUE]]``), validate. ``path`` may be a bundled scenario's name."""
+    path = resolve_scenario(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror})") from None
+        names = "" if len(path.parts) > 1 or path.suffix else f"; bundled: {', '.join(bundled_scenarios())}"
+        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror}{names})") from None
     try:
         data = json.loads(text) if Path(path).suffix == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:

@@ -35,12 +35,12 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
             events.append(rec)
             if rec.get("event") == "collision":
                 collisions.append(rec)
-    extra = {"interrupted": bool(interrupted), "world": world, "exit_codes": exit_codes or {}, "recording": recording,
+    extra = {"world": world, "exit_codes": exit_codes or {}, "recording": recording,
              "agents": {str(k): {"mode": v.get("mode"), "counters": v.get("counters"), "loops": v.get("loops")}
                         for k, v in (telemetry or {}).items()}}
     obstacle = obstacle_from_scenario(sc)
     summary = write_summary(run_dir, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
-                            obstacle=obstacle, events=events)
+                            obstacle=obstacle, events=events, interrupted=interrupted)
     if figures and truth_rows(run_dir / "truth.csv") >= 2:
         from deploy.plots import write_figures
         t, P, V = read_truth_csv(run_dir / "truth.csv")

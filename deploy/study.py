@@ -26,7 +26,7 @@ from pathlib import Path
 
 from protocol.scenario import Scenario
 
-COLUMNS = ("run", "overrides", "exit_code", "max_dc_err_pct", "max_s_err_pct", "max_pair_err_pct", "max_dc_settle_s",
+COLUMNS = ("run", "overrides", "exit_code", "plan_met", "verdict", "max_dc_err_pct", "max_s_err_pct", "max_pair_err_pct", "max_dc_settle_s",
            "min_dc_minus_Z_m", "collisions", "lyapunov_monotone", "link_lost", "link_delivered", "wall_s")
 
 
@@ -47,10 +47,8 @@ SCENARIO_KEY = "scenario"
 
 def scenario_path_of(value: str) -> Path:
     """A ``--vary scenario=`` value as a file: a path, or the name of a bundled scenario."""
-    p = Path(value)
-    if p.suffix in (".toml", ".json") or p.exists():
-        return p
-    return Path(__file__).resolve().parent / "scenarios" / f"{value}.toml"
+    from deploy.params import resolve_scenario
+    return resolve_scenario(value)
 
 
 def split_point(scenario_path: Path, assignments: list[str]) -> tuple[Path, list[str]]:
@@ -77,6 +75,7 @@ def outcome(run_dir: Path, exit_code: int, overrides: list[str], name: str) -> d
         return row
     s = json.loads(path.read_text())
     segs = s["segments"]
+    row["plan_met"], row["verdict"] = s.get("plan_met"), s.get("verdict")
 
     def worst(f):
         vals = [f(g) for g in segs if g.get("dc_final") is not None]
@@ -126,7 +125,8 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     scenarios: list[tuple[list[str], Scenario]] = [(p, load(*split_point(scenario_path, base_overrides + p)))
                                                    for p in points]
     out.mkdir(parents=True, exist_ok=True)
-    spec = {"scenario": str(Path(scenario_path).resolve()), "overrides": list(base_overrides),
+    from deploy.params import resolve_scenario
+    spec = {"scenario": str(resolve_scenario(scenario_path).resolve()), "overrides": list(base_overrides),
             "vary": [[k, list(v)] for k, v in vary], "clock": clock, "faults": list(faults)}
     spec_path = out / STUDY_JSON
     if spec_path.exists():
@@ -186,10 +186,31 @@ PLAN_MET_PCT = 2.0   # a run "succeeds" with no collision, exit 0 and every fina
 
 
 def succeeded(r: dict) -> bool:
-    """A run "succeeds": exit 0, no collision, every final d_c and pair distance within PLAN_MET_PCT."""
+    """A run "succeeds": exit 0 (no collision, formation kept, the plan met: ``shoreline run``'s verdict,
+    against the scenario's ``run.plan_tolerance_pct``). A row written before the verdict existed (no
+    ``plan_met``): exit 0, no collision, every final d_c and pair distance within PLAN_MET_PCT."""
+    if r.get("plan_met") is not None:
+        return bool(r.get("exit_code") == 0 and r["plan_met"] and r.get("collisions") == 0)
     return bool(r.get("exit_code") == 0 and r.get("collisions") == 0 and r.get("max_dc_err_pct") is not None
                 and r["max_dc_err_pct"] <= PLAN_MET_PCT and r.get("max_pair_err_pct") is not None
                 and r["max_pair_err_pct"] <= PLAN_MET_PCT)
+
+
+def study_exit_code(rows: list[dict]) -> int:
+    """The study's exit status from its runs' (``shoreline run``'s): 3 if any run collided or lost its
+    formation, else 4 if any missed its plan, else 1 if any failed otherwise, else 0."""
+    codes = {r.get("exit_code") for r in rows}
+    for code in (3, 4):
+        if code in codes:
+            return code
+    return 0 if codes <= {0} else 1
+
+
+def verdict_counts(rows: list[dict]) -> str:
+    """"3 plan met, 1 missed, 0 collision or formation lost, 0 failed" (by exit status)."""
+    n = {c: sum(1 for r in rows if r.get("exit_code") == c) for c in (0, 4, 3)}
+    failed = len(rows) - sum(n.values())
+    return f"{n[0]} plan met, {n[4]} missed, {n[3]} collision or formation lost, {failed} failed"
 
 
 def _point(overrides: str) -> str:

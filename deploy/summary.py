@@ -16,6 +16,12 @@ the world at the control rate), through :mod:`deploy.oracle` — never from what
     wall_s              wall-clock length of the run (s), as passed by the caller
     mode                how the run was executed (defaults to ``run.clock``)
     seed                ``run.seed``
+    plan_met            every reached segment ended with d_c and every pair distance within
+                        plan_tolerance_pct (``run.plan_tolerance_pct``, %) of the plan (:func:`plan_verdict`)
+    verdict             one line: "PLAN MET" or "PLAN MISSED: <segment, figure, by how much>"
+                        ("INTERRUPTED ..." for a run stopped by a signal: not scored)
+    verdict_notes       what the verdict left out (segments not reached, cut short, too few robots)
+    interrupted         the run was stopped by a signal before its end
     degraded            null, or for a run that lost robots (the world's agent_lost / agent_back
                         events): ``lost`` (robot, t, event), ``intervals`` (who was in the formation
                         when), ``members_final``, ``survivors_min_boundary_m`` / ``_max_`` (signed
@@ -24,7 +30,8 @@ the world at the control rate), through :mod:`deploy.oracle` — never from what
 and per segment (a segment that ends with robots missing is scored for the formation of its end:
 ``members`` lists them, ``s_desired`` is the plan's shape with the others removed, V_A is not scored)::
 
-    t_start, t_end      s; t_end = next segment's start (the run's end for the last one)
+    t_start, t_end      s; t_end = next segment's start (the run's end for the last one, or if sooner)
+    reached             the run's duration reaches the segment's start (False: no figures, not scored)
     dc_desired, s_desired   the plan's d⁰ (m) and s⁰ (m / rad)
     dc_final, s_final       truth at the last sample of the segment
     pair_error_final        worst relative error of all pairwise robot distances there against the
@@ -67,8 +74,9 @@ LYAPUNOV_ATOL = 1e-6
 TRUTH_CSV = "truth.csv"
 SUMMARY_JSON = "summary.json"
 TOP_KEYS = ("segments", "min_dc_minus_Z", "min_robot_robot", "min_robot_boundary", "collisions",
-            "lyapunov_monotone", "sim_s", "wall_s", "mode", "seed", "degraded")
-SEGMENT_KEYS = ("t_start", "t_end", "dc_desired", "s_desired", "dc_final", "s_final", "pair_error_final",
+            "lyapunov_monotone", "sim_s", "wall_s", "mode", "seed", "degraded", "plan_met", "verdict",
+            "verdict_notes", "plan_tolerance_pct", "interrupted")
+SEGMENT_KEYS = ("t_start", "t_end", "reached", "dc_desired", "s_desired", "dc_final", "s_final", "pair_error_final",
                 "pair_deviation_final_m", "dc_settle_s",
                 "s_settle_s", "lyapunov_monotone", "lyapunov_max_increase")
 
@@ -162,8 +170,9 @@ SAFE_HOLD_MIN_M = 0.3   # survivors too few for a formation hold at least this f
 
 def verdict(summary: dict) -> tuple[int, str]:
     """How the run went, as the exit status of ``shoreline run``: (0, "") when no body touched another
-    or the boundary and the formation is still there at the end; (3, one-line reason) for a collision,
-    or for a final d_c or pairwise distance more than ``LOST_M`` from the plan (formation lost)."""
+    or the boundary, the formation is still there at the end and the plan was met (``plan_met``);
+    (3, one-line reason) for a collision, or for a final d_c or pairwise distance more than ``LOST_M``
+    from the plan (formation lost); (4, the verdict line) when the plan was missed."""
     n = summary.get("collisions") or 0
     if n:
         return 3, f"{n} collision(s) (see events.jsonl)"
@@ -181,7 +190,59 @@ def verdict(summary: dict) -> tuple[int, str]:
             return 3, f"formation lost: final d_c {g['dc_final']:.1f} m against {g['dc_desired']:.2f} m planned"
         if g.get("pair_deviation_final_m") is not None and g["pair_deviation_final_m"] > LOST_M:
             return 3, f"formation lost: a pair distance is {g['pair_deviation_final_m']:.1f} m off the plan at the end"
+    if summary.get("plan_met") is False:
+        return 4, summary.get("verdict") or "PLAN MISSED"
     return 0, ""
+
+
+def plan_verdict(segments: list[dict], tolerance_pct: float, t_run_end: float,
+                 interrupted: bool = False, sim_s: float | None = None) -> tuple[bool, str, list[str]]:
+    """(plan met, the verdict line, notes). Every reached segment with figures must end with its d_c
+    and its worst pair distance (``pair_error_final``) within ``tolerance_pct`` % of the plan's; the
+    line names the first segment that does not, which figure, and by how much. Segments not reached
+    (a ``run.duration_s`` shorter than the plan), and segments that end with fewer than 3 robots, are
+    left out with a note; a segment cut short by the run's end is scored at the cut, with a note."""
+    notes: list[str] = []
+    unreached = [k for k, g in enumerate(segments) if g.get("reached") is False]
+    if unreached:
+        notes.append(f"segment{'s' if len(unreached) > 1 else ''} {', '.join(map(str, unreached))} "
+                     f"(from {segments[unreached[0]]['t_start']:g} s) not reached in {t_run_end:g} s: "
+                     "left out of the verdict")
+    if interrupted:
+        at = "" if sim_s is None else f" at {sim_s:.2f} s"
+        return False, f"INTERRUPTED{at}: the run was stopped before its end (not scored)", notes
+    misses: list[str] = []
+    scored = 0
+    for k, g in enumerate(segments):
+        if g.get("reached") is False:
+            continue
+        members = g.get("members")
+        if members is not None and len(members) < 3:
+            notes.append(f"segment {k} ended with robots {members}: too few for a formation, not scored")
+            continue
+        if g.get("dc_final") is None:
+            notes.append(f"segment {k}: no ground truth sample, not scored")
+            continue
+        scored += 1
+        if k + 1 == len(segments) or segments[k + 1].get("reached") is False:
+            planned_end = segments[k + 1]["t_start"] if k + 1 < len(segments) else None
+            if planned_end is not None and g["t_end"] < planned_end:
+                notes.append(f"segment {k} cut short at {g['t_end']:g} s (planned to {planned_end:g} s): "
+                             "scored at the cut")
+        where = f"segment {k} ({g['t_start']:g}-{g['t_end']:g} s)"
+        dc_err = 100.0 * abs(g["dc_final"] - g["dc_desired"]) / g["dc_desired"]
+        if dc_err > tolerance_pct:
+            misses.append(f"{where} final d_c {g['dc_final']:.3f} m against {g['dc_desired']:.3f} m planned, "
+                          f"{dc_err:.1f} % off")
+        pair = g.get("pair_error_final")
+        if pair is not None and 100.0 * pair > tolerance_pct:
+            misses.append(f"{where} worst pair distance {100.0 * pair:.1f} % off the planned shape")
+    if misses:
+        more = f" (+{len(misses) - 1} more)" if len(misses) > 1 else ""
+        return False, f"PLAN MISSED: {misses[0]}; tolerance {tolerance_pct:g} %{more}", notes
+    if not scored:
+        return False, "PLAN MISSED: no segment could be scored", notes
+    return True, "PLAN MET", notes
 
 
 def pair_distance_error(positions: np.ndarray, s_desired, absolute: bool = False) -> float:
@@ -283,7 +344,7 @@ def _survivor_entry(entry: dict, t, P, seg, members: tuple[int, ...], since: flo
 
 def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None, mode=None, extra=None,
                      lyapunov_rtol: float = LYAPUNOV_RTOL, lyapunov_atol: float = LYAPUNOV_ATOL,
-                     events=None) -> dict:
+                     events=None, interrupted: bool = False) -> dict:
     """The summary (JSON-ready dict, keys as in the module doc) of truth arrays t (T,), P, V (T, N, 2).
 
     ``collisions``: a count or the world's list of collision events. ``extra``: more top-level
@@ -309,11 +370,12 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
         t1 = min(float(plan[k + 1].t_start_s), t_run_end) if k + 1 < len(plan) else t_run_end
         s0 = np.asarray(seg.s, dtype=float)
         idx = np.flatnonzero(ts.segment == k)
-        entry = {"t_start": t0, "t_end": t1, "dc_desired": float(seg.dc_m), "s_desired": s0.tolist(),
+        entry = {"t_start": t0, "t_end": max(t0, t1), "reached": t0 < t_run_end,
+                 "dc_desired": float(seg.dc_m), "s_desired": s0.tolist(),
                  "dc_final": None, "s_final": None, "pair_error_final": None, "pair_deviation_final_m": None,
                  "dc_settle_s": None,
                  "s_settle_s": None, "lyapunov_monotone": None, "lyapunov_max_increase": None}
-        if idx.size:
+        if idx.size and entry["reached"]:
             last = idx[-1]
             mono, rise = lyapunov_rise(va[idx], lyapunov_rtol, lyapunov_atol)
             entry.update(dc_final=float(ts.d_c_m[last]), s_final=ts.s[last].tolist(),
@@ -356,6 +418,7 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
                     "survivors_max_boundary_m": float(surv_bd.max()) if surv_bd.size else None}
 
     monotone = [s["lyapunov_monotone"] for s in segments if s["lyapunov_monotone"] is not None]
+    met, line, notes = plan_verdict(segments, sc.run.plan_tolerance_pct, t_run_end, interrupted, float(t[-1]))
     out = {
         "segments": segments,
         "min_dc_minus_Z": float(np.min(ts.d_c_m - ts.z_m)) if degraded is None else min_margin,
@@ -368,6 +431,11 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
         "mode": sc.run.clock if mode is None else str(mode),
         "seed": int(sc.run.seed),
         "degraded": degraded,
+        "plan_met": met,
+        "verdict": line,
+        "verdict_notes": notes,
+        "plan_tolerance_pct": float(sc.run.plan_tolerance_pct),
+        "interrupted": bool(interrupted),
     }
     if extra:
         clash = sorted(set(extra) & set(out))
@@ -389,33 +457,39 @@ def truth_rows(path) -> int:
 def write_empty_summary(run_dir, sc, *, wall_s=None, mode=None, exit_codes=None) -> dict:
     """summary.json of a run interrupted before the world wrote any ground truth: every segment
     unreached (None figures), ``sim_s`` 0, ``interrupted`` true."""
+    end = float(sc.duration_s)
     segments = [{"t_start": float(seg.t_start_s),
-                 "t_end": float(sc.plan[k + 1].t_start_s) if k + 1 < len(sc.plan) else float(sc.duration_s),
+                 "t_end": max(float(seg.t_start_s), min(float(sc.plan[k + 1].t_start_s) if k + 1 < len(sc.plan) else end, end)),
+                 "reached": float(seg.t_start_s) < end,
                  "dc_desired": float(seg.dc_m), "s_desired": [float(x) for x in seg.s],
-                 **{key: None for key in SEGMENT_KEYS if key not in ("t_start", "t_end", "dc_desired", "s_desired")}}
+                 **{key: None for key in SEGMENT_KEYS
+                    if key not in ("t_start", "t_end", "reached", "dc_desired", "s_desired")}}
                 for k, seg in enumerate(sc.plan)]
+    _, line, notes = plan_verdict(segments, sc.run.plan_tolerance_pct, end, interrupted=True, sim_s=0.0)
     out = {"segments": segments, "min_dc_minus_Z": None, "min_robot_robot": None, "min_robot_boundary": None,
            "collisions": None, "lyapunov_monotone": None, "sim_s": 0.0,
            "wall_s": None if wall_s is None else float(wall_s), "mode": sc.run.clock if mode is None else str(mode),
-           "seed": int(sc.run.seed), "degraded": None, "interrupted": True, "exit_codes": exit_codes or {}}
+           "seed": int(sc.run.seed), "degraded": None, "plan_met": False, "verdict": line, "verdict_notes": notes,
+           "plan_tolerance_pct": float(sc.run.plan_tolerance_pct), "interrupted": True,
+           "exit_codes": exit_codes or {}}
     Path(run_dir, SUMMARY_JSON).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
     return out
 
 
 def summarize(truth_csv, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None,
-              events=None) -> dict:
+              events=None, interrupted: bool = False) -> dict:
     """:func:`summarize_arrays` of a truth.csv file."""
     t, P, V = read_truth_csv(truth_csv)
     return summarize_arrays(t, P, V, sc, obstacle, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
-                            events=events)
+                            events=events, interrupted=interrupted)
 
 
 def write_summary(run_dir, sc, *, collisions=None, wall_s=None, mode=None, extra=None, obstacle=None,
-                  events=None) -> dict:
+                  events=None, interrupted: bool = False) -> dict:
     """Summarise ``run_dir/truth.csv`` into ``run_dir/summary.json``; returns the summary."""
     run_dir = Path(run_dir)
     summary = summarize(run_dir / TRUTH_CSV, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
-                        obstacle=obstacle, events=events)
+                        obstacle=obstacle, events=events, interrupted=interrupted)
     (run_dir / SUMMARY_JSON).write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return summary
 
@@ -439,7 +513,8 @@ def format_table(summary: dict) -> str:
     per-segment verdict and the largest rise.
     """
     segs = summary["segments"]
-    header = ["seg", "t [s]", "dc des", "dc fin", "dc settle", "s des", "s fin", "s settle", "V_A mono (max rise)"]
+    header = ["seg", "t [s]", "dc des [m]", "dc fin [m]", "dc settle [s]", "s des [m|rad]", "s fin [m|rad]",
+              "s settle [s]", "V_A mono (max rise)"]
     rows = []
     for k, s in enumerate(segs):
         mono = s["lyapunov_monotone"]
@@ -448,6 +523,8 @@ def format_table(summary: dict) -> str:
             mono_txt += f" ({s['lyapunov_max_increase']:.1e})"
         elif mono is False:
             mono_txt += " (inf)"
+        if s.get("reached") is False:
+            mono_txt = "not reached"
         rows.append([str(k), f"{s['t_start']:g}-{s['t_end']:g}", _f(s["dc_desired"]), _f(s["dc_final"]),
                      _f(s["dc_settle_s"], ".2f"), _vec(s["s_desired"]), _vec(s["s_final"]),
                      _f(s["s_settle_s"], ".2f"), mono_txt])
@@ -471,4 +548,7 @@ def format_table(summary: dict) -> str:
                          for e in deg["lost"])
         lines.append(f"DEGRADED           {what}; formation at the end {deg['members_final']} "
                      f"(segments ending degraded are scored for it)")
+    lines += [f"note: {n}" for n in summary.get("verdict_notes") or ()]
+    if summary.get("verdict"):
+        lines.append(summary["verdict"])
     return "\n".join(lines)

@@ -101,12 +101,16 @@ class RunConfig:
     """``[run]``: ``seed`` owns every random draw of the run; ``clock`` "lockstep" (the world
     waits for every agent each tick: a run is a pure function of scenario + seed) or "realtime";
     ``direction`` of travel round the obstacle seen from outside, "ccw" or "cw"; ``duration_s``
-    (None = end of the plan, see :attr:`Scenario.duration_s`)."""
+    (None = end of the plan, see :attr:`Scenario.duration_s`; shorter than the plan is allowed: the
+    segments it does not reach are left out of the verdict); ``plan_tolerance_pct``: the verdict's
+    bar, % — the plan is met when every reached segment ends with its d_c and every pair distance
+    within this of the plan's."""
 
     seed: int = 7
     clock: str = "lockstep"
     direction: str = "ccw"
     duration_s: float | None = None
+    plan_tolerance_pct: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -314,6 +318,11 @@ class Scenario:
     @property
     def n_robots(self) -> int:
         return len(self.robots.positions_m)
+
+    @property
+    def reached_segments(self) -> int:
+        """How many plan segments the run reaches (those that start before ``duration_s``)."""
+        return sum(1 for seg in self.plan if seg.t_start_s < self.duration_s)
 
     @property
     def duration_s(self) -> float:
@@ -543,13 +552,14 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
             raise ScenarioError(f"{_key_text(k)}: unknown section (allowed: {', '.join(_SECTIONS)})")
 
     # [run]
-    t = _Table("run", data.get("run"), ("seed", "clock", "direction", "duration_s"))
+    t = _Table("run", data.get("run"), ("seed", "clock", "direction", "duration_s", "plan_tolerance_pct"))
     seed = t.int("seed", RunConfig.seed)
     if not -(2**63) <= seed < 2**63:
         raise ScenarioError(f"run.seed: must be a 64-bit integer, got {seed}")
     run_clock = t.choice("clock", RunConfig.clock, ("lockstep", "realtime"))
     direction = t.choice("direction", RunConfig.direction, ("ccw", "cw"))
     duration_s = t.float("duration_s", None, gt=0.0)
+    tolerance_pct = t.float("plan_tolerance_pct", RunConfig.plan_tolerance_pct, gt=0.0, le=100.0)
 
     # [obstacle]
     t = _Table("obstacle", data.get("obstacle"),
@@ -688,11 +698,7 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
         if not z < dc:
             raise ScenarioError(f"plan[{i}].dc_m: must exceed the formation size Z(s) = {z:.3f} m, got {dc}")
         plan.append(Segment(t0, tuple(s), dc))
-    if duration_s is not None and duration_s <= plan[-1].t_start_s:
-        raise ScenarioError(
-            f"run.duration_s: must be > the last plan segment's t_start_s = {plan[-1].t_start_s:g}, got {duration_s:g}")
-
-    run_cfg = RunConfig(seed, run_clock, direction, duration_s)
+    run_cfg = RunConfig(seed, run_clock, direction, duration_s, tolerance_pct)
     end_s = duration_s if duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S
     faults = _parse_faults(data.get("fault"), n, end_s)
     return Scenario(run_cfg, obstacle, robots, sensor, physics, agent, gains, link, tuple(plan), faults)

@@ -64,6 +64,7 @@ def paper_lockstep_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("paper") / "run"
     res = shoreline("run", "--out", str(out), "--no-progress")
     assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+    (out / "cli-stdout.txt").write_text(res.stdout)
     return out
 
 
@@ -71,6 +72,9 @@ def test_paper_demo_lockstep_meets_table_ii(paper_lockstep_run):
     s = json.loads((paper_lockstep_run / "summary.json").read_text())
     assert s["mode"] == "lockstep" and s["sim_s"] == pytest.approx(30.0)
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
+    assert s["plan_met"] is True and s["verdict"] == "PLAN MET" and s["interrupted"] is False
+    table = (paper_lockstep_run / "cli-stdout.txt").read_text().splitlines()
+    assert table[table.index("PLAN MET") + 1].startswith("run directory:")    # the table's last line
     for name in ("truth.csv", "fig3.png", "fig4.png", "fig5.png", "world.log", "agent-0.log", "events.jsonl"):
         assert (paper_lockstep_run / name).stat().st_size > 0, name
     for k in range(3):      # each agent's loop statistics: every tick answered, and how long it took
@@ -104,7 +108,7 @@ def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_re
     for out, more in zip(outs, ([], ["--set", "run.duration_s=15"])):
         res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, *more, "--out", str(out), "--no-progress",
                         "--no-mcap", "--no-figures")
-        assert res.returncode == 0, res.stderr
+        assert res.returncode == (4 if more else 0), res.stderr    # (15 s cuts the 14-20 s segment short: missed)
     rerun = (outs[1] / "truth.csv").read_bytes()
     assert len(rerun) > 0.7 * (outs[0] / "truth.csv").stat().st_size
     assert (outs[0] / "truth.csv").read_bytes()[:len(rerun)] == rerun

@@ -160,3 +160,48 @@ def test_a_study_interrupted_by_sigterm_resumes_where_it_stopped(tmp_path):
     assert again.stdout.count("done before") == 1, again.stdout
     assert (out / "run01" / "outcome.json").exists()
     assert len((out / "study.csv").read_text().splitlines()) == 3
+
+
+def test_a_short_paper_run_says_plan_missed_and_exits_4(tmp_path):
+    """`shoreline run paper --set run.duration_s=4`: the bundled name works, the run is allowed, the
+    segments not reached are left out with a note, the first (cut short at 4 s) is scored and missed."""
+    out = tmp_path / "short"
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "paper", "--set", "run.duration_s=4", "--out",
+                          str(out), "--no-progress", "--no-mcap", "--no-figures"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 4, res.stdout + res.stderr
+    lines = res.stdout.splitlines()
+    verdict = next(x for x in lines if x.startswith("PLAN "))
+    assert verdict.startswith("PLAN MISSED: segment 0 (0-4 s)") and "tolerance 2 %" in verdict, verdict
+    assert lines[lines.index(verdict) + 1].startswith("run directory:")
+    assert any(x.startswith("note: segments 1, 2, 3, 4 (from 8 s) not reached in 4 s") for x in lines), lines
+    s = json.loads((out / "summary.json").read_text())
+    assert s["plan_met"] is False and s["verdict"] == verdict and s["interrupted"] is False
+    assert [g["reached"] for g in s["segments"]] == [True, False, False, False, False]
+
+
+def test_bundled_scenarios_are_listed_with_n_and_check_validates_without_running(tmp_path):
+    from deploy.params import bundled_scenarios
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                              timeout=60)
+
+    res = cli("scenarios")
+    assert res.returncode == 0, res.stderr
+    rows = {line.split()[0]: line.split() for line in res.stdout.splitlines()[1:]}
+    assert set(rows) == set(bundled_scenarios()) >= {"paper", "square4", "hexagon6", "ring10"}
+    assert rows["paper"][1] == "3" and rows["hexagon6"][1] == "6" and rows["ring10"][1] == "10"
+    assert all(len(r) > 3 for r in rows.values())        # a description on every line
+    res = cli("check", "hexagon6")
+    assert res.returncode == 0 and "6 robots" in res.stdout, res.stderr
+    res = cli("check", str(SHORT), "--set", "run.duration_s=2")
+    assert res.returncode == 0 and "2 s" in res.stdout, res.stderr
+    for args, named in ((["hexagon6", "--set", "run.plan_tolerance_pct=-1"], "run.plan_tolerance_pct"),
+                        (["nosuch"], "bundled: hexagon6, paper"),
+                        ([str(tmp_path / "missing.toml")], "missing.toml")):
+        res = cli("check", *args)
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(lines) == 1 and named in lines[0], (args, res.stderr)
+        assert lines[0].startswith("shoreline: error: ")
+    assert not list(tmp_path.iterdir())                   # nothing was run or written

@@ -146,6 +146,8 @@ ERRORS = [
     (("run", "clock"), "fast", ["run.clock", "'fast' is not one of 'lockstep', 'realtime'"]),
     (("run", "direction"), "left", ["run.direction", "'ccw', 'cw'"]),
     (("run", "duration_s"), -1.0, ["run.duration_s", "> 0"]),
+    (("run", "plan_tolerance_pct"), 0.0, ["run.plan_tolerance_pct", "in (0, 100]"]),
+    (("run", "plan_tolerance_pct"), "2%", ["run.plan_tolerance_pct", "a number"]),
     (("run", "sede"), 1, ["run.sede: unknown key", "seed"]),
     (("obstacle", "kind"), "circle", ["obstacle.kind: 'circle' is not one of 'ellipse', 'curve', 'polygon'"]),
     (("obstacle", "segments"), 4, ["obstacle.segments", "integer >= 16", "got 4"]),
@@ -236,12 +238,16 @@ def test_invalid_field_raises_one_line_error_naming_it(path, value, words):
         assert w in msg, msg
 
 
-def test_duration_not_after_last_segment_start_raises():
+def test_a_duration_shorter_than_the_plan_is_allowed_and_reaches_only_the_segments_it_runs_into():
     d = minimal()
     d["plan"].append({"t_start_s": 8.0, "s": [1.0, 1.0, PI3], "dc_m": 1.5})
     d["run"] = {"duration_s": 8.0}
-    with pytest.raises(ScenarioError, match=r"run.duration_s: must be > the last plan segment's t_start_s = 8"):
-        parse_scenario(d)
+    sc = parse_scenario(d)
+    assert sc.duration_s == 8.0 and len(sc.plan) == 2 and sc.reached_segments == 1
+    assert sc.run.plan_tolerance_pct == 2.0
+    d["run"] = {"duration_s": 8.5, "plan_tolerance_pct": 5}
+    sc = parse_scenario(d)
+    assert sc.reached_segments == 2 and sc.run.plan_tolerance_pct == 5.0
 
 
 def test_unsorted_plan_raises_naming_the_segment():

@@ -320,3 +320,32 @@ def test_the_verdict_is_the_exit_status_of_a_run():
     assert code == 3 and "formation lost" in why and "487" in why
     code, why = verdict({"collisions": 0, "segments": [{**seg, "pair_deviation_final_m": 83.0}]})
     assert code == 3 and "pair distance" in why
+
+
+def test_plan_verdict_names_the_segment_the_figure_and_by_how_much():
+    from deploy.summary import plan_verdict
+    seg = {"t_start": 0.0, "t_end": 8.0, "reached": True, "dc_final": 1.31, "dc_desired": 1.3, "pair_error_final": 0.01}
+    later = {"t_start": 8.0, "t_end": 8.0, "reached": False, "dc_final": None, "dc_desired": 2.0, "pair_error_final": None}
+    assert plan_verdict([seg], 2.0, 8.0) == (True, "PLAN MET", [])
+    met, line, notes = plan_verdict([{**seg, "dc_final": 1.339}], 2.0, 8.0)
+    assert not met and line == ("PLAN MISSED: segment 0 (0-8 s) final d_c 1.339 m against 1.300 m planned, 3.0 % off; "
+                                "tolerance 2 %")
+    assert plan_verdict([{**seg, "dc_final": 1.339}], 3.5, 8.0)[0]          # the bar is the scenario's
+    met, line, _ = plan_verdict([{**seg, "pair_error_final": 0.031, "dc_final": 1.4}], 2.0, 8.0)
+    assert not met and "worst pair distance 3.1 % off" not in line and line.endswith("(+1 more)")
+    met, line, notes = plan_verdict([{**seg, "t_end": 4.0}, later], 2.0, 4.0)
+    assert met and notes == ["segment 1 (from 8 s) not reached in 4 s: left out of the verdict",
+                             "segment 0 cut short at 4 s (planned to 8 s): scored at the cut"]
+    met, line, notes = plan_verdict([{**seg, "members": [0, 1], "dc_final": 9.0}], 2.0, 8.0)
+    assert not met and line == "PLAN MISSED: no segment could be scored" and "too few for a formation" in notes[0]
+    met, line, _ = plan_verdict([seg], 2.0, 8.0, interrupted=True, sim_s=3.25)
+    assert not met and line.startswith("INTERRUPTED at 3.25 s")
+
+
+def test_a_missed_plan_exits_4_after_collisions_and_lost_formations():
+    from deploy.summary import verdict
+    seg = {"dc_final": 1.31, "dc_desired": 1.3, "pair_deviation_final_m": 0.01}
+    assert verdict({"collisions": 0, "segments": [seg], "plan_met": False, "verdict": "PLAN MISSED: x"}) == \
+        (4, "PLAN MISSED: x")
+    assert verdict({"collisions": 1, "segments": [seg], "plan_met": False})[0] == 3
+    assert verdict({"collisions": 0, "segments": [seg], "plan_met": True}) == (0, "")
