@@ -320,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
             print(format_report(res.summary))
         if res.recording is not None:
             print(f"run.mcap: {res.recording['bytes'] / 1e6:.2f} MB, {res.recording['messages']} messages on "
-                  f"{res.recording['channels']} channels")
+                  f"{res.recording['channels']} channels; Foxglove layout {res.recording['layout']}")
         print(f"run directory: {res.run_dir}")
         return res.exit_code
     if args.cmd == "hosts":

@@ -366,6 +366,9 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             bus.close()
         telemetry_log.close()
         recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
+        if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
+            from deploy.foxglove_layout import write_layout
+            recording["layout"] = str(write_layout(run_dir, sc.n_robots))
     wall_s = time.monotonic() - wall0
     interrupted = stop.is_set()
     exit_codes = {"world": None if world is None else world.returncode,

@@ -274,3 +274,43 @@ def test_replay_of_a_real_time_recording_reports_agreement_labelled_as_not_bit_i
     assert rep.returncode == 0, rep.stdout + rep.stderr
     line = rep.stdout.strip()
     assert "real-time recording: agreement only, not expected bit-identical" in line and "ticks compared" in line, line
+
+
+def _layout_topics(layout: dict) -> set[str]:
+    """Every topic a layout names: any string value that starts with "/" (a message path's topic is the
+    part before its first "."), except the 3-D panel's "publish" targets (what a click would send)."""
+    found: set[str] = set()
+
+    def walk(x, key=None):
+        if key == "publish":
+            return
+        if isinstance(x, dict):
+            for k, v in x.items():
+                if isinstance(k, str) and k.startswith("/"):
+                    found.add(k.split(".")[0])
+                walk(v, k)
+        elif isinstance(x, list):
+            for v in x:
+                walk(v, key)
+        elif isinstance(x, str) and x.startswith("/"):
+            found.add(x.split(".")[0])
+
+    walk(layout)
+    return found
+
+
+def test_a_hexagon6_run_writes_a_layout_for_six_robots_whose_every_topic_is_in_its_recording(tmp_path):
+    """The bundled six-robot scenario, 2 s: the run directory's foxglove-layout.json names a scan and a
+    mode row for robots 0..5, every topic it names is a channel of run.mcap, and no /raw/ channel."""
+    out = tmp_path / "hex"
+    res = shoreline("run", "hexagon6", "--set", "run.duration_s=2", "--out", str(out), "--no-progress", "--no-figures")
+    assert res.returncode in (0, 4), res.stdout + res.stderr       # (2 s of a 10 s segment: missed is fine)
+    layout = json.loads((out / "foxglove-layout.json").read_text())
+    topics = _layout_topics(layout)
+    assert {f"/robot_{k}/scan" for k in range(6)} | {f"/robot_{k}/telemetry" for k in range(6)} <= topics, topics
+    assert not any(t.startswith("/raw/") for t in topics)
+    channels = set(_topic_counts(out / "run.mcap"))
+    assert topics <= channels, f"named by the layout, not in run.mcap: {sorted(topics - channels)}"
+    modes = layout["configById"]["StateTransitions!modes"]["paths"]
+    assert [p["value"] for p in modes] == [f"/robot_{k}/telemetry.mode" for k in range(6)]
+    assert "Foxglove layout" in res.stdout
