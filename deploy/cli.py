@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.params import PAPER_SCENARIO, agent_params, load_scenario_file  # noqa: F401 (re-exported)
+from deploy.params import PAPER_SCENARIO, agent_params, error_line, load_scenario_file  # noqa: F401 (re-exported)
 from protocol.scenario import ScenarioError
 from protocol.zenoh_config import add_cli_arguments, config_from_args, config_mode, load_config_file, validate_endpoint
 
@@ -53,8 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
-    r.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
-                   help="schedule a fault (repeatable), e.g. --fault kill:2:10 or --fault pause:1:10:1; "
+    r.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
+                   help="schedule a fault (repeatable), e.g. --fault kill:2:10, --fault pause:1:10:1 or "
+                        "--fault speed_bias:1:2:1:0.3 (VALUE: the bias, m/s); ROBOT empty for world_kill "
+                        "(world_kill::3); "
                         "kinds: kill pause restart scan_dropout scan_freeze speed_dropout speed_bias link_partition "
                         "burst_loss world_kill (see [[fault]] in DESIGN.md)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -84,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     st.add_argument("--jobs", type=int, default=1, metavar="J",
                     help="grid points run at a time (each with its own run id and ports; default 1)")
-    st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
+    st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
                     help="a fault scheduled in every run (repeatable; see shoreline run --help)")
     st.add_argument("--seeds", type=int, default=None, metavar="N",
                     help="run every grid point with run.seed = 1..N; study_summary.csv aggregates over seeds")
@@ -286,8 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd in ("world", "agent", "agent-params"):
             keyring = _keyring(args.key_dir, "world" if args.cmd == "world" else f"agent/{params.robot_id}")
     except (UsageError, ScenarioError, ValueError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(msg if msg.startswith("shoreline") else f"shoreline: error: {msg}", file=sys.stderr)
+        print(error_line(str(exc) or type(exc).__name__), file=sys.stderr)
         return 2
     if args.cmd == "study":
         from deploy.study import run_study
@@ -298,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
                              lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
                              jobs=args.jobs, faults=args.faults, stop=stop)
         except StudyMismatch as exc:
-            print(f"shoreline study: {exc}", file=sys.stderr)
+            print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
             return 2
         from deploy.study import study_exit_code, verdict_counts
         print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "

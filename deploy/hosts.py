@@ -317,7 +317,7 @@ class Namespaces:
         for name in reversed(self.created):
             left = kill_inside(name)
             if left:
-                sys.stderr.write(f"shoreline hosts: processes {left} still in namespace {name}\n")
+                sys.stderr.write(f"shoreline: error: hosts: processes {left} still in namespace {name}\n")
             if left or subprocess.run(["ip", "netns", "del", name], capture_output=True).returncode != 0:
                 failed.append(name)
         self.created = [n for n in self.created if n in failed]
@@ -556,7 +556,7 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
         world_code = run.wait_world(wall0 + timeout_s)
         if world_code != 0:
             code = 1
-            sys.stderr.write(f"shoreline hosts: the world exited {world_code} (see {run_dir}/world.log)\n")
+            sys.stderr.write(f"shoreline: error: hosts: the world exited {world_code} (see {run_dir}/world.log)\n")
         _say(progress, f"world done after {time.monotonic() - wall0:.1f} s; ending the agents and the routers")
         run.wait_agents(SHUTDOWN_TIMEOUT_S)
         record["links"] = {h.name: link_stats(ns[h.name], ns["sw"], f"p{i}") for i, h in enumerate(plan.hosts)}
@@ -566,14 +566,14 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
         pass
     except RuntimeError as exc:
         code = 1
-        sys.stderr.write(f"shoreline hosts: {exc}\n")
+        sys.stderr.write(f"shoreline: error: hosts: {exc}\n")
     finally:
         if stop.is_set():
             sys.stderr.write(f"\ninterrupted ({stop.name}): ending every process and deleting the namespaces\n")
         run.end()
         left = net.down()
         if left:
-            sys.stderr.write(f"shoreline hosts: could not delete namespaces {left}\n")
+            sys.stderr.write(f"shoreline: error: hosts: could not delete namespaces {left}\n")
     if stop.is_set():
         interrupted, code = True, stop.exit_code
     wall_s = time.monotonic() - wall0
@@ -593,10 +593,10 @@ def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int
     if not interrupted and code == 0:
         if summary is None:
             code = 1
-            sys.stderr.write(f"shoreline hosts: no record of the run in {run_dir}\n")
+            sys.stderr.write(f"shoreline: error: hosts: no record of the run in {run_dir}\n")
         else:
             from deploy.summary import verdict
             code, reason = verdict(summary)
             if code == 3:        # (a missed plan, 4, is the table's last line)
-                sys.stderr.write(f"shoreline: {reason}\n")
+                sys.stderr.write(f"shoreline: error: {reason}\n")
     return HostsRun(run_dir, code, wall_s, summary, record)

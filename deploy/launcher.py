@@ -309,7 +309,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
                 if stop.is_set():
                     raise _Stopped
                 if not heard:
-                    sys.stderr.write("shoreline run: the recorder has not heard every agent; run.mcap may miss "
+                    sys.stderr.write("shoreline: warning: the recorder has not heard every agent; run.mcap may miss "
                                      "their first messages\n")
             control.put(RunControl("start", 0))
             while not stop.is_set():
@@ -338,7 +338,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             pass
         except RuntimeError as exc:
             code = 1
-            sys.stderr.write(f"shoreline run: {exc}\n")
+            sys.stderr.write(f"shoreline: error: run: {exc}\n")
         if stop.is_set():
             sys.stderr.write(f"\ninterrupted ({stop.name}): stopping the world and the agents\n")
         # shut down: world first (it writes its record), then the agents. From here on a signal only
@@ -382,7 +382,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         from deploy.summary import verdict
         code, reason = verdict(summary)
         if code == 3:            # (a missed plan, 4, is the table's last line)
-            sys.stderr.write(f"shoreline: {reason}\n")
+            sys.stderr.write(f"shoreline: error: {reason}\n")
     return RunResult(run_dir, code, wall_s, summary, recording)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -35,6 +36,21 @@ def describe_scenario(path: Path) -> str:
         if line.strip():
             break
     return ""
+
+
+ERROR_PREFIX = "shoreline: error: "
+
+
+def error_line(message: str) -> str:
+    """One line of error in the house form, ``shoreline: error: [COMMAND: ]what``, whatever prefix the
+    message came with (``shoreline run: ...`` from a subcommand's parser, ``shoreline: ...``, none)."""
+    msg = (str(message).splitlines() or [""])[0]
+    if msg.startswith(ERROR_PREFIX):
+        return msg
+    m = re.match(r"shoreline(?: ([a-z]+))?: (?:error: )?(.*)", msg)
+    if m:
+        return f"{ERROR_PREFIX}{m.group(1) + ': ' if m.group(1) else ''}{m.group(2)}"
+    return ERROR_PREFIX + msg
 
 
 def apply_override(data: dict, assignment: str) -> None:

@@ -84,13 +84,13 @@ def fig3(run_dir, t, P, sc, obstacle=None, series: TruthSeries | None = None) ->
         seen.add(k)
         ax.plot(poly[:, 0], poly[:, 1], color=c, lw=1.2, label=label)
         ax.plot(P[i, 1:, 0], P[i, 1:, 1], "o", color=c, ms=2.5)
-        ax.plot(P[i, 0, 0], P[i, 0, 1], "s", color=c, ms=3.5)  # robot 1 of the paper
+        ax.plot(P[i, 0, 0], P[i, 0, 1], "s", color=c, ms=3.5)  # robot 0 (the paper's robot 1)
     if len(t):
         ax.plot(*ts.com_m[0], "k>", ms=6)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m] (lab)")
     ax.set_ylabel("y [m] (lab)")
-    ax.set_title(f"Fig. 3 — COM trajectory, formation every {FORMATION_EVERY_S:g} s (■ = robot 1)")
+    ax.set_title(f"Fig. 3 — COM trajectory, formation every {FORMATION_EVERY_S:g} s (■ = robot 0)")
     ax.legend(loc="center", fontsize=6, frameon=False)
     fig.tight_layout()
     return _save(fig, run_dir, "fig3.png")
@@ -112,7 +112,7 @@ def fig4(run_dir, t, P, sc, series: TruthSeries | None = None, obstacle=None) ->
     for k, ax in enumerate(axes):
         ax.plot(t, series.s[:, k], color="C0", lw=1.2, label="truth")
         ax.plot(t, desired[:, k], color="C3", lw=1.0, ls="--", drawstyle="steps-post", label="plan")
-        ax.set_ylabel(f"s{k + 1} [{'rad' if ang[k] else 'm'}]")
+        ax.set_ylabel(f"s{k} [{'rad' if ang[k] else 'm'}]")
         ax.grid(True, lw=0.3)
         ax.ticklabel_format(axis="y", useOffset=False)
     axes[0].legend(loc="best", fontsize=7)
@@ -245,8 +245,9 @@ def main(argv: list[str] | None = None) -> int:
         args = ap.parse_args(argv)
         paths = redraw(args.run, args.out)
     except ValueError as exc:
+        from deploy.params import error_line
         msg = str(exc).splitlines()[0]
-        print(msg if msg.startswith("shoreline") else f"shoreline plot: {msg}", file=sys.stderr)
+        print(error_line(msg if msg.startswith("shoreline") else f"shoreline plot: {msg}"), file=sys.stderr)
         return 2
     for p in paths:
         print(p)

@@ -499,7 +499,9 @@ def main(argv: list[str] | None = None) -> int:
             keyring = KeyRing.load(args.key_dir, "launcher")   # for its peers' keys: the recorder signs nothing
         zconf = config_from_args(args)
     except Exception as exc:  # noqa: BLE001 - ValueError, ScenarioError: bad input
-        print(str(exc).splitlines()[0] or type(exc).__name__, file=sys.stderr)
+        from deploy.params import error_line
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(error_line(msg if msg.startswith("shoreline") else f"shoreline record: {msg}"), file=sys.stderr)
         return 2
     from protocol.bus import Bus
     stop = threading.Event()
@@ -513,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
         rec.listen(bus)
         live = bus.liveliness(keys.alive_world)
         if not live.wait_for([keys.alive_world], args.wait_s):
-            print(f"shoreline record: no world of run {args.run_id!r} within {args.wait_s:g} s", file=sys.stderr)
+            print(f"shoreline: error: record: no world of run {args.run_id!r} within {args.wait_s:g} s", file=sys.stderr)
             code = 1
         while code == 0 and not stop.is_set() and keys.alive_world in live.snapshot():
             stop.wait(0.1)

@@ -344,8 +344,9 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s %(levelname)s %(message)s")
         res = replay(args.mcap, args.agent, args.key_dir)
     except RecordingError as exc:
+        from deploy.params import error_line
         msg = str(exc).splitlines()[0]
-        print(msg if msg.startswith("shoreline") else f"shoreline replay: {msg}", file=sys.stderr)
+        print(error_line(msg if msg.startswith("shoreline") else f"shoreline replay: {msg}"), file=sys.stderr)
         return 2
     print(res.line())
     if res.clock != "lockstep":

@@ -279,6 +279,8 @@ def parse_fault_flag(text: str) -> dict:
             raise ScenarioError(f"--fault {text!r}: {what} must be a number, got {v!r}") from None
 
     out: dict = {"kind": kind, "t_s": num("T_S", t)}
+    if kind == "speed_bias" and (len(parts) < 5 or not parts[4].strip()):
+        raise ScenarioError(f"--fault {text!r}: speed_bias needs VALUE (the bias, m/s): KIND:ROBOT:T_S:DURATION_S:VALUE")
     if kind == "link_partition":
         try:
             out["groups"] = [[int(x) for x in g.split(",")] for g in robot.split("/")]

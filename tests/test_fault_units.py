@@ -30,7 +30,7 @@ HEX6 = PAPER_SCENARIO.parent / "hexagon6.toml"
     ("kill:x:1", "ROBOT must be an integer"),
     ("kill:1", "expected KIND:ROBOT:T_S"),
     ("link_partition:0,1/1,2:2:1", "in two groups"),
-    ("speed_bias:0:2:1", "fault[0].value: required"),
+    ("speed_bias:0:2:1", "speed_bias needs VALUE (the bias, m/s)"),
 ])
 def test_bad_faults_get_one_line_naming_the_field(flag, message):
     with pytest.raises(ScenarioError) as e:

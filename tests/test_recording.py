@@ -214,7 +214,7 @@ def test_replay_of_bad_input_is_one_line_and_exit_2(run_dir, tmp_path, what):
             "negative_agent": [str(run_dir / "run.mcap"), "--agent", "-1"]}[what]
     res = shoreline("replay", *args)
     assert res.returncode == 2, res.stdout + res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1 and res.stderr.startswith("shoreline replay:"), res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and res.stderr.startswith("shoreline: error: replay:"), res.stderr
 
 
 def test_standalone_record_joins_a_run_and_no_mcap_turns_the_launchers_recording_off(tmp_path):

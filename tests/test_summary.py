@@ -67,7 +67,7 @@ def test_truth_csv_round_trip(tmp_path, loop):
     _, res = loop
     path = tmp_path / "truth.csv"
     write_truth_csv(path, res.t, res.r, res.v)
-    assert path.read_text().splitlines()[0] == "t,x1,y1,vx1,vy1,x2,y2,vx2,vy2,x3,y3,vx3,vy3"
+    assert path.read_text().splitlines()[0] == "t,x0,y0,vx0,vy0,x1,y1,vx1,vy1,x2,y2,vx2,vy2"
     t, P, V = read_truth_csv(path)
     assert t.shape == res.t.shape and P.shape == res.r.shape and V.shape == res.v.shape
     assert np.allclose(t, res.t, atol=1e-12)
@@ -77,15 +77,15 @@ def test_truth_csv_round_trip(tmp_path, loop):
 
 def test_truth_csv_with_header_only_has_no_samples(tmp_path):
     path = tmp_path / "truth.csv"
-    path.write_text("t,x1,y1,vx1,vy1,x2,y2,vx2,vy2,x3,y3,vx3,vy3\n")
+    path.write_text("t,x0,y0,vx0,vy0,x1,y1,vx1,vy1,x2,y2,vx2,vy2\n")
     t, P, V = read_truth_csv(path)
     assert t.shape == (0,) and P.shape == (0, 3, 2) and V.shape == (0, 3, 2)
 
 
 def test_truth_csv_with_misnamed_column_is_rejected(tmp_path):
     path = tmp_path / "truth.csv"
-    path.write_text("t,x1,y1,vy1,vx1\n0,1,2,3,4\n")
-    with pytest.raises(ValueError, match="column 4 must be 'vx1'"):
+    path.write_text("t,x0,y0,vy0,vx0\n0,1,2,3,4\n")
+    with pytest.raises(ValueError, match="column 4 must be 'vx0'"):
         read_truth_csv(path)
 
 
@@ -210,7 +210,7 @@ def test_segment_final_is_last_sample_before_next_segment_starts(loop):
 
 
 def test_min_distances_of_hand_made_formation_beside_ellipse():
-    # robots frozen below the ellipse's south vertex (0, -5): robot 1 is 1 m from the boundary
+    # robots frozen below the ellipse's south vertex (0, -5): robot 0 is 1 m from the boundary
     r = np.array([[0.0, -6.0], [0.0, -7.0], [0.8, -6.5]])
     t = np.arange(0.0, 1.0 + 1e-9, 0.02)
     P = np.repeat(r[None], len(t), axis=0)
@@ -224,7 +224,7 @@ def test_min_distances_of_hand_made_formation_beside_ellipse():
 
 
 def test_robot_inside_obstacle_gives_negative_boundary_distance():
-    r = np.array([[0.0, -4.5], [0.0, -7.0], [0.8, -6.5]])  # robot 1 half a metre inside
+    r = np.array([[0.0, -4.5], [0.0, -7.0], [0.8, -6.5]])  # robot 0 half a metre inside
     P = np.repeat(r[None], 3, axis=0)
     sc = _scenario([(0.0, [1.0, 1.0, PI / 3], 1.3)], 1.0, positions=r.tolist(), velocities=[[0.0, 0.0]] * 3)
     summary = summarize_arrays(np.array([0.0, 0.5, 1.0]), P, np.zeros_like(P), sc, collisions=2)
@@ -242,7 +242,7 @@ def test_extra_key_that_clashes_with_a_summary_key_is_rejected(loop):
 
 def test_summary_of_empty_truth_is_an_error(tmp_path):
     sc = _scenario(SHORT_PLAN, 4.0)
-    (tmp_path / "truth.csv").write_text("t,x1,y1,vx1,vy1,x2,y2,vx2,vy2,x3,y3,vx3,vy3\n")
+    (tmp_path / "truth.csv").write_text("t,x0,y0,vx0,vy0,x1,y1,vx1,vy1,x2,y2,vx2,vy2\n")
     with pytest.raises(ValueError, match="no samples"):
         write_summary(tmp_path, sc)
 

@@ -70,9 +70,9 @@ def sim_from_scenario(sc: Scenario) -> WorldSim:
 
 
 def truth_header(n_robots: int) -> list[str]:
-    """Column names of truth.csv: ``t, x1, y1, vx1, vy1, …, xN, yN, vxN, vyN`` (robots numbered from 1)."""
+    """Column names of truth.csv: ``t, x0, y0, vx0, vy0, …, x{N-1}, …`` (robots numbered from 0, as everywhere)."""
     cols = ["t"]
-    for i in range(1, n_robots + 1):
+    for i in range(n_robots):
         cols += [f"x{i}", f"y{i}", f"vx{i}", f"vy{i}"]
     return cols
 
