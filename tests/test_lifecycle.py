@@ -97,6 +97,28 @@ def test_sigterm_during_the_start_up_ends_every_process_and_writes_an_interrupte
         assert "Traceback" not in log.read_text(), log.name
 
 
+def test_ctrl_c_at_a_terminal_during_the_start_up_leaves_no_traceback_in_any_log(tmp_path):
+    """A terminal's Ctrl-C goes to the whole foreground process group: the launcher alone is in it (its
+    children have their own sessions), so the agents being started end by the launcher's stop, quietly."""
+    run_id = f"lcc{os.getpid()}"
+    out = tmp_path / run_id
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(SHORT), "--out", str(out), "--run-id",
+                             run_id, "--no-mcap", "--no-figures"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while not (out / "agent-2.log").exists():       # the last agent has been started (it is importing)
+            assert proc.poll() is None and time.monotonic() < deadline, "the agents were never started"
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = finish(proc, run_id)
+    assert proc.returncode == 130, stderr
+    assert not wait_gone(run_id, GONE_WITHIN_S)
+    for log in out.glob("*.log"):
+        assert "Traceback" not in log.read_text() and "KeyboardInterrupt" not in log.read_text(), log.name
+
+
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
 def test_a_stop_signal_mid_run_ends_every_process_and_summarises_what_was_recorded(tmp_path, sig, code):
     run_id = f"lcm{os.getpid()}{int(sig)}"

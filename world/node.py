@@ -38,6 +38,7 @@ log = logging.getLogger("shoreline.world")
 LOCKSTEP_COMMAND_DEADLINE_S = 10.0
 FAULT_EFFECT_DEADLINE_S = 30.0   # lockstep: how long the world waits for a process fault to take effect
 RESTART_DEADLINE_S = 90.0       # ... and for a restarted agent to be ready
+START_VIEW_S = 2.0              # at the start: how long to wait for this session to see every agent's token
 TRUTH_PUBLISH_EVERY = 1   # ticks between GroundTruth messages: every tick, for the recorder's frames
 # (with no recorder listening a put costs its encoding and tag, ~20 µs a tick: Zenoh sends nothing)
 CLOCK_EVERY = 5           # ticks between Clock messages (progress, observers: no agent needs it)
@@ -385,6 +386,10 @@ class WorldNode:
             # keep announcing tick -1 time so agents can see the world before the start
             self.clock_pub.put(Clock(0, 0, self.mode))
             self.started.wait(0.1)
+        # the launcher starts once it has seen every agent's token; this session may see them a moment later
+        view_by = time.monotonic() + START_VIEW_S
+        while len(self.live_agents()) < self.n and time.monotonic() < view_by and not self.stop.is_set():
+            self.stop.wait(0.01)
         if self.stop.is_set():
             return 0
         n_ticks = self.sc.n_ticks
