@@ -362,7 +362,11 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
     ts = truth_series(t, P, sc, obstacle)
     va = lyapunov_series(t, P, V, sc, obstacle)
     plan = sc.plan
+    # the run's end: its duration, or the last ground truth if sooner (a world_kill, a stop): a segment
+    # that starts there or later was not reached
     t_run_end = float(sc.duration_s)
+    if 0.0 < float(t[-1]) < t_run_end - 1.0 / sc.physics.tick_hz:
+        t_run_end = float(t[-1])
 
     segments = []
     for k, seg in enumerate(plan):

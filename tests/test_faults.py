@@ -71,7 +71,8 @@ def lost_events(events: list[dict]) -> list[tuple[str, int, float]]:
 def test_hexagon_survives_losing_robot_5_and_re_forms(tmp_path):
     """N − 1 = 5: the survivors target their places in the hexagon without robot 5 (lost within the tick
     it was killed); its braked body stays in the world and nobody touches it."""
-    s, ev, _ = run(tmp_path, "hexagon6.toml", "--fault", "kill:5:6")
+    s, ev, _ = run(tmp_path, "hexagon6.toml", "--fault", "kill:5:6", expect=4)
+    assert s["verdict"].startswith("PLAN MISSED: segment 0 ")   # (the kill's segment: 4 s left to re-form)
     assert lost_events(ev) == [("agent_lost", 5, 6.0)]
     assert s["degraded"]["members_final"] == [0, 1, 2, 3, 4]
     assert_no_contact(s)
@@ -83,7 +84,8 @@ def test_hexagon_survives_losing_robot_5_and_re_forms(tmp_path):
 
 
 def test_square_survives_losing_robot_0_with_the_fan_re_rooted(tmp_path):
-    s, ev, _ = run(tmp_path, "square4.toml", "--fault", "kill:0:6", "--set", "run.duration_s=16")
+    s, ev, _ = run(tmp_path, "square4.toml", "--fault", "kill:0:6", "--set", "run.duration_s=16", expect=4)
+    assert s["verdict"].startswith("PLAN MISSED: segment 0 ")   # (the kill's segment: 4 s left to re-form)
     assert lost_events(ev) == [("agent_lost", 0, 6.0)]
     assert_no_contact(s)
     g = s["segments"][-1]

@@ -349,3 +349,17 @@ def test_a_missed_plan_exits_4_after_collisions_and_lost_formations():
         (4, "PLAN MISSED: x")
     assert verdict({"collisions": 1, "segments": [seg], "plan_met": False})[0] == 3
     assert verdict({"collisions": 0, "segments": [seg], "plan_met": True}) == (0, "")
+
+
+def test_a_segment_after_the_last_ground_truth_is_not_reached():
+    """A run whose truth stops early (a world_kill at 2 s of a 4 s run): the segment planned from 3 s
+    is not reached and is left out of the verdict, with a note saying where the truth ended."""
+    t, P, V = _rigid_formation_around_ellipse(3, 4.0)
+    s0 = shape_from_positions(P[0])
+    sc = _scenario([(0.0, s0.tolist(), 1.5), (3.0, s0.tolist(), 1.5)], 4.0, positions=P[0].tolist(),
+                   velocities=V[0].tolist())
+    keep = t <= 2.0
+    summary = summarize_arrays(t[keep], P[keep], V[keep], sc)
+    assert [g["reached"] for g in summary["segments"]] == [True, False]
+    assert summary["segments"][0]["t_end"] == pytest.approx(t[keep][-1])
+    assert any("not reached in 2 s" in n for n in summary["verdict_notes"]), summary["verdict_notes"]
