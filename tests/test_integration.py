@@ -74,7 +74,7 @@ def test_paper_demo_lockstep_meets_table_ii(paper_lockstep_run):
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
     assert s["plan_met"] is True and s["verdict"] == "PLAN MET" and s["interrupted"] is False
     table = (paper_lockstep_run / "cli-stdout.txt").read_text().splitlines()
-    assert table[table.index("PLAN MET") + 1].startswith("run directory:")    # the table's last line
+    assert table[table.index("PLAN MET") + 1].startswith("run.mcap:")    # the table's last line
     for name in ("truth.csv", "fig3.png", "fig4.png", "fig5.png", "world.log", "agent-0.log", "events.jsonl"):
         assert (paper_lockstep_run / name).stat().st_size > 0, name
     for k in range(3):      # each agent's loop statistics: every tick answered, and how long it took
