@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
 
-from deploy.params import PAPER_SCENARIO, agent_params, load_scenario_file  # noqa: F401 (re-exported)
+from deploy.params import PAPER_SCENARIO, agent_params, error_line, load_scenario_file  # noqa: F401 (re-exported)
 from protocol.scenario import ScenarioError
 from protocol.zenoh_config import add_cli_arguments, config_from_args, config_mode, load_config_file, validate_endpoint
 
@@ -46,13 +47,16 @@ def build_parser() -> argparse.ArgumentParser:
                 "(Zhang & Haq): a pymunk world process and one agent process per robot over Zenoh.")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run a scenario end to end (default: the paper's Section V experiment)")
-    r.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    r.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
+                   help="scenario TOML file or bundled name (`shoreline scenarios`; default: paper)")
     r.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
     r.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
-    r.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
-                   help="schedule a fault (repeatable), e.g. --fault kill:2:10 or --fault pause:1:10:1; "
+    r.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
+                   help="schedule a fault (repeatable), e.g. --fault kill:2:10, --fault pause:1:10:1 or "
+                        "--fault speed_bias:1:2:1:0.3 (VALUE: the bias, m/s); ROBOT empty for world_kill "
+                        "(world_kill::3); "
                         "kinds: kill pause restart scan_dropout scan_freeze speed_dropout speed_bias link_partition "
                         "burst_loss world_kill (see [[fault]] in DESIGN.md)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -71,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true",
                    help="do not draw fig3-5.png at the end (`shoreline plot RUN` draws them later)")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
-    st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
+                    help="scenario TOML file or bundled name (default: paper)")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
                     help="values of one field to sweep, e.g. --vary link.delay_s=0,0.05,0.1 (repeatable: grid); "
                          "--vary scenario=paper,square4,hexagon6 sweeps scenario files (bundled names or paths)")
@@ -81,13 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     st.add_argument("--jobs", type=int, default=1, metavar="J",
                     help="grid points run at a time (each with its own run id and ports; default 1)")
-    st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S]",
+    st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
                     help="a fault scheduled in every run (repeatable; see shoreline run --help)")
     st.add_argument("--seeds", type=int, default=None, metavar="N",
                     help="run every grid point with run.seed = 1..N; study_summary.csv aggregates over seeds")
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
         s = sub.add_parser(name, help=helptext)
-        s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO)
+        s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO,
+                       help="scenario TOML file or bundled name (default: paper)")
         s.add_argument("--run-id", default="shoreline", help="first segment of every key expression")
         s.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
         s.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
@@ -107,7 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="join a run in progress (a restarted agent): ready once the world and the live "
                                 "peers' tokens are seen, instead of waiting for every peer's hello")
     ho = sub.add_parser("hosts", help="a run over several hosts, each a network namespace with its own router (root)")
-    ho.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
+    ho.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
+                    help="scenario TOML file or bundled name (default: paper)")
     ho.add_argument("--hosts", type=Path, required=True, metavar="FILE.toml",
                     help="which host runs the world and which the agents, and the links (e.g. deploy/zenoh/hosts3.toml)")
     ho.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
@@ -120,6 +127,13 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--no-auth", action="store_true", help="send messages without authentication tags")
     ho.add_argument("--timeout-s", type=float, default=600.0, help="give up when the world has not finished by then")
     ho.add_argument("--no-progress", action="store_true", help="no phase messages on stderr")
+    sub.add_parser("scenarios", help="list the bundled scenarios (names usable wherever a scenario file is)")
+    ck = sub.add_parser("check", help="validate a scenario (file or bundled name) without running it")
+    ck.add_argument("scenario", type=Path, help="scenario TOML file or bundled name")
+    ck.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override one scenario field, as shoreline run does (repeatable)")
+    ck.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
+                    help="a fault as shoreline run takes it (repeatable)")
     ro = sub.add_parser("router", help="a Zenoh router for this host (several hosts: one per host, clients on 127.0.0.1)")
     add_cli_arguments(ro)
     ro.add_argument("--status-file", type=Path, default=None, metavar="FILE.json",
@@ -161,9 +175,28 @@ def _keyring(key_dir: Path | None, me: str):
     return KeyRing.load(key_dir, me)
 
 
+def _exit_on_signal(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         raw = sys.argv[1:] if argv is None else list(argv)
+        if raw[:1] and raw[0] in ("world", "agent", "router") and argv is None:
+            # a process of a run: it ends with its launcher (SIGKILLed or not), and a stop signal before its
+            # own handlers are installed (imports, opening the session) exits quietly, with no traceback
+            from deploy.lifecycle import STOP_SIGNALS, die_with_parent
+            for sig in STOP_SIGNALS:
+                signal.signal(sig, _exit_on_signal)
+            die_with_parent()
+        stop = None
+        if raw[:1] and raw[0] in ("run", "study", "hosts") and argv is None:
+            # SIGINT, SIGTERM and SIGHUP stop the run: every process ends, what was recorded is summarised,
+            # the exit status is 128 + the signal (deploy.lifecycle). Installed first: a signal during the
+            # checks below still gives that (no process is started once it has come)
+            from deploy.lifecycle import StopRequest, handle_stop_signals
+            stop = StopRequest()
+            handle_stop_signals(stop)
         if raw[:1] == ["bench"]:
             from deploy.bench import main as bench_main
             return bench_main(raw[1:])
@@ -171,6 +204,18 @@ def main(argv: list[str] | None = None) -> int:
             import importlib
             return importlib.import_module(_DELEGATED[raw[0]]).main(raw[1:])
         args = build_parser().parse_args(argv)
+        if args.cmd == "scenarios":
+            from deploy.params import bundled_scenarios, describe_scenario
+            rows = [(name, load_scenario_file(path), describe_scenario(path)) for name, path in bundled_scenarios().items()]
+            print(f"{'name':10s} {'N':>3s} {'duration [s]':>12s}  description")
+            for name, sc, text in rows:
+                print(f"{name:10s} {sc.n_robots:3d} {sc.duration_s:12g}  {text}")
+            return 0
+        if args.cmd == "check":
+            sc = load_scenario_file(args.scenario, args.overrides, args.faults)
+            print(f"{args.scenario}: valid ({sc.n_robots} robots, {len(sc.plan)} plan segments, {sc.duration_s:g} s, "
+                  f"{sc.run.clock}, {len(sc.faults)} faults, plan tolerance {sc.run.plan_tolerance_pct:g} %)")
+            return 0
         if args.cmd == "keygen":
             from protocol.auth import generate_keys
             if args.robots < 1:
@@ -243,8 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd in ("world", "agent", "agent-params"):
             keyring = _keyring(args.key_dir, "world" if args.cmd == "world" else f"agent/{params.robot_id}")
     except (UsageError, ScenarioError, ValueError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(msg if msg.startswith("shoreline") else f"shoreline: error: {msg}", file=sys.stderr)
+        print(error_line(str(exc) or type(exc).__name__), file=sys.stderr)
         return 2
     if args.cmd == "study":
         from deploy.study import run_study
@@ -253,34 +297,39 @@ def main(argv: list[str] | None = None) -> int:
         try:
             rows = run_study(args.scenario, args.overrides, vary, out,
                              lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
-                             jobs=args.jobs, faults=args.faults)
+                             jobs=args.jobs, faults=args.faults, stop=stop)
         except StudyMismatch as exc:
-            print(f"shoreline study: {exc}", file=sys.stderr)
+            print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
             return 2
-        print(f"study: {len(rows)} runs, table in {out / 'study.csv'}")
-        return 0 if all(r["exit_code"] == 0 for r in rows) else 1
+        from deploy.study import study_exit_code, verdict_counts
+        print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "
+              f"table in {out / 'study.csv'}")
+        if stop is not None and stop.is_set():
+            print(f"shoreline: interrupted ({stop.name}); run the study again with --out {out} to resume",
+                  file=sys.stderr)
+            return stop.exit_code
+        return study_exit_code(rows)
     if args.cmd == "run":
         from deploy.launcher import launch
         from deploy.report import format_report
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
                      world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
-                     zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures)
+                     zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures,
+                     stop=stop)
         if res.summary is not None:
             print(format_report(res.summary))
         if res.recording is not None:
             print(f"run.mcap: {res.recording['bytes'] / 1e6:.2f} MB, {res.recording['messages']} messages on "
-                  f"{res.recording['channels']} channels")
+                  f"{res.recording['channels']} channels; Foxglove layout {res.recording['layout']}")
         print(f"run directory: {res.run_dir}")
         return res.exit_code
     if args.cmd == "hosts":
-        import signal
         from deploy.hosts import run_hosts
         from deploy.report import format_report
-        signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM too ends everyone, deletes the namespaces
         out = args.out or Path("runs") / time.strftime("hosts-%Y%m%d-%H%M%S")
         res = run_hosts(sc, plan, out, run_id=args.run_id, clock=clock, auth=not args.no_auth,
-                        timeout_s=args.timeout_s, progress=not args.no_progress)
+                        timeout_s=args.timeout_s, progress=not args.no_progress, stop=stop)
         if res.summary is not None:
             print(format_report(res.summary))
         print(f"run directory: {res.run_dir} ({res.wall_s:.1f} s wall)")

@@ -24,6 +24,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import Clock, PeerObservation
 from protocol.zenoh_config import free_tcp_port, make_config
+from processes import processes_mentioning
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
@@ -63,6 +64,7 @@ def paper_lockstep_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("paper") / "run"
     res = shoreline("run", "--out", str(out), "--no-progress")
     assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+    (out / "cli-stdout.txt").write_text(res.stdout)
     return out
 
 
@@ -70,6 +72,9 @@ def test_paper_demo_lockstep_meets_table_ii(paper_lockstep_run):
     s = json.loads((paper_lockstep_run / "summary.json").read_text())
     assert s["mode"] == "lockstep" and s["sim_s"] == pytest.approx(30.0)
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
+    assert s["plan_met"] is True and s["verdict"] == "PLAN MET" and s["interrupted"] is False
+    table = (paper_lockstep_run / "cli-stdout.txt").read_text().splitlines()
+    assert table[table.index("PLAN MET") + 1].startswith("run.mcap:")    # the table's last line
     for name in ("truth.csv", "fig3.png", "fig4.png", "fig5.png", "world.log", "agent-0.log", "events.jsonl"):
         assert (paper_lockstep_run / name).stat().st_size > 0, name
     for k in range(3):      # each agent's loop statistics: every tick answered, and how long it took
@@ -103,7 +108,7 @@ def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_re
     for out, more in zip(outs, ([], ["--set", "run.duration_s=15"])):
         res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, *more, "--out", str(out), "--no-progress",
                         "--no-mcap", "--no-figures")
-        assert res.returncode == 0, res.stderr
+        assert res.returncode == (4 if more else 0), res.stderr    # (15 s cuts the 14-20 s segment short: missed)
     rerun = (outs[1] / "truth.csv").read_bytes()
     assert len(rerun) > 0.7 * (outs[0] / "truth.csv").stat().st_size
     assert (outs[0] / "truth.csv").read_bytes()[:len(rerun)] == rerun
@@ -300,18 +305,6 @@ def test_killed_agent_is_noticed_and_the_others_finish(tmp_path):
     assert len((tmp_path / "truth.csv").read_text().splitlines()) == 6 * 50 + 2
 
 
-def _processes_mentioning(text: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if text in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
-
-
 def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
     """SIGINT to `shoreline run` mid-run: the world stops early and still writes its record, every
     process ends, and the summary is written from what was recorded."""
@@ -330,7 +323,7 @@ def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert _processes_mentioning(str(out)) == []
+    assert processes_mentioning(str(out)) == []
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "stopped_early" for e in events) and any(e["event"] == "end" for e in events)
     summary = json.loads((out / "summary.json").read_text())

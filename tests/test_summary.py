@@ -67,7 +67,7 @@ def test_truth_csv_round_trip(tmp_path, loop):
     _, res = loop
     path = tmp_path / "truth.csv"
     write_truth_csv(path, res.t, res.r, res.v)
-    assert path.read_text().splitlines()[0] == "t,x1,y1,vx1,vy1,x2,y2,vx2,vy2,x3,y3,vx3,vy3"
+    assert path.read_text().splitlines()[0] == "t,x0,y0,vx0,vy0,x1,y1,vx1,vy1,x2,y2,vx2,vy2"
     t, P, V = read_truth_csv(path)
     assert t.shape == res.t.shape and P.shape == res.r.shape and V.shape == res.v.shape
     assert np.allclose(t, res.t, atol=1e-12)
@@ -77,15 +77,15 @@ def test_truth_csv_round_trip(tmp_path, loop):
 
 def test_truth_csv_with_header_only_has_no_samples(tmp_path):
     path = tmp_path / "truth.csv"
-    path.write_text("t,x1,y1,vx1,vy1,x2,y2,vx2,vy2,x3,y3,vx3,vy3\n")
+    path.write_text("t,x0,y0,vx0,vy0,x1,y1,vx1,vy1,x2,y2,vx2,vy2\n")
     t, P, V = read_truth_csv(path)
     assert t.shape == (0,) and P.shape == (0, 3, 2) and V.shape == (0, 3, 2)
 
 
 def test_truth_csv_with_misnamed_column_is_rejected(tmp_path):
     path = tmp_path / "truth.csv"
-    path.write_text("t,x1,y1,vy1,vx1\n0,1,2,3,4\n")
-    with pytest.raises(ValueError, match="column 4 must be 'vx1'"):
+    path.write_text("t,x0,y0,vy0,vx0\n0,1,2,3,4\n")
+    with pytest.raises(ValueError, match="column 4 must be 'vx0'"):
         read_truth_csv(path)
 
 
@@ -210,7 +210,7 @@ def test_segment_final_is_last_sample_before_next_segment_starts(loop):
 
 
 def test_min_distances_of_hand_made_formation_beside_ellipse():
-    # robots frozen below the ellipse's south vertex (0, -5): robot 1 is 1 m from the boundary
+    # robots frozen below the ellipse's south vertex (0, -5): robot 0 is 1 m from the boundary
     r = np.array([[0.0, -6.0], [0.0, -7.0], [0.8, -6.5]])
     t = np.arange(0.0, 1.0 + 1e-9, 0.02)
     P = np.repeat(r[None], len(t), axis=0)
@@ -224,7 +224,7 @@ def test_min_distances_of_hand_made_formation_beside_ellipse():
 
 
 def test_robot_inside_obstacle_gives_negative_boundary_distance():
-    r = np.array([[0.0, -4.5], [0.0, -7.0], [0.8, -6.5]])  # robot 1 half a metre inside
+    r = np.array([[0.0, -4.5], [0.0, -7.0], [0.8, -6.5]])  # robot 0 half a metre inside
     P = np.repeat(r[None], 3, axis=0)
     sc = _scenario([(0.0, [1.0, 1.0, PI / 3], 1.3)], 1.0, positions=r.tolist(), velocities=[[0.0, 0.0]] * 3)
     summary = summarize_arrays(np.array([0.0, 0.5, 1.0]), P, np.zeros_like(P), sc, collisions=2)
@@ -242,7 +242,7 @@ def test_extra_key_that_clashes_with_a_summary_key_is_rejected(loop):
 
 def test_summary_of_empty_truth_is_an_error(tmp_path):
     sc = _scenario(SHORT_PLAN, 4.0)
-    (tmp_path / "truth.csv").write_text("t,x1,y1,vx1,vy1,x2,y2,vx2,vy2,x3,y3,vx3,vy3\n")
+    (tmp_path / "truth.csv").write_text("t,x0,y0,vx0,vy0,x1,y1,vx1,vy1,x2,y2,vx2,vy2\n")
     with pytest.raises(ValueError, match="no samples"):
         write_summary(tmp_path, sc)
 
@@ -320,3 +320,46 @@ def test_the_verdict_is_the_exit_status_of_a_run():
     assert code == 3 and "formation lost" in why and "487" in why
     code, why = verdict({"collisions": 0, "segments": [{**seg, "pair_deviation_final_m": 83.0}]})
     assert code == 3 and "pair distance" in why
+
+
+def test_plan_verdict_names_the_segment_the_figure_and_by_how_much():
+    from deploy.summary import plan_verdict
+    seg = {"t_start": 0.0, "t_end": 8.0, "reached": True, "dc_final": 1.31, "dc_desired": 1.3, "pair_error_final": 0.01}
+    later = {"t_start": 8.0, "t_end": 8.0, "reached": False, "dc_final": None, "dc_desired": 2.0, "pair_error_final": None}
+    assert plan_verdict([seg], 2.0, 8.0) == (True, "PLAN MET", [])
+    met, line, notes = plan_verdict([{**seg, "dc_final": 1.339}], 2.0, 8.0)
+    assert not met and line == ("PLAN MISSED: segment 0 (0-8 s) final d_c 1.339 m against 1.300 m planned, 3.0 % off; "
+                                "tolerance 2 %")
+    assert plan_verdict([{**seg, "dc_final": 1.339}], 3.5, 8.0)[0]          # the bar is the scenario's
+    met, line, _ = plan_verdict([{**seg, "pair_error_final": 0.031, "dc_final": 1.4}], 2.0, 8.0)
+    assert not met and "worst pair distance 3.1 % off" not in line and line.endswith("(+1 more)")
+    met, line, notes = plan_verdict([{**seg, "t_end": 4.0}, later], 2.0, 4.0)
+    assert met and notes == ["segment 1 (from 8 s) not reached in 4 s: left out of the verdict",
+                             "segment 0 cut short at 4 s (planned to 8 s): scored at the cut"]
+    met, line, notes = plan_verdict([{**seg, "members": [0, 1], "dc_final": 9.0}], 2.0, 8.0)
+    assert not met and line == "PLAN MISSED: no segment could be scored" and "too few for a formation" in notes[0]
+    met, line, _ = plan_verdict([seg], 2.0, 8.0, interrupted=True, sim_s=3.25)
+    assert not met and line.startswith("INTERRUPTED at 3.25 s")
+
+
+def test_a_missed_plan_exits_4_after_collisions_and_lost_formations():
+    from deploy.summary import verdict
+    seg = {"dc_final": 1.31, "dc_desired": 1.3, "pair_deviation_final_m": 0.01}
+    assert verdict({"collisions": 0, "segments": [seg], "plan_met": False, "verdict": "PLAN MISSED: x"}) == \
+        (4, "PLAN MISSED: x")
+    assert verdict({"collisions": 1, "segments": [seg], "plan_met": False})[0] == 3
+    assert verdict({"collisions": 0, "segments": [seg], "plan_met": True}) == (0, "")
+
+
+def test_a_segment_after_the_last_ground_truth_is_not_reached():
+    """A run whose truth stops early (a world_kill at 2 s of a 4 s run): the segment planned from 3 s
+    is not reached and is left out of the verdict, with a note saying where the truth ended."""
+    t, P, V = _rigid_formation_around_ellipse(3, 4.0)
+    s0 = shape_from_positions(P[0])
+    sc = _scenario([(0.0, s0.tolist(), 1.5), (3.0, s0.tolist(), 1.5)], 4.0, positions=P[0].tolist(),
+                   velocities=V[0].tolist())
+    keep = t <= 2.0
+    summary = summarize_arrays(t[keep], P[keep], V[keep], sc)
+    assert [g["reached"] for g in summary["segments"]] == [True, False]
+    assert summary["segments"][0]["t_end"] == pytest.approx(t[keep][-1])
+    assert any("not reached in 2 s" in n for n in summary["verdict_notes"]), summary["verdict_notes"]
