@@ -41,8 +41,9 @@ class RobotHAL(Protocol):
         """Block until the scan of ``tick`` (announced by its Speed) has arrived; False on timeout."""
         ...
 
-    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> None:
-        """Command the motors: a force in the body frame (N), held until the next command."""
+    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> ForceCommand:
+        """Command the motors: a force in the body frame (N), held until the next command; returns the
+        command sent."""
         ...
 
 
@@ -115,5 +116,7 @@ class EmulatorHAL:
                 self._cond.wait(left)
             return True
 
-    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> None:
-        self._cmd.put(ForceCommand(self.robot_id, tick, t_us, (float(force_body_n[0]), float(force_body_n[1])), mode))
+    def actuate(self, tick: int, t_us: int, force_body_n: tuple[float, float], mode: str) -> ForceCommand:
+        cmd = ForceCommand(self.robot_id, tick, t_us, (float(force_body_n[0]), float(force_body_n[1])), mode)
+        self._cmd.put(cmd)
+        return cmd

@@ -40,7 +40,7 @@ from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.link import LinkFault, LinkModel, LinkReceiver
-from protocol.messages import REALTIME_ACTUATION_PHASE, PeerObservation, RunControl, Telemetry
+from protocol.messages import REALTIME_ACTUATION_PHASE, ForceCommand, PeerObservation, RunControl, Telemetry
 from protocol.scenario import AgentConfig, LinkConfig
 
 log = logging.getLogger("shoreline.agent")
@@ -248,6 +248,9 @@ class Firmware:
         self._act_offset_us = int(round(REALTIME_ACTUATION_PHASE * 1e6 / p.tick_hz))
         self._v_prev: tuple[int, float] | None = None
         self.v_a = float("nan")
+        self._ran: list[str] = []                # the tick's tasks run so far (phase 1)
+        self._sent_peer: PeerObservation | None = None
+        self._sent_tel: Telemetry | None = None
         self._peer_pub = bus.publisher(self.keys.peer(self.me))
         self._tel_pub = bus.publisher(self.keys.telemetry(self.me))
         self.live = bus.liveliness(self.keys.alive_all)
@@ -403,6 +406,7 @@ class Firmware:
             out = self.out if self.out is not None and self.out.tick == self.tick else self.core.outgoing(self.tick, now_us)
             out = to_wire(out, self.members, self.p.n_robots)
         self._peer_pub.put(out)
+        self._sent_peer = out
 
     def _supervise(self, now_us: int) -> str:
         last_scan = self.scan.t_us if self.scan is not None else None
@@ -460,8 +464,9 @@ class Firmware:
             counters.update(self.core.counters)
         e["members"] = list(self.members)
         counters["rejected"] = self.bus.rejected_total()
-        self._tel_pub.put(Telemetry(robot_id=self.me, tick=self.tick, t_us=now_us, mode=self.sup.mode,
-                                    estimates=e, loops=self.sched.stats(), counters=counters))
+        self._sent_tel = Telemetry(robot_id=self.me, tick=self.tick, t_us=now_us, mode=self.sup.mode,
+                                   estimates=e, loops=self.sched.stats(), counters=counters)
+        self._tel_pub.put(self._sent_tel)
 
     # -- boot: wait for world and peers ----------------------------------------------------------
     def wait_ready(self, timeout_s: float) -> bool:
@@ -493,14 +498,25 @@ class Firmware:
                 log.error("rejoin: world or peers not seen within %.0f s", timeout_s)
                 return 1
             self.stop_event.wait(0.02)
+        self.rejoin_now()
+        self.run_loop()
+        log.info("stopped at tick %d; counters %s", self.tick, self.counters)
+        return 0
+
+    def announce(self) -> None:
+        """Ready at once (an in-process driver, where every peer is linked from the start): one readiness
+        hello, then this agent's token."""
+        self._peer_pub.put(self.core.outgoing(-1, 0))
+        self.bus.token(self.keys.alive_agent(self.me))
+
+    def rejoin_now(self) -> None:
+        """Join the run in progress now (the world's and the live peers' tokens seen): the formation =
+        this robot and the live peers, then this agent's token."""
         members = tuple(sorted({self.me, *self.peers_alive()}))
         if members != self.members:
             self._set_members(members, -1)
         self.bus.token(self.keys.alive_agent(self.me))
         log.info("rejoined: formation %s", list(members))
-        self.run_loop()
-        log.info("stopped at tick %d; counters %s", self.tick, self.counters)
-        return 0
 
     # -- main loops ------------------------------------------------------------------------------
     def _wait_peers(self, tick: int, timeout_s: float) -> None:
@@ -526,9 +542,50 @@ class Firmware:
                     return
                 self._heard_cond.wait(min(left, 0.05))
 
+    # -- one tick as a step function: the drivers (run_loop over Zenoh, deploy.engine in process) --
+    def tick_begin(self, sp) -> None:
+        """Start the tick that the world's Speed ``sp`` announces: bookkeeping and the formation's members
+        (settled before anyone's message of this tick counts)."""
+        self._tick_rx_ns.append((sp.tick, time.monotonic_ns()))
+        if not self.world_seen:
+            self._t_first_tick = time.monotonic()
+        self.world_seen = True
+        self._update_members(sp.tick)
+        if self.p.clock == "lockstep" and self.tick >= 0 and sp.tick != self.tick + 1:
+            log.warning("lockstep: tick jumped %d -> %d", self.tick, sp.tick)
+        self.tick, self.now_us = sp.tick, sp.t_us
+
+    def tick_share(self) -> PeerObservation | None:
+        """Phase 1 (the tick's scan, if announced, must be in): perceive and publish this tick's
+        Algorithm-1 message; returns the message sent (None when the peer task was not due)."""
+        self._sent_peer = None
+        self._ran = self.sched.run_due(self.now_us, only=PHASE_1)
+        return self._sent_peer
+
+    def tick_act(self, t_rx_ns: int | None = None) -> tuple[ForceCommand | None, Telemetry | None]:
+        """Phase 2 (in lockstep every live peer's message due by now must be in): estimate and control,
+        the command goes out, then the diagnostics and telemetry; returns (command, telemetry) sent."""
+        lockstep = self.p.clock == "lockstep"
+        ran = self._ran + self.sched.run_due(self.now_us, only=PHASE_2)
+        cmd = None
+        if lockstep or "control" in ran:
+            mode = self.sup.mode
+            if self.core is None and mode != STOPPED:
+                mode = "brake"      # too few robots left for a formation: the driver brakes to rest
+            cmd = self.hal.actuate(self.tick, self.now_us, self.force_body, mode)
+            self.counters["ticks"] += 1
+            if t_rx_ns is not None:
+                self._tick_busy_us.append((time.monotonic_ns() - t_rx_ns) // 1000)
+        if "control" in ran:
+            self._monitor_lyapunov(self.now_us)
+        self._sent_tel = None
+        self.sched.run_due(self.now_us, only=AFTER_ACTUATION)
+        return cmd, self._sent_tel
+
     def run_loop(self) -> None:
-        """Tick-driven main loop, both clocks (see the module docstring). In real time a tick that
-        arrives while the previous one is still being processed is skipped (counted by the scheduler)."""
+        """Tick-driven main loop over Zenoh, both clocks (see the module docstring): the waits and their
+        deadlines around the step functions. In real time a tick that arrives while the previous one is
+        still being processed is skipped (counted by the scheduler)."""
         lockstep = self.p.clock == "lockstep"
         last = -1
         period_s = 1.0 / self.p.tick_hz
@@ -540,15 +597,8 @@ class Firmware:
                     break
                 continue
             t_rx = time.monotonic_ns()
-            self._tick_rx_ns.append((sp.tick, t_rx))
-            if not self.world_seen:
-                self._t_first_tick = time.monotonic()
-            self.world_seen = True
-            self._update_members(sp.tick)
-            if lockstep and last >= 0 and sp.tick != last + 1:
-                log.warning("lockstep: tick jumped %d -> %d", last, sp.tick)
+            self.tick_begin(sp)
             last = sp.tick
-            self.tick, self.now_us = sp.tick, sp.t_us
             # the Speed announces the scan of its tick: wait for it (it is already in flight)
             deadline = LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_SCAN_WAIT_S
             if sp.scan_tick == sp.tick and not self.hal.wait_scan(sp.tick, deadline):
@@ -556,20 +606,10 @@ class Firmware:
             # phase 1: perceive and publish this tick's Algorithm-1 message; then the peers' (lockstep:
             # all of them, so the run is deterministic; real time: a short bounded wait); phase 2: estimate
             # and control; the command goes out; then the diagnostics and telemetry
-            ran = self.sched.run_due(sp.t_us, only=PHASE_1)
+            self.tick_share()
             if lockstep or REALTIME_PEER_WAIT_S > 0:
                 self._wait_peers(sp.tick, LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_PEER_WAIT_S)
-            ran += self.sched.run_due(sp.t_us, only=PHASE_2)
-            if lockstep or "control" in ran:
-                mode = self.sup.mode
-                if self.core is None and mode != STOPPED:
-                    mode = "brake"      # too few robots left for a formation: the driver brakes to rest
-                self.hal.actuate(sp.tick, sp.t_us, self.force_body, mode)
-                self.counters["ticks"] += 1
-                self._tick_busy_us.append((time.monotonic_ns() - t_rx) // 1000)
-            if "control" in ran:
-                self._monitor_lyapunov(sp.t_us)
-            self.sched.run_due(sp.t_us, only=AFTER_ACTUATION)
+            self.tick_act(t_rx)
 
     def loop_stats(self) -> dict:
         """The loop's figures: tick processing (speed arrival → command sent) and period jitter (the

@@ -35,7 +35,7 @@ from pathlib import Path
 import zenoh
 
 from deploy.mcap_read import RecordingError, open_recording, raw_messages
-from protocol.auth import KeyRing, ReplayGuard, split
+from protocol.auth import KeyRing, split
 from protocol.bus import Bus, Liveliness
 from protocol.codec import Decoder
 from protocol.keys import Keys
@@ -68,15 +68,7 @@ class ReplayBus(Bus):
     given); with one, they are checked exactly as the firmware checked them."""
 
     def __init__(self, src: str, keyring: KeyRing | None, alive: set[str]):
-        # Bus's state for ``receiver`` and the counters, but no session (deliberately not super().__init__)
-        self.src = src
-        self.keyring = keyring
-        self.rejected: dict[str, int] = {}
-        self.reasons: dict[str, int] = {}
-        self.last_reject: dict[str, str] = {}
-        self._lock = threading.Lock()
-        self._replay = ReplayGuard()
-        self._decl: list = []
+        self._init_state(src, keyring)     # (no session: deliberately not Bus.__init__)
         self._subs: list[tuple[zenoh.KeyExpr, object]] = []
         self._alive = set(alive)
         self.sent: dict[str, list] = {}

@@ -91,9 +91,13 @@ class Bus:
     """One Zenoh session plus the declarations made on it."""
 
     def __init__(self, config: zenoh.Config, src: str, keyring: KeyRing | None = None):
+        self._init_state(src, keyring)
+        self.session = zenoh.open(config)
+
+    def _init_state(self, src: str, keyring: KeyRing | None) -> None:
+        """What ``receiver`` and the counters need, without a session (in-process buses share it)."""
         self.src = src
         self.keyring = keyring
-        self.session = zenoh.open(config)
         self._decl: list = []
         self.rejected: dict[str, int] = {}
         self.reasons: dict[str, int] = {}

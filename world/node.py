@@ -387,47 +387,67 @@ class WorldNode:
             self.started.wait(0.1)
         if self.stop.is_set():
             return 0
-        n_ticks = self.sc.n_ticks
+        self.begin()
+        for k in range(self.sc.n_ticks + 1):
+            if not self.tick_out(k) or k == self.sc.n_ticks:
+                break
+            self.tick_in(k)
+        self.finish()
+        return 0
+
+    # -- the run as step functions: ``run`` (over Zenoh) and ``deploy.engine`` (in process) drive them --
+    def begin(self) -> None:
+        """The run starts (after 'start'): the start event, truth.csv opened with its header."""
         self._was_alive = set(self.live_agents())
-        self.event(0.0, "start", mode=self.mode, ticks=n_ticks, agents=sorted(self._was_alive))
-        log.info("start: %s, %d ticks, agents alive %s", self.mode, n_ticks, self.live_agents())
-        wall0 = time.monotonic_ns()
-        tick_s = self.tick_us / 1e6
-        with open(self.out / "truth.csv", "w", encoding="utf-8", newline="\n") as truth:
-            truth.write(",".join(truth_header(self.n)) + "\n")
-            for k in range(n_ticks + 1):
-                if self.stop.is_set():
-                    self.event(self.sim.t_s, "stopped_early", tick=k)
-                    break
-                if self._faults:
-                    self.apply_faults(k)
-                self.live_agents()   # logs agents that went away
-                readings = self.sample_sensors(k)
-                if self.mode == "realtime" and self._pace(wall0, k * self.tick_us) > self.tick_us:
-                    self.counters["late_ticks"] += 1
-                self._tick_wall_ns = time.monotonic_ns()
-                self._tick_now = k
-                self.publish(readings)
-                truth.write(self.truth_row(k) + "\n")
-                if self._faults:
-                    truth.flush()    # a world_kill must not lose the record up to it
-                if k == n_ticks:
-                    break
-                if self.mode == "lockstep":
-                    self.wait_commands(k)
-                    self.apply_commands(k, watchdog=False)
-                    self.sim.step(tick_s)
-                else:
-                    # real time: every physics substep at its wall time; the newest commands are applied
-                    # together at the tick's actuation instant (protocol.messages.REALTIME_ACTUATION_PHASE)
-                    for j in range(self.sc.steps_per_tick):
-                        if j:
-                            self._pace(wall0, k * self.tick_us + j * self.sim.step_us)
-                        if j == self._act_substep:
-                            self.apply_commands(k, watchdog=True)
-                        self.sim.step_substeps(1)
-                self.log_collisions()
-        wall_s = (time.monotonic_ns() - wall0) / 1e9
+        self.event(0.0, "start", mode=self.mode, ticks=self.sc.n_ticks, agents=sorted(self._was_alive))
+        log.info("start: %s, %d ticks, agents alive %s", self.mode, self.sc.n_ticks, self.live_agents())
+        self._wall0 = time.monotonic_ns()
+        self._truth = open(self.out / "truth.csv", "w", encoding="utf-8", newline="\n")
+        self._truth.write(",".join(truth_header(self.n)) + "\n")
+
+    def tick_out(self, k: int) -> bool:
+        """Tick k's outputs (the physics at t_k): the faults that start, the sensors read and published,
+        the ground-truth row written; False (and nothing done) once stopped."""
+        if self.stop.is_set():
+            self.event(self.sim.t_s, "stopped_early", tick=k)
+            return False
+        if self._faults:
+            self.apply_faults(k)
+            if self.stop.is_set():     # (a world_kill: the record ends before this tick's row)
+                return False
+        self.live_agents()   # logs agents that went away
+        readings = self.sample_sensors(k)
+        if self.mode == "realtime" and self._pace(self._wall0, k * self.tick_us) > self.tick_us:
+            self.counters["late_ticks"] += 1
+        self._tick_wall_ns = time.monotonic_ns()
+        self._tick_now = k
+        self.publish(readings)
+        self._truth.write(self.truth_row(k) + "\n")
+        if self._faults:
+            self._truth.flush()    # a world_kill must not lose the record up to it
+        return True
+
+    def tick_in(self, k: int) -> None:
+        """Tick k's inputs and the physics to t_(k+1): lockstep waits for every live agent's command of
+        tick k and applies them; real time runs every substep at its wall time and applies the newest
+        commands at the tick's actuation instant (protocol.messages.REALTIME_ACTUATION_PHASE)."""
+        if self.mode == "lockstep":
+            self.wait_commands(k)
+            self.apply_commands(k, watchdog=False)
+            self.sim.step(self.tick_us / 1e6)
+        else:
+            for j in range(self.sc.steps_per_tick):
+                if j:
+                    self._pace(self._wall0, k * self.tick_us + j * self.sim.step_us)
+                if j == self._act_substep:
+                    self.apply_commands(k, watchdog=True)
+                self.sim.step_substeps(1)
+        self.log_collisions()
+
+    def finish(self) -> dict:
+        """The run's end: truth.csv closed, world.json and the end event written; returns world.json."""
+        self._truth.close()
+        wall_s = (time.monotonic_ns() - self._wall0) / 1e9
         info = {"rejected_messages": self.bus.rejected_total(), "rejected_by_reason": dict(self.bus.reasons),
                 "authenticated": self.bus.keyring is not None, "rejected_last": self.bus.last_reject,
                 "sim_s": self.sim.t_s, "wall_s": wall_s, "mode": self.mode, "seed": self.sc.run.seed,
@@ -444,7 +464,7 @@ class WorldNode:
         (self.out / "world.json").write_text(json.dumps(info, indent=2))
         self.event(self.sim.t_s, "end", **{k: v for k, v in info.items() if k != "mode"})
         log.info("done: %s", info)
-        return 0
+        return info
 
     def close(self) -> None:
         self.events.close()

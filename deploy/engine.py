@@ -1,0 +1,476 @@
+"""``shoreline run --engine inprocess``: the world and the N real firmwares in one process, lockstep.
+
+The same ``world.node.WorldNode`` and the same ``agent.node.Firmware`` objects as the multi-process
+product, driven through their step functions (``WorldNode.tick_out``/``tick_in``, ``Firmware.tick_begin``/
+``tick_share``/``tick_act``) instead of their Zenoh loops. They talk over :class:`MemoryNet`, an in-memory
+network: every message is encoded and tagged by its sender's publisher exactly as over Zenoh, and every
+delivery runs through ``protocol.bus.Bus.receiver`` (tag, decode, sender rule, replay guard) of the
+receiving process's bus; the firmware's link layer (``protocol.link``: delay, loss, link faults) is the
+firmware's own. Deliveries are synchronous (inside the ``put``); the handlers only store, as they must
+over Zenoh.
+
+Tick k, in the order the lockstep protocol fixes (README "Clocks"):
+
+1. the world: the faults starting at k (process faults carried out here at once, see below), the
+   sensors read and published to every robot's HAL, the ground-truth row of k written;
+2. every live firmware starts tick k (its formation's members settled), then every one perceives and
+   publishes its Algorithm-1 message (phase 1), then every one estimates, controls and sends its
+   command (phase 2: every peer message due by k is in, as the lockstep firmware waits for);
+3. the world applies the commands of tick k and steps the physics to k + 1.
+
+So every firmware sees the inputs it sees in a multi-process lockstep run, in the same order once its
+link layer has ordered them, and ``truth.csv`` is byte-identical to the multi-process run's
+(tests/test_engine.py). Process faults are emulated here, where the launcher would act on processes:
+``kill`` stops stepping the firmware and closes its bus (its liveliness token goes); ``restart`` builds
+a fresh firmware that rejoins; ``pause`` in lockstep changes nothing but wall time (the world and the
+peers wait for a paused agent), so it is recorded and otherwise ignored; ``world_kill`` ends the world
+(its token goes, its record stops at the tick) and the firmwares see it gone. Link and sensor faults are
+the world's and the link layer's, unchanged.
+
+Real time is refused: it is about processes sharing CPUs and a network; run it on the processes.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import secrets
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from protocol.auth import KeyRing, Senders, process_names
+from protocol.bus import Bus, Liveliness
+from protocol.codec import Decoded, encode
+from protocol.keys import Keys
+from protocol.messages import Clock, FaultRequest, RunControl, Telemetry
+from protocol.scenario import Scenario, scenario_to_dict
+
+ENGINES = ("processes", "inprocess")
+log = logging.getLogger("shoreline.engine")
+
+
+class EngineError(ValueError):
+    """A run the in-process engine cannot do (one line naming why)."""
+
+
+# ------------------------------------------------------------------------------------------- the bus
+class MemoryNet:
+    """One run's in-memory network: subscriptions by key expression, liveliness tokens and watchers.
+
+    ``put`` hands the bytes to every matching subscription (in the order they were declared) at once;
+    routes are cached per concrete key (``zenoh.KeyExpr.intersects`` decides, as Zenoh would)."""
+
+    def __init__(self) -> None:
+        self._subs: list[tuple[zenoh.KeyExpr, object, object, bool]] = []   # (key expr, bus, receive, remote_only)
+        self._routes: dict[str, tuple] = {}
+        self._tokens: dict[str, object] = {}                # key -> declaring bus
+        self._watchers: list[tuple[zenoh.KeyExpr, Liveliness]] = []
+        self.delivered = 0
+
+    def _route(self, key: str) -> tuple:
+        r = self._routes.get(key)
+        if r is None:
+            ke = zenoh.KeyExpr(key)
+            r = tuple((bus, receive, remote_only) for sub_ke, bus, receive, remote_only in self._subs
+                      if sub_ke.intersects(ke))
+            self._routes[key] = r
+        return r
+
+    def has_route(self, key: str) -> bool:
+        return bool(self._route(key))
+
+    def put(self, sender, key: str, data: bytes) -> None:
+        for bus, receive, remote_only in self._route(key):
+            if remote_only and bus is sender:
+                continue
+            self.delivered += 1
+            receive(key, data)
+
+    def subscribe(self, bus, key: str, receive, remote_only: bool) -> tuple:
+        entry = (zenoh.KeyExpr(key), bus, receive, remote_only)
+        self._subs.append(entry)
+        self._routes.clear()
+        return entry
+
+    def unsubscribe(self, entry) -> None:
+        if entry in self._subs:
+            self._subs.remove(entry)
+            self._routes.clear()
+
+    def watch(self, key: str) -> Liveliness:
+        live = Liveliness()
+        ke = zenoh.KeyExpr(key)
+        live.alive = {k for k in self._tokens if ke.intersects(zenoh.KeyExpr(k))}   # (history, as declared)
+        self._watchers.append((ke, live))
+        return live
+
+    def unwatch(self, live: Liveliness) -> None:
+        self._watchers = [(ke, w) for ke, w in self._watchers if w is not live]
+
+    def _token_event(self, key: str, up: bool) -> None:
+        ke = zenoh.KeyExpr(key)
+        for wke, live in self._watchers:
+            if wke.intersects(ke):
+                with live.cond:
+                    (live.alive.add if up else live.alive.discard)(key)
+                    live.events.append((time.monotonic(), "up" if up else "down", key))
+                    live.cond.notify_all()
+
+    def declare_token(self, bus, key: str) -> None:
+        self._tokens[key] = bus
+        self._token_event(key, True)
+
+    def undeclare_token(self, key: str) -> None:
+        if self._tokens.pop(key, None) is not None:
+            self._token_event(key, False)
+
+
+class _MemoryPublisher:
+    """``protocol.bus.Publisher`` over :class:`MemoryNet`: the same envelope, sequence and tag."""
+
+    def __init__(self, bus: "MemoryBus", key: str):
+        self._bus = bus
+        self._src = bus.src
+        self._seq = time.time_ns() // 1000       # (as over Zenoh: a restarted process continues above)
+        self._keyring = bus.keyring
+        self.key = key
+
+    def put(self, msg) -> int:
+        seq = self._seq
+        self._seq += 1
+        net = self._bus.net
+        if not net.has_route(self.key):          # nobody listens: Zenoh would send nothing either
+            return seq
+        data = encode(msg, self._src, seq)
+        net.put(self._bus, self.key, data if self._keyring is None else self._keyring.sign(data))
+        return seq
+
+    def undeclare(self) -> None:
+        pass
+
+
+class _Token:
+    def __init__(self, bus: "MemoryBus", key: str):
+        self._bus, self.key = bus, key
+
+    def undeclare(self) -> None:
+        self._bus.net.undeclare_token(self.key)
+
+
+class _Subscription:
+    def __init__(self, net: MemoryNet, entry):
+        self._net, self._entry = net, entry
+
+    def undeclare(self) -> None:
+        self._net.unsubscribe(self._entry)
+
+
+class _Watch:
+    def __init__(self, net: MemoryNet, live: Liveliness):
+        self._net, self._live = net, live
+
+    def undeclare(self) -> None:
+        self._net.unwatch(self._live)
+
+
+class MemoryBus(Bus):
+    """One process's :class:`protocol.bus.Bus` on a :class:`MemoryNet` (no Zenoh session): publishers,
+    subscriptions through ``Bus.receiver``, raw subscriptions, liveliness and tokens. ``close``
+    undeclares everything, as a process that ends does (its token goes)."""
+
+    def __init__(self, net: MemoryNet, src: str, keyring: KeyRing | None):
+        self._init_state(src, keyring)     # (no session: deliberately not Bus.__init__)
+        self.net = net
+        self.session = None
+
+    def publisher(self, key: str) -> _MemoryPublisher:
+        return _MemoryPublisher(self, key)
+
+    def subscribe(self, key, expect, handler, allow=None, remote_only=False):
+        sub = _Subscription(self.net, self.net.subscribe(self, key, self.receiver(key, expect, handler, allow),
+                                                         remote_only))
+        self._decl.append(sub)
+        return sub
+
+    def subscribe_raw(self, key, handler):
+        sub = _Subscription(self.net, self.net.subscribe(self, key, handler, False))
+        self._decl.append(sub)
+        return sub
+
+    def liveliness(self, key: str) -> Liveliness:
+        live = self.net.watch(key)
+        self._decl.append(_Watch(self.net, live))
+        return live
+
+    def token(self, key: str):
+        self.net.declare_token(self, key)
+        tok = _Token(self, key)
+        self._decl.append(tok)
+        return tok
+
+    def close(self) -> None:
+        for d in reversed(self._decl):
+            d.undeclare()
+        self._decl.clear()
+
+
+# --------------------------------------------------------------------------------------------- logs
+class _Who(logging.Filter):
+    """Tags every log record with the emulated process that is running (``world``, ``agent3``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.who = "engine"
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.who = self.who
+        return True
+
+
+# ------------------------------------------------------------------------------------------- engine
+@dataclass
+class _Agent:
+    fw: object          # agent.node.Firmware
+    bus: MemoryBus
+    exit_code: int | None = None
+
+
+class Engine:
+    """The run in one process: the world, the N firmwares and the launcher's part (control, telemetry,
+    the process faults), each on its own :class:`MemoryBus` of one :class:`MemoryNet`."""
+
+    def __init__(self, sc: Scenario, run_dir: Path, run_id: str | None = None, auth: bool = True,
+                 record: bool = False):
+        from agent.node import Firmware
+        from deploy.params import agent_params
+        from world.node import WorldNode
+        if sc.run.clock != "lockstep":
+            raise EngineError("--engine inprocess: lockstep only (run.clock is 'realtime'; real time needs "
+                              "the processes: --engine processes)")
+        self.sc = sc
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(sc), indent=2))
+        self.run_id = run_id or f"run-{secrets.token_hex(4)}"
+        self.keys = Keys(self.run_id)
+        self.net = MemoryNet()
+        keys = {name: secrets.token_bytes(32) for name in process_names(sc.n_robots)} if auth else None
+        self._keyring = (lambda me: KeyRing(me, keys[me], dict(keys))) if auth else (lambda me: None)
+        self._Firmware = Firmware
+        self.params = [agent_params(sc, k, self.run_id, "lockstep") for k in range(sc.n_robots)]
+        self.launcher = MemoryBus(self.net, "launcher", self._keyring("launcher"))
+        self.recorder = None
+        if record:
+            from deploy.record import Recorder
+            self.recorder = Recorder(self.run_dir / "run.mcap", self.run_id, sc, clock="lockstep",
+                                     verify=self.launcher.keyring.verify if auth else None)
+            self.recorder.listen(self.launcher)
+        self.last_tel: dict[int, dict] = {}
+        self._tel_log = open(self.run_dir / "telemetry.jsonl", "w", encoding="utf-8")
+        self.launcher.subscribe(self.keys.telemetry_all, Telemetry, self._on_tel, Senders.robot_agent())
+        self.launcher.subscribe(self.keys.fault, FaultRequest, self._on_fault, Senders.only("world"))
+        self.t_sim = 0.0
+        self.launcher.subscribe(self.keys.clock, Clock, self._on_clock, Senders.only("world"))
+        self._control = self.launcher.publisher(self.keys.control)
+        self.world_bus = MemoryBus(self.net, "world", self._keyring("world"))
+        self.world = WorldNode(sc, self.run_id, self.run_dir, self.world_bus, "lockstep")
+        self.agents: dict[int, _Agent] = {}
+        self.dead: list[_Agent] = []      # killed firmwares (no longer stepped)
+        self.restarts: dict[int, int] = {}
+        self.world_killed = False
+        self._done: set[tuple] = set()
+        for k in range(sc.n_robots):
+            a = self._new_agent(k)
+            if self.recorder is not None:
+                self.recorder.attach(f"agent-{k}.params.json", self.params[k].to_json().encode())
+            a.fw.announce()      # its readiness hello and token: every peer is heard at once here
+        self.stopped = False
+
+    def _new_agent(self, k: int) -> _Agent:
+        bus = MemoryBus(self.net, f"agent/{k}", self._keyring(f"agent/{k}"))
+        a = _Agent(self._Firmware(self.params[k], bus), bus)
+        self.agents[k] = a
+        return a
+
+    # the launcher's part ---------------------------------------------------------------------------
+    def _on_tel(self, d: Decoded) -> None:
+        m: Telemetry = d.msg
+        rec = {"robot": m.robot_id, "tick": m.tick, "t": m.t_us / 1e6, "mode": m.mode, "estimates": m.estimates,
+               "counters": m.counters, "loops": m.loops}
+        self._tel_log.write(json.dumps(rec) + "\n")
+        if m.tick >= 0:
+            self.last_tel[m.robot_id] = rec
+
+    def _on_clock(self, d: Decoded) -> None:
+        self.t_sim = max(self.t_sim, d.msg.t_us / 1e6)
+
+    def _event(self, name: str, **kw) -> None:
+        rec = {"wall_monotonic_s": round(time.monotonic(), 6), "source": "engine", "event": name, **kw}
+        self.world.events.write(json.dumps(rec) + "\n")
+        self.world.events.flush()
+
+    def _on_fault(self, d: Decoded) -> None:
+        """The world's FaultRequest, carried out at once (inside the world's put: the world then finds
+        the effect, e.g. the token gone, without waiting)."""
+        req: FaultRequest = d.msg
+        key = (req.action, req.robot_id, req.tick)
+        if key in self._done:
+            return
+        self._done.add(key)
+        info = {"action": req.action, "robot": req.robot_id, "tick": req.tick, "t": req.t_us / 1e6}
+        if req.action == "world_kill":
+            self.world_killed = True
+            self.world.stop.set()
+            self.world_bus.close()          # its token goes: the firmwares see the world gone
+            self._event("fault_action", **info)
+            return
+        a = self.agents.get(req.robot_id)
+        if req.action == "start":
+            self.restarts[req.robot_id] = self.restarts.get(req.robot_id, 0) + 1
+            self._new_agent(req.robot_id).fw.rejoin_now()
+            self._event("fault_action", **info)
+            return
+        if a is None or a.exit_code is not None:
+            self._event("fault_action", **info, note="process not running")
+            return
+        if req.action == "kill":
+            a.bus.close()                   # it stops stepping; its token goes
+            a.exit_code = -9
+            del self.agents[req.robot_id]
+            self.dead.append(a)
+        elif req.action == "pause":        # lockstep: everyone waits for a paused agent; only wall time passes
+            self._event("fault_action", **info, note="lockstep in process: no effect but wall time")
+            return
+        self._event("fault_action", **info)
+
+    # the run ---------------------------------------------------------------------------------------
+    def step(self, k: int) -> bool:
+        """Tick k (see the module docstring); False when the world has stopped."""
+        world = self.world
+        if not world.tick_out(k):
+            return False
+        live = [a for _, a in sorted(self.agents.items())]
+        speeds = []
+        for a in live:
+            sp = a.fw.hal.latest_speed()
+            if sp is None or sp.tick != k:
+                raise RuntimeError(f"engine: agent {a.fw.me} has no speed of tick {k}")
+            speeds.append(sp)
+        for a, sp in zip(live, speeds):
+            a.fw.tick_begin(sp)
+        for a in live:
+            a.fw.tick_share()
+        for a in live:
+            a.fw.tick_act()
+        if k < self.sc.n_ticks:
+            world.tick_in(k)
+        return True
+
+    def run(self, progress=None) -> int:
+        """Start, every tick, stop; the world's exit status (0)."""
+        self._control.put(RunControl("start", 0))
+        self.world.begin()
+        k = 0
+        for k in range(self.sc.n_ticks + 1):
+            if not self.step(k):
+                break
+            if progress is not None:
+                progress(k)
+        if self.world_killed:
+            self.world._truth.close()       # (a killed world writes no world.json)
+            for a in self.agents.values():
+                a.fw._world_gone()
+        else:
+            self.world.finish()
+        self._control.put(RunControl("stop", 0))
+        self.stopped = True
+        return 0
+
+    def close(self) -> dict | None:
+        """Every bus closed, the agents' loop statistics written; the recording's figures (or None)."""
+        for k, a in self.agents.items():
+            (self.run_dir / f"agent-{k}.stats.json").write_text(json.dumps(a.fw.loop_stats(), indent=1))
+            a.bus.close()
+            if a.exit_code is None:
+                a.exit_code = 0
+        self.world.close()
+        self.world_bus.close()
+        self._tel_log.close()
+        rec = None
+        if self.recorder is not None:
+            self.recorder.wait_quiet(0.0)
+            rec = self.recorder.close(self.run_dir / "events.jsonl")
+        self.launcher.close()
+        return rec
+
+    def exit_codes(self) -> dict:
+        codes = {"world": None if self.world_killed else 0}
+        for k in range(self.sc.n_robots):
+            a = self.agents.get(k)
+            codes[f"agent{k}"] = a.exit_code if a is not None else -9
+        return codes
+
+
+def run_inprocess(sc: Scenario, run_dir: Path, *, progress: bool = True, run_id: str | None = None,
+                  auth: bool = True, record: bool = False, figures: bool = True):
+    """``shoreline run --engine inprocess``: the run in one process; a ``deploy.launcher.RunResult``
+    (its run directory as the multi-process launcher's: truth.csv, summary.json, events.jsonl, world.json,
+    telemetry.jsonl, agent-K.stats.json, engine.log; run.mcap with ``record``)."""
+    from agent import kernels
+    from deploy.launcher import RunResult, _Progress
+    kernels.warm()
+    wall0 = time.monotonic()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(run_dir / "engine.log", mode="w", encoding="utf-8")
+    who = _Who()
+    handler.addFilter(who)
+    handler.setFormatter(logging.Formatter("%(who)s %(levelname)s %(message)s"))
+    root = logging.getLogger("shoreline")
+    old_level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    eng = None
+    code = 0
+    recording = None
+    try:
+        eng = Engine(sc, run_dir, run_id=run_id, auth=auth, record=record)
+        prog = _Progress(sc.duration_s, progress)
+
+        def tick(k: int) -> None:
+            if prog.enabled and k % 25 == 0:
+                prog.t_sim = eng.t_sim
+                prog.draw()
+
+        try:
+            eng.run(tick)
+        except KeyboardInterrupt:
+            code = 130
+        prog.t_sim = eng.t_sim
+        prog.draw(final=True)
+    finally:
+        if eng is not None:
+            recording = eng.close()
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+        handler.close()
+    wall_s = time.monotonic() - wall0
+    summary = None
+    if (run_dir / "truth.csv").exists():
+        from deploy.report import write_report
+        summary = write_report(run_dir, sc, wall_s=wall_s, mode="lockstep", telemetry=eng.last_tel,
+                               recording=recording, figures=figures, exit_codes=eng.exit_codes())
+        summary_path = run_dir / "summary.json"
+        data = json.loads(summary_path.read_text())
+        data["engine"] = "inprocess"
+        summary_path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        summary["engine"] = "inprocess"
+    if code == 0 and summary is not None:
+        from deploy.summary import verdict
+        code, reason = verdict(summary)
+        if code:
+            import sys
+            sys.stderr.write(f"shoreline run: {reason}\n")
+    return RunResult(run_dir, code, wall_s, summary, recording)
