@@ -26,10 +26,15 @@ def _time(fn, n: int) -> tuple[float, float]:
     return statistics.median(samples), samples[int(0.9 * (len(samples) - 1))]
 
 
+def core_config(sc, k: int):
+    """Robot k's core configuration, through the firmware parameters the product hands its agents."""
+    from deploy.params import agent_params
+    return agent_params(sc, k, "bench", "lockstep").core_config()
+
+
 def _record_messages(sc, ticks: int):
     """Run the in-process loop for ``ticks`` ticks; every robot's outgoing message and speed per tick."""
     from agent.core import AgentCore
-    from deploy.inprocess import core_config
     from world.node import sim_from_scenario
     sim = sim_from_scenario(sc)
     N = sc.n_robots
@@ -59,7 +64,6 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     from agent.core import AgentCore
     from agent.fusion import FrameMeasurement
     from deploy.params import load_scenario_file
-    from deploy.inprocess import core_config
     from protocol.auth import KeyRing
     from protocol.codec import Decoder, encode
     from protocol.messages import PeerObservation, Scan
@@ -274,6 +278,102 @@ def realtime_runs(names: list[str], duration_s: float) -> dict:
                                                   else round(s["period_jitter_ms_p99"], 2) for s in stats],
                          "pair_error_final": last["pair_error_final"] if last else None,
                          "dc_error_final": abs(last["dc_final"] / last["dc_desired"] - 1) if last else None}
+    return out
+
+
+ENGINE_CASES = (("paper", 0.0), ("ring20", 4.0))
+"""``--engines``: the paper run in full, ring20 for 4 s (simulated), on both engines."""
+
+
+def _timed_run(engine: str, sc, run_dir: Path) -> dict:
+    """One lockstep run (no recording, no figures) on ``engine``: whole-run and loop wall time, CPU."""
+    import json
+    if engine == "inprocess":
+        from deploy.engine import run_inprocess as launch
+    else:
+        from deploy.launcher import launch
+    cpu0, t0 = _cpu_s(), time.monotonic()
+    launch(sc, run_dir, progress=False, record=False, figures=False)
+    wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
+    world = json.loads((run_dir / "world.json").read_text())
+    return {"run_wall_s": round(wall, 2), "loop_wall_s": round(world["wall_s"], 2), "cpu_s": round(cpu, 2),
+            "sim_s": world["sim_s"], "sim_s_per_wall_s": round(world["sim_s"] / world["wall_s"], 2)}
+
+
+def engine_runs(cases=ENGINE_CASES) -> dict:
+    """Each case on the multi-process and the in-process engine, one after the other in this invocation:
+    per engine its figures (``_timed_run``), then the speed ratios (processes / in process) of the tick
+    loop (the world's wall time from start to end: what a study waits for per run, less the start-up)
+    and of the whole run (start-up, loop, summary), and whether the two truth.csv are byte-identical."""
+    import tempfile
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, sim_s in cases:
+            sc = _scenario(name, _short(name, sim_s) if sim_s else [])
+            d = {engine: _timed_run(engine, sc, Path(tmp) / f"{name}-{engine}") for engine in ("processes", "inprocess")}
+            p, i = d["processes"], d["inprocess"]
+            d["speedup_loop"] = round(p["loop_wall_s"] / i["loop_wall_s"], 1)
+            d["speedup_run"] = round(p["run_wall_s"] / i["run_wall_s"], 1)
+            d["truth_identical"] = ((Path(tmp) / f"{name}-processes" / "truth.csv").read_bytes()
+                                    == (Path(tmp) / f"{name}-inprocess" / "truth.csv").read_bytes())
+            out[name] = d
+    return out
+
+
+PROFILE_CASES = (("paper", 3), ("ring10", 10), ("ring20", 20))
+
+
+def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
+    """Where an in-process lockstep tick's time goes (µs per tick, all robots together): the world's
+    sensing (ray casts, noise, faults) and physics; the firmwares' tasks (perception, estimator, control,
+    telemetry: their own work) and the rest of their step (formation bookkeeping, peer task, supervisor,
+    actuation); the messages (encode, tag, and every receiver's tag check, decode and handler) by kind."""
+    import tempfile
+    from deploy.engine import Engine
+    from protocol.messages import RunControl
+    sc = _scenario(name, _short(name, sim_s))
+    with tempfile.TemporaryDirectory() as tmp:
+        eng = Engine(sc, Path(tmp), auth=auth)
+        scan_ns = [0]
+        scan_all = eng.world.sim.scan_all
+
+        def timed_scan_all():
+            t0 = time.perf_counter_ns()
+            r = scan_all()
+            scan_ns[0] += time.perf_counter_ns() - t0
+            return r
+
+        eng.world.sim.scan_all = timed_scan_all
+        eng._control.put(RunControl("start", 0))
+        eng.world.begin()
+        t0 = time.perf_counter_ns()
+        for k in range(sc.n_ticks):
+            eng.step(k)
+        total = time.perf_counter_ns() - t0
+        tasks: dict[str, int] = {}
+        for a in eng.agents.values():
+            for task, st in a.fw.sched.stats().items():
+                tasks[task] = tasks.get(task, 0) + st["mean_us"] * st["runs"] * 1000
+        ticks = max(eng.ticks_run, 1)
+        msg = dict(eng.net.put_ns)
+        stage, world_msgs = eng.stage_ns, sum(msg.get(k, 0) for k in ("scan", "speed", "truth", "clock"))
+        us = {"world_sense_us": stage["world_out"] - world_msgs - scan_ns[0], "world_scan_us": scan_ns[0],
+              "world_physics_us": stage["world_in"],
+              "agent_perceive_us": tasks.get("sensor", 0), "agent_estimator_us": tasks.get("estimator", 0),
+              "agent_control_us": tasks.get("control", 0),
+              "agent_telemetry_us": tasks.get("telemetry", 0) - msg.get("telemetry", 0),
+              "msg_world_us": world_msgs, "msg_peer_us": msg.get("peer", 0), "msg_cmd_us": msg.get("cmd", 0),
+              "msg_telemetry_us": msg.get("telemetry", 0)}
+        agents_total = stage["agents_begin"] + stage["agents_share"] + stage["agents_act"]
+        us["agent_other_us"] = agents_total - sum(us[k] for k in ("agent_perceive_us", "agent_estimator_us",
+                                                                    "agent_control_us", "agent_telemetry_us",
+                                                                    "msg_peer_us", "msg_cmd_us", "msg_telemetry_us"))
+        eng.close()
+    out = {k: round(v / ticks / 1000, 1) for k, v in us.items()}
+    out["tick_us"] = round(total / ticks / 1000, 1)
+    out["n"] = sc.n_robots
+    out["ticks"] = ticks
+    out["sim_s_per_wall_s"] = round(ticks / sc.physics.tick_hz / (total / 1e9), 2)
     return out
 
 

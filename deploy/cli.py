@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from deploy.params import PAPER_SCENARIO, agent_params, load_scenario_file  # noqa: F401 (re-exported)
+from deploy.engine import ENGINES
 from protocol.scenario import ScenarioError
 from protocol.zenoh_config import add_cli_arguments, config_from_args, config_mode, load_config_file, validate_endpoint
 
@@ -70,6 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-mcap", action="store_true", help="do not record run.mcap (see `shoreline record`)")
     r.add_argument("--no-figures", action="store_true",
                    help="do not draw fig3-5.png at the end (`shoreline plot RUN` draws them later)")
+    r.add_argument("--engine", choices=ENGINES, default="processes",
+                   help="processes (default): the world and one agent process per robot over Zenoh; inprocess: the "
+                        "same world and firmware objects in one process on an in-memory bus (lockstep only; "
+                        "truth.csv byte-identical to the processes' run)")
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO, help="scenario TOML file")
     st.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
@@ -85,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a fault scheduled in every run (repeatable; see shoreline run --help)")
     st.add_argument("--seeds", type=int, default=None, metavar="N",
                     help="run every grid point with run.seed = 1..N; study_summary.csv aggregates over seeds")
+    st.add_argument("--engine", choices=ENGINES, default="inprocess",
+                    help="inprocess (default, lockstep only): each grid point in one process (see shoreline run "
+                         "--engine); processes: full multi-process runs")
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO)
@@ -151,6 +159,18 @@ def check_run_zenoh_config(path: Path) -> None:
         if not ep.partition("/")[2].split("#")[0].split("?")[0].endswith(":0"):
             raise ValueError(f"--zenoh-config {path}: listen endpoint {ep!r} must use port 0 (every process of "
                              "the run listens with it; the world's endpoint is --listen)")
+
+
+def check_inprocess(args, clock: str | None) -> None:
+    """``--engine inprocess`` takes lockstep runs without Zenoh options (UsageError naming the problem)."""
+    if clock == "realtime" or getattr(args, "clock", None) == "realtime":
+        raise UsageError(f"shoreline {args.cmd}: --engine inprocess is lockstep only (real time needs the processes: "
+                         "--engine processes)")
+    for flag, given in (("--listen", getattr(args, "listen", None)), ("--connect", getattr(args, "connect", None)),
+                        ("--zenoh-config", getattr(args, "zenoh_config", None))):
+        if given:
+            raise UsageError(f"shoreline {args.cmd}: {flag}: the in-process engine has no Zenoh session "
+                             "(use --engine processes)")
 
 
 def _keyring(key_dir: Path | None, me: str):
@@ -238,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
             why = check_can_create_namespaces()
             if why is not None:
                 raise UsageError(f"shoreline hosts: {why}")
+        if getattr(args, "engine", None) == "inprocess":
+            check_inprocess(args, clock)
         if args.cmd in ("world", "agent"):
             zconf = config_from_args(args)
         if args.cmd in ("world", "agent", "agent-params"):
@@ -253,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             rows = run_study(args.scenario, args.overrides, vary, out,
                              lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
-                             jobs=args.jobs, faults=args.faults)
+                             jobs=args.jobs, faults=args.faults, engine=args.engine)
         except StudyMismatch as exc:
             print(f"shoreline study: {exc}", file=sys.stderr)
             return 2
@@ -263,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
         from deploy.launcher import launch
         from deploy.report import format_report
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+        if args.engine == "inprocess":
+            from deploy.engine import run_inprocess as launch   # noqa: F811 (the same call, one process)
         res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
                      world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
                      zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures)

@@ -68,6 +68,8 @@ class MemoryNet:
         self._tokens: dict[str, object] = {}                # key -> declaring bus
         self._watchers: list[tuple[zenoh.KeyExpr, Liveliness]] = []
         self.delivered = 0
+        self.put_ns: dict[str, int] = {}     # time in publishers' puts (encode, tag, every receiver's checks
+                                             # and handler), by kind: scan, speed, cmd, peer, telemetry, ...
 
     def _route(self, key: str) -> tuple:
         r = self._routes.get(key)
@@ -136,6 +138,8 @@ class _MemoryPublisher:
         self._seq = time.time_ns() // 1000       # (as over Zenoh: a restarted process continues above)
         self._keyring = bus.keyring
         self.key = key
+        parts = key.split("/")
+        self._kind = parts[-1] if parts[1:2] == ["robot"] else (parts + [key])[1]   # scan, speed, cmd, peer, ...
 
     def put(self, msg) -> int:
         seq = self._seq
@@ -143,8 +147,10 @@ class _MemoryPublisher:
         net = self._bus.net
         if not net.has_route(self.key):          # nobody listens: Zenoh would send nothing either
             return seq
+        t0 = time.perf_counter_ns()
         data = encode(msg, self._src, seq)
         net.put(self._bus, self.key, data if self._keyring is None else self._keyring.sign(data))
+        net.put_ns[self._kind] = net.put_ns.get(self._kind, 0) + time.perf_counter_ns() - t0
         return seq
 
     def undeclare(self) -> None:
@@ -242,13 +248,12 @@ class Engine:
     the process faults), each on its own :class:`MemoryBus` of one :class:`MemoryNet`."""
 
     def __init__(self, sc: Scenario, run_dir: Path, run_id: str | None = None, auth: bool = True,
-                 record: bool = False):
+                 record: bool = False, clock: str | None = None):
         from agent.node import Firmware
         from deploy.params import agent_params
         from world.node import WorldNode
-        if sc.run.clock != "lockstep":
-            raise EngineError("--engine inprocess: lockstep only (run.clock is 'realtime'; real time needs "
-                              "the processes: --engine processes)")
+        if (clock or sc.run.clock) != "lockstep":
+            raise EngineError("--engine inprocess: lockstep only (real time needs the processes: --engine processes)")
         self.sc = sc
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -287,6 +292,8 @@ class Engine:
                 self.recorder.attach(f"agent-{k}.params.json", self.params[k].to_json().encode())
             a.fw.announce()      # its readiness hello and token: every peer is heard at once here
         self.stopped = False
+        self.stage_ns: dict[str, int] = {}
+        self.ticks_run = 0
 
     def _new_agent(self, k: int) -> _Agent:
         bus = MemoryBus(self.net, f"agent/{k}", self._keyring(f"agent/{k}"))
@@ -347,10 +354,14 @@ class Engine:
 
     # the run ---------------------------------------------------------------------------------------
     def step(self, k: int) -> bool:
-        """Tick k (see the module docstring); False when the world has stopped."""
+        """Tick k (see the module docstring); False when the world has stopped. The wall time of each
+        stage is added up in ``stage_ns``."""
         world = self.world
+        ns = self.stage_ns
+        t0 = time.perf_counter_ns()
         if not world.tick_out(k):
             return False
+        t1 = time.perf_counter_ns()
         live = [a for _, a in sorted(self.agents.items())]
         speeds = []
         for a in live:
@@ -360,12 +371,20 @@ class Engine:
             speeds.append(sp)
         for a, sp in zip(live, speeds):
             a.fw.tick_begin(sp)
+        t2 = time.perf_counter_ns()
         for a in live:
             a.fw.tick_share()
+        t3 = time.perf_counter_ns()
         for a in live:
             a.fw.tick_act()
+        t4 = time.perf_counter_ns()
         if k < self.sc.n_ticks:
             world.tick_in(k)
+        t5 = time.perf_counter_ns()
+        for name, dt in (("world_out", t1 - t0), ("agents_begin", t2 - t1), ("agents_share", t3 - t2),
+                         ("agents_act", t4 - t3), ("world_in", t5 - t4)):
+            ns[name] = ns.get(name, 0) + dt
+        self.ticks_run += 1
         return True
 
     def run(self, progress=None) -> int:
@@ -413,11 +432,17 @@ class Engine:
         return codes
 
 
-def run_inprocess(sc: Scenario, run_dir: Path, *, progress: bool = True, run_id: str | None = None,
-                  auth: bool = True, record: bool = False, figures: bool = True):
-    """``shoreline run --engine inprocess``: the run in one process; a ``deploy.launcher.RunResult``
-    (its run directory as the multi-process launcher's: truth.csv, summary.json, events.jsonl, world.json,
-    telemetry.jsonl, agent-K.stats.json, engine.log; run.mcap with ``record``)."""
+def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None,
+                  run_id: str | None = None, auth: bool = True, record: bool = True, figures: bool = True,
+                  **processes_only):
+    """``shoreline run --engine inprocess``: ``deploy.launcher.launch``'s call, the run in one process; a
+    ``deploy.launcher.RunResult`` (the run directory as the launcher's: truth.csv, summary.json,
+    events.jsonl, world.json, telemetry.jsonl, agent-K.stats.json, engine.log; run.mcap with ``record``).
+    ``auth=False`` skips the tags (no signing, no checks). ``processes_only``: the launcher's Zenoh
+    options (``world_listen``, ``connect``, ``zenoh_config``), refused when given."""
+    given = [k for k, v in processes_only.items() if v]
+    if given:
+        raise EngineError(f"--engine inprocess: {given[0]}: the in-process engine has no Zenoh session")
     from agent import kernels
     from deploy.launcher import RunResult, _Progress
     kernels.warm()
@@ -436,7 +461,7 @@ def run_inprocess(sc: Scenario, run_dir: Path, *, progress: bool = True, run_id:
     code = 0
     recording = None
     try:
-        eng = Engine(sc, run_dir, run_id=run_id, auth=auth, record=record)
+        eng = Engine(sc, run_dir, run_id=run_id, auth=auth, record=record, clock=clock)
         prog = _Progress(sc.duration_s, progress)
 
         def tick(k: int) -> None:

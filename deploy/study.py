@@ -2,17 +2,20 @@
 
     shoreline study deploy/scenarios/square4.toml --vary link.delay_s=0,0.05,0.1 --vary link.loss=0,0.2
 
-Every grid point is a full multi-process run (its own run directory under the study directory, its own
-ports and run id); ``study.csv`` gets one row per run with the overrides and the ground-truth outcome:
-the worst final d_c and shape errors over the plan's segments, the slowest d_c settling, min(d_c − Z),
-collisions, V_A monotonicity, and the agents' link counters. Runs are sequential (one formation at a
-time keeps the machine's timing honest) and, in lockstep, reproducible from the seed.
+Every grid point is a full run (its own run directory under the study directory, its own run id): on
+the in-process engine by default (``deploy.engine``, lockstep only, truth byte-identical to the
+processes'), or with ``--engine processes`` a multi-process run with its own ports. ``study.csv`` gets
+one row per run with the overrides and the ground-truth outcome: the worst final d_c and shape errors
+over the plan's segments, the slowest d_c settling, min(d_c − Z), collisions, V_A monotonicity, and the
+agents' link counters. Runs are sequential by default (one formation at a time keeps the machine's
+timing honest) and, in lockstep, reproducible from the seed.
 
 ``--seeds N`` runs every grid point with ``run.seed`` = 1 … N; ``study_summary.csv`` then has one row
 per grid point over its seeds: success rate (no collision, exit 0, every final d_c and pairwise
 distance within 2 %), mean and worst final errors and settling time, min(d_c − Z), collisions.
 
-``--jobs J`` runs J grid points at a time (each its own run id and ports); an interrupted study run
+``--jobs J`` runs J grid points at a time (each its own run id and ports; in process, J worker
+processes, spawned); an interrupted study run
 again with the same ``--out`` skips the grid points already finished (resume); the figures
 (``study_<field>.png``: final d_c error, worst pairwise error, settle time and success rate against each
 varied field, mean and 95 % interval over seeds) come from ``deploy.study_plots``.
@@ -24,6 +27,7 @@ import itertools
 import json
 from pathlib import Path
 
+from deploy.engine import ENGINES
 from protocol.scenario import Scenario
 
 COLUMNS = ("run", "overrides", "exit_code", "max_dc_err_pct", "max_s_err_pct", "max_pair_err_pct", "max_dc_settle_s",
@@ -100,6 +104,19 @@ def outcome(run_dir: Path, exit_code: int, overrides: list[str], name: str) -> d
     return row
 
 
+def run_point(sc: Scenario, run_dir: Path, overrides: list[str], clock: str | None, engine: str) -> dict:
+    """One grid point's run (no run.mcap) and its row, also left in ``run_dir/outcome.json``
+    (the mark of a finished point for a resume)."""
+    if engine == "inprocess":
+        from deploy.engine import run_inprocess as launch
+    else:
+        from deploy.launcher import launch
+    res = launch(sc, run_dir, progress=False, clock=clock, record=False)
+    row = outcome(run_dir, res.exit_code, overrides, run_dir.name)
+    (run_dir / DONE_JSON).write_text(json.dumps(row))
+    return row
+
+
 STUDY_JSON = "study.json"     # what the study is (scenario, fixed overrides, grid): a resume must match it
 DONE_JSON = "outcome.json"    # in a run directory: the run finished and this is its row
 
@@ -110,16 +127,18 @@ class StudyMismatch(ValueError):
 
 def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[str, list[str]]], out: Path,
               load, clock: str | None = None, jobs: int = 1, figures: bool = True,
-              faults: list[str] = ()) -> list[dict]:
+              faults: list[str] = (), engine: str = "inprocess") -> list[dict]:
     """``load(path, overrides) -> Scenario`` validates every grid point before anything starts.
 
     ``jobs`` runs at a time, each with its own run id and ports (the launcher picks them). Resume: a
     run directory with ``outcome.json`` is a finished grid point and is not run again, provided the
     directory's ``study.json`` describes the same study (else :class:`StudyMismatch`). ``study.csv``
     and ``study_summary.csv`` are rewritten in grid order at the end; ``figures`` draws the study
-    figures (``deploy.study_plots``)."""
+    figures (``deploy.study_plots``). ``engine``: ``"inprocess"`` (``deploy.engine``, lockstep only; J
+    runs at a time are J processes) or ``"processes"`` (``deploy.launcher``)."""
     from concurrent.futures import ThreadPoolExecutor
-    from deploy.launcher import launch
+    if engine not in ENGINES:
+        raise ValueError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
     points = grid(vary)
     scenarios: list[tuple[list[str], Scenario]] = [(p, load(*split_point(scenario_path, base_overrides + p)))
                                                    for p in points]
@@ -144,16 +163,24 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
 
     def one(i: int) -> dict:
         over, sc = scenarios[i]
-        name = f"run{i:02d}"
-        res = launch(sc, out / name, progress=False, clock=clock, record=False)   # (no run.mcap per grid point)
-        row = outcome(out / name, res.exit_code, over, name)
-        (out / name / DONE_JSON).write_text(json.dumps(row))
+        row = run_point(sc, out / f"run{i:02d}", over, clock, engine)
         print(format_row(row), flush=True)
         return row
 
-    with ThreadPoolExecutor(max_workers=max(1, int(jobs))) as pool:
-        for i, row in zip(todo, pool.map(one, todo)):
-            rows[i] = row
+    if engine == "inprocess" and jobs > 1 and len(todo) > 1:
+        # one process per grid point at a time (the GIL would serialise threads): spawn, never fork
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
+            futs = {i: pool.submit(run_point, scenarios[i][1], out / f"run{i:02d}", scenarios[i][0], clock, engine)
+                    for i in todo}
+            for i in todo:
+                rows[i] = futs[i].result()
+                print(format_row(rows[i]), flush=True)
+    else:
+        with ThreadPoolExecutor(max_workers=max(1, int(jobs))) as pool:
+            for i, row in zip(todo, pool.map(one, todo)):
+                rows[i] = row
     rows_done = [r for r in rows if r is not None]
     with open(out / "study.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS)

@@ -1,6 +1,7 @@
-"""Closed loop in one process: the real perception, shared filter and law on the pymunk world's noisy
-scans (deploy/inprocess.py), judged on ground truth. No processes: the multi-process runs of the
-same cases are in test_integration.py."""
+"""Closed loop in one process: the real firmware (perception, shared filter, law, supervisor, link layer)
+and the real world on the pymunk world's noisy scans, on the in-process engine (deploy/engine.py, truth
+byte-identical to the processes': tests/test_engine.py), judged on ground truth. No processes: the
+multi-process runs of the same kind are in test_integration.py."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,28 +9,40 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deploy.engine import run_inprocess
 from deploy.params import load_scenario_file
-from deploy.inprocess import run_inprocess
-from deploy.summary import summarize_arrays
+from deploy.summary import read_truth_csv, summarize_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
 
 
+class _Run:
+    """One in-process run's truth (t, P, V), collisions and the agents' last counters (their telemetry)."""
+
+    def __init__(self, sc, out: Path):
+        res = run_inprocess(sc, out, progress=False, record=False, figures=False)
+        self.t, self.P, self.V = read_truth_csv(out / "truth.csv")
+        self.collisions = res.summary["collisions"]
+        self.counters = [a["counters"] for _, a in sorted(res.summary["agents"].items())]
+        assert len(self.counters) == sc.n_robots
+
+
 @pytest.mark.parametrize("noise_m", [0.0, 0.01], ids=["noise-free", "1cm"])
-def test_paper_plan_met_in_process_with_and_without_range_noise(noise_m):
+def test_paper_plan_met_in_process_with_and_without_range_noise(noise_m, tmp_path):
     sc = load_scenario_file(PAPER, [f"sensor.range_noise_m={noise_m}", f"sensor.speed_noise_m_s={noise_m}"])
-    r = run_inprocess(sc)
+    r = _Run(sc, tmp_path)
     summ = summarize_arrays(r.t, r.P, r.V, sc, collisions=r.collisions)
     assert summ["collisions"] == 0 and summ["min_dc_minus_Z"] > 0.05
     for k, seg in enumerate(summ["segments"]):
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], (k, seg)
         assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, (k, seg)
         assert seg["pair_error_final"] <= 0.01, (k, seg)
-    assert r.status_counts.get("diverged", 0) == 0
+    assert all(c.get("est_diverged", 0) == 0 for c in r.counters)
+    assert all("filter_frames_rejected" in c for c in r.counters)
     if noise_m == 0.0:
         # noise-free, every frame measurement is consistent with the filter's model
-        assert all(c["frames_rejected"] == 0 for c in r.filter_counters)
+        assert all(c["filter_frames_rejected"] == 0 for c in r.counters)
 
 
 RANDOM_START = ROOT / "tests" / "scenarios" / "random_start.toml"
@@ -55,7 +68,7 @@ def _random_admissible_start(rng, obstacle, max_speed_m_s: float):
 
 
 @pytest.mark.parametrize("seed", [11, 12, 13])
-def test_random_admissible_starts_with_centimetre_noise_reach_the_plan(seed):
+def test_random_admissible_starts_with_centimetre_noise_reach_the_plan(seed, tmp_path):
     """Any triangle with d_c > Z and any velocity directions (speeds up to 1 m/s, as in Table I): no
     contact, d_c − Z > 0 throughout, and the formation on plan at the end (σ = 1 cm, 1 cm/s)."""
     import json
@@ -65,7 +78,7 @@ def test_random_admissible_starts_with_centimetre_noise_reach_the_plan(seed):
                                            f"robots.velocities_m_s={json.dumps(V.tolist())}",
                                            "sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01",
                                            f"run.seed={seed}"])
-    r = run_inprocess(sc)
+    r = _Run(sc, tmp_path)
     summ = summarize_arrays(r.t, r.P, r.V, sc, collisions=r.collisions)
     seg = summ["segments"][0]
     assert summ["collisions"] == 0 and summ["min_dc_minus_Z"] > 0.0, summ
@@ -73,13 +86,13 @@ def test_random_admissible_starts_with_centimetre_noise_reach_the_plan(seed):
     assert seg["pair_error_final"] <= 0.02, seg
 
 
-def test_a_non_convex_boundary_through_its_bays_with_centimetre_noise():
+def test_a_non_convex_boundary_through_its_bays_with_centimetre_noise(tmp_path):
     """r(θ) = 8 + 1.5 cos 3θ: the closest point's curvature changes sign on the way (checked on the
     truth), and the plan is met to 1 % with σ = 1 cm."""
     from deploy.oracle import obstacle_from_scenario, truth_state
     sc = load_scenario_file(ROOT / "tests" / "scenarios" / "bays.toml",
                             ["sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01"])
-    r = run_inprocess(sc)
+    r = _Run(sc, tmp_path)
     ob = obstacle_from_scenario(sc)
     kappas = [truth_state(ob, r.P[i], r.V[i], 1).kappa_1_m for i in range(0, len(r.t), 25)]
     assert min(kappas) < -0.05 and max(kappas) > 0.05, (min(kappas), max(kappas))   # bays and lobes

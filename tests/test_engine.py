@@ -1,0 +1,93 @@
+"""The in-process engine (deploy/engine.py) against the multi-process product.
+
+The byte-identity test runs each case twice through the command line, once as the world and one agent
+process per robot over Zenoh (each run on its own free loopback ports, every process ended by the
+launcher), once in one process, and compares truth.csv byte for byte. The cases are the issue's: the
+paper's start (noise-free), square4 with a delayed lossy link and range noise, hexagon6 losing robot 5
+at 6 s, and the paper's start with a 0.5 s scan dropout; a few seconds of simulated time each.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = ROOT / "deploy" / "scenarios"
+SHORT = ROOT / "tests" / "scenarios" / "short.toml"     # the paper's start and plan, shortened
+RUN_TIMEOUT_S = 240
+
+
+def shoreline(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=RUN_TIMEOUT_S)
+
+
+def _first_segment(scenario: Path, tmp: Path) -> Path:
+    """The scenario with its plan cut to the first segment (so that a run can stop after a few seconds),
+    as a JSON scenario file."""
+    data = tomllib.loads(scenario.read_text())
+    data["plan"] = data["plan"][:1]
+    out = tmp / f"{scenario.stem}-first-segment.json"
+    out.write_text(json.dumps(data))
+    return out
+
+
+def _run(out: Path, engine: str, scenario: Path, args: tuple[str, ...]) -> Path:
+    res = shoreline("run", str(scenario), *args, "--engine", engine, "--out", str(out), "--no-progress", "--no-mcap",
+                    "--no-figures")
+    # (exit 3 is a verdict on a shortened plan, not a failure of the run: the record is what is compared)
+    assert res.returncode in (0, 3), f"{engine} run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+    return out
+
+
+def _events(run: Path) -> list[dict]:
+    return [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+
+
+NOISE_1CM = ("--set", "sensor.range_noise_m=0.01", "--set", "sensor.speed_noise_m_s=0.01")
+CASES = {
+    "paper": (SHORT, ("--set", "run.duration_s=4")),
+    "square4-delay50ms-loss20pct-1cm": (SCEN / "square4.toml", ("--set", "run.duration_s=4", "--set", "link.delay_s=0.05",
+                                                                "--set", "link.loss=0.2", *NOISE_1CM)),
+    "hexagon6-kill5-at-6s": (SCEN / "hexagon6.toml", ("--set", "run.duration_s=7.5", "--fault", "kill:5:6")),
+    "paper-scan-dropout-0.5s": (SHORT, ("--set", "run.duration_s=4", "--fault", "scan_dropout:1:1.5:0.5")),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_inprocess_truth_is_byte_identical_to_the_multiprocess_lockstep_run(case, tmp_path):
+    scenario, args = CASES[case]
+    scenario = _first_segment(scenario, tmp_path)
+    procs = _run(tmp_path / "processes", "processes", scenario, args)
+    inproc = _run(tmp_path / "inprocess", "inprocess", scenario, args)
+    a, b = (procs / "truth.csv").read_bytes(), (inproc / "truth.csv").read_bytes()
+    assert len(a.splitlines()) > 150, "the multi-process run recorded too little to compare"
+    if a != b:
+        la, lb = a.decode().splitlines(), b.decode().splitlines()
+        first = next((i for i, (x, y) in enumerate(zip(la, lb)) if x != y), min(len(la), len(lb)))
+        pytest.fail(f"truth.csv differs from line {first} ({len(la)} vs {len(lb)} lines):\n{la[first:first + 1]}\n"
+                    f"{lb[first:first + 1]}")
+    s = json.loads((inproc / "summary.json").read_text())
+    assert s.get("engine") == "inprocess" and s["world"]["authenticated"] is True
+    assert s["world"]["rejected_messages"] == 0
+    # each case did what it is there for, in both engines
+    for run in (procs, inproc):
+        ev = _events(run)
+        if "kill" in case:
+            assert any(e.get("event") == "agent_lost" and e.get("robot") == 5 for e in ev), run
+        if "dropout" in case:
+            assert any(e.get("event") == "fault" and e.get("kind") == "scan_dropout" for e in ev), run
+        if "loss" in case:
+            tel = [json.loads(x) for x in (run / "telemetry.jsonl").read_text().splitlines()]
+            assert max(r["counters"].get("link_lost", 0) for r in tel) > 0, run
+
+
+def test_inprocess_refuses_real_time_in_one_line(tmp_path):
+    res = shoreline("run", str(SHORT), "--engine", "inprocess", "--clock", "realtime", "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "lockstep only" in res.stderr
+    assert not (tmp_path / "r").exists()
