@@ -324,7 +324,8 @@ PROFILE_CASES = (("paper", 3), ("ring10", 10), ("ring20", 20))
 
 
 def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
-    """Where an in-process lockstep tick's time goes (µs per tick, all robots together): the world's
+    """Where an in-process lockstep tick's time goes (CPU µs of the engine's thread per tick, all robots
+    together; on a shared machine CPU time is the firmer figure, the wall time is given too): the world's
     sensing (ray casts, noise, faults) and physics; the firmwares' tasks (perception, estimator, control,
     telemetry: their own work) and the rest of their step (formation bookkeeping, peer task, supervisor,
     actuation); the messages (encode, tag, and every receiver's tag check, decode and handler) by kind."""
@@ -338,22 +339,30 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
         scan_all = eng.world.sim.scan_all
 
         def timed_scan_all():
-            t0 = time.perf_counter_ns()
+            t0 = time.thread_time_ns()
             r = scan_all()
-            scan_ns[0] += time.perf_counter_ns() - t0
+            scan_ns[0] += time.thread_time_ns() - t0
             return r
 
         eng.world.sim.scan_all = timed_scan_all
+        tasks: dict[str, int] = {}
+
+        def timed(name, fn):
+            def run(now_us):
+                t0 = time.thread_time_ns()
+                fn(now_us)
+                tasks[name] = tasks.get(name, 0) + time.thread_time_ns() - t0
+            return run
+
+        for a in eng.agents.values():
+            for e in a.fw.sched.entries:
+                e.fn = timed(e.spec.name, e.fn)
         eng._control.put(RunControl("start", 0))
         eng.world.begin()
-        t0 = time.perf_counter_ns()
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         for k in range(sc.n_ticks):
             eng.step(k)
-        total = time.perf_counter_ns() - t0
-        tasks: dict[str, int] = {}
-        for a in eng.agents.values():
-            for task, st in a.fw.sched.stats().items():
-                tasks[task] = tasks.get(task, 0) + st["mean_us"] * st["runs"] * 1000
+        wall, total = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
         ticks = max(eng.ticks_run, 1)
         msg = dict(eng.net.put_ns)
         stage, world_msgs = eng.stage_ns, sum(msg.get(k, 0) for k in ("scan", "speed", "truth", "clock"))
@@ -370,10 +379,11 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
                                                                     "msg_peer_us", "msg_cmd_us", "msg_telemetry_us"))
         eng.close()
     out = {k: round(v / ticks / 1000, 1) for k, v in us.items()}
-    out["tick_us"] = round(total / ticks / 1000, 1)
+    out["tick_cpu_us"] = round(total / ticks / 1000, 1)
+    out["tick_wall_us"] = round(wall / ticks / 1000, 1)
     out["n"] = sc.n_robots
     out["ticks"] = ticks
-    out["sim_s_per_wall_s"] = round(ticks / sc.physics.tick_hz / (total / 1e9), 2)
+    out["sim_s_per_cpu_s"] = round(ticks / sc.physics.tick_hz / (total / 1e9), 2)
     return out
 
 
@@ -412,6 +422,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="also measure the lockstep protocol's floor (deploy/floor.py: messages only) for N = 3 and 10")
     ap.add_argument("--realtime", type=float, default=0.0, metavar="SIM_S",
                     help="also run paper, ring10 and ring20 in real time for SIM_S seconds each: miss rates, jitter")
+    ap.add_argument("--engines", action="store_true",
+                    help="also run the paper (30 s) and ring20 (4 s) in lockstep on both engines, multi-process and "
+                         "in process, side by side: wall times and the speed ratio")
+    ap.add_argument("--engine-profile", type=float, default=0.0, metavar="SIM_S",
+                    help="also profile an in-process tick (paper, ring10, ring20: N = 3, 10, 20; SIM_S simulated "
+                         "seconds each, the paper's plan in full): CPU µs per tick by stage")
     args = ap.parse_args(argv)
     if args.plot is not None and not args.lockstep:
         ap.error("--plot: needs --lockstep SIM_S (the runs it draws)")
@@ -467,6 +483,23 @@ def main(argv: list[str] | None = None) -> int:
         if not args.json:
             for name, d in out["realtime"].items():
                 print(f"  real time {name}: {json.dumps(d)}")
+    if args.engines:
+        out["engines"] = engine_runs()
+        if not args.json:
+            for name, d in out["engines"].items():
+                for engine in ("processes", "inprocess"):
+                    e = d[engine]
+                    print(f"  {name:7s} {engine:10s} run {e['run_wall_s']:7.2f} s wall, loop {e['loop_wall_s']:7.2f} s "
+                          f"({e['sim_s_per_wall_s']:.2f}x real time), CPU {e['cpu_s']:.2f} s")
+                print(f"  {name:7s} in process {d['speedup_loop']}x faster (loop), {d['speedup_run']}x (whole run); "
+                      f"truth.csv {'byte-identical' if d['truth_identical'] else 'DIFFERS'}")
+    if args.engine_profile:
+        out["engine_profile"] = {str(n): engine_profile(name, args.engine_profile) for name, n in PROFILE_CASES}
+        if not args.json:
+            rows = [k for k in next(iter(out["engine_profile"].values())) if k.endswith("_us")]
+            print("  in-process tick, CPU µs per tick by stage:  " + "  ".join(f"N={n:>6s}" for n in out["engine_profile"]))
+            for k in rows:
+                print(f"  {k:42s}" + "  ".join(f"{d[k]:8.0f}" for d in out["engine_profile"].values()))
     if args.json:
         print(json.dumps(out, indent=2))
     return 0
