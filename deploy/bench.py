@@ -324,8 +324,8 @@ PROFILE_CASES = (("paper", 3), ("ring10", 10), ("ring20", 20))
 
 
 def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
-    """Where an in-process lockstep tick's time goes (CPU µs of the engine's thread per tick, all robots
-    together; on a shared machine CPU time is the firmer figure, the wall time is given too): the world's
+    """Where an in-process lockstep tick's time goes (wall µs per tick by stage, all robots together; the
+    process's CPU time per tick beside it, the firmer figure on a shared machine): the world's
     sensing (ray casts, noise, faults) and physics; the firmwares' tasks (perception, estimator, control,
     telemetry: their own work) and the rest of their step (formation bookkeeping, peer task, supervisor,
     actuation); the messages (encode, tag, and every receiver's tag check, decode and handler) by kind."""
@@ -339,9 +339,9 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
         scan_all = eng.world.sim.scan_all
 
         def timed_scan_all():
-            t0 = time.thread_time_ns()
+            t0 = time.perf_counter_ns()
             r = scan_all()
-            scan_ns[0] += time.thread_time_ns() - t0
+            scan_ns[0] += time.perf_counter_ns() - t0
             return r
 
         eng.world.sim.scan_all = timed_scan_all
@@ -349,9 +349,9 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
 
         def timed(name, fn):
             def run(now_us):
-                t0 = time.thread_time_ns()
+                t0 = time.perf_counter_ns()
                 fn(now_us)
-                tasks[name] = tasks.get(name, 0) + time.thread_time_ns() - t0
+                tasks[name] = tasks.get(name, 0) + time.perf_counter_ns() - t0
             return run
 
         for a in eng.agents.values():
@@ -359,10 +359,10 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
                 e.fn = timed(e.spec.name, e.fn)
         eng._control.put(RunControl("start", 0))
         eng.world.begin()
-        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        t0, c0 = time.perf_counter_ns(), time.process_time_ns()
         for k in range(sc.n_ticks):
             eng.step(k)
-        wall, total = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
+        wall, cpu = time.perf_counter_ns() - t0, time.process_time_ns() - c0
         ticks = max(eng.ticks_run, 1)
         msg = dict(eng.net.put_ns)
         stage, world_msgs = eng.stage_ns, sum(msg.get(k, 0) for k in ("scan", "speed", "truth", "clock"))
@@ -379,11 +379,11 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
                                                                     "msg_peer_us", "msg_cmd_us", "msg_telemetry_us"))
         eng.close()
     out = {k: round(v / ticks / 1000, 1) for k, v in us.items()}
-    out["tick_cpu_us"] = round(total / ticks / 1000, 1)
     out["tick_wall_us"] = round(wall / ticks / 1000, 1)
+    out["tick_cpu_us"] = round(cpu / ticks / 1000, 1)
     out["n"] = sc.n_robots
     out["ticks"] = ticks
-    out["sim_s_per_cpu_s"] = round(ticks / sc.physics.tick_hz / (total / 1e9), 2)
+    out["sim_s_per_wall_s"] = round(ticks / sc.physics.tick_hz / (wall / 1e9), 2)
     return out
 
 
@@ -497,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         out["engine_profile"] = {str(n): engine_profile(name, args.engine_profile) for name, n in PROFILE_CASES}
         if not args.json:
             rows = [k for k in next(iter(out["engine_profile"].values())) if k.endswith("_us")]
-            print("  in-process tick, CPU µs per tick by stage:  " + "  ".join(f"N={n:>6s}" for n in out["engine_profile"]))
+            print("  in-process tick, wall µs per tick by stage:" + "  ".join(f"N={n:>6s}" for n in out["engine_profile"]))
             for k in rows:
                 print(f"  {k:42s}" + "  ".join(f"{d[k]:8.0f}" for d in out["engine_profile"].values()))
     if args.json:

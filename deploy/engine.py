@@ -48,7 +48,7 @@ from protocol.messages import Clock, FaultRequest, RunControl, Telemetry
 from protocol.scenario import Scenario, scenario_to_dict
 
 ENGINES = ("processes", "inprocess")
-_cpu_ns = time.thread_time_ns     # the engine is one thread: its CPU time is the run's, less the machine's load
+_clock_ns = time.perf_counter_ns   # stage timers (the thread's CPU clock is a system call here: 3 µs)
 log = logging.getLogger("shoreline.engine")
 
 
@@ -69,7 +69,7 @@ class MemoryNet:
         self._tokens: dict[str, object] = {}                # key -> declaring bus
         self._watchers: list[tuple[zenoh.KeyExpr, Liveliness]] = []
         self.delivered = 0
-        self.put_ns: dict[str, int] = {}     # CPU time in publishers' puts (encode, tag, every receiver's checks
+        self.put_ns: dict[str, int] = {}     # wall time in publishers' puts (encode, tag, every receiver's checks
                                              # and handler), by kind: scan, speed, cmd, peer, telemetry, ...
 
     def _route(self, key: str) -> tuple:
@@ -148,10 +148,10 @@ class _MemoryPublisher:
         net = self._bus.net
         if not net.has_route(self.key):          # nobody listens: Zenoh would send nothing either
             return seq
-        t0 = _cpu_ns()
+        t0 = _clock_ns()
         data = encode(msg, self._src, seq)
         net.put(self._bus, self.key, data if self._keyring is None else self._keyring.sign(data))
-        net.put_ns[self._kind] = net.put_ns.get(self._kind, 0) + _cpu_ns() - t0
+        net.put_ns[self._kind] = net.put_ns.get(self._kind, 0) + _clock_ns() - t0
         return seq
 
     def undeclare(self) -> None:
@@ -355,14 +355,14 @@ class Engine:
 
     # the run ---------------------------------------------------------------------------------------
     def step(self, k: int) -> bool:
-        """Tick k (see the module docstring); False when the world has stopped. The CPU time of each
-        stage (this thread's: a loaded machine's waits left out) is added up in ``stage_ns``."""
+        """Tick k (see the module docstring); False when the world has stopped. The wall time of each
+        stage is added up in ``stage_ns``."""
         world = self.world
         ns = self.stage_ns
-        t0 = _cpu_ns()
+        t0 = _clock_ns()
         if not world.tick_out(k):
             return False
-        t1 = _cpu_ns()
+        t1 = _clock_ns()
         live = [a for _, a in sorted(self.agents.items())]
         speeds = []
         for a in live:
@@ -372,16 +372,16 @@ class Engine:
             speeds.append(sp)
         for a, sp in zip(live, speeds):
             a.fw.tick_begin(sp)
-        t2 = _cpu_ns()
+        t2 = _clock_ns()
         for a in live:
             a.fw.tick_share()
-        t3 = _cpu_ns()
+        t3 = _clock_ns()
         for a in live:
             a.fw.tick_act()
-        t4 = _cpu_ns()
+        t4 = _clock_ns()
         if k < self.sc.n_ticks:
             world.tick_in(k)
-        t5 = _cpu_ns()
+        t5 = _clock_ns()
         for name, dt in (("world_out", t1 - t0), ("agents_begin", t2 - t1), ("agents_share", t3 - t2),
                          ("agents_act", t4 - t3), ("world_in", t5 - t4)):
             ns[name] = ns.get(name, 0) + dt

@@ -98,10 +98,15 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+_PLAIN_FLOAT = frozenset((float,))
+
+
 def _float_list(cls_name: str, name: str, value: Any, size: int | None = None) -> tuple[float, ...]:
     if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__"):
         raise ValueError(f"{cls_name}.{name}: must be a list of floats, got {type(value).__name__}")
-    out = tuple(_float(cls_name, f"{name}[]", v) for v in value)
+    out = tuple(value)
+    if not set(map(type, out)) <= _PLAIN_FLOAT:      # (the decoder's floats: no element to convert or check)
+        out = tuple(_float(cls_name, f"{name}[]", v) for v in out)
     if size is not None and len(out) != size:
         raise ValueError(f"{cls_name}.{name}: must hold {size} floats, got {len(out)}")
     return out
