@@ -236,6 +236,9 @@ class _Who(logging.Filter):
         return True
 
 
+_WHO = _Who()     # set by the engine to whichever part it is running
+
+
 # ------------------------------------------------------------------------------------------- engine
 @dataclass
 class _Agent:
@@ -360,25 +363,30 @@ class Engine:
         world = self.world
         ns = self.stage_ns
         t0 = _clock_ns()
+        _WHO.who = "world"
         if not world.tick_out(k):
             return False
         t1 = _clock_ns()
-        live = [a for _, a in sorted(self.agents.items())]
+        live = [(f"agent{r}", a) for r, a in sorted(self.agents.items())]
         speeds = []
-        for a in live:
+        for _, a in live:
             sp = a.fw.hal.latest_speed()
             if sp is None or sp.tick != k:
                 raise RuntimeError(f"engine: agent {a.fw.me} has no speed of tick {k}")
             speeds.append(sp)
-        for a, sp in zip(live, speeds):
+        for (who, a), sp in zip(live, speeds):
+            _WHO.who = who
             a.fw.tick_begin(sp)
         t2 = _clock_ns()
-        for a in live:
+        for who, a in live:
+            _WHO.who = who
             a.fw.tick_share()
         t3 = _clock_ns()
-        for a in live:
+        for who, a in live:
+            _WHO.who = who
             a.fw.tick_act()
         t4 = _clock_ns()
+        _WHO.who = "world"
         if k < self.sc.n_ticks:
             world.tick_in(k)
         t5 = _clock_ns()
@@ -451,8 +459,7 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(run_dir / "engine.log", mode="w", encoding="utf-8")
-    who = _Who()
-    handler.addFilter(who)
+    handler.addFilter(_WHO)
     handler.setFormatter(logging.Formatter("%(who)s %(levelname)s %(message)s"))
     root = logging.getLogger("shoreline")
     old_level = root.level

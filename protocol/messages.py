@@ -125,6 +125,9 @@ def _bytes(cls_name: str, name: str, value: Any) -> bytes:
     return value
 
 
+_FIELD_SPECS: dict[type, tuple] = {}   # message class -> ((field name, required, default), ...)
+
+
 class Message:
     """Mixin shared by all message dataclasses: body conversion driven by the field list.
 
@@ -148,12 +151,16 @@ class Message:
         far, so it is accepted as long as the fields are present.
         """
         n = cls.__name__
+        spec = _FIELD_SPECS.get(cls)
+        if spec is None:     # (once per class: ``fields`` is slow on every decode)
+            spec = _FIELD_SPECS[cls] = tuple((f.name, f.default is MISSING, f.default)
+                                             for f in fields(cls))  # type: ignore[arg-type]
         values = {}
-        for f in fields(cls):  # type: ignore[arg-type]
-            if f.name in body or f.default is MISSING:
-                values[f.name] = _get(n, body, f.name)
+        for name, required, default in spec:
+            if name in body or required:
+                values[name] = _get(n, body, name)
             else:
-                values[f.name] = f.default   # an optional field a sender from before it was added leaves out
+                values[name] = default   # an optional field a sender from before it was added leaves out
         return cls(**values)
 
 
