@@ -332,7 +332,8 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
     import tempfile
     from deploy.engine import Engine
     from protocol.messages import RunControl
-    sc = _scenario(name, _short(name, sim_s))
+    sc = _scenario(name)
+    n_ticks = min(sc.n_ticks, int(round(sim_s * sc.physics.tick_hz)))
     with tempfile.TemporaryDirectory() as tmp:
         eng = Engine(sc, Path(tmp), auth=auth)
         scan_ns = [0]
@@ -360,7 +361,7 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
         eng._control.put(RunControl("start", 0))
         eng.world.begin()
         t0, c0 = time.perf_counter_ns(), time.process_time_ns()
-        for k in range(sc.n_ticks):
+        for k in range(n_ticks):
             eng.step(k)
         wall, cpu = time.perf_counter_ns() - t0, time.process_time_ns() - c0
         ticks = max(eng.ticks_run, 1)
@@ -426,8 +427,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also run the paper (30 s) and ring20 (4 s) in lockstep on both engines, multi-process and "
                          "in process, side by side: wall times and the speed ratio")
     ap.add_argument("--engine-profile", type=float, default=0.0, metavar="SIM_S",
-                    help="also profile an in-process tick (paper, ring10, ring20: N = 3, 10, 20; SIM_S simulated "
-                         "seconds each, the paper's plan in full): CPU µs per tick by stage")
+                    help="also profile an in-process tick (paper, ring10, ring20: N = 3, 10, 20; their first SIM_S "
+                         "simulated seconds each): µs per tick by stage")
     args = ap.parse_args(argv)
     if args.plot is not None and not args.lockstep:
         ap.error("--plot: needs --lockstep SIM_S (the runs it draws)")
