@@ -38,6 +38,16 @@ INPROCESS = ("--engine", "inprocess")
 
 
 def shoreline(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
+    """The command line as a process; an in-process engine run in this process (nothing can hang in it:
+    it waits for nothing, so it needs no deadline, and it saves an interpreter's start-up)."""
+    if args[:1] == ("run",) and INPROCESS[1] in args and args[list(args).index(INPROCESS[1]) - 1] == INPROCESS[0]:
+        import contextlib
+        import io
+        from deploy.cli import main
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(list(args))
+        return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
     return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
 
