@@ -3,10 +3,6 @@
 Every run picks its own free loopback port and its own run id (the first key segment), so runs never
 hear each other; every process started is ended (the launcher kills what does not exit). Waits are on
 conditions with deadlines (process exit, liveliness, a first message), never bare sleeps.
-
-The tests that judge only a formation's outcome run on the in-process engine (``INPROCESS``: the same
-world and firmware objects in one process, truth byte-identical to the processes', tests/test_engine.py);
-the launcher, recording, real time, faults and malformed traffic stay on the processes.
 """
 from __future__ import annotations
 
@@ -34,20 +30,9 @@ PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
 PAPER20 = ROOT / "tests" / "scenarios" / "paper20.toml"   # the paper's first three segments (0-20 s)
 RUN_TIMEOUT_S = 240
-INPROCESS = ("--engine", "inprocess")
 
 
 def shoreline(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
-    """The command line as a process; an in-process engine run in this process (nothing can hang in it:
-    it waits for nothing, so it needs no deadline, and it saves an interpreter's start-up)."""
-    if args[:1] == ("run",) and INPROCESS[1] in args and args[list(args).index(INPROCESS[1]) - 1] == INPROCESS[0]:
-        import contextlib
-        import io
-        from deploy.cli import main
-        out, err = io.StringIO(), io.StringIO()
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            code = main(list(args))
-        return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
     return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
 
@@ -116,8 +101,8 @@ def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_re
     outs = [tmp_path / "a", tmp_path / "b"]
     # (the paper's first three segments, 20 s; the rerun stops at 15 s: its truth is the first run's prefix)
     for out, more in zip(outs, ([], ["--set", "run.duration_s=15"])):
-        res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, *more, *INPROCESS, "--out", str(out),
-                        "--no-progress", "--no-mcap", "--no-figures")
+        res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, *more, "--out", str(out), "--no-progress",
+                        "--no-mcap", "--no-figures")
         assert res.returncode == 0, res.stderr
     rerun = (outs[1] / "truth.csv").read_bytes()
     assert len(rerun) > 0.7 * (outs[0] / "truth.csv").stat().st_size
@@ -133,7 +118,7 @@ def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_re
 def test_four_robots_with_centimetre_noise_100ms_delay_and_30_percent_loss(tmp_path):
     """square4 (robot 3's own view occluded) with σ = 1 cm, 100 ms delay and 30 % loss on every link."""
     s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"), *NOISE_1CM,
-                     "--set", "link.delay_s=0.1", "--set", "link.loss=0.3", *INPROCESS)
+                     "--set", "link.delay_s=0.1", "--set", "link.loss=0.3")
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
     for seg in s["segments"]:
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.02 * seg["dc_desired"], seg
@@ -141,7 +126,7 @@ def test_four_robots_with_centimetre_noise_100ms_delay_and_30_percent_loss(tmp_p
 
 
 def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
-    s = run_scenario(tmp_path, str(PAPER20), "--set", "robots.sensor_spin_rad_s=0.5", *INPROCESS)
+    s = run_scenario(tmp_path, str(PAPER20), "--set", "robots.sensor_spin_rad_s=0.5")
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
 
 
@@ -357,7 +342,7 @@ def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
     """N = 4 (5 shape variables, one added pair barrier). Robot 3 starts behind the others, its own
     closest-point fix occluded: it has no frame measurement of its own and steers on the shared
     filter's estimate, fed by its peers' measurements (same-tick exchange)."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"), *INPROCESS)
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"))
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
     for seg in s["segments"]:
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
@@ -390,9 +375,8 @@ def test_study_with_an_invalid_grid_value_starts_nothing(tmp_path):
 
 
 def test_six_robot_hexagon_grows_on_plan(tmp_path):
-    """N = 6 (9 shape variables, 6 added pair barriers), lockstep, in process."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "hexagon6.toml"), "--set", "run.duration_s=15",
-                     *INPROCESS)
+    """N = 6 (9 shape variables, 6 added pair barriers): seven processes in lockstep on loopback."""
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "hexagon6.toml"), "--set", "run.duration_s=15")
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
     for seg in s["segments"]:
         assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
@@ -401,9 +385,8 @@ def test_six_robot_hexagon_grows_on_plan(tmp_path):
 
 
 def test_ten_robot_ring_holds_shape_and_distance(tmp_path):
-    """N = 10 (17 shape variables, 28 added pair barriers), lockstep, in process."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "ring10.toml"), "--set", "run.duration_s=6",
-                     *INPROCESS)
+    """N = 10 (17 shape variables, 28 added pair barriers): eleven processes in lockstep on loopback."""
+    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "ring10.toml"), "--set", "run.duration_s=6")
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
     (seg,) = s["segments"]
     assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
