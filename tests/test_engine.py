@@ -91,3 +91,50 @@ def test_inprocess_refuses_real_time_in_one_line(tmp_path):
     res = shoreline("run", str(SHORT), "--engine", "inprocess", "--clock", "realtime", "--out", str(tmp_path / "r"))
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "lockstep only" in res.stderr
     assert not (tmp_path / "r").exists()
+
+
+def _pair(auth: bool = True):
+    """Two processes' buses on one in-memory network (keys for world, launcher and agents 0..2)."""
+    import secrets
+    from deploy.engine import MemoryBus, MemoryNet
+    from protocol.auth import KeyRing, process_names
+    keys = {name: secrets.token_bytes(32) for name in process_names(3)}
+    ring = (lambda me: KeyRing(me, keys[me], dict(keys))) if auth else (lambda me: None)
+    net = MemoryNet()
+    return net, MemoryBus(net, "world", ring("world")), MemoryBus(net, "agent/0", ring("agent/0"))
+
+
+def test_memory_bus_runs_every_delivery_through_the_receivers_checks():
+    """Forged, tampered, replayed and wrongly-sent envelopes are rejected and counted by reason, as over
+    Zenoh; a valid one reaches the handler; a remote-only subscription does not hear its own bus."""
+    from protocol.auth import Senders
+    from protocol.messages import Clock
+    net, world, agent = _pair()
+    got, own = [], []
+    agent.subscribe("r/clock", Clock, got.append, Senders.only("world"))
+    world.subscribe("r/clock", Clock, own.append, remote_only=True)
+    pub = world.publisher("r/clock")
+    pub.put(Clock(1, 20_000, "lockstep"))
+    assert [d.msg.tick for d in got] == [1] and own == []
+    raw = []
+    agent.subscribe_raw("r/**", lambda key, data: raw.append(data))
+    pub.put(Clock(2, 40_000, "lockstep"))
+    signed = raw[-1]
+    net.put(None, "r/clock", signed)                                    # the same bytes again: a replay
+    net.put(None, "r/clock", signed[:4] + bytes([signed[4] ^ 1]) + signed[5:])   # one bit of the tag: bad tag
+    net.put(None, "r/clock", b"junk")                                   # no tag at all
+    agent.publisher("r/clock").put(Clock(3, 60_000, "lockstep"))        # a valid agent, not the world
+    assert [d.msg.tick for d in got] == [1, 2]
+    assert agent.reasons == {"replay": 1, "bad_mac": 1, "unauthenticated": 1, "not_allowed": 1}
+
+
+def test_memory_bus_liveliness_follows_tokens_and_a_closed_bus_drops_them():
+    net, world, agent = _pair(auth=False)
+    live = world.liveliness("r/alive/**")
+    agent.token("r/alive/agent/0")
+    assert live.snapshot() == {"r/alive/agent/0"}
+    late = world.liveliness("r/alive/agent/*")          # a watcher declared later sees it too (history)
+    assert late.snapshot() == {"r/alive/agent/0"}
+    agent.close()                                        # as a killed process: its token goes
+    assert live.snapshot() == set() and late.snapshot() == set()
+    assert [e[1] for e in live.events] == ["up", "down"]
