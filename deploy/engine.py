@@ -239,6 +239,23 @@ class _Who(logging.Filter):
 _WHO = _Who()     # set by the engine to whichever part it is running
 
 
+def single_thread_blas() -> None:
+    """One OpenBLAS thread in this process even when numpy was loaded before ``deploy`` set
+    ``OPENBLAS_NUM_THREADS`` (``deploy/__init__``: the processes' setting, which the engine must share for
+    the same rounding)."""
+    import ctypes
+    import glob
+    import os
+    import numpy as np
+    for path in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*.so")):
+        lib = ctypes.CDLL(path)
+        for name in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(1)
+                return
+
+
 # ------------------------------------------------------------------------------------------- engine
 @dataclass
 class _Agent:
@@ -258,6 +275,7 @@ class Engine:
         from world.node import WorldNode
         if (clock or sc.run.clock) != "lockstep":
             raise EngineError("--engine inprocess: lockstep only (real time needs the processes: --engine processes)")
+        single_thread_blas()
         self.sc = sc
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
