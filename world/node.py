@@ -413,7 +413,8 @@ class WorldNode:
             return False
         if self._faults:
             self.apply_faults(k)
-            if self.stop.is_set():     # (a world_kill: the record ends before this tick's row)
+            if self.stop.is_set():     # (stopped while a fault took effect: the record ends before this row)
+                self.event(self.sim.t_s, "stopped_early", tick=k)
                 return False
         self.live_agents()   # logs agents that went away
         readings = self.sample_sensors(k)
