@@ -1,9 +1,11 @@
-"""shoreline's deploy package."""
-# One BLAS thread per process, set before numpy is first imported. The firmware's matrices are small
-# (at most 4N + 1 = 81 rows at N = 20): OpenBLAS's thread pool gains nothing there and, with N agent
-# processes on 2 cores, its spinning threads made an 81 x 81 product 22x slower (19.5 ms instead of
-# 0.9 ms, measured under load). Single-threaded BLAS also keeps a run's arithmetic the same whatever
-# the host's core count. A caller's own setting wins.
+"""The deploy shell: command line, launcher, in-process engine, studies, recording, reports.
+
+One BLAS thread per process (set before numpy loads in any process the command line starts; every
+process it spawns inherits it): a run's processes already share the machine's cores, and OpenBLAS's
+own threads, spinning against them, made an 81 × 81 product (ring20's shared filter, state 4N + 1) take
+19.5–100 ms on 2 busy cores instead of about 1 ms. Below that size (65 × 65 still) OpenBLAS does not
+thread, so nothing up to N = 16 computes differently. A caller's own setting wins.
+"""
 import os as _os
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):

@@ -26,10 +26,15 @@ def _time(fn, n: int) -> tuple[float, float]:
     return statistics.median(samples), samples[int(0.9 * (len(samples) - 1))]
 
 
+def core_config(sc, k: int):
+    """Robot k's core configuration, through the firmware parameters the product hands its agents."""
+    from deploy.params import agent_params
+    return agent_params(sc, k, "bench", "lockstep").core_config()
+
+
 def _record_messages(sc, ticks: int):
     """Run the in-process loop for ``ticks`` ticks; every robot's outgoing message and speed per tick."""
     from agent.core import AgentCore
-    from deploy.inprocess import core_config
     from world.node import sim_from_scenario
     sim = sim_from_scenario(sc)
     N = sc.n_robots
@@ -59,7 +64,6 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     from agent.core import AgentCore
     from agent.fusion import FrameMeasurement
     from deploy.params import load_scenario_file
-    from deploy.inprocess import core_config
     from protocol.auth import KeyRing
     from protocol.codec import Decoder, encode
     from protocol.messages import PeerObservation, Scan
@@ -277,6 +281,113 @@ def realtime_runs(names: list[str], duration_s: float) -> dict:
     return out
 
 
+ENGINE_CASES = (("paper", 0.0), ("ring20", 4.0))
+"""``--engines``: the paper run in full, ring20 for 4 s (simulated), on both engines."""
+
+
+def _timed_run(engine: str, sc, run_dir: Path) -> dict:
+    """One lockstep run (no recording, no figures) on ``engine``: whole-run and loop wall time, CPU."""
+    import json
+    if engine == "inprocess":
+        from deploy.engine import run_inprocess as launch
+    else:
+        from deploy.launcher import launch
+    cpu0, t0 = _cpu_s(), time.monotonic()
+    launch(sc, run_dir, progress=False, record=False, figures=False)
+    wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
+    world = json.loads((run_dir / "world.json").read_text())
+    return {"run_wall_s": round(wall, 2), "loop_wall_s": round(world["wall_s"], 2), "cpu_s": round(cpu, 2),
+            "sim_s": world["sim_s"], "sim_s_per_wall_s": round(world["sim_s"] / world["wall_s"], 2)}
+
+
+def engine_runs(cases=ENGINE_CASES) -> dict:
+    """Each case on the multi-process and the in-process engine, one after the other in this invocation:
+    per engine its figures (``_timed_run``), then the speed ratios (processes / in process) of the tick
+    loop (the world's wall time from start to end: what a study waits for per run, less the start-up)
+    and of the whole run (start-up, loop, summary), and whether the two truth.csv are byte-identical."""
+    import tempfile
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, sim_s in cases:
+            sc = _scenario(name, _short(name, sim_s) if sim_s else [])
+            d = {engine: _timed_run(engine, sc, Path(tmp) / f"{name}-{engine}") for engine in ("processes", "inprocess")}
+            p, i = d["processes"], d["inprocess"]
+            d["speedup_loop"] = round(p["loop_wall_s"] / i["loop_wall_s"], 1)
+            d["speedup_run"] = round(p["run_wall_s"] / i["run_wall_s"], 1)
+            d["truth_identical"] = ((Path(tmp) / f"{name}-processes" / "truth.csv").read_bytes()
+                                    == (Path(tmp) / f"{name}-inprocess" / "truth.csv").read_bytes())
+            out[name] = d
+    return out
+
+
+PROFILE_CASES = (("paper", 3), ("ring10", 10), ("ring20", 20))
+
+
+def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
+    """Where an in-process lockstep tick's time goes (wall µs per tick by stage, all robots together; the
+    process's CPU time per tick beside it, the firmer figure on a shared machine): the world's
+    sensing (ray casts, noise, faults) and physics; the firmwares' tasks (perception, estimator, control,
+    telemetry: their own work) and the rest of their step (formation bookkeeping, peer task, supervisor,
+    actuation); the messages (encode, tag, and every receiver's tag check, decode and handler) by kind."""
+    import tempfile
+    from deploy.engine import Engine
+    from protocol.messages import RunControl
+    sc = _scenario(name)
+    n_ticks = min(sc.n_ticks, int(round(sim_s * sc.physics.tick_hz)))
+    with tempfile.TemporaryDirectory() as tmp:
+        eng = Engine(sc, Path(tmp), auth=auth)
+        scan_ns = [0]
+        scan_all = eng.world.sim.scan_all
+
+        def timed_scan_all():
+            t0 = time.perf_counter_ns()
+            r = scan_all()
+            scan_ns[0] += time.perf_counter_ns() - t0
+            return r
+
+        eng.world.sim.scan_all = timed_scan_all
+        tasks: dict[str, int] = {}
+
+        def timed(name, fn):
+            def run(now_us):
+                t0 = time.perf_counter_ns()
+                fn(now_us)
+                tasks[name] = tasks.get(name, 0) + time.perf_counter_ns() - t0
+            return run
+
+        for a in eng.agents.values():
+            for e in a.fw.sched.entries:
+                e.fn = timed(e.spec.name, e.fn)
+        eng._control.put(RunControl("start", 0))
+        eng.world.begin()
+        t0, c0 = time.perf_counter_ns(), time.process_time_ns()
+        for k in range(n_ticks):
+            eng.step(k)
+        wall, cpu = time.perf_counter_ns() - t0, time.process_time_ns() - c0
+        ticks = max(eng.ticks_run, 1)
+        msg = dict(eng.net.put_ns)
+        stage, world_msgs = eng.stage_ns, sum(msg.get(k, 0) for k in ("scan", "speed", "truth", "clock"))
+        us = {"world_sense_us": stage["world_out"] - world_msgs - scan_ns[0], "world_scan_us": scan_ns[0],
+              "world_physics_us": stage["world_in"],
+              "agent_perceive_us": tasks.get("sensor", 0), "agent_estimator_us": tasks.get("estimator", 0),
+              "agent_control_us": tasks.get("control", 0),
+              "agent_telemetry_us": tasks.get("telemetry", 0) - msg.get("telemetry", 0),
+              "msg_world_us": world_msgs, "msg_peer_us": msg.get("peer", 0), "msg_cmd_us": msg.get("cmd", 0),
+              "msg_telemetry_us": msg.get("telemetry", 0)}
+        agents_total = stage["agents_begin"] + stage["agents_share"] + stage["agents_act"]
+        us["agent_other_us"] = agents_total - sum(us[k] for k in ("agent_perceive_us", "agent_estimator_us",
+                                                                    "agent_control_us", "agent_telemetry_us",
+                                                                    "msg_peer_us", "msg_cmd_us", "msg_telemetry_us"))
+        eng.close()
+    out = {k: round(v / ticks / 1000, 1) for k, v in us.items()}
+    out["tick_wall_us"] = round(wall / ticks / 1000, 1)
+    out["tick_cpu_us"] = round(cpu / ticks / 1000, 1)
+    out["n"] = sc.n_robots
+    out["ticks"] = ticks
+    out["sim_s_per_wall_s"] = round(ticks / sc.physics.tick_hz / (wall / 1e9), 2)
+    return out
+
+
 def messages_per_tick(sc) -> dict:
     """Zenoh deliveries per tick by design, without the recorder: the world's N sensor messages (a scan
     carrying the tick's speed, or the speed alone) and its clock every ``CLOCK_EVERY`` ticks (to N agents
@@ -312,6 +423,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="also measure the lockstep protocol's floor (deploy/floor.py: messages only) for N = 3 and 10")
     ap.add_argument("--realtime", type=float, default=0.0, metavar="SIM_S",
                     help="also run paper, ring10 and ring20 in real time for SIM_S seconds each: miss rates, jitter")
+    ap.add_argument("--engines", action="store_true",
+                    help="also run the paper (30 s) and ring20 (4 s) in lockstep on both engines, multi-process and "
+                         "in process, side by side: wall times and the speed ratio")
+    ap.add_argument("--engine-profile", type=float, default=0.0, metavar="SIM_S",
+                    help="also profile an in-process tick (paper, ring10, ring20: N = 3, 10, 20; their first SIM_S "
+                         "simulated seconds each): µs per tick by stage")
     args = ap.parse_args(argv)
     if args.plot is not None and not args.lockstep:
         ap.error("--plot: needs --lockstep SIM_S (the runs it draws)")
@@ -367,6 +484,23 @@ def main(argv: list[str] | None = None) -> int:
         if not args.json:
             for name, d in out["realtime"].items():
                 print(f"  real time {name}: {json.dumps(d)}")
+    if args.engines:
+        out["engines"] = engine_runs()
+        if not args.json:
+            for name, d in out["engines"].items():
+                for engine in ("processes", "inprocess"):
+                    e = d[engine]
+                    print(f"  {name:7s} {engine:10s} run {e['run_wall_s']:7.2f} s wall, loop {e['loop_wall_s']:7.2f} s "
+                          f"({e['sim_s_per_wall_s']:.2f}x real time), CPU {e['cpu_s']:.2f} s")
+                print(f"  {name:7s} in process {d['speedup_loop']}x faster (loop), {d['speedup_run']}x (whole run); "
+                      f"truth.csv {'byte-identical' if d['truth_identical'] else 'DIFFERS'}")
+    if args.engine_profile:
+        out["engine_profile"] = {str(n): engine_profile(name, args.engine_profile) for name, n in PROFILE_CASES}
+        if not args.json:
+            rows = [k for k in next(iter(out["engine_profile"].values())) if k.endswith("_us")]
+            print("  in-process tick, wall µs per tick by stage:" + "  ".join(f"N={n:>6s}" for n in out["engine_profile"]))
+            for k in rows:
+                print(f"  {k:42s}" + "  ".join(f"{d[k]:8.0f}" for d in out["engine_profile"].values()))
     if args.json:
         print(json.dumps(out, indent=2))
     return 0

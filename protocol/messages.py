@@ -98,10 +98,15 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+_PLAIN_FLOAT = frozenset((float,))
+
+
 def _float_list(cls_name: str, name: str, value: Any, size: int | None = None) -> tuple[float, ...]:
     if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__"):
         raise ValueError(f"{cls_name}.{name}: must be a list of floats, got {type(value).__name__}")
-    out = tuple(_float(cls_name, f"{name}[]", v) for v in value)
+    out = tuple(value)
+    if not set(map(type, out)) <= _PLAIN_FLOAT:      # (the decoder's floats: no element to convert or check)
+        out = tuple(_float(cls_name, f"{name}[]", v) for v in out)
     if size is not None and len(out) != size:
         raise ValueError(f"{cls_name}.{name}: must hold {size} floats, got {len(out)}")
     return out
@@ -118,6 +123,9 @@ def _bytes(cls_name: str, name: str, value: Any) -> bytes:
     if not isinstance(value, (bytes, bytearray, memoryview)):
         raise ValueError(f"{cls_name}.{name}: must be bytes, got {type(value).__name__}")
     return value
+
+
+_FIELD_SPECS: dict[type, tuple] = {}   # message class -> ((field name, required, default), ...)
 
 
 class Message:
@@ -143,12 +151,16 @@ class Message:
         far, so it is accepted as long as the fields are present.
         """
         n = cls.__name__
+        spec = _FIELD_SPECS.get(cls)
+        if spec is None:     # (once per class: ``fields`` is slow on every decode)
+            spec = _FIELD_SPECS[cls] = tuple((f.name, f.default is MISSING, f.default)
+                                             for f in fields(cls))  # type: ignore[arg-type]
         values = {}
-        for f in fields(cls):  # type: ignore[arg-type]
-            if f.name in body or f.default is MISSING:
-                values[f.name] = _get(n, body, f.name)
+        for name, required, default in spec:
+            if name in body or required:
+                values[name] = _get(n, body, name)
             else:
-                values[f.name] = f.default   # an optional field a sender from before it was added leaves out
+                values[name] = default   # an optional field a sender from before it was added leaves out
         return cls(**values)
 
 

@@ -350,13 +350,15 @@ def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
 def test_study_sweeps_a_link_grid_and_tabulates_each_run(tmp_path):
     import csv
     out = tmp_path / "study"
-    res = shoreline("study", str(SHORT), "--vary", "link.loss=0,0.5", "--set", "run.duration_s=4", "--out", str(out))
+    res = shoreline("study", str(SHORT), "--vary", "link.loss=0,0.5", "--set", "run.duration_s=4", "--out", str(out),
+                    "--engine", "processes")     # (the multi-process study; tests/test_study.py runs in process)
     assert res.returncode == 0, res.stderr
     rows = list(csv.DictReader((out / "study.csv").open()))
     assert [r["overrides"] for r in rows] == ["link.loss=0", "link.loss=0.5"]
     assert int(rows[0]["link_lost"]) == 0 and int(rows[1]["link_lost"]) > 0
     assert all(r["exit_code"] == "0" and float(r["min_dc_minus_Z_m"]) > 0 for r in rows)
     assert (out / "run00" / "truth.csv").exists() and (out / "run01" / "summary.json").exists()
+    assert (out / "run00" / "world.log").exists() and not (out / "run00" / "engine.log").exists()
 
 
 def test_study_with_an_invalid_grid_value_starts_nothing(tmp_path):
