@@ -381,7 +381,8 @@ def test_ten_robot_ring_holds_shape_and_distance(tmp_path):
     """N = 10 (17 shape variables, 28 added pair barriers): eleven processes in lockstep on loopback."""
     s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "ring10.toml"), "--set", "run.duration_s=6")
     assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
-    (seg,) = s["segments"]
+    seg = s["segments"][0]          # (the 6 s growth is not reached in this short run)
+    assert seg["reached"] and not any(x["reached"] for x in s["segments"][1:]), s["segments"]
     assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
     assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
     assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
