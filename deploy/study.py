@@ -106,17 +106,16 @@ def outcome(run_dir: Path, exit_code: int, overrides: list[str], name: str) -> d
 def run_point(sc: Scenario, run_dir: Path, overrides: list[str], clock: str | None, engine: str,
               stop=None) -> dict | None:
     """One grid point's run (no run.mcap) and its row, also left in ``run_dir/outcome.json``
-    (the mark of a finished point for a resume). ``stop`` (``deploy.lifecycle.StopRequest``, processes
-    engine): once set, the run is stopped and the point gets no row (a resume runs it again)."""
+    (the mark of a finished point for a resume). ``stop`` (``deploy.lifecycle.StopRequest``):
+    once set, the run is stopped and the point gets no row (a resume runs it again)."""
     if engine == "inprocess":
-        from deploy.engine import run_inprocess
-        res = run_inprocess(sc, run_dir, progress=False, clock=clock, record=False)
+        from deploy.engine import run_inprocess as launch
     else:
         from deploy.launcher import launch
-        res = launch(sc, run_dir, progress=False, clock=clock, record=False, stop=stop)
-        if stop is not None and stop.is_set():
-            print(f"{run_dir.name}  interrupted: not counted, run again on resume", flush=True)
-            return None
+    res = launch(sc, run_dir, progress=False, clock=clock, record=False, stop=stop)
+    if stop is not None and stop.is_set():
+        print(f"{run_dir.name}  interrupted: not counted, run again on resume", flush=True)
+        return None
     row = outcome(run_dir, res.exit_code, overrides, run_dir.name)
     (run_dir / DONE_JSON).write_text(json.dumps(row))
     return row

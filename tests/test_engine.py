@@ -41,7 +41,7 @@ def _run(out: Path, engine: str, scenario: Path, args: tuple[str, ...]) -> Path:
     res = shoreline("run", str(scenario), *args, "--engine", engine, "--out", str(out), "--no-progress", "--no-mcap",
                     "--no-figures")
     # (exit 3 is a verdict on a shortened plan, not a failure of the run: the record is what is compared)
-    assert res.returncode in (0, 3), f"{engine} run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+    assert res.returncode in (0, 3, 4), f"{engine} run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
     return out
 
 

@@ -160,7 +160,7 @@ def test_a_study_interrupted_by_sigterm_resumes_where_it_stopped(tmp_path):
     is not counted; run again, the first is not rerun and the second is."""
     out = tmp_path / f"lcstudy{os.getpid()}"
     argv = [sys.executable, "-m", "deploy.cli", "study", str(SHORT), "--set", "run.duration_s=4",
-            "--vary", "link.loss=0,0.1", "--out", str(out)]
+            "--vary", "link.loss=0,0.1", "--engine", "processes", "--out", str(out)]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -185,18 +185,19 @@ def test_a_study_interrupted_by_sigterm_resumes_where_it_stopped(tmp_path):
 
 
 def test_a_short_paper_run_says_plan_missed_and_exits_4(tmp_path):
-    """`shoreline run paper --set run.duration_s=4`: the bundled name works, the run is allowed, the
-    segments not reached are left out with a note, the first (cut short at 4 s) is scored and missed."""
+    """`shoreline run paper --set run.duration_s=2`: the bundled name works, the run is allowed, the
+    segments not reached are left out with a note, the first (cut short at 2 s) is scored and missed.
+    (At 4 s the law of "The law at scale" has the formation within 2 % already: PLAN MET.)"""
     out = tmp_path / "short"
-    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "paper", "--set", "run.duration_s=4", "--out",
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "paper", "--set", "run.duration_s=2", "--out",
                           str(out), "--no-progress", "--no-mcap", "--no-figures"], cwd=ROOT, capture_output=True,
                          text=True, timeout=120)
     assert res.returncode == 4, res.stdout + res.stderr
     lines = res.stdout.splitlines()
     verdict = next(x for x in lines if x.startswith("PLAN "))
-    assert verdict.startswith("PLAN MISSED: segment 0 (0-4 s)") and "tolerance 2 %" in verdict, verdict
+    assert verdict.startswith("PLAN MISSED: segment 0 (0-2 s)") and "tolerance 2 %" in verdict, verdict
     assert lines[lines.index(verdict) + 1].startswith("run directory:")
-    assert any(x.startswith("note: segments 1, 2, 3, 4 (from 8 s) not reached in 4 s") for x in lines), lines
+    assert any(x.startswith("note: segments 1, 2, 3, 4 (from 8 s) not reached in 2 s") for x in lines), lines
     s = json.loads((out / "summary.json").read_text())
     assert s["plan_met"] is False and s["verdict"] == verdict and s["interrupted"] is False
     assert [g["reached"] for g in s["segments"]] == [True, False, False, False, False]

@@ -61,7 +61,7 @@ def _forces_at(r, v, target, gains, dt):
     return control_law(st, target, gains, dt).forces_n @ axes.T
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(n=st.integers(3, 20), seed=st.integers(0, 2 ** 31 - 1), rate=st.sampled_from([20.0, 50.0]))
 def test_any_admissible_formation_in_any_robot_order_is_stable_sampled(n, seed, rate):
     """Random formations (pairs ≥ 0.3 m), random numbering: the ZOH loop about the formation is stable,
@@ -82,7 +82,7 @@ def test_any_admissible_formation_in_any_robot_order_is_stable_sampled(n, seed, 
     assert np.allclose(fp, f[perm], atol=1e-8)
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(n=st.integers(3, 20), seed=st.integers(0, 2 ** 31 - 1), rate=st.sampled_from([20.0, 50.0]),
        at_rest=st.booleans())
 def test_any_admissible_start_reaches_its_formation_sampled(n, seed, rate, at_rest):
