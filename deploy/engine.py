@@ -473,7 +473,7 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     if given:
         raise EngineError(f"--engine inprocess: {given[0]}: the in-process engine has no Zenoh session")
     from agent import kernels
-    from deploy.launcher import RunResult, _Progress
+    from deploy.launcher import RunResult, _Progress, run_exit_code
     kernels.warm()
     wall0 = time.monotonic()
     run_dir = Path(run_dir)
@@ -527,12 +527,4 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
         data["engine"] = "inprocess"
         summary_path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         summary["engine"] = "inprocess"
-    if interrupted:
-        code = stop.exit_code
-    elif code == 0 and summary is not None:
-        from deploy.summary import verdict
-        code, reason = verdict(summary)
-        if code == 3:            # (a missed plan, 4, is the table's last line)
-            import sys
-            sys.stderr.write(f"shoreline: error: {reason}\n")
-    return RunResult(run_dir, code, wall_s, summary, recording)
+    return RunResult(run_dir, run_exit_code(code, summary, stop), wall_s, summary, recording)

@@ -376,14 +376,21 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     from deploy.report import write_report
     summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
                            figures=figures, exit_codes=exit_codes, interrupted=interrupted)
-    if interrupted:
-        code = stop.exit_code
-    elif code == 0 and summary is not None:
+    return RunResult(run_dir, run_exit_code(code, summary, stop), wall_s, summary, recording)
+
+
+def run_exit_code(code: int, summary: dict | None, stop: StopRequest | None) -> int:
+    """A run's exit status, for either engine: 128 + the signal when stopped, else the run's own
+    failure (``code`` ≠ 0), else the verdict's (0 met, 4 missed, 3 collision or formation lost: said on
+    stderr; a missed plan is the table's last line)."""
+    if stop is not None and stop.is_set():
+        return stop.exit_code
+    if code == 0 and summary is not None:
         from deploy.summary import verdict
         code, reason = verdict(summary)
-        if code == 3:            # (a missed plan, 4, is the table's last line)
+        if code == 3:
             sys.stderr.write(f"shoreline: error: {reason}\n")
-    return RunResult(run_dir, code, wall_s, summary, recording)
+    return code
 
 
 class _Stopped(Exception):
