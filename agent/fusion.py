@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent import kernels
+from agent import filter_kernels
 from agent.formation import FormationState, formation_state
 
 E = np.array([[0.0, -1.0], [1.0, 0.0]])
@@ -261,6 +261,8 @@ class FormationFilter:
         self._turn = 0.0
         # finite-difference steps for the prediction Jacobian
         self._fd = np.concatenate([np.full(2 * self.n, 1e-6), np.full(2 * self.n, 1e-6), [1e-7]])
+        # the components every frame measures: positions and κ
+        self._hy = np.concatenate([np.arange(2 * self.n), [4 * self.n]])
 
     # -- inputs ---------------------------------------------------------------------------------
     def _slot(self, tick: int) -> _Slot | None:
@@ -387,71 +389,42 @@ class FormationFilter:
         self._turn = float(th[0])
         return xn, 0.5 * (P + P.T), held
 
-    def _update(self, x, P, H_idx, z, R, dof_key) -> tuple[np.ndarray, np.ndarray, bool, float]:
-        """Linear update on the components H_idx; NIS-gated. Also the measurement's log-likelihood."""
-        nu = z - x[H_idx]
-        S = P[np.ix_(H_idx, H_idx)] + R
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            return x, P, False, -1e9
-        y = np.linalg.solve(L, nu)
-        nis = float(y @ y)
-        ll = -0.5 * nis - float(np.sum(np.log(np.diag(L))))
-        if nis > self._gate[min(dof_key, max(self._gate))]:
-            return x, P, False, ll
-        PHt = P[:, H_idx]
-        K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T
-        x = x + K @ nu
-        P = P - K @ PHt.T
-        return x, 0.5 * (P + P.T), True, ll
-
-    def _update_speed(self, x, P, j, gamma, var) -> tuple[np.ndarray, np.ndarray, bool, float]:
-        """EKF update with |w_j| = γ_j; also the reading's log-likelihood under the prior."""
-        n = self.n
-        iw = 2 * n + 2 * j
-        wj = x[iw:iw + 2]
-        sp = float(np.hypot(wj[0], wj[1]))
-        if sp < 1e-3:
-            return x, P, True, 0.0
-        h = wj / sp
-        idx = np.array([iw, iw + 1])
-        Ph = P[:, idx] @ h
-        S = float(h @ Ph[idx]) + var
-        nu = gamma - sp
-        ll = -0.5 * (nu * nu / S + math.log(S))
-        if nu * nu / S > self._gate[1]:
-            return x, P, False, ll
-        K = Ph / S
-        x = x + K * nu
-        P = P - np.outer(K, Ph)
-        return x, 0.5 * (P + P.T), True, ll
-
-    def _frame_update(self, x, P, m: FrameMeasurement) -> tuple[np.ndarray, np.ndarray, bool, float]:
-        """One frame measurement fused (compiled: ``agent.kernels.frame_update``; the same covariance and
-        update as ``_frame_update_reference``, which the tests hold it to)."""
-        seen = np.all(np.isfinite(m.q_m), axis=1)
-        if not seen.any():
-            return x, P, True, 0.0
-        gate = self._gate[min(2 * int(np.count_nonzero(seen)) + 1, max(self._gate))]
-        return kernels.frame_update(x, P, np.ascontiguousarray(m.q_m, dtype=float), seen,
-                                    np.ascontiguousarray(m.var_centre_m2, dtype=float), float(m.var_angle_rad2),
-                                    float(m.var_dist_m2), float(m.kappa_1_m), float(m.var_kappa), gate, 1e-10)
-
-    def _frame_update_reference(self, x, P, m: FrameMeasurement) -> tuple[np.ndarray, np.ndarray, bool, float]:
-        """The numpy frame update: ``frame_covariance``, then ``_update`` on the seen robots and κ."""
-        n = self.n
-        seen = np.all(np.isfinite(m.q_m), axis=1)
-        if not seen.any():
-            return x, P, True, 0.0
-        R = frame_covariance(m.q_m, seen, m.var_centre_m2, m.var_angle_rad2, m.var_dist_m2)
-        idx = np.flatnonzero(seen)
-        H_idx = np.concatenate([np.column_stack([2 * idx, 2 * idx + 1]).reshape(-1), [4 * n]])
-        z = np.concatenate([m.q_m[idx].reshape(-1), [m.kappa_1_m]])
-        Rk = np.zeros((R.shape[0] + 1, R.shape[0] + 1))
-        Rk[:-1, :-1] = R
-        Rk[-1, -1] = m.var_kappa
-        return self._update(x, P, H_idx, z, Rk, 2 * idx.size + 1)
+    def _fuse_frames(self, x, P, frames: list[FrameMeasurement]) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """A tick's frame measurements fused in one information-form update (``agent.filter_kernels``):
+        each gated against the prediction, the accepted ones' information summed over y = (positions,
+        κ), then one update of the state. Returns x, P, the number accepted and the log-likelihood
+        (the accepted frames' joint one, plus each rejected frame's own against the prediction)."""
+        n, F = self.n, len(frames)
+        if F == 0:
+            return x, P, 0, 0.0
+        Q = np.empty((F, n, 2))
+        vc = np.empty((F, n))
+        scal = np.empty((4, F))
+        gates = np.empty(F)
+        top = max(self._gate)
+        for f, m in enumerate(frames):
+            Q[f] = m.q_m
+            vc[f] = m.var_centre_m2
+            scal[:, f] = (m.var_angle_rad2, m.var_dist_m2, m.kappa_1_m, m.var_kappa)
+            seen = int(np.count_nonzero(np.all(np.isfinite(m.q_m), axis=1)))
+            gates[f] = self._gate[min(2 * seen + 1, top)]
+        hy = self._hy
+        Pyy = P[np.ix_(hy, hy)]
+        Lam, b, quad, logdet_r, status, ll = filter_kernels.frames_information(
+            x[hy], Pyy, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10)
+        accepted = int(np.count_nonzero(status == 1))
+        if not np.any(Lam):
+            return x, P, accepted, ll
+        # x⁺ = x + P_xy T b, P⁺ = P − P_xy T Λ P_yx with T = (I + Λ P_yy)⁻¹ (push-through identity)
+        A = np.eye(hy.size) + Lam @ Pyy
+        C = np.linalg.solve(A, np.column_stack([b, Lam @ P[hy, :]]))
+        Pxy = P[:, hy]
+        x = x + Pxy @ C[:, 0]
+        P = P - Pxy @ C[:, 1:]
+        # the accepted frames' joint log-likelihood: Σ_stack = R_blk + H P_yy Hᵀ (Woodbury, det lemma)
+        _, logdet_a = np.linalg.slogdet(A)
+        ll += -0.5 * (quad - float(b @ (Pyy @ C[:, 0]))) - 0.5 * (logdet_r + logdet_a)
+        return x, 0.5 * (P + P.T), accepted, ll
 
     def _initialise(self, slot: _Slot) -> _Post | None:
         """First state from the tick's frame measurements: precision-weighted positions and κ,
@@ -540,22 +513,22 @@ class FormationFilter:
         """Predict with the forces F, fuse the tick's frames (and speeds): x, P, held, frames offered,
         frames accepted, the measurements' log-likelihood."""
         x, P, held = self._predict(x, P, held, F)
-        offered = accepted = 0
-        ll = 0.0
-        for j in sorted(slot.frames):
-            x, P, ok, lj = self._frame_update(x, P, slot.frames[j])
-            ll += lj
-            offered += 1
-            accepted += ok
-            self.counters["frames"] += 1
-            self.counters["frames_rejected"] += not ok
-        if speeds:
-            for j in sorted(slot.speeds):
-                if 0 <= j < self.n:
-                    x, P, ok, lj = self._update_speed(x, P, j, *slot.speeds[j])
-                    ll += lj
-                    self.counters["speeds"] += 1
-                    self.counters["speeds_rejected"] += not ok
+        frames = [slot.frames[j] for j in sorted(slot.frames)]
+        x, P, accepted, ll = self._fuse_frames(x, P, frames)
+        offered = len(frames)
+        self.counters["frames"] += offered
+        self.counters["frames_rejected"] += offered - accepted
+        if speeds and slot.speeds:
+            n = self.n
+            gamma, var = np.zeros(n), np.ones(n)
+            has = np.zeros(n, dtype=bool)
+            for j, (g, v) in slot.speeds.items():
+                if 0 <= j < n:
+                    gamma[j], var[j], has[j] = g, v, True
+            x, P, ok, bad, lls = filter_kernels.speed_updates(x, P, n, gamma, var, has, self._gate[1])
+            ll += lls
+            self.counters["speeds"] += ok + bad
+            self.counters["speeds_rejected"] += bad
         return x, P, held, offered, accepted, ll
 
     def _process(self, k: int, prev: _Post | None) -> _Post | None:

@@ -187,27 +187,81 @@ def test_a_formation_moving_backward_along_the_track_is_recognised_from_its_spee
     assert f2.counters["root_switches"] == 0
 
 
-@pytest.mark.parametrize("n", [3, 10])
-def test_compiled_frame_update_matches_the_numpy_reference(n):
-    """agent.kernels.frame_update (what the filter runs) against the numpy covariance + gated update."""
-    filt = FormationFilter(FilterConfig(n_robots=n, tick_s=DT, speed_sigma_m_s=SPEED_SIGMA, kappa_walk_1_m=0.0))
-    rng = np.random.default_rng(11 + n)
-    dim = 4 * n + 1
-    accepted = rejected = 0
-    for trial in range(60):
-        A = rng.normal(0.0, 0.05, (dim, dim))
-        P = A @ A.T + 1e-4 * np.eye(dim)
-        x = rng.normal(0.0, 1.0, dim)
-        q = x[:2 * n].reshape(n, 2) + rng.normal(0.0, 0.02 if trial % 3 else 2.0, (n, 2))   # some gated out
-        q[rng.random(n) < 0.2] = np.nan                          # robots this frame did not see
-        if np.all(np.isnan(q)):
+def _sequential_reference(x, P, frames, n):
+    """The textbook sequential Kalman update, one frame after the other (numpy): ``frame_covariance``
+    and κ, each frame gated at χ² of its dimension against the state after the frames before it."""
+    filt = FormationFilter(FilterConfig(n_robots=n, tick_s=DT))
+    ll, accepted = 0.0, []
+    for m in frames:
+        seen = np.all(np.isfinite(m.q_m), axis=1)
+        idx = np.flatnonzero(seen)
+        R = np.zeros((2 * idx.size + 1,) * 2)
+        R[:-1, :-1] = frame_covariance(m.q_m, seen, m.var_centre_m2, m.var_angle_rad2, m.var_dist_m2)
+        R[-1, -1] = m.var_kappa
+        H = np.concatenate([np.column_stack([2 * idx, 2 * idx + 1]).reshape(-1), [4 * n]])
+        nu = np.concatenate([m.q_m[idx].reshape(-1), [m.kappa_1_m]]) - x[H]
+        S = P[np.ix_(H, H)] + R
+        L = np.linalg.cholesky(S)
+        y = np.linalg.solve(L, nu)
+        ll += -0.5 * float(y @ y) - float(np.sum(np.log(np.diag(L))))
+        if float(y @ y) > filt._gate[2 * idx.size + 1]:
+            accepted.append(False)
             continue
-        m = FrameMeasurement(int(rng.integers(n)), trial, q, float(x[4 * n] + rng.normal(0, 0.01)),
-                             rng.uniform(1e-6, 1e-3, n), 1e-5, 1e-5, 1e-3)
-        xr, Pr, okr, llr = filt._frame_update_reference(x, P, m)
-        xk, Pk, okk, llk = filt._frame_update(x, P, m)
-        assert okk == okr and abs(llk - llr) <= 1e-8 * max(1.0, abs(llr))
-        assert np.allclose(xk, xr, rtol=0, atol=1e-10) and np.allclose(Pk, Pr, rtol=0, atol=1e-12)
-        accepted += okr
-        rejected += not okr
-    assert accepted and rejected      # both branches exercised
+        accepted.append(True)
+        K = np.linalg.solve(S, P[H, :]).T
+        x = x + K @ nu
+        P = P - K @ P[H, :]
+        P = 0.5 * (P + P.T)
+    return x, P, accepted, ll
+
+
+def _random_tick(n, rng, frames, gross=()):
+    dim = 4 * n + 1
+    A = rng.normal(0.0, 0.05, (dim, dim))
+    P = A @ A.T + 1e-4 * np.eye(dim)
+    x = rng.normal(0.0, 1.0, dim)
+    truth = x + np.linalg.cholesky(P) @ rng.standard_normal(dim)     # a state the prior admits
+    out = []
+    for f in range(frames):
+        var_c = rng.uniform(1e-4, 1e-3, n)
+        seen = rng.random(n) > 0.2                               # the robots this frame saw
+        seen[f % n] = True
+        tq = truth[:2 * n].reshape(n, 2)
+        R = frame_covariance(tq, seen, var_c, 1e-5, 1e-5)
+        q = np.full((n, 2), np.nan)
+        q[seen] = tq[seen] + (np.linalg.cholesky(R) @ rng.standard_normal(R.shape[0])).reshape(-1, 2)
+        if f in gross:
+            q += rng.normal(0.0, 2.0, (n, 2))
+        out.append(FrameMeasurement(f, 0, q, float(truth[4 * n] + rng.normal(0, 0.03)), var_c, 1e-5, 1e-5, 1e-3))
+    return x, P, out
+
+
+@pytest.mark.parametrize("n", [3, 10, 20])
+def test_one_information_update_equals_the_sequential_kalman_updates(n):
+    """The tick's frames fused at once (what the filter runs) give the sequential updates' posterior and
+    joint log-likelihood when every frame passes its gate."""
+    filt = FormationFilter(FilterConfig(n_robots=n, tick_s=DT))
+    rng = np.random.default_rng(11 + n)
+    for trial in range(20):
+        x, P, frames = _random_tick(n, rng, n)
+        xr, Pr, okr, llr = _sequential_reference(x, P, frames, n)
+        assert all(okr)
+        xb, Pb, acc, llb = filt._fuse_frames(x, P, frames)
+        # to the conditioning of the frames' covariance (its 1e-10 m² floor on the view's mean along x_o)
+        assert acc == n and abs(llb - llr) <= 1e-6 * abs(llr)
+        assert np.abs(xb - xr).max() < 1e-8 and np.abs(Pb - Pr).max() < 1e-8 * np.abs(Pr).max()
+
+
+def test_a_gross_frame_is_gated_out_and_the_rest_fused_as_without_it():
+    n = 6
+    filt = FormationFilter(FilterConfig(n_robots=n, tick_s=DT))
+    rng = np.random.default_rng(5)
+    x, P, frames = _random_tick(n, rng, n, gross=(2,))
+    xb, Pb, acc, _ = filt._fuse_frames(x, P, frames)
+    assert acc == n - 1
+    xr, Pr, okr, _ = _sequential_reference(x, P, frames[:2] + frames[3:], n)
+    assert all(okr)
+    assert np.abs(xb - xr).max() < 1e-8 and np.abs(Pb - Pr).max() < 1e-8 * np.abs(Pr).max()
+    # and a frame alone that disagrees is rejected: the state is left as it was
+    xs, Ps, acc1, ll1 = filt._fuse_frames(x, P, [frames[2]])
+    assert acc1 == 0 and ll1 < 0 and np.array_equal(xs, x) and np.array_equal(Ps, P)

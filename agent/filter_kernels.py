@@ -1,0 +1,255 @@
+"""Compiled inner loops of the shared formation filter (numba, ``cache=True``; ``agent.fusion``).
+
+A tick's frame measurements are fused in one information-form update rather than one Kalman update
+each. Every frame measures the same quantities, y = (the robots' positions, κ), so the tick's
+information is a sum, Λ = Σᵢ Hᵢᵀ Rᵢ⁻¹ Hᵢ over the (2N + 1)-dimensional y, and a single update of the
+4N + 1 state then costs what one frame used to: the dense state-covariance work no longer repeats per
+frame (the filter's cost per agent tick went from O(N⁴) to O(N³), README "Cost per tick"). With every
+frame accepted this is the sequential Kalman update exactly (linear updates commute; a test holds the two
+to each other); each frame is gated on its own, against the predicted state.
+
+``frames_information`` is the per-frame part, small matrices in loops: each frame's covariance (the
+centres about their mean along x_o, a rotation of the view about the COM, a shift along y_o, κ), its
+χ² gate against the prior, and its information. The one update on the state (dense products of the
+4N + 1 covariance) is numpy's (``agent.fusion``). ``speed_updates`` runs the speedometers' scalar EKF
+updates in robot order.
+
+Pure functions of arrays and floats: no I/O, no clock.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _cholesky(S):
+    """Lower-triangular L with L Lᵀ = S; ok False when S is not positive definite."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for j in range(m):
+        d = S[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return L, False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, m):
+            v = S[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    return L, True
+
+
+@njit(cache=True)
+def _forward(L, b):
+    """y with L y = b."""
+    m = L.shape[0]
+    y = b.copy()
+    for i in range(m):
+        for k in range(i):
+            y[i] -= L[i, k] * y[k]
+        y[i] /= L[i, i]
+    return y
+
+
+@njit(cache=True)
+def _spd_inverse(L):
+    """S⁻¹ from the Cholesky factor L of S: (L⁻¹)ᵀ L⁻¹."""
+    m = L.shape[0]
+    Li = np.zeros((m, m))
+    for c in range(m):                       # column c of L⁻¹ (lower triangular)
+        Li[c, c] = 1.0 / L[c, c]
+        for i in range(c + 1, m):
+            v = 0.0
+            for k in range(c, i):
+                v -= L[i, k] * Li[k, c]
+            Li[i, c] = v / L[i, i]
+    out = np.empty((m, m))
+    for a in range(m):
+        for b in range(a, m):
+            v = 0.0
+            for k in range(b, m):            # Li[k, a] = 0 for k < a ≤ b
+                v += Li[k, a] * Li[k, b]
+            out[a, b] = v
+            out[b, a] = v
+    return out
+
+
+@njit(cache=True)
+def _frame_covariance(q, idx, var_centre, var_angle, var_dist, var_kappa, floor_m2):
+    """Covariance (2m + 1, robots x/y interleaved, then κ) of one frame measurement over its seen robots
+    ``idx``: ``agent.fusion.frame_covariance`` and κ's variance."""
+    m = idx.size
+    dim = 2 * m + 1
+    qcy = 0.0
+    for a in range(m):
+        qcy += q[idx[a], 1]
+    qcy /= m
+    g = np.empty(2 * m)                      # E (q_j − q_c)
+    for a in range(m):
+        j = idx[a]
+        g[2 * a] = -(q[j, 1] - qcy)
+        g[2 * a + 1] = q[j, 0]
+    R = np.zeros((dim, dim))
+    for a in range(2 * m):
+        for b in range(2 * m):
+            R[a, b] = var_angle * g[a] * g[b] + (var_dist if (a % 2 == 1 and b % 2 == 1) else 0.0)
+    # x components: (I − 1/m) diag(vc) (I − 1/m)ᵀ = diag(vc) − (vc_a + vc_b)/m + Σvc/m²
+    vsum = 0.0
+    for a in range(m):
+        vsum += var_centre[idx[a]]
+    for a in range(m):
+        va = var_centre[idx[a]]
+        for b in range(m):
+            vb = var_centre[idx[b]]
+            R[2 * a, 2 * b] += (va if a == b else 0.0) - (va + vb) / m + vsum / (m * m)
+        R[2 * a + 1, 2 * a + 1] += va
+    for a in range(2 * m):
+        R[a, a] += floor_m2
+    R[dim - 1, dim - 1] = var_kappa
+    return R
+
+
+@njit(cache=True)
+def frames_information(y, Pyy, Q, var_centre, var_angle, var_dist, kappa, var_kappa, gates, floor_m2):
+    """Gate and sum a tick's frame measurements against the prior of y = (positions, κ).
+
+    y (2N + 1,), Pyy its covariance; per frame f: Q[f] (N, 2) positions (NaN rows: not seen),
+    var_centre[f] (N,), var_angle[f], var_dist[f], kappa[f], var_kappa[f], gates[f] (χ² bound of the
+    frame's dimension; frames with no robot seen are skipped and count as accepted).
+    Returns (Λ, b, quad, logdet_R, status, ll_rejected): Λ = Σ Hᵀ R⁻¹ H and b = Σ Hᵀ R⁻¹ ν over the
+    accepted frames (ν = z − H y), quad = Σ νᵀ R⁻¹ ν and logdet_R = Σ log det R over them; status per
+    frame 1 accepted, 0 gated out, −1 not positive definite; ll_rejected the rejected frames'
+    log-likelihood against the prior (−½ NIS − ½ log det S; −1e9 when S is not positive definite)."""
+    F = Q.shape[0]
+    N = Q.shape[1]
+    d = 2 * N + 1
+    Lam = np.zeros((d, d))
+    b = np.zeros(d)
+    quad = 0.0
+    logdet_r = 0.0
+    ll_rej = 0.0
+    status = np.ones(F, dtype=np.int64)
+    for f in range(F):
+        q = Q[f]
+        cnt = 0
+        for j in range(N):
+            if math.isfinite(q[j, 0]) and math.isfinite(q[j, 1]):
+                cnt += 1
+        if cnt == 0:
+            continue
+        idx = np.empty(cnt, dtype=np.int64)
+        c = 0
+        for j in range(N):
+            if math.isfinite(q[j, 0]) and math.isfinite(q[j, 1]):
+                idx[c] = j
+                c += 1
+        R = _frame_covariance(q, idx, var_centre[f], var_angle[f], var_dist[f], var_kappa[f], floor_m2)
+        dim = 2 * cnt + 1
+        H = np.empty(dim, dtype=np.int64)
+        nu = np.empty(dim)
+        for a in range(cnt):
+            H[2 * a] = 2 * idx[a]
+            H[2 * a + 1] = 2 * idx[a] + 1
+            nu[2 * a] = q[idx[a], 0] - y[2 * idx[a]]
+            nu[2 * a + 1] = q[idx[a], 1] - y[2 * idx[a] + 1]
+        H[dim - 1] = d - 1
+        nu[dim - 1] = kappa[f] - y[d - 1]
+        S = np.empty((dim, dim))
+        for a in range(dim):
+            for c2 in range(dim):
+                S[a, c2] = Pyy[H[a], H[c2]] + R[a, c2]
+        L, ok = _cholesky(S)
+        if not ok:
+            status[f] = -1
+            ll_rej += -1e9
+            continue
+        w = _forward(L, nu)
+        nis = 0.0
+        logdet_s = 0.0
+        for a in range(dim):
+            nis += w[a] * w[a]
+            logdet_s += math.log(L[a, a])
+        if nis > gates[f]:
+            status[f] = 0
+            ll_rej += -0.5 * nis - logdet_s
+            continue
+        LR, okr = _cholesky(R)
+        if not okr:
+            status[f] = -1
+            ll_rej += -1e9
+            continue
+        Ri = _spd_inverse(LR)
+        for a in range(dim):
+            acc = 0.0
+            for c2 in range(dim):
+                Lam[H[a], H[c2]] += Ri[a, c2]
+                acc += Ri[a, c2] * nu[c2]
+            b[H[a]] += acc
+            quad += nu[a] * acc
+            logdet_r += 2.0 * math.log(LR[a, a])
+    return Lam, b, quad, logdet_r, status, ll_rej
+
+
+@njit(cache=True)
+def speed_updates(x, P, n, speeds, var, has, gate):
+    """The speedometers' EKF updates |w_j| = γ_j, in robot order (j with has[j]), NIS-gated at ``gate``.
+
+    Returns (x, P, accepted, rejected, ll): the readings' log-likelihoods summed, each under the state
+    after the readings before it (a robot whose velocity estimate is below 1 mm/s is skipped and counts
+    as accepted)."""
+    x = x.copy()
+    P = P.copy()
+    dim = x.size
+    ph = np.empty(dim)
+    acc_n = 0
+    rej_n = 0
+    ll = 0.0
+    for j in range(n):
+        if not has[j]:
+            continue
+        iw = 2 * n + 2 * j
+        w0 = x[iw]
+        w1 = x[iw + 1]
+        sp = math.hypot(w0, w1)
+        if sp < 1e-3:
+            acc_n += 1
+            continue
+        h0 = w0 / sp
+        h1 = w1 / sp
+        for r in range(dim):
+            ph[r] = P[r, iw] * h0 + P[r, iw + 1] * h1
+        s = h0 * ph[iw] + h1 * ph[iw + 1] + var[j]
+        nu = speeds[j] - sp
+        ll += -0.5 * (nu * nu / s + math.log(s))
+        if nu * nu / s > gate:
+            rej_n += 1
+            continue
+        acc_n += 1
+        for r in range(dim):
+            x[r] += ph[r] / s * nu
+        for r in range(dim):
+            kr = ph[r] / s
+            for c in range(dim):
+                P[r, c] -= kr * ph[c]
+        for r in range(dim):
+            for c in range(r + 1, dim):
+                v = 0.5 * (P[r, c] + P[c, r])
+                P[r, c] = v
+                P[c, r] = v
+    return x, P, acc_n, rej_n, ll
+
+
+def warm() -> None:
+    """Compile (or load from the cache) every kernel once (``agent.kernels.warm`` calls it)."""
+    n = 2
+    Q = np.array([[[0.0, -1.0], [1.0, -1.2]], [[np.nan, np.nan], [1.0, -1.2]]])
+    vc = np.full((2, n), 1e-4)
+    frames_information(np.zeros(2 * n + 1), np.eye(2 * n + 1), Q, vc, np.full(2, 1e-5), np.full(2, 1e-5),
+                       np.full(2, 0.1), np.full(2, 1e-3), np.full(2, 20.0), 1e-10)
+    speed_updates(np.ones(4 * n + 1), np.eye(4 * n + 1), n, np.ones(n), np.full(n, 1e-4),
+                  np.ones(n, dtype=np.bool_), 15.0)
