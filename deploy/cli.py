@@ -90,7 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", type=Path, default=None, help="study directory (default: a new folder under runs/)")
     st.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     st.add_argument("--jobs", type=int, default=1, metavar="J",
-                    help="grid points run at a time (each with its own run id and ports; default 1)")
+                    help="grid points run at a time on this host (each with its own run id and ports; default 1)")
+    st.add_argument("--dask", default=None, metavar="SCHEDULER_ADDRESS",
+                    help="run every grid point as a task on a Dask cluster, e.g. --dask tcp://10.0.0.1:8786 "
+                         "(`dask scheduler` and `dask worker` on each host, the [cluster] extra: README, \"Studies on "
+                         "a Dask cluster\"); the results are written here as with --jobs")
+    st.add_argument("--dask-timeout-s", type=float, default=None, metavar="S",
+                    help="how long to wait for the scheduler to answer (default 10)")
     st.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
                     help="a fault scheduled in every run (repeatable; see shoreline run --help)")
     st.add_argument("--seeds", type=int, default=None, metavar="N",
@@ -271,6 +277,10 @@ def main(argv: list[str] | None = None) -> int:
             vary = parse_vary(args.vary)
             if args.jobs < 1:
                 raise UsageError(f"--jobs: must be >= 1, got {args.jobs}")
+            if args.dask is not None and args.jobs != 1:
+                raise UsageError("--jobs: runs grid points on this host; with --dask the cluster's workers run them")
+            if args.dask_timeout_s is not None and (args.dask is None or not args.dask_timeout_s > 0):
+                raise UsageError(f"--dask-timeout-s: must be > 0 and given with --dask, got {args.dask_timeout_s}")
             if args.seeds is not None:
                 if args.seeds < 1:
                     raise UsageError(f"--seeds: must be >= 1, got {args.seeds}")
@@ -315,14 +325,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "study":
         from deploy.study import run_study
         out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-        from deploy.study import StudyMismatch
+        from deploy.study import StudyIncomplete, StudyMismatch
+        from deploy.cluster import ClusterError
         try:
             rows = run_study(args.scenario, args.overrides, vary, out,
                              lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
-                             jobs=args.jobs, faults=args.faults, engine=args.engine, stop=stop)
-        except StudyMismatch as exc:
+                             jobs=args.jobs, faults=args.faults, engine=args.engine, stop=stop, dask=args.dask,
+                             dask_timeout_s=args.dask_timeout_s)
+        except (StudyMismatch, ClusterError) as exc:
             print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
             return 2
+        except StudyIncomplete as exc:
+            print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
+            return 1
         from deploy.study import study_exit_code, verdict_counts
         print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "
               f"table in {out / 'study.csv'}")

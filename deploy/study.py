@@ -129,9 +129,14 @@ class StudyMismatch(ValueError):
     """The output directory holds a different study (resume refused)."""
 
 
+class StudyIncomplete(Exception):
+    """Grid points failed on the cluster (``--dask``): the tables hold the others; a resume runs them."""
+
+
 def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[str, list[str]]], out: Path,
               load, clock: str | None = None, jobs: int = 1, figures: bool = True,
-              faults: list[str] = (), engine: str = "inprocess", stop=None) -> list[dict]:
+              faults: list[str] = (), engine: str = "inprocess", stop=None, dask: str | None = None,
+              dask_timeout_s: float | None = None) -> list[dict]:
     """``load(path, overrides) -> Scenario`` validates every grid point before anything starts.
 
     ``jobs`` runs at a time, each with its own run id and ports (the launcher picks them). Resume: a
@@ -142,10 +147,28 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     runs at a time are J processes) or ``"processes"`` (``deploy.launcher``). ``stop``
     (``deploy.lifecycle.StopRequest``): once set, no further grid point starts, the running ones are
     stopped, and an interrupted point gets no ``outcome.json`` (a resume runs it again); the table holds
-    the points finished so far."""
-    from concurrent.futures import ThreadPoolExecutor
+    the points finished so far.
+
+    ``dask``: a Dask scheduler's address (``deploy.cluster``): every grid point to be run is a task
+    there instead (``jobs`` is then unused), its run directory written here as it arrives; an
+    unreachable scheduler is a ``deploy.cluster.ClusterError`` before the study directory is touched,
+    and points that failed there a ``StudyIncomplete`` after the tables are written."""
+    from contextlib import ExitStack
     if engine not in ENGINES:
         raise ValueError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
+    with ExitStack() as stack:
+        client = None
+        if dask is not None:
+            from deploy.cluster import CONNECT_TIMEOUT_S, connect
+            client = connect(dask, CONNECT_TIMEOUT_S if dask_timeout_s is None else dask_timeout_s)
+            stack.callback(client.close)
+        return _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figures, faults, engine,
+                          stop, client)
+
+
+def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figures, faults, engine, stop,
+               client) -> list[dict]:
+    from concurrent.futures import ThreadPoolExecutor
     points = grid(vary)
     scenarios: list[tuple[list[str], Scenario]] = [(p, load(*split_point(scenario_path, base_overrides + p)))
                                                    for p in points]
@@ -181,7 +204,18 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
             print(format_row(row), flush=True)
         return row
 
-    if engine == "inprocess" and jobs > 1 and len(todo) > 1:
+    failures: list[str] = []
+    if client is not None:
+        from deploy.cluster import run_on_cluster, write_run_dir
+
+        def arrived(i: int, res: dict) -> None:
+            write_run_dir(out / f"run{i:02d}", res["files"], last=DONE_JSON)
+            rows[i] = res["row"]
+            print(format_row(rows[i]), flush=True)
+
+        failures = run_on_cluster(client, {i: (f"run{i:02d}", scenarios[i][0], scenarios[i][1]) for i in todo},
+                                  clock, engine, stop, arrived)
+    elif engine == "inprocess" and jobs > 1 and len(todo) > 1:
         # one process per grid point at a time (the GIL would serialise threads): spawn, never fork
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -207,6 +241,10 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
         from deploy.study_plots import write_study_figures
         for path in write_study_figures(out, rows_done, [k for k, _ in vary if k != "run.seed"]):
             print(f"figure: {path}", flush=True)
+    if failures:
+        raise StudyIncomplete(f"{len(failures)} of {len(scenarios)} grid points failed on the cluster (first, "
+                              f"{failures[0]}); the tables hold the rest: run the study again with --out {out} "
+                              "to resume")
     return rows_done
 
 
