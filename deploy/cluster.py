@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.metadata
+import logging
 import re
 import socket
 import tempfile
@@ -36,6 +37,10 @@ CONNECT_TIMEOUT_S = 10.0
 
 POLL_S = 0.2
 """How often the client looks for finished tasks while they run (a stop request ends the wait at once)."""
+
+QUIET_LOGGERS = ("distributed.client", "distributed.utils", "distributed.comm", "distributed.core")
+"""The client's loggers whose tracebacks (a lost scheduler's reconnect attempts) would bury the study's
+own one-line account of the points that failed."""
 
 EXTRA_HINT = "pip install 'shoreline[cluster]'"
 
@@ -130,8 +135,11 @@ def _check_scheduler(address: str, timeout_s: float) -> None:
         except OSError as exc:
             raise ClusterError(f"--dask {address}: no answer within {timeout_s:g} s ({exc.strerror or exc})") from None
 
+    from distributed.security import Security
+    connection_args = Security().get_connection_args("client")   # dask's config, as the client's own
+
     async def identity() -> dict:
-        comm = await comm_connect(address, timeout=timeout_s)
+        comm = await comm_connect(address, timeout=timeout_s, **connection_args)
         try:
             await comm.write({"op": "identity"})
             return await comm.read()
@@ -155,6 +163,8 @@ def connect(address: str, timeout_s: float = CONNECT_TIMEOUT_S):
     except ImportError:
         raise ClusterError(f"--dask: the distributed package is not installed ({EXTRA_HINT})") from None
     _check_scheduler(address, timeout_s)
+    for name in QUIET_LOGGERS:
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     try:
         return distributed.Client(address, timeout=timeout_s, set_as_default=False)
     except (OSError, ValueError, TypeError) as exc:
@@ -212,7 +222,9 @@ def run_on_cluster(client, points: dict[int, tuple], clock: str | None, engine: 
             if f.status == "error":
                 exc = f.exception()
                 why = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
-            else:                                # cancelled or lost with the scheduler
+            elif client.status != "running":
+                why = f"the scheduler went away (the task was {f.status})"
+            else:                                    # cancelled by another client, or lost
                 why = f"the task was {f.status}"
             print(f"{points[i][0]}  failed on the cluster: {why}; not counted, run again on resume", flush=True)
             failures.append(f"{points[i][0]}: {why}")

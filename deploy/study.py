@@ -14,8 +14,10 @@ timing honest) and, in lockstep, reproducible from the seed.
 per grid point over its seeds: success rate (no collision, exit 0, every final d_c and pairwise
 distance within 2 %), mean and worst final errors and settling time, min(d_c − Z), collisions.
 
-``--jobs J`` runs J grid points at a time (each its own run id and ports; in process, J worker
-processes, spawned); an interrupted study run
+``--jobs J`` runs J grid points at a time on this host (each its own run id and ports; in process, J
+worker processes, spawned); ``--dask ADDRESS`` runs each grid point as a task on a Dask cluster
+instead (``deploy.cluster``: the task carries the scenario, the client writes the run directory it
+returns, so the study directory is the same wherever the points ran); an interrupted study run
 again with the same ``--out`` skips the grid points already finished (resume); the figures
 (``study_<field>.png``: final d_c error, worst pairwise error, settle time and success rate against each
 varied field, mean and 95 % interval over seeds) come from ``deploy.study_plots``.
@@ -121,6 +123,15 @@ def run_point(sc: Scenario, run_dir: Path, overrides: list[str], clock: str | No
     return row
 
 
+def _die_with_study(pid: int) -> None:
+    """A ``--jobs`` pool worker ends with the study process ``pid``, even a SIGKILLed one, as a launcher's
+    children do (``deploy.lifecycle.die_with_parent``): no grid point runs on with nobody to collect it."""
+    import os
+    from deploy.lifecycle import PARENT_ENV, die_with_parent
+    os.environ[PARENT_ENV] = str(pid)
+    die_with_parent()
+
+
 STUDY_JSON = "study.json"     # what the study is (scenario, fixed overrides, grid): a resume must match it
 DONE_JSON = "outcome.json"    # in a run directory: the run finished and this is its row
 
@@ -219,7 +230,9 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
         # one process per grid point at a time (the GIL would serialise threads): spawn, never fork
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
-        with ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
+        import os
+        with ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_die_with_study, initargs=(os.getpid(),)) as pool:
             futs = {i: pool.submit(run_point, scenarios[i][1], out / f"run{i:02d}", scenarios[i][0], clock, engine)
                     for i in todo}
             for i in todo:
