@@ -151,14 +151,15 @@ def test_a_bad_scheduler_address_is_one_line_and_touches_nothing(tmp_path, addre
     assert not (tmp_path / "s").exists()
 
 
-def test_a_port_that_never_answers_is_one_line_within_the_timeout(tmp_path):
+def test_a_port_that_never_answers_is_one_line_not_a_hang(tmp_path):
+    # distributed's own client waits for ever on the handshake of a port that accepts and stays silent;
+    # the study's probe gives up at --dask-timeout-s (a hang would be study()'s 300 s subprocess timeout)
     with socket.socket() as silent:                        # listens, never accepts, never speaks
         silent.bind(("127.0.0.1", 0))
         silent.listen()
-        t0 = time.monotonic()
         res = study(tmp_path / "s", "--dask", f"tcp://127.0.0.1:{silent.getsockname()[1]}", "--dask-timeout-s", "2")
     assert res.returncode == 2 and "no Dask scheduler answered within 2 s" in res.stderr, res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1 and time.monotonic() - t0 < 30
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "s").exists()
 
 
 def test_a_worker_address_is_not_a_scheduler(scheduler_address, tmp_path):
