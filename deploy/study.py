@@ -14,8 +14,10 @@ timing honest) and, in lockstep, reproducible from the seed.
 per grid point over its seeds: success rate (no collision, exit 0, every final d_c and pairwise
 distance within 2 %), mean and worst final errors and settling time, min(d_c − Z), collisions.
 
-``--jobs J`` runs J grid points at a time (each its own run id and ports; in process, J worker
-processes, spawned); an interrupted study run
+``--jobs J`` runs J grid points at a time on this host (each its own run id and ports; in process, J
+worker processes, spawned); ``--dask ADDRESS`` runs each grid point as a task on a Dask cluster
+instead (``deploy.cluster``: the task carries the scenario, the client writes the run directory it
+returns, so the study directory is the same wherever the points ran); an interrupted study run
 again with the same ``--out`` skips the grid points already finished (resume); the figures
 (``study_<field>.png``: final d_c error, worst pairwise error, settle time and success rate against each
 varied field, mean and 95 % interval over seeds) come from ``deploy.study_plots``.
@@ -121,6 +123,15 @@ def run_point(sc: Scenario, run_dir: Path, overrides: list[str], clock: str | No
     return row
 
 
+def _die_with_study(pid: int) -> None:
+    """A ``--jobs`` pool worker ends with the study process ``pid``, even a SIGKILLed one, as a launcher's
+    children do (``deploy.lifecycle.die_with_parent``): no grid point runs on with nobody to collect it."""
+    import os
+    from deploy.lifecycle import PARENT_ENV, die_with_parent
+    os.environ[PARENT_ENV] = str(pid)
+    die_with_parent()
+
+
 STUDY_JSON = "study.json"     # what the study is (scenario, fixed overrides, grid): a resume must match it
 DONE_JSON = "outcome.json"    # in a run directory: the run finished and this is its row
 
@@ -129,9 +140,14 @@ class StudyMismatch(ValueError):
     """The output directory holds a different study (resume refused)."""
 
 
+class StudyIncomplete(Exception):
+    """Grid points failed on the cluster (``--dask``): the tables hold the others; a resume runs them."""
+
+
 def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[str, list[str]]], out: Path,
               load, clock: str | None = None, jobs: int = 1, figures: bool = True,
-              faults: list[str] = (), engine: str = "inprocess", stop=None) -> list[dict]:
+              faults: list[str] = (), engine: str = "inprocess", stop=None, dask: str | None = None,
+              dask_timeout_s: float | None = None) -> list[dict]:
     """``load(path, overrides) -> Scenario`` validates every grid point before anything starts.
 
     ``jobs`` runs at a time, each with its own run id and ports (the launcher picks them). Resume: a
@@ -142,10 +158,28 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     runs at a time are J processes) or ``"processes"`` (``deploy.launcher``). ``stop``
     (``deploy.lifecycle.StopRequest``): once set, no further grid point starts, the running ones are
     stopped, and an interrupted point gets no ``outcome.json`` (a resume runs it again); the table holds
-    the points finished so far."""
-    from concurrent.futures import ThreadPoolExecutor
+    the points finished so far.
+
+    ``dask``: a Dask scheduler's address (``deploy.cluster``): every grid point to be run is a task
+    there instead (``jobs`` is then unused), its run directory written here as it arrives; an
+    unreachable scheduler is a ``deploy.cluster.ClusterError`` before the study directory is touched,
+    and points that failed there a ``StudyIncomplete`` after the tables are written."""
+    from contextlib import ExitStack
     if engine not in ENGINES:
         raise ValueError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
+    with ExitStack() as stack:
+        client = None
+        if dask is not None:
+            from deploy.cluster import CONNECT_TIMEOUT_S, connect
+            client = connect(dask, CONNECT_TIMEOUT_S if dask_timeout_s is None else dask_timeout_s)
+            stack.callback(client.close)
+        return _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figures, faults, engine,
+                          stop, client)
+
+
+def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figures, faults, engine, stop,
+               client) -> list[dict]:
+    from concurrent.futures import ThreadPoolExecutor
     points = grid(vary)
     scenarios: list[tuple[list[str], Scenario]] = [(p, load(*split_point(scenario_path, base_overrides + p)))
                                                    for p in points]
@@ -181,11 +215,24 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
             print(format_row(row), flush=True)
         return row
 
-    if engine == "inprocess" and jobs > 1 and len(todo) > 1:
+    failures: list[str] = []
+    if client is not None:
+        from deploy.cluster import run_on_cluster, write_run_dir
+
+        def arrived(i: int, res: dict) -> None:
+            write_run_dir(out / f"run{i:02d}", res["files"], last=DONE_JSON)
+            rows[i] = res["row"]
+            print(format_row(rows[i]), flush=True)
+
+        failures = run_on_cluster(client, {i: (f"run{i:02d}", scenarios[i][0], scenarios[i][1]) for i in todo},
+                                  clock, engine, stop, arrived)
+    elif engine == "inprocess" and jobs > 1 and len(todo) > 1:
         # one process per grid point at a time (the GIL would serialise threads): spawn, never fork
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
-        with ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
+        import os
+        with ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_die_with_study, initargs=(os.getpid(),)) as pool:
             futs = {i: pool.submit(run_point, scenarios[i][1], out / f"run{i:02d}", scenarios[i][0], clock, engine)
                     for i in todo}
             for i in todo:
@@ -207,6 +254,10 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
         from deploy.study_plots import write_study_figures
         for path in write_study_figures(out, rows_done, [k for k, _ in vary if k != "run.seed"]):
             print(f"figure: {path}", flush=True)
+    if failures:
+        raise StudyIncomplete(f"{len(failures)} of {len(scenarios)} grid points failed on the cluster (first, "
+                              f"{failures[0]}); the tables hold the rest: run the study again with --out {out} "
+                              "to resume")
     return rows_done
 
 
