@@ -12,6 +12,16 @@ message that can be due, and always answers tick k (the world waits for it). In 
 briefly for the scan and uses the peers' newest arrived messages; the world applies the command at the
 tick's actuation instant, which the law is evaluated for (actuation-delay compensation).
 
+Overruns in real time (as firmware handles them). The loop always takes the world's newest Speed: ticks
+that came while it was busy are skipped and counted (``ticks_skipped``), never replayed in a burst. A
+tick whose command cannot reach the world before its actuation instant (the tick's start, estimated
+from the arrivals as the earliest seen over a window, + REALTIME_ACTUATION_PHASE of the period −
+ACTUATION_MARGIN_US) is an overrun (``tick_overruns``): its command is predicted to the *next* instant,
+when it will act, with the force that really acts until then (the one held, confirmed by the world's
+``applied_cmd_tick``: ``AgentCore.acknowledge``). A command that still leaves after its instant's
+deadline is counted as ``late_commands``. Real-time scheduling (SCHED_FIFO, memory locking, the garbage
+collector paced between ticks) is ``protocol.rtsched``'s; ``agent.rt_priority`` = 0 turns it off.
+
 Parameters come in as :class:`AgentParams`, which holds nothing lab-frame: no initial positions, no
 sensor headings, no obstacle geometry.
 """
@@ -41,6 +51,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.link import LinkFault, LinkModel, LinkReceiver
 from protocol.messages import REALTIME_ACTUATION_PHASE, ForceCommand, PeerObservation, RunControl, Telemetry
+from protocol.rtsched import GcPacer, RtState, enter_realtime, thread_policies, tune_session_threads
 from protocol.scenario import SHAPE_CHARTS, SHAPE_DAMPING, AgentConfig, LinkConfig
 
 log = logging.getLogger("shoreline.agent")
@@ -49,6 +60,8 @@ LOCKSTEP_INPUT_DEADLINE_S = 5.0   # how long a lockstep tick waits for a scan or
 READY_HELLO_PERIOD_S = 0.1
 REALTIME_SCAN_WAIT_S = 0.005
 REALTIME_PEER_WAIT_S = 0.0        # real time: no wait for peers (their newest arrived message is used)
+ACTUATION_MARGIN_US = 1_000   # real time: a command's flight to the world, kept free before its actuation instant
+ANCHOR_WINDOW_TICKS = 50      # ... the tick's start = the earliest arrival over this many ticks (two windows)
 PEER_LOST_S = 0.5     # real time: a peer silent this long (or whose token is gone) leaves the formation
 RX_GAP_S = 0.1        # ... a gap this long between its messages ends a stretch of talking
 REJOIN_HOLD_S = 0.3   # ... and it rejoins after talking again, without a gap, this long
@@ -132,7 +145,7 @@ def link_faults(p: AgentParams) -> tuple[LinkFault, ...]:
     return tuple(out)
 
 
-_INT_PARAMS = {"robot_id": 0, "n_robots": 3, "link_seed": 0}
+_INT_PARAMS = {"robot_id": 0, "n_robots": 3, "link_seed": 0, "agent.rt_priority": 0}
 _POSITIVE_PARAMS = {"radius_m", "tick_hz", "sensor_hz", "max_force_n", "agent.control_hz", "agent.estimator_hz",
                     "agent.peer_hz", "agent.telemetry_hz", "agent.peer_timeout_s", "agent.scan_timeout_s"}
 _TABLES = {"gains": Gains, "agent": AgentConfig, "link": LinkConfig}
@@ -235,6 +248,13 @@ class Firmware:
         self.stop_event = threading.Event()
         self.world_seen = False
         self.counters = {"late_scan": 0, "late_peer": 0, "est_fail": 0, "lyapunov_increase": 0, "ticks": 0}
+        if p.clock == "realtime":
+            self.counters.update(ticks_skipped=0, tick_overruns=0, late_commands=0)
+        self.rt = RtState()                  # what the host granted (run_agent fills it in)
+        self.gc = GcPacer()
+        self._deadline_ns: int | None = None   # real time: the latest a command can leave to make its instant
+        self._anchor = [None, None]            # (window minimum, previous window's) of arrival − world time, ns
+        self._anchor_n = 0
         self.est_status: dict[str, int] = {}
         # latest inputs/outputs
         self.scan = None
@@ -430,6 +450,11 @@ class Firmware:
         # when the world starts applying this command: at the tick under lockstep, at the tick's
         # actuation instant in real time (the core evaluates the law for that instant)
         t_world = now_us if self.p.clock == "lockstep" else now_us + self._act_offset_us
+        if self._deadline_ns is not None and time.monotonic_ns() > self._deadline_ns:
+            # overrun: this instant is lost; the command acts from the next one, and the force held
+            # until then is the one acting now (the prediction's held force)
+            t_world += int(round(1e6 / self.p.tick_hz))
+            self.counters["tick_overruns"] += 1
         self._monitor = False
         if self.core is None:
             self.force_body = (0.0, 0.0)
@@ -584,6 +609,8 @@ class Firmware:
                 mode = "brake"      # too few robots left for a formation: the driver brakes to rest
             cmd = self.hal.actuate(self.tick, self.now_us, self.force_body, mode)
             self.counters["ticks"] += 1
+            if self._deadline_ns is not None and time.monotonic_ns() > self._deadline_ns:
+                self.counters["late_commands"] += 1
             if t_rx_ns is not None:
                 self._tick_busy_us.append((time.monotonic_ns() - t_rx_ns) // 1000)
         if "control" in ran:
@@ -607,6 +634,11 @@ class Firmware:
                     break
                 continue
             t_rx = time.monotonic_ns()
+            if not lockstep:
+                if last >= 0 and sp.tick > last + 1:
+                    self.counters["ticks_skipped"] += sp.tick - last - 1   # never replayed
+                self._deadline_ns = self._tick_start_ns(t_rx, sp.t_us) + self._act_offset_us * 1000 \
+                    - ACTUATION_MARGIN_US * 1000
             self.tick_begin(sp)
             last = sp.tick
             # the Speed announces the scan of its tick: wait for it (it is already in flight)
@@ -620,6 +652,21 @@ class Firmware:
             if lockstep or REALTIME_PEER_WAIT_S > 0:
                 self._wait_peers(sp.tick, LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_PEER_WAIT_S)
             self.tick_act(t_rx)
+            self.gc.between_ticks()     # (no-op unless paced: real time with the policy)
+
+    def _tick_start_ns(self, t_rx_ns: int, t_us: int) -> int:
+        """The wall time (monotonic ns) at which the world started the tick of time ``t_us``: its arrival
+        less the smallest transport delay seen over the last one to two windows of ANCHOR_WINDOW_TICKS
+        (a late loop wakes after the arrival; the earliest arrival is the transport's floor)."""
+        off = t_rx_ns - t_us * 1000
+        cur, prev = self._anchor
+        cur = off if cur is None else min(cur, off)
+        self._anchor_n += 1
+        if self._anchor_n >= ANCHOR_WINDOW_TICKS:
+            prev, cur, self._anchor_n = cur, None, 0
+        self._anchor = [cur, prev]
+        best = min(x for x in (cur, prev, off) if x is not None)
+        return t_us * 1000 + best
 
     def loop_stats(self) -> dict:
         """The loop's figures: tick processing (speed arrival → command sent) and period jitter (the
@@ -632,7 +679,8 @@ class Firmware:
                 "tick_busy_ms": {q: float(np.percentile(busy, v)) for q, v in (("p50", 50), ("p99", 99))}
                 | {"max": float(busy.max())},
                 "period_jitter_ms_p99": float(np.percentile(jit, 99)) if jit else None,
-                "loops": self.sched.stats(), "counters": dict(self.counters)}
+                "loops": self.sched.stats(), "counters": dict(self.counters),
+                "realtime": self.rt.as_dict() | {"gc": self.gc.stats()}}
 
     def _world_gone(self) -> None:
         """The world's token is gone: fail safe (STOPPED: no more commands) and stop. Logs how long after
@@ -655,7 +703,14 @@ class Firmware:
                       sorted(self.live.snapshot()), sorted(self.heard))
             return 1
         log.info("ready: world and %d peers", len(self.peers_alive()))
-        self.run_loop()
+        if self.rt.granted:
+            tune_session_threads(self.rt)   # every link is up: the session's threads exist
+            self.gc.start()      # start-up is over: what exists is frozen, collections only between ticks
+        try:
+            self.run_loop()
+        finally:
+            self.gc.stop()
+            self.rt.threads_at_end = thread_policies()
         st = self.loop_stats()
         log.info("stopped at tick %d; tick processing ms p50 %.2f p99 %.2f max %.2f; period jitter p99 %.2f ms; "
                  "loops %s; counters %s", self.tick, st["tick_busy_ms"]["p50"], st["tick_busy_ms"]["p99"],
@@ -669,10 +724,16 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
               rejoin: bool = False, stats_path=None) -> int:
     """Open the session, run the firmware until stop, close everything in the main flow; with
     ``stats_path`` the loop's figures (``Firmware.loop_stats``) are written there as JSON at the end."""
+    rt = RtState()
+    if p.clock == "realtime":    # before the session opens: its threads inherit the policy
+        from agent import kernels
+        kernels.warm()           # the kernels loaded at boot, not in the first tick (≈ 0.4 s: the watchdog's)
+        rt = enter_realtime(p.agent.rt_priority, 1 + p.robot_id, 1 + p.n_robots, log)
     bus = Bus(config, f"agent/{p.robot_id}", keyring)
     fw = None
     try:
         fw = Firmware(p, bus)
+        fw.rt = rt
         prev = {}
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             prev[sig] = signal.signal(sig, lambda *_: fw.stop_event.set())

@@ -218,6 +218,12 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     keys = Keys(run_id)
     hub = world_listen or f"tcp/127.0.0.1:{free_tcp_port()}"
     mode = clock or sc.run.clock
+    if mode == "realtime" and (sc.physics.rt_priority or sc.agent.rt_priority):
+        from protocol.rtsched import probe
+        why = probe(max(sc.physics.rt_priority, sc.agent.rt_priority))
+        if why is not None:   # once for the run (each process's log says it too)
+            sys.stderr.write(f"shoreline: warning: real-time policy refused ({why}); the run keeps time at normal "
+                             "priority\n")
     keyring, key_args = None, []
     if auth:
         key_dir = generate_keys(run_dir / "keys", sc.n_robots)

@@ -87,6 +87,23 @@ class Liveliness:
             return True
 
 
+def callback_thread_name(key: str) -> str:
+    """The name a subscription's callback thread gets (``z-`` + the key's words after the run id, at most
+    15 characters: Linux's limit): zenoh-python runs each callback subscription's handler on a thread of
+    its own, which would otherwise show as ``python`` (``protocol.rtsched`` schedules by these names)."""
+    words = [w for w in key.split("/")[1:] if w not in ("*", "**") and not w.isdigit()]
+    return ("z-" + "-".join(words))[:15]
+
+
+def name_thread(name: str) -> None:
+    """Name the calling thread (``/proc/self/task/TID/comm``) where the platform allows; else nothing."""
+    try:
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm", "w", encoding="ascii") as f:
+            f.write(name[:15])
+    except (OSError, UnicodeError):
+        pass
+
+
 class Bus:
     """One Zenoh session plus the declarations made on it."""
 
@@ -117,8 +134,13 @@ class Bus:
         publications are not delivered here (Zenoh delivers them by default, synchronously inside the
         ``put``: a cost on the publisher's critical path for a message it already has)."""
         receive = self.receiver(key, expect, handler, allow)
+        label = callback_thread_name(key)
+        named = threading.local()
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if not getattr(named, "done", False):   # this subscription's callback thread, by its key
+                name_thread(label)
+                named.done = True
             receive(str(sample.key_expr), sample.payload.to_bytes())
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
@@ -182,7 +204,15 @@ class Bus:
 
     def liveliness(self, key: str) -> Liveliness:
         live = Liveliness()
-        sub = self.session.liveliness().declare_subscriber(key, live._on_sample, history=True)
+        named = threading.local()
+
+        def on_sample(sample) -> None:
+            if not getattr(named, "done", False):
+                name_thread("z-liveliness")
+                named.done = True
+            live._on_sample(sample)
+
+        sub = self.session.liveliness().declare_subscriber(key, on_sample, history=True)
         self._decl.append(sub)
         return live
 

@@ -104,13 +104,16 @@ class RunConfig:
     (None = end of the plan, see :attr:`Scenario.duration_s`; shorter than the plan is allowed: the
     segments it does not reach are left out of the verdict); ``plan_tolerance_pct``: the verdict's
     bar, % — the plan is met when every reached segment ends with its d_c and every pair distance
-    within this of the plan's."""
+    within this of the plan's. ``repeat``: the plan cycled this many times (a soak): cycle m's segments
+    start at m × the cycle's length (``duration_s`` if given, else the last segment's start + 4 s), and
+    the run lasts ``repeat`` cycles; every segment of every cycle is judged."""
 
     seed: int = 7
     clock: str = "lockstep"
     direction: str = "ccw"
     duration_s: float | None = None
     plan_tolerance_pct: float = 2.0
+    repeat: int = 1
 
 
 @dataclass(frozen=True)
@@ -171,12 +174,15 @@ class PhysicsConfig:
     command_timeout_s: float = 0.2
     failsafe: str = "brake"
     brake_decel_m_s2: float = 2.0
+    rt_priority: int = 60
 
 
 @dataclass(frozen=True)
 class AgentConfig:
     """``[agent]``: the firmware's loop rates (each must divide ``physics.tick_hz``) and input
-    timeouts (s). The firmware's parameter file carries this table as it is."""
+    timeouts (s); ``rt_priority``: the firmware loop's SCHED_FIFO priority in real time (1–99, below
+    ``physics.rt_priority``; 0: off, see :mod:`protocol.rtsched`). The firmware's parameter file carries
+    this table as it is."""
 
     control_hz: float = 50.0
     estimator_hz: float = 50.0
@@ -184,6 +190,7 @@ class AgentConfig:
     telemetry_hz: float = 10.0
     peer_timeout_s: float = 0.2
     scan_timeout_s: float = 0.2
+    rt_priority: int = 50
 
 
 SHAPE_DAMPING = ("kinetic", "euclidean")
@@ -334,10 +341,16 @@ class Scenario:
 
     @property
     def duration_s(self) -> float:
-        """Run length, s: ``run.duration_s`` if given, else the last segment's start + 4 s."""
+        """Run length, s: ``run.duration_s`` if given, else the last segment's start + 4 s (with
+        ``run.repeat`` = M: M cycles of that length, see :func:`plan_cycle_s`)."""
         if self.run.duration_s is not None:
-            return self.run.duration_s
+            return self.run.duration_s * self.run.repeat
         return self.plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S
+
+    @property
+    def plan_cycle(self) -> tuple[Segment, ...]:
+        """The plan as the file gives it: one cycle of ``run.repeat``."""
+        return self.plan[:len(self.plan) // self.run.repeat]
 
     @property
     def n_ticks(self) -> int:
@@ -560,7 +573,8 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
             raise ScenarioError(f"{_key_text(k)}: unknown section (allowed: {', '.join(_SECTIONS)})")
 
     # [run]
-    t = _Table("run", data.get("run"), ("seed", "clock", "direction", "duration_s", "plan_tolerance_pct"))
+    t = _Table("run", data.get("run"), ("seed", "clock", "direction", "duration_s", "plan_tolerance_pct",
+                                            "repeat"))
     seed = t.int("seed", RunConfig.seed)
     if not -(2**63) <= seed < 2**63:
         raise ScenarioError(f"run.seed: must be a 64-bit integer, got {seed}")
@@ -568,6 +582,7 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     direction = t.choice("direction", RunConfig.direction, ("ccw", "cw"))
     duration_s = t.float("duration_s", None, gt=0.0)
     tolerance_pct = t.float("plan_tolerance_pct", RunConfig.plan_tolerance_pct, gt=0.0, le=100.0)
+    repeat = t.int("repeat", RunConfig.repeat, ge=1)
 
     # [obstacle]
     t = _Table("obstacle", data.get("obstacle"),
@@ -626,7 +641,7 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
 
     # [physics] (before the rates that must divide tick_hz)
     t = _Table("physics", data.get("physics"), ("step_s", "tick_hz", "command_timeout_s", "failsafe",
-                                                "brake_decel_m_s2"))
+                                                "brake_decel_m_s2", "rt_priority"))
     step_s = t.float("step_s", PhysicsConfig.step_s, gt=0.0)
     tick_hz = t.float("tick_hz", PhysicsConfig.tick_hz, gt=0.0)
     cmd_to = t.float("command_timeout_s", PhysicsConfig.command_timeout_s, gt=0.0)
@@ -636,7 +651,8 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     if round(q) < 1 or abs(q - round(q)) > 1e-6 * max(1.0, q):
         raise ScenarioError(
             f"physics.step_s: the tick period 1/physics.tick_hz = {1.0 / tick_hz:g} s must be an integer multiple of step_s, got {step_s:g}")
-    physics = PhysicsConfig(step_s, tick_hz, cmd_to, failsafe, brake)
+    world_prio = _check_priority("physics.rt_priority", t, PhysicsConfig.rt_priority)
+    physics = PhysicsConfig(step_s, tick_hz, cmd_to, failsafe, brake, world_prio)
 
     # [sensor]
     t = _Table("sensor", data.get("sensor"),
@@ -654,15 +670,19 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
 
     # [agent]
     t = _Table("agent", data.get("agent"),
-               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "peer_timeout_s", "scan_timeout_s"),
-               retired=RETIRED_AGENT_KEYS)
+               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "peer_timeout_s", "scan_timeout_s",
+                "rt_priority"), retired=RETIRED_AGENT_KEYS)
     rates = {}
     for k in ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz"):
         rates[k] = t.float(k, getattr(AgentConfig, k), gt=0.0)
         _check_rate_divides(f"agent.{k}", rates[k], tick_hz)
     agent = AgentConfig(**rates,
                         peer_timeout_s=t.float("peer_timeout_s", AgentConfig.peer_timeout_s, gt=0.0),
-                        scan_timeout_s=t.float("scan_timeout_s", AgentConfig.scan_timeout_s, gt=0.0))
+                        scan_timeout_s=t.float("scan_timeout_s", AgentConfig.scan_timeout_s, gt=0.0),
+                        rt_priority=_check_priority("agent.rt_priority", t, AgentConfig.rt_priority))
+    if agent.rt_priority and world_prio and not world_prio > agent.rt_priority:
+        raise ScenarioError(f"physics.rt_priority: the world runs above the agents: must exceed agent.rt_priority = "
+                            f"{agent.rt_priority}, got {world_prio}")
 
     # [gains]
     t = _Table("gains", data.get("gains"), ("k1", "k2", "k3", "k_w", "k_s", "k_pair", "shape_damping", "shape_chart"))
@@ -708,10 +728,32 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
         if not z < dc:
             raise ScenarioError(f"plan[{i}].dc_m: must exceed the formation size Z(s) = {z:.3f} m, got {dc}")
         plan.append(Segment(t0, tuple(s), dc))
-    run_cfg = RunConfig(seed, run_clock, direction, duration_s, tolerance_pct)
-    end_s = duration_s if duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S
+    run_cfg = RunConfig(seed, run_clock, direction, duration_s, tolerance_pct, repeat)
+    if repeat > 1:
+        plan = _repeat_plan(plan, duration_s, repeat)
+    end_s = (duration_s if duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S) * \
+        (repeat if duration_s is not None else 1)
     faults = _parse_faults(data.get("fault"), n, end_s)
     return Scenario(run_cfg, obstacle, robots, sensor, physics, agent, gains, link, tuple(plan), faults)
+
+
+def _check_priority(path: str, t: "_Table", default: int) -> int:
+    v = t.int(path.split(".")[1], default, ge=0)
+    if v > 99:
+        raise ScenarioError(f"{path}: a SCHED_FIFO priority is 1–99 (0: off), got {v}")
+    return v
+
+
+def plan_cycle_s(plan: Sequence[Segment], duration_s: float | None) -> float:
+    """One cycle of a plan: ``run.duration_s`` if given, else its last segment's start + 4 s."""
+    return duration_s if duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S
+
+
+def _repeat_plan(plan: list[Segment], duration_s: float | None, repeat: int) -> list[Segment]:
+    """``run.repeat``: the plan's segments that start within one cycle, cycled ``repeat`` times."""
+    cycle = plan_cycle_s(plan, duration_s)
+    one = [seg for seg in plan if seg.t_start_s < cycle]
+    return [Segment(m * cycle + seg.t_start_s, seg.s, seg.dc_m) for m in range(repeat) for seg in one]
 
 
 def _parse_faults(raw: Any, n: int, end_s: float) -> tuple[Fault, ...]:
@@ -809,7 +851,7 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
     if sc.obstacle.kind != "ellipse":
         for k in ("center_m", "semi_axes_m", "rotation_rad"):
             out["obstacle"].pop(k, None)
-    out["plan"] = [{"t_start_s": seg.t_start_s, "s": list(seg.s), "dc_m": seg.dc_m} for seg in sc.plan]
+    out["plan"] = [{"t_start_s": seg.t_start_s, "s": list(seg.s), "dc_m": seg.dc_m} for seg in sc.plan_cycle]
     if sc.faults:
         out["fault"] = [_fault_dict(f) for f in sc.faults]
     return out

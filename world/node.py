@@ -6,9 +6,27 @@ Per tick k (period 1/physics.tick_hz):
   2. write the ground-truth row of tick k to ``truth.csv`` (lab frame; never published to agents —
      GroundTruth goes on ``Keys.truth``, which no agent subscribes to);
   3. lockstep: wait until every *live* agent has answered tick k with its ForceCommand;
-     real time: take the newest command of each robot, zeroing a robot whose command is older than
-     ``physics.command_timeout_s`` (the watchdog, logged once per episode);
+     real time: at the tick's actuation instant (t_k + REALTIME_ACTUATION_PHASE / tick_hz) take the
+     newest command of each robot (see "Stale commands" below);
   4. hold the forces (zero-order hold) and advance the physics by one tick of fixed substeps.
+
+Stale commands (real time). The motor driver holds the newest command by tick (an older one arriving
+after a newer is ignored). At instant k, for each robot:
+  - its command of tick k: applied (fresh);
+  - a command of an earlier tick j < k (tick k's missed its instant): still held and applied — it is the
+    newest the driver has — and counted (``stale_commands``, ``stale_by_robot``); the next Speed reports
+    ``applied_cmd_tick = j``, so the agent predicts with the force that really acted;
+  - no command for ``physics.command_timeout_s`` of wall time: the watchdog hands the robot to the
+    failsafe (brake or coast), logged once per episode (``watchdog_zeroed``, a ``watchdog_zero`` event),
+    ``applied_cmd_tick = -1``; every such instant counts in ``missed_no_command``.
+A late command is never applied "in between": forces switch only at actuation instants.
+
+Overruns (real time). A tick that starts more than one period late (the world stalled) is counted in
+``late_ticks`` and the schedule *slips* by the lateness (``slipped_ticks``, ``slipped_ms``): simulated
+time stands still while the emulator could not run, instead of replaying the lost physics and
+publishing its sensor readings in a burst. Lateness within a tick is caught up within that tick.
+Real-time scheduling (SCHED_FIFO above the agents, memory locked, the garbage collector paced after the
+actuation instant) is ``protocol.rtsched``'s; ``physics.rt_priority`` = 0 turns it off.
 
 Lockstep runs are a pure function of scenario and seed: the world waits for agents, agents wait for the
 world and for each other's previous-tick messages, nothing depends on wall time.
@@ -29,6 +47,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, ForceCommand, GroundTruth, RunControl,
                                Scan, Speed)
+from protocol.rtsched import GcPacer, RtState, enter_realtime, thread_policies, tune_session_threads
 from protocol.scenario import LASTING_FAULTS, SENSOR_FAULTS, Scenario
 from world.geometry import Obstacle
 from world.sim import WorldSim
@@ -97,6 +116,10 @@ class WorldNode:
         self.stop = threading.Event()
         self.counters = {"late_ticks": 0, "command_waits_timed_out": 0, "watchdog_zeroed": 0, "stale_commands": 0,
                          "missed_no_command": 0}
+        if self.mode == "realtime":
+            self.counters.update(slipped_ticks=0, slipped_ms=0.0)
+        self.rt = RtState()       # what the host granted (run_world fills it in)
+        self.gc = GcPacer()
         self.scan_pubs = [bus.publisher(self.keys.scan(k)) for k in range(self.n)]
         self.speed_pubs = [bus.publisher(self.keys.speed(k)) for k in range(self.n)]
         self.clock_pub = bus.publisher(self.keys.clock)
@@ -392,11 +415,18 @@ class WorldNode:
             self.stop.wait(0.01)
         if self.stop.is_set():
             return 0
-        self.begin()
-        for k in range(self.sc.n_ticks + 1):
-            if not self.tick_out(k) or k == self.sc.n_ticks:
-                break
-            self.tick_in(k)
+        if self.rt.granted:
+            tune_session_threads(self.rt)   # every agent is linked: the session's threads exist
+            self.gc.start()                 # start-up is over (module docstring of protocol.rtsched)
+        try:
+            self.begin()
+            for k in range(self.sc.n_ticks + 1):
+                if not self.tick_out(k) or k == self.sc.n_ticks:
+                    break
+                self.tick_in(k)
+        finally:
+            self.gc.stop()
+        self.rt.threads_at_end = thread_policies()
         self.finish()
         return 0
 
@@ -423,8 +453,13 @@ class WorldNode:
                 return False
         self.live_agents()   # logs agents that went away
         readings = self.sample_sensors(k)
-        if self.mode == "realtime" and self._pace(self._wall0, k * self.tick_us) > self.tick_us:
-            self.counters["late_ticks"] += 1
+        if self.mode == "realtime":
+            lag_us = self._pace(self._wall0, k * self.tick_us)
+            if lag_us > self.tick_us:       # stalled: slip the schedule, no burst (module docstring)
+                self.counters["late_ticks"] += 1
+                self.counters["slipped_ticks"] += 1
+                self.counters["slipped_ms"] = round(self.counters["slipped_ms"] + lag_us / 1000.0, 3)
+                self._wall0 += lag_us * 1000
         self._tick_wall_ns = time.monotonic_ns()
         self._tick_now = k
         self.publish(readings)
@@ -448,6 +483,8 @@ class WorldNode:
                 if j == self._act_substep:
                     self.apply_commands(k, watchdog=True)
                 self.sim.step_substeps(1)
+                if j == self._act_substep:
+                    self.gc.between_ticks()   # the commands are in: the slack before the next readings
         self.log_collisions()
 
     def finish(self) -> dict:
@@ -461,6 +498,8 @@ class WorldNode:
                 "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
         if self.fault_log:
             info["faults"] = self.fault_log
+        if self.mode == "realtime":
+            info["realtime"] = self.rt.as_dict() | {"gc": self.gc.stats()}
         if self.stale_by_robot:
             info["stale_by_robot"] = {str(r): n for r, n in sorted(self.stale_by_robot.items())}
         if self._latency_us:
@@ -479,10 +518,14 @@ class WorldNode:
 def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | None = None,
               autostart: bool = False, keyring=None) -> int:
     import signal
+    rt = RtState()
+    if (clock or sc.run.clock) == "realtime":   # before the session opens: its threads inherit the policy
+        rt = enter_realtime(sc.physics.rt_priority, 0, 1 + sc.n_robots, log)
     bus = Bus(config, "world", keyring)
     node = None
     try:
         node = WorldNode(sc, run_id, out_dir, bus, clock)
+        node.rt = rt
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, lambda *_: (node.stop.set(), node.started.set()))
         return node.run(autostart=autostart)

@@ -1,0 +1,280 @@
+"""Real-time scheduling of the processes that keep time (``--clock realtime``): the world and the agents.
+
+What a process that keeps time gets (``enter_realtime`` before its Zenoh session opens,
+``tune_session_threads`` after, ``GcPacer`` around the loop), as PX4 and ArduPilot give their
+estimator and control loops:
+
+================  ==========================================  ======================================
+process           thread                                      policy (default priority)
+================  ==========================================  ======================================
+world             main: the tick loop (physics, sensors)      SCHED_FIFO ``physics.rt_priority`` (60)
+world             Zenoh ``rx-*`` / ``tx-*`` (commands in,     SCHED_FIFO, the same priority
+                  sensors out) and the callback threads
+                  ``z-<key>`` (one per subscription)
+agent             main: the firmware's loop                   SCHED_FIFO ``agent.rt_priority`` (50)
+agent             Zenoh ``rx-*`` / ``tx-*`` (sensors and      SCHED_FIFO, the same priority
+                  peers in, the command out) and the
+                  callback threads ``z-<key>``
+world, agents     Zenoh ``app-*``, ``net-*``, ``acc-*``       SCHED_OTHER (normal): session upkeep,
+                  (accepting links, gossip, leases)           never on a tick's path
+launcher,         every thread                                SCHED_OTHER
+recorder
+================  ==========================================  ======================================
+
+The world is above the agents: it is the clock and the physics, and a world that waits behind an
+agent delays every robot's sensors. The Zenoh threads are named by Zenoh itself (``/proc/PID/task/*/comm``):
+they are created after ``enter_realtime`` and inherit its policy; once every link is up (the run's
+start) ``tune_session_threads`` puts the upkeep threads back to normal and records every thread's
+policy by name (the world's ``world.json`` and each agent's ``agent-K.stats.json``, key
+``realtime.threads``; ``threads_at_end`` again at the end: Zenoh's thread pools are fixed once started). Python callbacks run on the
+callback threads zenoh-python starts, one per callback subscription (measured: a subscriber's handler
+never runs on ``rx-*``); ``protocol.bus`` names each ``z-<key>`` on its first message. They take the
+GIL: one left at normal priority would hold it, preempted by the load, while the tick waits for it
+(a priority inversion that cost 20 % of the actuation instants on a loaded host), so every thread but the
+named upkeep ones keeps the real-time policy.
+
+**Pinning** (``cpu_plan``): a tick thread is pinned to a CPU of its own only when the host has a CPU for
+every process that keeps time (N + 1) and one to spare for everything else. On fewer CPUs (this 2-core
+machine runs 4 such processes for the paper) pinning makes a runnable process wait for "its" CPU while
+the other is free; unpinned, the kernel's real-time scheduler runs the highest-priority runnable
+thread on any CPU, which is what a loaded host needs.
+
+**Memory** is locked with ``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``: every page that is
+touched stays resident (no page-out, no major fault in a tick); ``MCL_ONFAULT`` keeps the threads'
+reserved but untouched stacks out of the resident set.
+
+**The garbage collector** (``GcPacer``): after start-up ``gc.freeze()`` moves every object made so far
+into a permanent generation the collector never scans, automatic collection is turned off, and the
+loop calls ``GcPacer.between_ticks()`` once its tick's output has gone: it runs the collection that
+CPython would have run by its own thresholds, there and only there.
+
+**Refusal.** Where the host refuses (``EPERM``: no ``CAP_SYS_NICE`` and ``RLIMIT_RTPRIO`` 0, or a cgroup
+without real-time runtime), the process runs at normal priority and logs one warning line naming why;
+``shoreline run`` says the same once on stderr (``probe``). A priority of 0 in the scenario turns the
+whole treatment off (policy, locking, pinning and the collector's pacing).
+"""
+from __future__ import annotations
+
+import ctypes
+import gc
+import os
+import resource
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4          # <sys/mman.h>
+CAP_SYS_NICE = 23                                        # <linux/capability.h>
+WORLD_PRIORITY = 60
+AGENT_PRIORITY = 50
+UPKEEP_THREAD_PREFIXES = ("app-", "net-", "acc-")   # Zenoh's session upkeep: normal priority (table above)
+
+
+@dataclass
+class RtState:
+    """What a process got: the policy (``granted`` and, if not, ``why``), memory locking, the CPU it is
+    pinned to (None: not pinned), and every thread's policy by name once the session is open."""
+
+    requested: int = 0
+    granted: bool = False
+    why: str | None = None
+    memory_locked: bool = False
+    memory_why: str | None = None
+    cpu: int | None = None
+    threads: dict[str, str] = field(default_factory=dict)
+    threads_at_end: dict[str, str] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"requested_priority": self.requested, "granted": self.granted, "why": self.why,
+                "memory_locked": self.memory_locked, "memory_why": self.memory_why, "cpu": self.cpu,
+                "threads": dict(self.threads), "threads_at_end": dict(self.threads_at_end)}
+
+
+def _has_cap(bit: int) -> bool:
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("CapEff:"):
+                    return bool(int(line.split()[1], 16) >> bit & 1)
+    except OSError:
+        pass
+    return False
+
+
+def refusal_reason(exc: OSError, priority: int) -> str:
+    """Why ``sched_setscheduler(SCHED_FIFO, priority)`` was refused, in words (for the one warning line)."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return f"this platform ({sys.platform}) has no SCHED_FIFO"
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO) if hasattr(resource, "RLIMIT_RTPRIO") else (0, 0)
+    if exc.errno == 1:   # EPERM
+        if not _has_cap(CAP_SYS_NICE) and soft < priority:
+            return f"no CAP_SYS_NICE and RLIMIT_RTPRIO is {soft} (< {priority}): not root, or a container without it"
+        return "the kernel refused it with the capability present: the cgroup grants no real-time runtime " \
+               "(cpu.rt_runtime_us = 0)"
+    if exc.errno == 22:  # EINVAL
+        return f"priority {priority} is outside SCHED_FIFO's range {os.sched_get_priority_min(os.SCHED_FIFO)}–" \
+               f"{os.sched_get_priority_max(os.SCHED_FIFO)}"
+    return f"{os.strerror(exc.errno or 0)} (errno {exc.errno})"
+
+
+def set_fifo(tid: int, priority: int) -> str | None:
+    """SCHED_FIFO at ``priority`` for thread ``tid`` (0: the calling thread); None, or why it was refused."""
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
+        return f"this platform ({sys.platform}) has no SCHED_FIFO"
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return None
+    except OSError as exc:
+        return refusal_reason(exc, priority)
+
+
+def set_normal(tid: int) -> None:
+    try:
+        os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+
+
+def probe(priority: int) -> str | None:
+    """Would this host grant SCHED_FIFO at ``priority``? Tried on a throw-away thread (this process's
+    own threads stay as they are); None if granted, else why not."""
+    out: list = []
+
+    def attempt() -> None:
+        why = set_fifo(0, priority)
+        if why is None:
+            set_normal(0)
+        out.append(why)
+
+    t = threading.Thread(target=attempt, name="rt-probe")
+    t.start()
+    t.join()
+    return out[0]
+
+
+def lock_memory() -> str | None:
+    """``mlockall`` (see the module docstring); None, or why not."""
+    if not sys.platform.startswith("linux"):
+        return f"no mlockall on {sys.platform}"
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+    except OSError as exc:
+        return f"libc not loadable ({exc})"
+    for flags in (MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT, MCL_CURRENT | MCL_FUTURE):
+        if libc.mlockall(flags) == 0:
+            return None
+        err = ctypes.get_errno()
+        if err != 22:    # EINVAL: a kernel without MCL_ONFAULT; try without it
+            break
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    return f"{os.strerror(err)} (no CAP_IPC_LOCK, RLIMIT_MEMLOCK {soft} B)"
+
+
+def cpu_plan(n_cpus: int, n_timekeepers: int, index: int) -> int | None:
+    """The CPU the ``index``-th process that keeps time (0 = the world, 1.. = the agents) is pinned to,
+    or None (not pinned) when the host has no CPU for each of them plus one for everything else."""
+    if n_cpus < n_timekeepers + 1 or not 0 <= index < n_timekeepers:
+        return None
+    return n_cpus - 1 - index     # from the last CPU down: CPU 0 keeps the interrupts and the rest
+
+
+def enter_realtime(priority: int, index: int, n_timekeepers: int, log) -> RtState:
+    """Before the process's Zenoh session opens: SCHED_FIFO for the calling (main) thread and every thread
+    started after it, memory locked, pinned per ``cpu_plan``. ``priority`` 0: nothing (turned off).
+    Logs one warning line when the policy is refused, naming why."""
+    st = RtState(requested=priority)
+    if priority <= 0:
+        st.why = "turned off (rt_priority = 0)"
+        return st
+    st.why = set_fifo(0, priority)
+    st.granted = st.why is None
+    if not st.granted:
+        log.warning("real-time policy refused (SCHED_FIFO %d): %s; running at normal priority", priority, st.why)
+        return st
+    st.memory_why = lock_memory()
+    st.memory_locked = st.memory_why is None
+    if not st.memory_locked:
+        log.warning("memory not locked: %s", st.memory_why)
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    cpu = cpu_plan(len(cpus), n_timekeepers, index)
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpus[cpu]})
+        st.cpu = cpus[cpu]
+    return st
+
+
+def thread_policies() -> dict[str, str]:
+    """Every thread of this process: ``name[tid]`` → ``FIFO 50`` / ``OTHER``."""
+    out = {}
+    try:
+        tids = sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm", encoding="utf-8") as f:
+                name = f.read().strip()
+            pol = os.sched_getscheduler(tid)
+            prio = os.sched_getparam(tid).sched_priority
+        except OSError:
+            continue
+        out[f"{name}[{tid}]"] = f"FIFO {prio}" if pol == os.SCHED_FIFO else "OTHER"
+    return out
+
+
+def tune_session_threads(st: RtState) -> None:
+    """After the session opened (its threads inherited the main thread's policy): Zenoh's upkeep threads
+    (``app-*``, ``net-*``, ``acc-*``) go back to normal; every other thread keeps SCHED_FIFO. Records
+    every thread's policy in ``st.threads``. Threads Zenoh starts later inherit from their creator."""
+    if st.granted:
+        main = threading.main_thread().native_id
+        for tid_name in thread_policies():
+            name, tid = tid_name.rsplit("[", 1)
+            tid = int(tid[:-1])
+            if tid != main and name.startswith(UPKEEP_THREAD_PREFIXES):
+                set_normal(tid)
+    st.threads = thread_policies()
+
+
+class GcPacer:
+    """The garbage collector kept out of the tick (module docstring): ``start()`` after start-up freezes
+    what exists and turns automatic collection off; ``between_ticks()`` runs the collection CPython's
+    own thresholds call for, at the one point of the loop where it may; ``stop()`` restores the
+    collector. Counts the collections by generation and the longest one."""
+
+    def __init__(self) -> None:
+        self.active = False
+        self.thresholds = gc.get_threshold()
+        self.collections = [0, 0, 0]
+        self.max_us = 0
+        self.frozen = 0
+
+    def start(self) -> None:
+        gc.collect()
+        gc.freeze()
+        self.frozen = gc.get_freeze_count()
+        gc.disable()
+        self.active = True
+
+    def between_ticks(self) -> None:
+        if not self.active:
+            return
+        c0, c1, c2 = gc.get_count()
+        t0, t1, t2 = self.thresholds
+        if c0 < t0:
+            return
+        gen = 2 if c1 >= t1 and c2 >= t2 else 1 if c1 >= t1 else 0
+        t = time.perf_counter_ns()
+        gc.collect(gen)
+        self.max_us = max(self.max_us, (time.perf_counter_ns() - t) // 1000)
+        self.collections[gen] += 1
+
+    def stop(self) -> None:
+        if self.active:
+            gc.enable()
+            self.active = False
+
+    def stats(self) -> dict:
+        return {"paced": self.active or any(self.collections), "frozen_objects": self.frozen,
+                "collections_by_generation": list(self.collections), "max_collection_us": self.max_us}
