@@ -51,7 +51,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.link import LinkFault, LinkModel, LinkReceiver
 from protocol.messages import REALTIME_ACTUATION_PHASE, ForceCommand, PeerObservation, RunControl, Telemetry
-from protocol.rtsched import GcPacer, RtState, enter_realtime, thread_policies, tune_session_threads
+from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread_policies, tune_session_threads
 from protocol.scenario import SHAPE_CHARTS, SHAPE_DAMPING, AgentConfig, LinkConfig
 
 log = logging.getLogger("shoreline.agent")
@@ -268,8 +268,9 @@ class Firmware:
         self._monitor = False
         self.tick = -1
         self.now_us = 0
-        self._tick_busy_us: list[int] = []   # speed arrival → command sent, per tick (µs)
-        self._tick_rx_ns: list[tuple[int, int]] = []   # (tick, monotonic ns of its speed's arrival)
+        self._tick_busy = Histogram()          # speed arrival → command sent, per tick (µs; constant memory)
+        self._jitter = Histogram()             # |spacing of consecutive ticks' arrivals − the period| (µs)
+        self._last_rx: tuple[int, int] | None = None   # (tick, monotonic ns of its speed's arrival)
         self._act_offset_us = int(round(REALTIME_ACTUATION_PHASE * 1e6 / p.tick_hz))
         self._v_prev: tuple[int, float] | None = None
         self.v_a = float("nan")
@@ -581,7 +582,10 @@ class Firmware:
     def tick_begin(self, sp) -> None:
         """Start the tick that the world's Speed ``sp`` announces: bookkeeping and the formation's members
         (settled before anyone's message of this tick counts)."""
-        self._tick_rx_ns.append((sp.tick, time.monotonic_ns()))
+        rx_ns = time.monotonic_ns()
+        if self._last_rx is not None and sp.tick == self._last_rx[0] + 1:
+            self._jitter.add(abs(rx_ns - self._last_rx[1] - 1e9 / self.p.tick_hz) / 1000)
+        self._last_rx = (sp.tick, rx_ns)
         if not self.world_seen:
             self._t_first_tick = time.monotonic()
         self.world_seen = True
@@ -612,7 +616,7 @@ class Firmware:
             if self._deadline_ns is not None and time.monotonic_ns() > self._deadline_ns:
                 self.counters["late_commands"] += 1
             if t_rx_ns is not None:
-                self._tick_busy_us.append((time.monotonic_ns() - t_rx_ns) // 1000)
+                self._tick_busy.add((time.monotonic_ns() - t_rx_ns) // 1000)
         if "control" in ran:
             self._monitor_lyapunov(self.now_us)
         self._sent_tel = None
@@ -671,14 +675,11 @@ class Firmware:
     def loop_stats(self) -> dict:
         """The loop's figures: tick processing (speed arrival → command sent) and period jitter (the
         spacing of consecutive ticks' arrivals against the tick period; meaningful in real time)."""
-        busy = np.asarray(self._tick_busy_us or [0]) / 1000.0
-        rx = self._tick_rx_ns
-        period_ns = 1e9 / self.p.tick_hz
-        jit = [abs((b - a) - period_ns) / 1e6 for (ka, a), (kb, b) in zip(rx, rx[1:]) if kb == ka + 1]
-        return {"robot_id": self.me, "clock": self.p.clock, "ticks": len(self._tick_busy_us),
-                "tick_busy_ms": {q: float(np.percentile(busy, v)) for q, v in (("p50", 50), ("p99", 99))}
-                | {"max": float(busy.max())},
-                "period_jitter_ms_p99": float(np.percentile(jit, 99)) if jit else None,
+        busy, jit = self._tick_busy, self._jitter
+        return {"robot_id": self.me, "clock": self.p.clock, "ticks": busy.n,
+                "tick_busy_ms": {q: (busy.percentile_us(v) or 0.0) / 1000 for q, v in (("p50", 50), ("p99", 99))}
+                | {"max": busy.max_us / 1000},
+                "period_jitter_ms_p99": jit.percentile_us(99) / 1000 if jit.n else None,
                 "loops": self.sched.stats(), "counters": dict(self.counters),
                 "realtime": self.rt.as_dict() | {"gc": self.gc.stats()}}
 

@@ -257,28 +257,107 @@ def plot_scaling(lockstep: dict, path: Path) -> Path:
     return path
 
 
-def realtime_runs(names: list[str], duration_s: float) -> dict:
-    """Real time: missed actuation instants (stale commands / all commands), the command latency, and each
-    agent's p99 period jitter, per scenario (``duration_s`` simulated seconds, no recording)."""
+def start_load(k: int) -> list:
+    """K busy processes at normal priority (a loaded host: one per core for K = cores), each a pure
+    Python busy loop; end them with ``stop_load``."""
+    import subprocess
+    import sys
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+            for _ in range(k)]
+
+
+def stop_load(procs: list) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+
+
+def realtime_figures(sc, summary: dict, world: dict, stats: list[dict]) -> dict:
+    """One real-time run's figures: missed actuation instants (stale commands and instants with no fresh
+    command, of all N × ticks), the command latency, the agents' p99 period jitter and overruns, the
+    policy granted, and every reached segment's finals (pair and d_c errors, fractions)."""
+    instants = sc.n_robots * round(world["sim_s"] * sc.physics.tick_hz)
+    missed = world["stale_commands"] + world.get("missed_no_command", 0)
+    segs = [s for s in summary.get("segments") or [] if s.get("reached")]
+    finals = [{"t_end": s["t_end"], "pair": round(s["pair_error_final"], 4),
+               "dc": round(abs(s["dc_final"] / s["dc_desired"] - 1), 4)} for s in segs]
+    jit = [s["period_jitter_ms_p99"] for s in stats if s.get("period_jitter_ms_p99") is not None]
+    rt = world.get("realtime") or {}
+    return {"n": sc.n_robots, "tick_hz": sc.physics.tick_hz, "instants": instants,
+            "policy": "SCHED_FIFO" if rt.get("granted") else f"normal ({rt.get('why')})",
+            "stale_pct": round(100.0 * world["stale_commands"] / max(instants, 1), 3),
+            "missed_pct": round(100.0 * missed / max(instants, 1), 3),
+            "late_ticks": world["late_ticks"], "slipped_ticks": world.get("slipped_ticks", 0),
+            "watchdog_zeroed": world["watchdog_zeroed"],
+            "command_latency_ms": world.get("command_latency_ms"),
+            "period_jitter_ms_p99": round(max(jit), 2) if jit else None,
+            "tick_overruns": sum(s["counters"].get("tick_overruns", 0) for s in stats),
+            "ticks_skipped": sum(s["counters"].get("ticks_skipped", 0) for s in stats),
+            "finals": finals,
+            "worst_final": max((max(f["pair"], f["dc"]) for f in finals), default=None),
+            "pair_error_final": finals[-1]["pair"] if finals else None,
+            "dc_error_final": finals[-1]["dc"] if finals else None,
+            "collisions": summary.get("collisions"), "min_robot_robot_m": summary.get("min_robot_robot"),
+            "min_robot_boundary_m": summary.get("min_robot_boundary"), "plan_met": summary.get("plan_met")}
+
+
+def realtime_runs(names: list[str], duration_s: float, load: int = 0, overrides: list[str] = ()) -> dict:
+    """Real time: ``realtime_figures`` per scenario (``duration_s`` simulated seconds, no recording), with
+    ``load`` busy processes beside each run (``start_load``) and the load average before it."""
+    import os
     import tempfile
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
-            sc, summary, world, stats = _one_run(name, ["run.clock=realtime", *_short(name, duration_s)], Path(tmp),
-                                                 record=False)
-            instants = sc.n_robots * round(world["sim_s"] * sc.physics.tick_hz)
-            missed = world["stale_commands"] + world.get("missed_no_command", 0)
-            last = (summary.get("segments") or [None])[-1]
-            out[name] = {"n": sc.n_robots, "tick_hz": sc.physics.tick_hz,
-                         "stale_pct": round(100.0 * world["stale_commands"] / max(instants, 1), 3),
-                         "missed_pct": round(100.0 * missed / max(instants, 1), 3),
-                         "late_ticks": world["late_ticks"], "watchdog_zeroed": world["watchdog_zeroed"],
-                         "command_latency_ms": world.get("command_latency_ms"),
-                         "period_jitter_ms_p99": [None if s["period_jitter_ms_p99"] is None
-                                                  else round(s["period_jitter_ms_p99"], 2) for s in stats],
-                         "pair_error_final": last["pair_error_final"] if last else None,
-                         "dc_error_final": abs(last["dc_final"] / last["dc_desired"] - 1) if last else None}
+            busy = start_load(load)
+            try:
+                la = os.getloadavg()[0]
+                sc, summary, world, stats = _one_run(name, ["run.clock=realtime", *_short(name, duration_s),
+                                                            *overrides], Path(tmp), record=False)
+            finally:
+                stop_load(busy)
+            out[name] = {"load": load, "loadavg_1min_before": round(la, 2), **realtime_figures(sc, summary, world, stats)}
     return out
+
+
+RT_NOISE = ("sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01")
+"""The acceptance runs' sensors (issue 19): σ = 1 cm on ranges and 1 cm/s on speeds."""
+
+
+def realtime_matrix(name: str, load: int, pairs: int = 1, overrides: list[str] = RT_NOISE) -> list[dict]:
+    """The real-time run of ``name`` (its whole plan for the paper), quiet and with ``load`` busy processes,
+    with and without the real-time policy (``physics.rt_priority`` / ``agent.rt_priority`` = 0), all in one
+    session and interleaved (ABBA over the four cases, ``pairs`` times: the machine's own load drifts);
+    one row of ``realtime_figures`` per run, with the case and the load average before it."""
+    import os
+    import tempfile
+    cases = [(k, pol) for k in (0, load) for pol in (True, False)]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(pairs):
+            for j, (k, pol) in enumerate(cases if i % 2 == 0 else cases[::-1]):
+                off = [] if pol else ["physics.rt_priority=0", "agent.rt_priority=0"]
+                busy = start_load(k)
+                try:
+                    la = os.getloadavg()[0]
+                    sc, summary, world, stats = _one_run(name, ["run.clock=realtime", *overrides, *off],
+                                                         Path(tmp) / f"{i}-{j}", record=False)
+                finally:
+                    stop_load(busy)
+                rows.append({"case": f"{'loaded' if k else 'quiet'} ({k} busy), policy {'on' if pol else 'off'}",
+                             "load": k, "policy_on": pol, "loadavg_1min_before": round(la, 2),
+                             **realtime_figures(sc, summary, world, stats)})
+    return rows
+
+
+def format_matrix_row(r: dict) -> str:
+    lat = r["command_latency_ms"] or {}
+    return (f"  {r['case']:34s} loadavg {r['loadavg_1min_before']:5.2f}  missed {r['missed_pct']:6.2f} % "
+            f"(stale {r['stale_pct']:.2f} %)  latency p99 {lat.get('p99', float('nan')):5.1f} ms  jitter p99 "
+            f"{r['period_jitter_ms_p99'] or float('nan'):5.1f} ms  overruns {r['tick_overruns']:4d}  skipped "
+            f"{r['ticks_skipped']:4d}  worst final {100 * (r['worst_final'] or float('nan')):6.2f} %  collisions "
+            f"{r['collisions']}  [{r['policy']}]")
 
 
 ENGINE_CASES = (("paper", 0.0), ("ring20", 4.0))
@@ -423,6 +502,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="also measure the lockstep protocol's floor (deploy/floor.py: messages only) for N = 3 and 10")
     ap.add_argument("--realtime", type=float, default=0.0, metavar="SIM_S",
                     help="also run paper, ring10 and ring20 in real time for SIM_S seconds each: miss rates, jitter")
+    ap.add_argument("--load", type=int, default=0, metavar="K",
+                    help="with --realtime or --rt-matrix: K busy processes at normal priority beside each run")
+    ap.add_argument("--rt-matrix", type=int, default=0, metavar="PAIRS",
+                    help="the paper's whole plan in real time (sigma 1 cm, 1 cm/s), quiet and with --load K busy "
+                         "processes (default 2), with and without the real-time policy, interleaved PAIRS times in "
+                         "one session: missed instants, latency and jitter p99, every final")
     ap.add_argument("--engines", action="store_true",
                     help="also run the paper (30 s) and ring20 (4 s) in lockstep on both engines, multi-process and "
                          "in process, side by side: wall times and the speed ratio")
@@ -432,6 +517,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.plot is not None and not args.lockstep:
         ap.error("--plot: needs --lockstep SIM_S (the runs it draws)")
+    if args.load < 0 or args.rt_matrix < 0:
+        ap.error("--load and --rt-matrix: must be >= 0")
+    if args.load and not (args.realtime or args.rt_matrix):
+        ap.error("--load: needs --realtime SIM_S or --rt-matrix PAIRS (the runs it loads)")
     from deploy.params import load_scenario_file
     out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
     for path in ([] if args.no_stages else args.scenarios):
@@ -480,10 +569,16 @@ def main(argv: list[str] | None = None) -> int:
         if not args.json:
             print(f"  lockstep: {json.dumps(out['lockstep'])}")
     if args.realtime:
-        out["realtime"] = realtime_runs(["paper", "ring10", "ring20"], args.realtime)
+        out["realtime"] = realtime_runs(["paper", "ring10", "ring20"], args.realtime, load=args.load)
         if not args.json:
             for name, d in out["realtime"].items():
                 print(f"  real time {name}: {json.dumps(d)}")
+    if args.rt_matrix:
+        out["rt_matrix"] = realtime_matrix("paper", args.load or 2, args.rt_matrix)
+        if not args.json:
+            print("  real time, paper (whole plan, sigma 1 cm / 1 cm/s): quiet vs loaded, policy on vs off")
+            for r in out["rt_matrix"]:
+                print(format_matrix_row(r))
     if args.engines:
         out["engines"] = engine_runs()
         if not args.json:

@@ -278,3 +278,32 @@ class GcPacer:
     def stats(self) -> dict:
         return {"paced": self.active or any(self.collections), "frozen_objects": self.frozen,
                 "collections_by_generation": list(self.collections), "max_collection_us": self.max_us}
+
+
+class Histogram:
+    """Durations in µs kept in fixed bins (``resolution_us`` wide up to ``range_us``, one overflow bin)
+    and the exact maximum: percentiles of a run of any length in constant memory (a long run must not
+    grow a list per tick). A percentile is its bin's upper edge (overflow: the maximum)."""
+
+    def __init__(self, resolution_us: int = 10, range_us: int = 200_000):
+        import numpy as np
+        self.res = int(resolution_us)
+        self.nbins = int(range_us) // self.res
+        self.counts = np.zeros(self.nbins + 1, dtype=np.int64)
+        self.n = 0
+        self.max_us = 0
+
+    def add(self, us: int) -> None:
+        us = max(int(us), 0)
+        self.counts[min(us // self.res, self.nbins)] += 1
+        self.n += 1
+        if us > self.max_us:
+            self.max_us = us
+
+    def percentile_us(self, q: float) -> float | None:
+        """The ``q``-th percentile (0–100), µs; None when empty."""
+        if not self.n:
+            return None
+        import numpy as np
+        k = int(np.searchsorted(np.cumsum(self.counts), max(1, int(np.ceil(q / 100.0 * self.n)))))
+        return float(self.max_us) if k >= self.nbins else float(min((k + 1) * self.res, self.max_us))

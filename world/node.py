@@ -47,7 +47,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, ForceCommand, GroundTruth, RunControl,
                                Scan, Speed)
-from protocol.rtsched import GcPacer, RtState, enter_realtime, thread_policies, tune_session_threads
+from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread_policies, tune_session_threads
 from protocol.scenario import LASTING_FAULTS, SENSOR_FAULTS, Scenario
 from world.geometry import Obstacle
 from world.sim import WorldSim
@@ -137,7 +137,7 @@ class WorldNode:
         self._was_alive: set[int] = set()
         self._lost: set[int] = set()
         self._tick_wall_ns = 0
-        self._latency_us: list[int] = []   # command arrival after its tick's sensors went out
+        self._latency = Histogram()   # command arrival after its tick's sensors went out (µs; constant memory)
         self._act_substep = int(round(REALTIME_ACTUATION_PHASE * sc.steps_per_tick))
         hz = sc.physics.tick_hz
         self._faults = [(f, *f.ticks(hz)) for f in sc.faults]
@@ -158,7 +158,7 @@ class WorldNode:
                 now = time.monotonic_ns()
                 self.cmd_rx_ns[m.robot_id] = now
                 if m.tick == self._tick_now:
-                    self._latency_us.append((now - self._tick_wall_ns) // 1000)
+                    self._latency.add((now - self._tick_wall_ns) // 1000)
             self._cond.notify_all()
 
     def _on_control(self, d: Decoded) -> None:
@@ -502,10 +502,10 @@ class WorldNode:
             info["realtime"] = self.rt.as_dict() | {"gc": self.gc.stats()}
         if self.stale_by_robot:
             info["stale_by_robot"] = {str(r): n for r, n in sorted(self.stale_by_robot.items())}
-        if self._latency_us:
-            lat = np.asarray(self._latency_us) / 1000.0
-            info["command_latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
-                                          "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        if self._latency.n:
+            lat = self._latency
+            info["command_latency_ms"] = {q: lat.percentile_us(v) / 1000 for q, v in (("p50", 50), ("p90", 90), ("p99", 99))} \
+                | {"max": lat.max_us / 1000}
         (self.out / "world.json").write_text(json.dumps(info, indent=2))
         self.event(self.sim.t_s, "end", **{k: v for k, v in info.items() if k != "mode"})
         log.info("done: %s", info)
