@@ -28,7 +28,7 @@ class UsageError(Exception):
     pass
 
 
-_DELEGATED = {"record": "deploy.record", "plot": "deploy.plots", "replay": "deploy.replay"}
+_DELEGATED = {"record": "deploy.record", "plot": "deploy.plots", "replay": "deploy.replay", "soak": "deploy.soak"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
+    r.add_argument("--repeat-plan", type=int, default=None, metavar="M",
+                   help="cycle the plan M times (run.repeat; every segment of every cycle is judged)")
     r.add_argument("--fault", dest="faults", action="append", default=[], metavar="KIND:ROBOT:T_S[:DURATION_S[:VALUE]]",
                    help="schedule a fault (repeatable), e.g. --fault kill:2:10, --fault pause:1:10:1 or "
                         "--fault speed_bias:1:2:1:0.3 (VALUE: the bias, m/s); ROBOT empty for world_kill "
@@ -150,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
                    add_help=False)
     for name, helptext in (("record", "join a running run and record it into an MCAP file"),
                            ("plot", "redraw Figs. 3-5 from a run directory, a run.mcap or a study directory"),
-                           ("replay", "feed one agent its recorded inputs; check its commands match the run's")):
+                           ("replay", "feed one agent its recorded inputs; check its commands match the run's"),
+                           ("soak", "a plan cycled M times, sampling every process's RSS and fds; judges growth")):
         sub.add_parser(name, help=f"{helptext} (see `shoreline {name} --help`)", add_help=False)
     kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
     kg.add_argument("key_dir", type=Path, help="directory for the key files")
@@ -287,6 +290,10 @@ def main(argv: list[str] | None = None) -> int:
                 validate_endpoint("--connect", ep)
             if args.zenoh_config is not None:
                 check_run_zenoh_config(args.zenoh_config)
+        if getattr(args, "repeat_plan", None) is not None:
+            if args.repeat_plan < 1:
+                raise UsageError(f"shoreline run: --repeat-plan: must be >= 1, got {args.repeat_plan}")
+            args.overrides.append(f"run.repeat={args.repeat_plan}")
         if args.cmd not in ("agent-params", "router"):
             sc = load_scenario_file(args.scenario, args.overrides, getattr(args, "faults", []))
             clock = args.clock or sc.run.clock

@@ -8,15 +8,11 @@ estimator and control loops:
 process           thread                                      policy (default priority)
 ================  ==========================================  ======================================
 world             main: the tick loop (physics, sensors)      SCHED_FIFO ``physics.rt_priority`` (60)
-world             Zenoh ``rx-*`` / ``tx-*`` (commands in,     SCHED_FIFO, the same priority
-                  sensors out) and the callback threads
-                  ``z-<key>`` (one per subscription)
-agent             main: the firmware's loop                   SCHED_FIFO ``agent.rt_priority`` (50)
-agent             Zenoh ``rx-*`` / ``tx-*`` (sensors and      SCHED_FIFO, the same priority
-                  peers in, the command out) and the
+world             every Zenoh thread: ``rx-*``, ``tx-*``,     SCHED_FIFO, the same priority
+                  ``net-*``, ``app-*``, ``acc-*`` and the
                   callback threads ``z-<key>``
-world, agents     Zenoh ``app-*``, ``net-*``, ``acc-*``       SCHED_OTHER (normal): session upkeep,
-                  (accepting links, gossip, leases)           never on a tick's path
+agent             main: the firmware's loop                   SCHED_FIFO ``agent.rt_priority`` (50)
+agent             every Zenoh thread (as the world's)         SCHED_FIFO, the same priority
 launcher,         every thread                                SCHED_OTHER
 recorder
 ================  ==========================================  ======================================
@@ -24,14 +20,17 @@ recorder
 The world is above the agents: it is the clock and the physics, and a world that waits behind an
 agent delays every robot's sensors. The Zenoh threads are named by Zenoh itself (``/proc/PID/task/*/comm``):
 they are created after ``enter_realtime`` and inherit its policy; once every link is up (the run's
-start) ``tune_session_threads`` puts the upkeep threads back to normal and records every thread's
-policy by name (the world's ``world.json`` and each agent's ``agent-K.stats.json``, key
+start) ``tune_session_threads`` records every thread's policy by name (the world's ``world.json`` and each agent's ``agent-K.stats.json``, key
 ``realtime.threads``; ``threads_at_end`` again at the end: Zenoh's thread pools are fixed once started). Python callbacks run on the
 callback threads zenoh-python starts, one per callback subscription (measured: a subscriber's handler
 never runs on ``rx-*``); ``protocol.bus`` names each ``z-<key>`` on its first message. They take the
 GIL: one left at normal priority would hold it, preempted by the load, while the tick waits for it
-(a priority inversion that cost 20 % of the actuation instants on a loaded host), so every thread but the
-named upkeep ones keeps the real-time policy.
+(a priority inversion that cost 20 % of the actuation instants on a loaded host). Nor are ``net-*`` /
+``app-*`` / ``acc-*`` mere upkeep: with them put back to normal priority, the paper in real time beside
+two busy processes missed 7.5 % of its actuation instants, with them at SCHED_FIFO 0.8 % (12 s runs,
+load average 7, same session): they are on the data path, and every Zenoh thread keeps the policy.
+An idle thread at SCHED_FIFO costs nothing; the kernel's real-time throttling
+(``kernel.sched_rt_runtime_us``, 95 % by default) bounds what a runaway one could take.
 
 **Pinning** (``cpu_plan``): a tick thread is pinned to a CPU of its own only when the host has a CPU for
 every process that keeps time (N + 1) and one to spare for everything else. On fewer CPUs (this 2-core
@@ -68,7 +67,7 @@ MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4          # <sys/mman.h>
 CAP_SYS_NICE = 23                                        # <linux/capability.h>
 WORLD_PRIORITY = 60
 AGENT_PRIORITY = 50
-UPKEEP_THREAD_PREFIXES = ("app-", "net-", "acc-")   # Zenoh's session upkeep: normal priority (table above)
+UPKEEP_THREAD_PREFIXES = ()   # threads put back to normal priority: none (module docstring: measured)
 
 
 @dataclass
@@ -224,15 +223,15 @@ def thread_policies() -> dict[str, str]:
 
 
 def tune_session_threads(st: RtState) -> None:
-    """After the session opened (its threads inherited the main thread's policy): Zenoh's upkeep threads
-    (``app-*``, ``net-*``, ``acc-*``) go back to normal; every other thread keeps SCHED_FIFO. Records
-    every thread's policy in ``st.threads``. Threads Zenoh starts later inherit from their creator."""
+    """After the session opened (its threads inherited the main thread's policy): the threads named in
+    ``UPKEEP_THREAD_PREFIXES`` go back to normal (none: see the module docstring); records every thread's
+    policy in ``st.threads``. Threads Zenoh starts later inherit from their creator."""
     if st.granted:
         main = threading.main_thread().native_id
         for tid_name in thread_policies():
             name, tid = tid_name.rsplit("[", 1)
             tid = int(tid[:-1])
-            if tid != main and name.startswith(UPKEEP_THREAD_PREFIXES):
+            if tid != main and UPKEEP_THREAD_PREFIXES and name.startswith(UPKEEP_THREAD_PREFIXES):
                 set_normal(tid)
     st.threads = thread_policies()
 
