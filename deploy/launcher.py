@@ -218,12 +218,15 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     keys = Keys(run_id)
     hub = world_listen or f"tcp/127.0.0.1:{free_tcp_port()}"
     mode = clock or sc.run.clock
+    rt_launcher = False
     if mode == "realtime" and (sc.physics.rt_priority or sc.agent.rt_priority):
-        from protocol.rtsched import probe
+        from protocol.rtsched import launcher_realtime, probe
         why = probe(max(sc.physics.rt_priority, sc.agent.rt_priority))
         if why is not None:   # once for the run (each process's log says it too)
             sys.stderr.write(f"shoreline: warning: real-time policy refused ({why}); the run keeps time at normal "
                              "priority\n")
+        else:                 # this thread, its session and the recorder: above the load (protocol.rtsched)
+            rt_launcher = launcher_realtime() is None
     keyring, key_args = None, []
     if auth:
         key_dir = generate_keys(run_dir / "keys", sc.n_robots)
@@ -375,6 +378,9 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
             from deploy.foxglove_layout import write_layout
             recording["layout"] = str(write_layout(run_dir, sc.n_robots))
+        if rt_launcher:
+            from protocol.rtsched import set_normal
+            set_normal(0)       # the summary and the figures: at normal priority
     wall_s = time.monotonic() - wall0
     interrupted = stop.is_set()
     exit_codes = {"world": None if world is None else world.returncode,

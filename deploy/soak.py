@@ -120,7 +120,7 @@ def sample(run_dir: Path, wall_s: float) -> dict:
 
 
 def judge(samples: list[dict], summary: dict | None, clock: str, rss_growth_pct: float, mcap_linear_pct: float,
-          max_missed_pct: float, tick_hz: float, n_robots: int) -> dict:
+          max_missed_pct: float, tick_hz: float, n_robots: int, settle_s: float = FIRST_MINUTE_S) -> dict:
     """The soak's verdict (module docstring): one entry per judgement, each with ``ok`` and its figures."""
     import numpy as np
     out: dict = {}
@@ -131,7 +131,8 @@ def judge(samples: list[dict], summary: dict | None, clock: str, rss_growth_pct:
                        "met": sum(w <= tol for w in worst), "worst_final_pct": round(100 * max(worst), 3) if worst else None,
                        "missed": [{"t_start": s["t_start"], "final_pct": round(100 * w, 3)}
                                   for s, w in zip(segs, worst) if w > tol]}
-    later = [s for s in samples if s["wall_s"] >= FIRST_MINUTE_S]
+    full = max((len(s["processes"]) for s in samples), default=0)   # launcher, world and every agent
+    later = [s for s in samples if s["wall_s"] >= settle_s and len(s["processes"]) == full]   # (not the end's)
     if len(later) < 2:
         out["samples"] = {"ok": False, "why": f"{len(later)} samples after the first minute: too short to judge growth"}
         return out
@@ -152,7 +153,7 @@ def judge(samples: list[dict], summary: dict | None, clock: str, rss_growth_pct:
         slope, icpt = np.polyfit(t, b, 1)
         dev = float(np.max(np.abs(b - (slope * t + icpt))))
         final = (summary or {}).get("recording", {}) or {}
-        out["mcap"] = {"ok": dev <= mcap_linear_pct / 100.0 * b[-1], "bytes_per_sim_s": round(float(slope)),
+        out["mcap"] = {"ok": bool(dev <= mcap_linear_pct / 100.0 * b[-1]), "bytes_per_sim_s": round(float(slope)),
                        "max_deviation_bytes": round(dev), "bar_pct": mcap_linear_pct,
                        "final_bytes": final.get("bytes", int(b[-1]))}
     else:
@@ -209,9 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mcap-linear-pct", type=float, default=2.0,
                     help="run.mcap: largest deviation from a straight line in simulated time, %% of its size (2)")
     ap.add_argument("--max-missed-pct", type=float, default=0.5, help="real time: missed instants bar (0.5)")
+    ap.add_argument("--settle-s", type=float, default=FIRST_MINUTE_S, metavar="S",
+                    help="growth is judged from the first sample at or after S wall seconds (60: the first minute)")
     args = ap.parse_args(argv)
-    if args.repeat_plan < 1 or args.sample_s <= 0:
-        ap.error("--repeat-plan must be >= 1 and --sample-s > 0")
+    if args.repeat_plan < 1 or args.sample_s <= 0 or args.settle_s < 0:
+        ap.error("--repeat-plan must be >= 1, --sample-s > 0 and --settle-s >= 0")
     from deploy.launcher import launch
     from deploy.params import load_scenario_file
     from protocol.scenario import ScenarioError
@@ -254,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     res = result["res"]
     summary = res.summary
     verdict = judge(samples, summary, clock, args.rss_growth_pct, args.mcap_linear_pct, args.max_missed_pct,
-                    sc.physics.tick_hz, sc.n_robots)
+                    sc.physics.tick_hz, sc.n_robots, args.settle_s)
     ok = all(v.get("ok") for v in verdict.values())
     report = {"scenario": str(args.scenario), "clock": clock, "repeat": args.repeat_plan, "overrides": args.overrides,
               "sim_s": (summary or {}).get("sim_s"), "wall_s": round(res.wall_s, 1), "ok": ok, "verdict": verdict,

@@ -13,8 +13,10 @@ world             every Zenoh thread: ``rx-*``, ``tx-*``,     SCHED_FIFO, the sa
                   callback threads ``z-<key>``
 agent             main: the firmware's loop                   SCHED_FIFO ``agent.rt_priority`` (50)
 agent             every Zenoh thread (as the world's)         SCHED_FIFO, the same priority
-launcher,         every thread                                SCHED_OTHER
-recorder
+launcher,         the thread that runs the launch, its Zenoh  SCHED_FIFO ``RECORDER_PRIORITY`` (20):
+recorder          session's threads and the MCAP writer       below every process that keeps time,
+                  (``launcher_realtime``)                     above the load (its children start
+                                                              normal: SCHED_RESET_ON_FORK)
 ================  ==========================================  ======================================
 
 The world is above the agents: it is the clock and the physics, and a world that waits behind an
@@ -67,6 +69,7 @@ MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4          # <sys/mman.h>
 CAP_SYS_NICE = 23                                        # <linux/capability.h>
 WORLD_PRIORITY = 60
 AGENT_PRIORITY = 50
+RECORDER_PRIORITY = 20   # the launcher's recording: a backlog at normal priority grew 6 %/min under load
 UPKEEP_THREAD_PREFIXES = ()   # threads put back to normal priority: none (module docstring: measured)
 
 
@@ -150,6 +153,21 @@ def probe(priority: int) -> str | None:
     t.start()
     t.join()
     return out[0]
+
+
+def launcher_realtime(priority: int = RECORDER_PRIORITY) -> str | None:
+    """The launcher in a real-time run: the calling thread (and every thread it starts afterwards: its Zenoh
+    session's and the recorder's writer) at SCHED_FIFO ``priority``, with SCHED_RESET_ON_FORK so that the
+    processes it starts begin at normal priority (each sets its own). In real time the producers do not
+    wait for the recorder: at normal priority on a loaded host its queue grew without bound. None, or
+    why it was refused (the run goes on at normal priority)."""
+    if not hasattr(os, "SCHED_RESET_ON_FORK"):
+        return f"this platform ({sys.platform}) has no SCHED_RESET_ON_FORK"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+        return None
+    except OSError as exc:
+        return refusal_reason(exc, priority)
 
 
 def lock_memory() -> str | None:

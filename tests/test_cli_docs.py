@@ -12,7 +12,7 @@ from deploy.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ("run", "study", "hosts", "scenarios", "check", "router", "record", "plot", "replay", "bench", "world",
-            "agent", "keygen")
+            "agent", "keygen", "soak")
 FLAG = re.compile(r"(?<![\w-])(--?[a-z][a-z0-9-]*)")
 
 

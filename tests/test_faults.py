@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from deploy.summary import read_truth_csv
+from realtime_host import policy_refused, skip_unless_kept_time
 
 ROOT = Path(__file__).resolve().parents[1]
 SCEN = ROOT / "deploy" / "scenarios"
@@ -34,23 +35,24 @@ def run(tmp: Path, scenario: str, *args: str, expect: int | tuple[int, ...] = 0)
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
     if summary is not None and "--clock" in args and "realtime" in args:
         faulted = tuple(int(a.split(":")[1]) for a in args if a.count(":") >= 2 and a.split(":")[1].isdigit())
-        _skip_if_overloaded(summary, faulted)
+        _skip_if_overloaded(summary, faulted, out)
     assert res.returncode in (expect if isinstance(expect, tuple) else (expect,)), f"exit {res.returncode}:\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     return summary, events, out
 
 
-def _skip_if_overloaded(summary: dict, faulted: tuple[int, ...] = ()) -> None:
-    """A real-time run on a host that missed over REALTIME_OVERLOAD of the actuation instants measures
-    the host, not the firmware: skipped, with the figure. The robots a fault hit are not counted (a
-    paused agent's commands are late by design)."""
+def _skip_if_overloaded(summary: dict, faulted: tuple[int, ...] = (), run_dir: Path | None = None) -> None:
+    """A real-time run under the real-time policy is judged whatever the host's load. Where the host
+    refused the policy and the run missed over REALTIME_OVERLOAD of the actuation instants, it measures
+    the host, not the firmware: skipped, naming the figure and why (``tests/realtime_host.py``). The
+    robots a fault hit are not counted (a paused agent's commands are late by design)."""
     w = summary["world"]
     ticks = max(1, round(summary["sim_s"] * 50))
     by = w.get("stale_by_robot", {})
     stale = sum(n for r, n in by.items() if int(r) not in faulted)
     robots = len([k for k in summary["exit_codes"] if k.startswith("agent")]) - len(faulted)
-    if stale > REALTIME_OVERLOAD * ticks * max(1, robots):
-        pytest.skip(f"host overloaded: {stale} stale commands of the robots no fault hit (> {REALTIME_OVERLOAD:.0%})")
+    skip_unless_kept_time(w, stale / (ticks * max(1, robots)), REALTIME_OVERLOAD,
+                          "the fault's real-time outcome (stale commands of the robots no fault hit)", run_dir)
 
 
 def assert_no_contact(summary: dict, radius_m: float = 0.1) -> None:
@@ -169,8 +171,9 @@ def test_world_kill_in_real_time_agents_fail_safe_and_exit_and_the_record_is_kep
     busy = {k: st["loops"]["sensor"] for k in range(3)
             if (st := json.loads((out / f"agent-{k}.stats.json").read_text()))}
     overloaded = {k: b["skipped"] for k, b in busy.items() if b["skipped"] > 0.1 * (b["runs"] + b["skipped"])}
-    if late and overloaded:
-        pytest.skip(f"host overloaded (ticks skipped by agent: {overloaded}); world loss seen after {late} s")
+    if late and overloaded and (why := policy_refused(s["world"], out)) is not None:
+        pytest.skip(f"real-time policy refused ({why}) and the host overloaded (ticks skipped by agent: {overloaded}): "
+                    f"could not check the world loss's detection time (seen after {late} s)")
     assert not late, late
 
 

@@ -25,6 +25,7 @@ from protocol.keys import Keys
 from protocol.messages import Clock, PeerObservation
 from protocol.zenoh_config import free_tcp_port, make_config
 from processes import processes_mentioning
+from realtime_host import skip_unless_kept_time
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
@@ -135,20 +136,20 @@ def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
     assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
 
 
-REALTIME_OVERLOAD = 0.10   # above this fraction of commands missing their actuation instant, the host is not real time
+REALTIME_OVERLOAD = 0.10   # without the real-time policy, above this fraction of missed instants the host is not real time
 
 
 def test_paper_demo_in_real_time(tmp_path):
-    """The plan met in real time, when the host can run real time. The world counts the commands that
-    missed their actuation instant: above 10 % (a quiet 2-core machine: 0.2–1.3 %; two copies of this
-    suite at once: ~50 %) the run says nothing about the firmware and the test skips, naming the figure."""
+    """The plan met in real time. Under the real-time policy (SCHED_FIFO, issue 19) it is judged whatever
+    the host's load. Where the host refuses the policy the world's count of commands that missed their
+    actuation instant decides: above 10 % (at normal priority two copies of this suite at once missed
+    ~50 %) the run says nothing about the firmware and the test skips, naming the figure and why."""
     out = tmp_path / "run"
     res = shoreline("run", str(PAPER20), "--clock", "realtime", "--out", str(out), "--no-progress", "--no-mcap",
                     "--no-figures")
     world = json.loads((out / "world.json").read_text())
     missed = world["stale_commands"] / max(1, 3 * 1000)
-    if missed > REALTIME_OVERLOAD:
-        pytest.skip(f"host could not keep real time: {100 * missed:.0f} % of commands missed their actuation instant")
+    skip_unless_kept_time(world, missed, REALTIME_OVERLOAD, "the plan in real time (Table II within 2 %)", out)
     assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
     s = json.loads((out / "summary.json").read_text())
     assert s["mode"] == "realtime"

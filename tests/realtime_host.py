@@ -1,0 +1,33 @@
+"""Whether a real-time run's host kept time under the real-time policy (issue 19), for the tests that need
+real time. Under the policy (SCHED_FIFO: ``protocol.rtsched``) such a test makes its assertions whatever
+else runs on the host. Where the host refused the policy (not root, a container without CAP_SYS_NICE)
+and the run then missed more instants than the test's bar, the test skips and says what it could not
+check and why."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+
+def policy_refused(world: dict, run_dir: Path | None = None) -> str | None:
+    """None when the world (and, with ``run_dir``, every agent whose stats are there) ran under the
+    real-time policy; else why not (the first refusal's reason)."""
+    rt = world.get("realtime") or {}
+    if not rt.get("granted"):
+        return f"world: {rt.get('why') or 'no real-time record'}"
+    for p in sorted(run_dir.glob("agent-*.stats.json")) if run_dir is not None else ():
+        art = (json.loads(p.read_text()).get("realtime") or {})
+        if not art.get("granted"):
+            return f"{p.name.split('.')[0]}: {art.get('why') or 'no real-time record'}"
+    return None
+
+
+def skip_unless_kept_time(world: dict, missed: float, bar: float, what: str, run_dir: Path | None = None) -> None:
+    """Skip (naming ``what`` could not be checked) when the policy was refused and the host missed more
+    than ``bar`` of the actuation instants; under the policy never (the test asserts)."""
+    why = policy_refused(world, run_dir)
+    if why is not None and missed > bar:
+        pytest.skip(f"real-time policy refused ({why}) and the host missed {100 * missed:.0f} % of the actuation "
+                    f"instants (> {100 * bar:.0f} %): could not check {what}")
