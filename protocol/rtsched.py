@@ -15,8 +15,8 @@ agent             main: the firmware's loop                   SCHED_FIFO ``agent
 agent             every Zenoh thread (as the world's)         SCHED_FIFO, the same priority
 launcher,         the thread that runs the launch, its Zenoh  SCHED_FIFO ``RECORDER_PRIORITY`` (20):
 recorder          session's threads and the MCAP writer       below every process that keeps time,
-                  (``launcher_realtime``)                     above the load (its children start
-                                                              normal: SCHED_RESET_ON_FORK)
+                  (``launcher_realtime``)                     above the load (its children set their
+                                                              own: ``enter_realtime``)
 ================  ==========================================  ======================================
 
 The world is above the agents: it is the clock and the physics, and a world that waits behind an
@@ -157,17 +157,12 @@ def probe(priority: int) -> str | None:
 
 def launcher_realtime(priority: int = RECORDER_PRIORITY) -> str | None:
     """The launcher in a real-time run: the calling thread (and every thread it starts afterwards: its Zenoh
-    session's and the recorder's writer) at SCHED_FIFO ``priority``, with SCHED_RESET_ON_FORK so that the
-    processes it starts begin at normal priority (each sets its own). In real time the producers do not
-    wait for the recorder: at normal priority on a loaded host its queue grew without bound. None, or
-    why it was refused (the run goes on at normal priority)."""
-    if not hasattr(os, "SCHED_RESET_ON_FORK"):
-        return f"this platform ({sys.platform}) has no SCHED_RESET_ON_FORK"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
-        return None
-    except OSError as exc:
-        return refusal_reason(exc, priority)
+    session's and the recorder's writer) at SCHED_FIFO ``priority``. In real time the producers do not
+    wait for the recorder: at normal priority on a loaded host its queue grew without bound. The
+    processes it starts inherit the policy and set their own at once (``enter_realtime``: theirs, or
+    normal when turned off); SCHED_RESET_ON_FORK is no way round that, as it resets the threads a
+    process starts too (measured: the session's threads came up normal). None, or why it was refused."""
+    return set_fifo(0, priority)
 
 
 def lock_memory() -> str | None:
@@ -202,6 +197,7 @@ def enter_realtime(priority: int, index: int, n_timekeepers: int, log) -> RtStat
     Logs one warning line when the policy is refused, naming why."""
     st = RtState(requested=priority)
     if priority <= 0:
+        set_normal(0)   # (a launcher in real time runs at RECORDER_PRIORITY: its children inherit it)
         st.why = "turned off (rt_priority = 0)"
         return st
     st.why = set_fifo(0, priority)

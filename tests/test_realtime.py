@@ -176,13 +176,15 @@ def test_a_command_late_for_its_instant_is_held_for_the_next_counted_stale_and_a
 def test_a_silent_robot_is_handed_to_the_failsafe_after_the_command_timeout(tmp_path):
     rig = _Rig(tmp_path, "physics.command_timeout_s=0.1", "physics.failsafe=brake")
     w = rig.world
+    import time
     rig.tick(0, before=[(0, 0), (1, 0), (2, 0)])
+    t_last = time.monotonic()                              # robot 0's last command went out before instant 0
     k = 1
     while w.counters["watchdog_zeroed"] == 0:              # robot 0 stops answering; 20 ms ticks in real time
         assert k < 50, "the watchdog never fired"
         rig.tick(k, before=[(1, k), (2, k)])
         k += 1
-    assert 0.1 <= (k - 1) * 0.02 <= 0.2                     # at the first instant past the timeout
+    assert time.monotonic() - t_last >= 0.1 and k - 1 <= 0.1 / 0.02 + 1   # the first instant past the timeout
     ev = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert [e["robot"] for e in ev if e["event"] == "watchdog_zero"] == [0]
     assert w.sim.braking(0) and not w.sim.braking(1)
@@ -196,13 +198,14 @@ def test_a_stalled_world_slips_its_schedule_instead_of_bursting(tmp_path):
     rig = _Rig(tmp_path)
     w = rig.world
     rig.tick(0, before=[(0, 0), (1, 0), (2, 0)])
+    n0, ms0 = w.counters["slipped_ticks"], w.counters["slipped_ms"]   # (a loaded host may have slipped already)
     w._wall0 -= 100_000_000            # as if the emulator had stalled for 100 ms: five periods behind
     t0 = time.monotonic()
     assert w.tick_out(1)
-    assert w.counters["slipped_ticks"] == 1 and w.counters["slipped_ms"] >= 80.0
+    assert w.counters["slipped_ticks"] == n0 + 1 and w.counters["slipped_ms"] - ms0 >= 80.0
     w.tick_in(1)
     assert w.tick_out(2)               # paced again: tick 2 starts a period after tick 1, not at once
-    assert time.monotonic() - t0 >= 0.015 and w.counters["slipped_ticks"] == 1
+    assert time.monotonic() - t0 >= 0.019
     w.close()
 
 
@@ -255,3 +258,16 @@ def test_a_real_time_run_where_the_policy_is_refused_still_runs_and_warns_once(t
         log = (out / f"agent-{k}.log").read_text()
         assert log.count("real-time policy refused") == 1
         assert json.loads((out / f"agent-{k}.stats.json").read_text())["realtime"]["granted"] is False
+
+
+def test_the_real_time_world_writes_truth_csv_off_the_tick_thread_in_order(tmp_path):
+    from world.node import BackgroundFile
+    f = BackgroundFile(open(tmp_path / "t.csv", "w", encoding="utf-8"))
+    assert f._thread.is_alive() and f._thread is not __import__("threading").current_thread()
+    for i in range(2000):
+        f.write(f"{i}\n")
+        if i == 1000:
+            f.flush()
+    f.close()
+    assert (tmp_path / "t.csv").read_text().split() == [str(i) for i in range(2000)]
+    assert not f._thread.is_alive()

@@ -47,7 +47,8 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, ForceCommand, GroundTruth, RunControl,
                                Scan, Speed)
-from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread_policies, tune_session_threads
+from protocol.rtsched import (RECORDER_PRIORITY, GcPacer, Histogram, RtState, enter_realtime, set_fifo, set_normal,
+                              thread_policies, tune_session_threads)
 from protocol.scenario import LASTING_FAULTS, SENSOR_FAULTS, Scenario
 from world.geometry import Obstacle
 from world.sim import WorldSim
@@ -438,6 +439,8 @@ class WorldNode:
         log.info("start: %s, %d ticks, agents alive %s", self.mode, self.sc.n_ticks, self.live_agents())
         self._wall0 = time.monotonic_ns()
         self._truth = open(self.out / "truth.csv", "w", encoding="utf-8", newline="\n")
+        if self.mode == "realtime":     # no file I/O on the tick thread (a write can block in the kernel)
+            self._truth = BackgroundFile(self._truth, RECORDER_PRIORITY if self.rt.granted else 0)
         self._truth.write(",".join(truth_header(self.n)) + "\n")
 
     def tick_out(self, k: int) -> bool:
@@ -513,6 +516,55 @@ class WorldNode:
 
     def close(self) -> None:
         self.events.close()
+
+
+class BackgroundFile:
+    """A text file written by a thread of its own (real time): ``write`` and ``flush`` only queue, so the
+    tick thread never blocks in the kernel (dirty-page throttling on a busy host held writers for tens
+    of ms); the thread writes in order, at SCHED_FIFO ``priority`` (below the agents; 0: normal).
+    ``close`` writes what is queued, then closes."""
+
+    def __init__(self, f, priority: int = 0):
+        import collections
+        self._f = f
+        self._q: collections.deque = collections.deque()
+        self._wake = threading.Event()
+        self._closing = False
+        self._priority = priority
+        self._thread = threading.Thread(target=self._run, name="truth-writer", daemon=True)
+        self._thread.start()
+
+    def write(self, text: str) -> None:
+        self._q.append(text)
+        if len(self._q) >= 50:
+            self._wake.set()
+
+    def flush(self) -> None:
+        self._q.append(None)          # (None: flush here)
+        self._wake.set()
+
+    def _run(self) -> None:
+        if self._priority:
+            set_fifo(0, self._priority)
+        else:
+            set_normal(0)
+        while True:
+            self._wake.wait(0.5)
+            self._wake.clear()
+            while self._q:
+                item = self._q.popleft()
+                if item is None:
+                    self._f.flush()
+                else:
+                    self._f.write(item)
+            if self._closing and not self._q:
+                return
+
+    def close(self) -> None:
+        self._closing = True
+        self._wake.set()
+        self._thread.join()
+        self._f.close()
 
 
 def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | None = None,
