@@ -31,6 +31,8 @@ GIL: one left at normal priority would hold it, preempted by the load, while the
 ``app-*`` / ``acc-*`` mere upkeep: with them put back to normal priority, the paper in real time beside
 two busy processes missed 7.5 % of its actuation instants, with them at SCHED_FIFO 0.8 % (12 s runs,
 load average 7, same session): they are on the data path, and every Zenoh thread keeps the policy.
+The rule behind both: in a process that keeps time, every thread that takes the GIL runs at the
+process's priority (the world's ``truth.csv`` writer thread too).
 An idle thread at SCHED_FIFO costs nothing; the kernel's real-time throttling
 (``kernel.sched_rt_runtime_us``, 95 % by default) bounds what a runaway one could take.
 

@@ -47,8 +47,7 @@ from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, ForceCommand, GroundTruth, RunControl,
                                Scan, Speed)
-from protocol.rtsched import (RECORDER_PRIORITY, GcPacer, Histogram, RtState, enter_realtime, set_fifo, set_normal,
-                              thread_policies, tune_session_threads)
+from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread_policies, tune_session_threads
 from protocol.scenario import LASTING_FAULTS, SENSOR_FAULTS, Scenario
 from world.geometry import Obstacle
 from world.sim import WorldSim
@@ -440,7 +439,7 @@ class WorldNode:
         self._wall0 = time.monotonic_ns()
         self._truth = open(self.out / "truth.csv", "w", encoding="utf-8", newline="\n")
         if self.mode == "realtime":     # no file I/O on the tick thread (a write can block in the kernel)
-            self._truth = BackgroundFile(self._truth, RECORDER_PRIORITY if self.rt.granted else 0)
+            self._truth = BackgroundFile(self._truth)
         self._truth.write(",".join(truth_header(self.n)) + "\n")
 
     def tick_out(self, k: int) -> bool:
@@ -520,17 +519,18 @@ class WorldNode:
 
 class BackgroundFile:
     """A text file written by a thread of its own (real time): ``write`` and ``flush`` only queue, so the
-    tick thread never blocks in the kernel (dirty-page throttling on a busy host held writers for tens
-    of ms); the thread writes in order, at SCHED_FIFO ``priority`` (below the agents; 0: normal).
+    tick thread never blocks in the kernel on a busy host; the thread writes in order. It runs at the
+    tick thread's own policy (inherited): it takes the GIL, and a writer below the agents' priority,
+    preempted by them while holding it, kept the world (above them) waiting: a priority inversion
+    that slipped the world's schedule 113 times in a 5-minute real-time soak (14 without the thread).
     ``close`` writes what is queued, then closes."""
 
-    def __init__(self, f, priority: int = 0):
+    def __init__(self, f):
         import collections
         self._f = f
         self._q: collections.deque = collections.deque()
         self._wake = threading.Event()
         self._closing = False
-        self._priority = priority
         self._thread = threading.Thread(target=self._run, name="truth-writer", daemon=True)
         self._thread.start()
 
@@ -544,10 +544,6 @@ class BackgroundFile:
         self._wake.set()
 
     def _run(self) -> None:
-        if self._priority:
-            set_fifo(0, self._priority)
-        else:
-            set_normal(0)
         while True:
             self._wake.wait(0.5)
             self._wake.clear()
