@@ -379,8 +379,8 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             from deploy.foxglove_layout import write_layout
             recording["layout"] = str(write_layout(run_dir, sc.n_robots))
         if rt_launcher:
-            from protocol.rtsched import set_normal
-            set_normal(0)       # the summary and the figures: at normal priority
+            from protocol.rtsched import restore_launcher
+            restore_launcher()  # the summary and the figures: at normal priority
     wall_s = time.monotonic() - wall0
     interrupted = stop.is_set()
     exit_codes = {"world": None if world is None else world.returncode,

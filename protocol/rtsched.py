@@ -13,10 +13,9 @@ world             every Zenoh thread: ``rx-*``, ``tx-*``,     SCHED_FIFO, the sa
                   callback threads ``z-<key>``
 agent             main: the firmware's loop                   SCHED_FIFO ``agent.rt_priority`` (50)
 agent             every Zenoh thread (as the world's)         SCHED_FIFO, the same priority
-launcher,         the thread that runs the launch, its Zenoh  SCHED_FIFO ``RECORDER_PRIORITY`` (20):
-recorder          session's threads and the MCAP writer       below every process that keeps time,
-                  (``launcher_realtime``)                     above the load (its children set their
-                                                              own: ``enter_realtime``)
+launcher,         the thread that runs the launch, its Zenoh  SCHED_OTHER at nice ``RECORDER_NICE``
+recorder          session's threads and the MCAP writer       (−10): above the load, outside the
+                  (``launcher_realtime``)                     real-time budget (children reset it)
 ================  ==========================================  ======================================
 
 The world is above the agents: it is the clock and the physics, and a world that waits behind an
@@ -71,7 +70,7 @@ MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4          # <sys/mman.h>
 CAP_SYS_NICE = 23                                        # <linux/capability.h>
 WORLD_PRIORITY = 60
 AGENT_PRIORITY = 50
-RECORDER_PRIORITY = 20   # the launcher's recording: a backlog at normal priority grew 6 %/min under load
+RECORDER_NICE = -10      # the launcher's recording: at nice 0 its backlog grew 6 %/min under load
 UPKEEP_THREAD_PREFIXES = ()   # threads put back to normal priority: none (module docstring: measured)
 
 
@@ -157,14 +156,26 @@ def probe(priority: int) -> str | None:
     return out[0]
 
 
-def launcher_realtime(priority: int = RECORDER_PRIORITY) -> str | None:
+def launcher_realtime(nice: int = RECORDER_NICE) -> str | None:
     """The launcher in a real-time run: the calling thread (and every thread it starts afterwards: its Zenoh
-    session's and the recorder's writer) at SCHED_FIFO ``priority``. In real time the producers do not
-    wait for the recorder: at normal priority on a loaded host its queue grew without bound. The
-    processes it starts inherit the policy and set their own at once (``enter_realtime``: theirs, or
-    normal when turned off); SCHED_RESET_ON_FORK is no way round that, as it resets the threads a
-    process starts too (measured: the session's threads came up normal). None, or why it was refused."""
-    return set_fifo(0, priority)
+    session's and the recorder's writer) at nice ``nice``, still SCHED_OTHER. In real time the producers
+    do not wait for the recorder: at nice 0 on a loaded host its queue grew without bound. At SCHED_FIFO
+    20 it kept up but spent the real-time budget (``kernel.sched_rt_runtime_us``: 95 % of each CPU): the
+    kernel throttled every real-time thread ("RT throttling activated") and the world's schedule slipped
+    113–126 times in 5 minutes instead of 14–18. The processes it starts inherit the nice value and
+    reset it (``enter_realtime``). None, or why it was refused."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)   # (Linux: this thread)
+        return None
+    except (OSError, AttributeError) as exc:
+        return f"nice {nice} refused ({exc})"
+
+
+def restore_launcher() -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 0)
+    except (OSError, AttributeError):
+        pass
 
 
 def lock_memory() -> str | None:
@@ -198,8 +209,12 @@ def enter_realtime(priority: int, index: int, n_timekeepers: int, log) -> RtStat
     started after it, memory locked, pinned per ``cpu_plan``. ``priority`` 0: nothing (turned off).
     Logs one warning line when the policy is refused, naming why."""
     st = RtState(requested=priority)
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 0)   # (a launcher's nice is not ours)
+    except (OSError, AttributeError):
+        pass
     if priority <= 0:
-        set_normal(0)   # (a launcher in real time runs at RECORDER_PRIORITY: its children inherit it)
+        set_normal(0)
         st.why = "turned off (rt_priority = 0)"
         return st
     st.why = set_fifo(0, priority)
