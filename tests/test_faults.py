@@ -156,7 +156,9 @@ def test_world_kill_in_real_time_agents_fail_safe_and_exit_and_the_record_is_kep
     kill = [e for e in ev if e.get("source") == "launcher" and e.get("action") == "world_kill"]
     assert len(kill) == 1
     t, P, V = read_truth_csv(out / "truth.csv")
-    assert 2.5 < t[-1] < 3.5                                # the record up to the kill
+    # the record up to the kill: the world (real-time priority) keeps time until the launcher's SIGKILL lands,
+    # and the launcher (normal class, nice -10) can take most of a second for it on a loaded host
+    assert 2.5 < t[-1] < 4.0
     assert s["exit_codes"]["world"] == -9
     late = []
     for k in range(3):

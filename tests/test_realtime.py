@@ -120,9 +120,12 @@ def test_repeat_cycles_the_plan_and_round_trips():
 # -- the world's stale-command handling, with an injected delay ----------------------------------------
 class _Rig:
     """A real-time world on an in-memory bus with one bus per agent (no authentication), driven tick by
-    tick; ``acked[r]`` is the ``applied_cmd_tick`` of robot r's newest reading."""
+    tick; ``acked[r]`` is the ``applied_cmd_tick`` of robot r's newest reading. The world paces by the
+    wall clock, so the test thread runs under the real-time policy where the host grants it (as the
+    world does: a loaded host must not stall it past a command's timeout); ``close`` restores it."""
 
     def __init__(self, tmp: Path, *overrides: str):
+        self.fifo = rtsched.set_fifo(0, rtsched.WORLD_PRIORITY) is None
         from deploy.engine import MemoryBus, MemoryNet
         from protocol.keys import Keys
         from protocol.messages import Scan, Speed
@@ -141,6 +144,11 @@ class _Rig:
         self.world.started.set()
         self.world.begin()
 
+    def close(self) -> None:
+        self.world.close()
+        if self.fifo:
+            rtsched.set_normal(0)
+
     def send(self, robot: int, tick: int, force=(1.0, 0.0)) -> None:
         from protocol.messages import ForceCommand
         self.cmd_pubs[robot].put(ForceCommand(robot, tick, tick * self.world.tick_us, force, "active"))
@@ -157,7 +165,7 @@ class _Rig:
 
 
 def test_a_command_late_for_its_instant_is_held_for_the_next_counted_stale_and_acknowledged(tmp_path):
-    rig = _Rig(tmp_path)
+    rig = _Rig(tmp_path, "physics.command_timeout_s=5")     # (the watchdog: the next test)
     w = rig.world
     rig.tick(0, before=[(0, 0), (1, 0), (2, 0)])
     assert w.counters["stale_commands"] == 0
@@ -170,11 +178,11 @@ def test_a_command_late_for_its_instant_is_held_for_the_next_counted_stale_and_a
     assert w.cmds[0].tick == 1                             # the out-of-order tick-0 command was ignored
     assert rig.world.tick_out(3) and rig.acked[0] == 1
     assert w.counters["watchdog_zeroed"] == 0 and w.counters["missed_no_command"] == 0
-    w.close()
+    rig.close()
 
 
 def test_a_silent_robot_is_handed_to_the_failsafe_after_the_command_timeout(tmp_path):
-    rig = _Rig(tmp_path, "physics.command_timeout_s=0.1", "physics.failsafe=brake")
+    rig = _Rig(tmp_path, "physics.command_timeout_s=0.3", "physics.failsafe=brake")
     w = rig.world
     import time
     rig.tick(0, before=[(0, 0), (1, 0), (2, 0)])
@@ -184,18 +192,18 @@ def test_a_silent_robot_is_handed_to_the_failsafe_after_the_command_timeout(tmp_
         assert k < 50, "the watchdog never fired"
         rig.tick(k, before=[(1, k), (2, k)])
         k += 1
-    assert time.monotonic() - t_last >= 0.1 and k - 1 <= 0.1 / 0.02 + 1   # the first instant past the timeout
+    assert time.monotonic() - t_last >= 0.3 and k - 1 <= 0.3 / 0.02 + 1   # the first instant past the timeout
     ev = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert [e["robot"] for e in ev if e["event"] == "watchdog_zero"] == [0]
     assert w.sim.braking(0) and not w.sim.braking(1)
     assert rig.world.tick_out(k) and rig.acked[0] == -1 and rig.acked[1] == k - 1
     assert w.counters["missed_no_command"] >= 1
-    w.close()
+    rig.close()
 
 
 def test_a_stalled_world_slips_its_schedule_instead_of_bursting(tmp_path):
     import time
-    rig = _Rig(tmp_path)
+    rig = _Rig(tmp_path, "physics.command_timeout_s=5")
     w = rig.world
     rig.tick(0, before=[(0, 0), (1, 0), (2, 0)])
     n0, ms0 = w.counters["slipped_ticks"], w.counters["slipped_ms"]   # (a loaded host may have slipped already)
@@ -206,7 +214,7 @@ def test_a_stalled_world_slips_its_schedule_instead_of_bursting(tmp_path):
     w.tick_in(1)
     assert w.tick_out(2)               # paced again: tick 2 starts a period after tick 1, not at once
     assert time.monotonic() - t0 >= 0.019
-    w.close()
+    rig.close()
 
 
 # -- the firmware's overrun rule -------------------------------------------------------------------------
