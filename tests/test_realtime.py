@@ -279,3 +279,39 @@ def test_the_real_time_world_writes_truth_csv_off_the_tick_thread_in_order(tmp_p
     f.close()
     assert (tmp_path / "t.csv").read_text().split() == [str(i) for i in range(2000)]
     assert not f._thread.is_alive()
+
+
+# -- the soak's judgements --------------------------------------------------------------------------------
+def _samples(rss_growth_kb: int = 0, fd_jump: bool = False, mcap_kink: bool = False) -> list[dict]:
+    out = []
+    for m in range(6):       # one a minute; the run's processes and the launcher (judged from minute 1: 102 MB)
+        procs = {role: {"rss_kb": 100_000 + (rss_growth_kb * m if role == "agent-0" else 0),
+                        "fds": 26 + (1 if fd_jump and role == "world" and m == 4 else 0)}
+                 for role in ("launcher", "world", "agent-0")}
+        sim = 40.0 * m
+        size = int(300_000 * sim * (1.5 if mcap_kink and m >= 4 else 1.0))
+        out.append({"wall_s": 60.0 * m, "sim_s": sim, "processes": procs, "bytes": {"run.mcap": size}})
+    out.append({"wall_s": 360.0, "sim_s": 240.0, "processes": {"launcher": {"rss_kb": 500_000, "fds": 20}},
+                "bytes": {"run.mcap": 72_000_000}})   # the end's sample: the run's processes gone (not judged)
+    return out
+
+
+def _summary(worst: float = 0.01, stale: int = 0) -> dict:
+    seg = {"reached": True, "t_start": 0.0, "pair_error_final": worst, "dc_final": 2.0, "dc_desired": 2.0}
+    return {"segments": [seg, dict(seg, t_start=8.0, pair_error_final=0.001)], "plan_tolerance_pct": 2.0,
+            "sim_s": 240.0, "world": {"stale_commands": stale, "missed_no_command": 0}}
+
+
+def test_soak_judges_growth_descriptors_linearity_segments_and_missed_instants():
+    from deploy.soak import judge
+    ok = judge(_samples(), _summary(), "realtime", 5.0, 2.0, 0.5, 50.0, 3)
+    assert all(v["ok"] for v in ok.values()), ok
+    assert ok["mcap"]["bytes_per_sim_s"] == 300_000 and ok["missed_instants"]["instants"] == 3 * 12_000
+    bad = judge(_samples(rss_growth_kb=2_000, fd_jump=True, mcap_kink=True), _summary(worst=0.03, stale=200),
+                "realtime", 5.0, 2.0, 0.5, 50.0, 3)
+    assert not any(v["ok"] for v in bad.values()), bad
+    assert bad["rss"]["by_process"]["agent-0"]["growth_pct"] == 7.84 and bad["segments"]["missed"][0]["t_start"] == 0.0
+    assert bad["fds"]["by_process"]["world"]["values"] == [26, 27]
+    assert "missed_instants" not in judge(_samples(), _summary(), "lockstep", 5.0, 2.0, 0.5, 50.0, 3)
+    short = judge(_samples()[:2], _summary(), "lockstep", 5.0, 2.0, 0.5, 50.0, 3)
+    assert short["samples"]["ok"] is False and "too short" in short["samples"]["why"]
