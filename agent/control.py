@@ -36,6 +36,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from agent import shape_kernels
 from agent.formation import FormationState, formation_state
 from protocol.scenario import SHAPE_CHARTS, GainsConfig as Gains  # noqa: F401  (declared once: the scenario's [gains])
 from agent.shape import TWO_PI, ShapeGeometry, body_positions, geometry, is_angle, jacobian, shape_from_positions, size
@@ -57,6 +58,15 @@ class Chart:
     pair_d0: np.ndarray     # (P,) m
     identity: bool
     score: float            # max eig G⁻¹∇²U at s⁰ (1/s²): the stiffest potential mode
+
+    @property
+    def pair_index(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pairs' two chart indices, as contiguous arrays (for the compiled potential)."""
+        return self._pair_index
+
+    def __post_init__(self):
+        object.__setattr__(self, "_pair_index", (np.ascontiguousarray(self.pairs[:, 0], dtype=np.int64),
+                                                 np.ascontiguousarray(self.pairs[:, 1], dtype=np.int64)))
 
 
 @dataclass(frozen=True)
@@ -144,11 +154,18 @@ def _chart(s0_key: tuple, contact: float, mode: str, k_s: float, k_pair: float) 
                  score=score)
 
 
+_CHARTED: list = [None, None, None]     # the last (state, chart, state in the chart): law and monitor share it
+
+
 def in_chart(st: FormationState, chart: Chart) -> FormationState:
     """The state with its robots in chart order (s, ṡ, G, A, J of the chart; COM quantities unchanged)."""
     if chart.identity:
         return st
-    return formation_state(st.positions_m[chart.order], st.velocities_m_s[chart.order], st.kappa_1_m)
+    if _CHARTED[0] is st and _CHARTED[1] is chart:
+        return _CHARTED[2]
+    out = formation_state(st.positions_m[chart.order], st.velocities_m_s[chart.order], st.kappa_1_m)
+    _CHARTED[:] = [st, chart, out]
+    return out
 
 
 def barrier_w(w: float, w0: float, k_w: float) -> tuple[float, float]:
@@ -158,37 +175,17 @@ def barrier_w(w: float, w0: float, k_w: float) -> tuple[float, float]:
     return k_w * (w - w0) ** 2 / w, k_w * (w * w - w0 * w0) / (w * w)
 
 
-def _barrier(x: np.ndarray, x0: np.ndarray, c: float, k: float) -> tuple[float, np.ndarray]:
-    """Σ k (x − x⁰)²/(x − c) and its gradient k (x − x⁰)(x + x⁰ − 2c)/(x − c)²."""
-    g = x - c
-    return float(np.sum(k * (x - x0) ** 2 / g)), k * (x - x0) * (x + x0 - 2.0 * c) / (g * g)
-
-
 def shape_potential(s: np.ndarray, geo: ShapeGeometry, chart: Chart, contact: float, gains: Gains
                     ) -> tuple[float, np.ndarray]:
-    """(U(s), F(s) = ∂U/∂s) in chart variables: per-variable barriers plus every pair's barrier."""
-    s0 = chart.s0
-    ang = is_angle(geo.rho.shape[0])
-    if np.any(s <= 0.0) or np.any(s[ang] >= TWO_PI):
-        return np.inf, np.zeros_like(s)
-    ks = gains.k_s
-    F = np.empty_like(s)
-    U, F[~ang] = _barrier(s[~ang], s0[~ang], 0.0, ks)
-    a, a0 = s[ang], s0[ang]
-    g = a * (TWO_PI - a)
-    U += float(np.sum(ks * TWO_PI * (a - a0) ** 2 / g))
-    q = 2.0 * g - (a - a0) * (TWO_PI - 2.0 * a)
-    F[ang] = ks * TWO_PI * (a - a0) * q / (g * g)
-    if len(chart.pairs) and gains.k_pair > 0.0:
-        j, k = chart.pairs[:, 0], chart.pairs[:, 1]
-        dv = geo.rho[j] - geo.rho[k]
-        dist = np.hypot(dv[:, 0], dv[:, 1])
-        if np.any(dist <= contact):
-            return np.inf, F
-        Up, dU = _barrier(dist, chart.pair_d0, contact, gains.k_pair)
-        U += Up
-        F += np.einsum("p,pa,pam->m", dU / dist, dv, geo.D[j] - geo.D[k])
-    return U, F
+    """(U(s), F(s) = ∂U/∂s) in chart variables: per-variable barriers plus every pair's barrier.
+
+    Distances x: k_s (x − x⁰)²/x; angles a: k_s 2π (a − a⁰)²/(a(2π − a)); pairs at distance d:
+    k_pair (d − d⁰)²/(d − c), c the contact distance; U = +inf outside (s ≤ 0, an angle ≥ 2π, a pair at
+    contact). Compiled: ``agent.shape_kernels.potential``."""
+    pj, pk = chart.pair_index
+    U, F = shape_kernels.potential(np.ascontiguousarray(s, dtype=float), chart.s0, geo.rho, geo.D, pj, pk,
+                                   chart.pair_d0, float(contact), float(gains.k_s), float(gains.k_pair))
+    return float(U), F
 
 
 def lyapunov(st: FormationState, target: Target, gains: Gains) -> float:
@@ -286,7 +283,7 @@ def control_law(st: FormationState, target: Target, gains: Gains, dt_s: float = 
         f_c = n * (v_c * x_c + gamma ** 2 * u_c * y_c)
     Q = np.concatenate([f_c, [u_g], u_s])
     J = jacobian(geo, kin.psi)
-    forces_chart = np.linalg.solve(J.T, Q).reshape(n, 2)
+    forces_chart = shape_kernels.solve(np.ascontiguousarray(J.T), Q).reshape(n, 2)
     forces = np.empty_like(forces_chart)
     forces[chart.order] = forces_chart
     return ControlOutput(forces_n=forces, v_c=float(v_c), u_c=float(u_c), u_g=float(u_g), u_s=u_s, f_c=f_c,

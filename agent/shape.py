@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent import shape_kernels
+
 TWO_PI = 2.0 * np.pi
 E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
 
@@ -65,18 +67,11 @@ def rot(angle: float) -> np.ndarray:
 
 
 def shape_from_positions(r: np.ndarray) -> np.ndarray:
-    """Shape variables s (2N−3,) from positions r (N, 2) in any frame."""
-    r = np.asarray(r, dtype=float)
-    n = r.shape[0]
-    rel = r - r[0]
-    s = np.empty(n_shape(n))
-    s[0] = np.hypot(*rel[1])
-    a0 = np.arctan2(rel[1, 1], rel[1, 0])
-    if n > 2:
-        rk = rel[2:]
-        s[1::2] = np.hypot(rk[:, 0], rk[:, 1])
-        s[2::2] = np.mod(np.arctan2(rk[:, 1], rk[:, 0]) - a0, TWO_PI)
-    return s
+    """Shape variables s (2N−3,) from positions r (N, 2) in any frame: s[0] = |r₁ − r₀|, then per robot
+    k ≥ 2 |r_k − r₀| and the angle from r₁ − r₀ to r_k − r₀ in [0, 2π) (``agent.shape_kernels.shape_of``)."""
+    r = np.ascontiguousarray(r, dtype=float)
+    n_shape(r.shape[0])
+    return shape_kernels.shape_of(r)
 
 
 def gauge_angle(r: np.ndarray) -> float:
@@ -109,39 +104,17 @@ class ShapeGeometry:
 
 
 def body_positions(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """ρ (N, 2) and D = ∂ρ/∂s (N, 2, n) in the gauge frame for shape s."""
-    s = np.asarray(s, dtype=float)
-    n_s = s.shape[0]
-    n = n_robots_of(n_s)
-    p = np.zeros((n, 2))
-    dp = np.zeros((n, 2, n_s))
-    p[1, 0] = s[0]
-    dp[1, 0, 0] = 1.0
-    if n > 2:
-        dist, ang = s[1::2], s[2::2]
-        c, sn = np.cos(ang), np.sin(ang)
-        p[2:, 0], p[2:, 1] = dist * c, dist * sn
-        k = np.arange(2, n)
-        dp[k, 0, 2 * k - 3], dp[k, 1, 2 * k - 3] = c, sn
-        dp[k, 0, 2 * k - 2], dp[k, 1, 2 * k - 2] = -dist * sn, dist * c
-    rho = p - p.mean(axis=0)
-    D = dp - dp.mean(axis=0)
-    return rho, D
+    """ρ (N, 2) and D = ∂ρ/∂s (N, 2, n) in the gauge frame for shape s: the fan's positions from robot 0,
+    less their mean (``agent.shape_kernels.body``)."""
+    return shape_kernels.body(np.ascontiguousarray(s, dtype=float))
 
 
 def geometry(s: np.ndarray) -> ShapeGeometry:
-    """Locked inertia, vector potentials, shape metric and size at shape s."""
-    s = np.asarray(s, dtype=float)
-    rho, D = body_positions(s)
-    inertia = float(np.sum(rho * rho))
-    # Σ_i ρ_i × D_i[:, m]  for every m
-    ia = np.sum(rho[:, 0, None] * D[:, 1, :] - rho[:, 1, None] * D[:, 0, :], axis=0)
-    A = ia / inertia
-    M = np.einsum("ika,ikb->ab", D, D)
-    G = M - inertia * np.outer(A, A)
-    Z = np.sqrt(inertia)
-    dI_ds = 2.0 * np.einsum("ik,ikm->m", rho, D)
-    return ShapeGeometry(s=s, rho=rho, D=D, inertia=inertia, A=A, G=G, Z=float(Z), dZ_ds=dI_ds / (2.0 * Z))
+    """Locked inertia I = Σ|ρ_i|², vector potentials I·A = Σ ρ_i × D_i, shape metric G = Σ D_iᵀD_i − I AᵀA
+    and size Z = √I at shape s (``agent.shape_kernels.geometry_of``)."""
+    s = np.ascontiguousarray(s, dtype=float)
+    rho, D, inertia, A, G, Z, dZ = shape_kernels.geometry_of(s)
+    return ShapeGeometry(s=s, rho=rho, D=D, inertia=float(inertia), A=A, G=G, Z=float(Z), dZ_ds=dZ)
 
 
 def size(s: np.ndarray) -> float:
@@ -153,16 +126,10 @@ def size(s: np.ndarray) -> float:
 def jacobian(geo: ShapeGeometry, psi: float) -> np.ndarray:
     """J = ∂(r₀ … r_{N−1}) / ∂(r_c, ψ, s), square (2N × 2N), in the frame where ψ is measured.
 
-    Rows 2i, 2i+1 are robot i; columns are (r_cx, r_cy, ψ, s₀ … s_{n−1}).
+    Rows 2i, 2i+1 are robot i; columns are (r_cx, r_cy, ψ, s₀ … s_{n−1}): (1, 0), (0, 1), R(ψ) E ρ_i and
+    R(ψ) D_i (``agent.shape_kernels.jacobian_of``).
     """
-    n = geo.rho.shape[0]
-    R = rot(psi)
-    J = np.zeros((2 * n, 2 * n))
-    J[0::2, 0] = 1.0
-    J[1::2, 1] = 1.0
-    J[:, 2] = (geo.rho @ (R @ E).T).reshape(-1)
-    J[:, 3:] = np.einsum("ab,ibm->iam", R, geo.D).reshape(2 * n, -1)
-    return J
+    return shape_kernels.jacobian_of(geo.rho, geo.D, float(psi))
 
 
 @dataclass(frozen=True)
@@ -190,18 +157,14 @@ def decompose(r: np.ndarray, v: np.ndarray) -> Kinematics:
     v must be inertial (lab) velocities expressed in the frame of r; if the frame itself rotates,
     correct for it first (the estimator does, see eq. (7)).
     """
-    r = np.asarray(r, dtype=float)
-    v = np.asarray(v, dtype=float)
-    s = shape_from_positions(r)
-    geo = geometry(s)
-    psi = gauge_angle(r)
-    J = jacobian(geo, psi)
-    qdot = np.linalg.solve(J, v.reshape(-1))
+    r = np.ascontiguousarray(r, dtype=float)
+    s, rho, D, inertia, A, G, Z, dZ, psi, qdot = shape_kernels.decompose_of(r, np.ascontiguousarray(v, dtype=float))
+    geo = ShapeGeometry(s=s, rho=rho, D=D, inertia=float(inertia), A=A, G=G, Z=float(Z), dZ_ds=dZ)
     s_dot = qdot[3:]
     omega = float(qdot[2])
     return Kinematics(
-        r_c=r.mean(axis=0), v_c=qdot[:2].copy(), psi=psi, s=s, s_dot=s_dot, omega=omega,
-        upsilon=float(omega + geo.A @ s_dot), geo=geo,
+        r_c=r.mean(axis=0), v_c=qdot[:2].copy(), psi=float(psi), s=s, s_dot=s_dot, omega=omega,
+        upsilon=float(omega + A @ s_dot), geo=geo,
     )
 
 
