@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-from agent import filter_kernels
+from agent import filter_kernels, shape_kernels
 
 # (constants passed in by agent.perception, which owns them)
 
@@ -302,3 +302,4 @@ def warm() -> None:
     contiguous_run(np.ones(3, dtype=np.bool_), pts, 1, 1.0, np.full(3, 1.0), True)
     closest_on_poly(np.array([0.0, 0.0, 1.0]), 1.0, 0.0, 1.0, -1.0, 1.0)
     filter_kernels.warm()                 # the shared filter's (agent.fusion)
+    shape_kernels.warm()                  # the shape decomposition's and the law's (agent.shape, agent.control)

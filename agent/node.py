@@ -35,11 +35,11 @@ from agent.hal import EmulatorHAL
 from agent.membership import from_wire, label_lookup, outsiders_seen, reduced_plan, to_wire
 from agent.supervisor import ACTIVE, STOPPED, Inputs, Supervisor
 from agent.tasks import Scheduler, task_table
-from protocol.auth import KeyRing, Senders
+from protocol.auth import KeyRing, Senders, split
 from protocol.bus import Bus
-from protocol.codec import Decoded
+from protocol.codec import Decoded, Decoder
 from protocol.keys import Keys
-from protocol.link import LinkFault, LinkModel, LinkReceiver
+from protocol.link import LinkFault, LinkModel, LinkReceiver, neighbours, relayed_origins, ring_k
 from protocol.messages import REALTIME_ACTUATION_PHASE, ForceCommand, PeerObservation, RunControl, Telemetry
 from protocol.scenario import SHAPE_CHARTS, SHAPE_DAMPING, AgentConfig, LinkConfig
 
@@ -188,6 +188,12 @@ def _check_param(name: str, v):
         return v
     if name == "link.loss":
         return _number(name, v, ge=0.0, lt=1.0)
+    if name == "link.topology":
+        try:
+            ring_k(v)
+        except ValueError as exc:
+            raise ValueError(f"agent parameters: {name}: {exc}") from None
+        return v
     if name == "link_faults":
         if not isinstance(v, list):
             raise ValueError("agent parameters: link_faults: must be a list")
@@ -231,6 +237,16 @@ class Firmware:
                                  clock=p.clock, tick_hz=p.tick_hz, faults=link_faults(p))
         self._link_lock = threading.Lock()
         self.heard: dict[int, int] = {}          # peer → newest tick seen arriving (before the link model)
+        # [link] topology: the robots heard directly, and those whose messages this robot relays (ring:K)
+        self.nbrs = frozenset(neighbours(self.me, p.n_robots, p.link.topology))
+        self._relay_for = frozenset(relayed_origins(self.me, p.n_robots, p.link.topology))
+        self._relayed_by_nbrs = any(self.me in relayed_origins(j, p.n_robots, p.link.topology) for j in self.nbrs)
+        self._relay_out: dict[int, bytes] = {}    # origin → its newest envelope, for this robot's next message
+        self._relay_raw: dict[tuple[int, int], bytes] = {}   # (neighbour, tick) → its envelope, until delivered
+        self._relay_seq: dict[int, int] = {}      # origin → newest envelope seq taken in (relayed)
+        self._relay_rx = bus.receiver(self.keys.peer_all, PeerObservation, self._on_relayed,
+                                      lambda src, m: 0 <= m.robot_id < p.n_robots and src == f"agent/{m.robot_id}")
+        self._relay_dec = Decoder(expect=PeerObservation)
         self._heard_cond = threading.Condition()
         self.stop_event = threading.Event()
         self.world_seen = False
@@ -260,8 +276,12 @@ class Firmware:
         self._tel_pub = bus.publisher(self.keys.telemetry(self.me))
         self.live = bus.liveliness(self.keys.alive_all)
         n = p.n_robots
-        bus.subscribe(self.keys.peer_all, PeerObservation, self._on_peer,
-                      lambda src, m: 0 <= m.robot_id < n and src == f"agent/{m.robot_id}", remote_only=True)
+        allow = lambda src, m: 0 <= m.robot_id < n and src == f"agent/{m.robot_id}"   # noqa: E731
+        if len(self.nbrs) == n - 1:
+            bus.subscribe(self.keys.peer_all, PeerObservation, self._on_peer, allow, remote_only=True)
+        else:   # ring:K: only the neighbours' keys, so that Zenoh routes N·2K messages a round, not N(N−1)
+            for j in sorted(self.nbrs):
+                bus.subscribe(self.keys.peer(j), PeerObservation, self._on_peer, allow, remote_only=True)
         bus.subscribe(self.keys.control, RunControl, self._on_control, Senders.only("launcher"))
 
     # -- the formation's members -----------------------------------------------------------------
@@ -323,8 +343,11 @@ class Firmware:
     def _on_peer(self, d: Decoded) -> None:
         m: PeerObservation = d.msg
         src = m.robot_id
-        if src == self.me or src >= self.p.n_robots:
+        if src == self.me or src >= self.p.n_robots or src not in self.nbrs:
             return
+        if src in self._relay_for and m.tick >= 0 and m.relayed:
+            with self._link_lock:
+                self._relay_raw[(src, m.tick)] = m.relayed[0]   # its plain envelope, relayed once delivered
         if m.tick >= 0:   # (tick < 0: a readiness hello)
             sent = m.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
             # the link model's per-message key is the sender's tick, not the envelope seq: the number of
@@ -385,9 +408,53 @@ class Firmware:
         if self.core is None:
             return
         for src, _, m in due:
+            if self._relay_for:
+                raw = self._relay_raw.pop((src, m.tick), None)
+                if raw is not None:
+                    self._relay_out[src] = raw
             local = from_wire(m, self.members, self.p.n_robots)
             if local is not None:
                 self.core.receive(local.robot_id, m.tick, local)
+            for env in m.relayed[1:]:      # ring:K: the messages this neighbour relays, as their senders signed them
+                self._take_relayed(env)
+        if self._relay_raw:                # (messages the link lost are never relayed)
+            with self._link_lock:
+                for key in [k for k in self._relay_raw if k[1] < self.tick - 64]:
+                    del self._relay_raw[key]
+
+    def _take_relayed(self, env: bytes) -> None:
+        """A relayed envelope: the newest of its sender only (it may come by two ways round the ring), then
+        the subscription's checks (its sender's tag, the sender rule), then as if heard from its sender."""
+        head = self._relay_dec.envelope(env if self.bus.keyring is None else split(env))
+        if head is None:
+            self.counters["relayed_malformed"] = self.counters.get("relayed_malformed", 0) + 1
+            return
+        src_id, seq = head[2], head[3]
+        origin = int(src_id.split("/")[1]) if isinstance(src_id, str) and src_id.startswith("agent/") and src_id[6:].isdigit() else -1
+        if origin == self.me or origin in self.nbrs or not 0 <= origin < self.p.n_robots:
+            return
+        if not isinstance(seq, int) or seq <= self._relay_seq.get(origin, -1):
+            self.counters["relayed_stale"] = self.counters.get("relayed_stale", 0) + 1
+            return
+        self._relay_seq[origin] = seq
+        self._relay_rx(self.keys.peer(origin), env)
+        if origin in self._relay_for:
+            self._relay_out[origin] = env
+
+    def _on_relayed(self, d: Decoded) -> None:
+        m: PeerObservation = d.msg
+        if m.relayed:                      # a relayed message carries no relays (they would nest without end)
+            self.counters["relayed_malformed"] = self.counters.get("relayed_malformed", 0) + 1
+            return
+        self.counters["relayed_in"] = self.counters.get("relayed_in", 0) + 1
+        with self._heard_cond:
+            self.heard[m.robot_id] = max(self.heard.get(m.robot_id, -10), m.tick)
+            self._rx_wall[m.robot_id] = time.monotonic()
+        if self.core is None or m.tick < 0:
+            return
+        local = from_wire(m, self.members, self.p.n_robots)
+        if local is not None:
+            self.core.receive(local.robot_id, m.tick, local)
 
     def _task_estimator(self, now_us: int) -> None:
         self._drain_link()
@@ -410,6 +477,14 @@ class Firmware:
         else:
             out = self.out if self.out is not None and self.out.tick == self.tick else self.core.outgoing(self.tick, now_us)
             out = to_wire(out, self.members, self.p.n_robots)
+        if self._relayed_by_nbrs:
+            # ring:K: this robot's message as itself signed it, without relays, first (for the neighbours
+            # that pass it on: a relayed message never carries relays of its own), then the newest of the
+            # robots this one relays
+            own = self._peer_pub.seal(out)
+            out = dataclasses.replace(out, relayed=(own, *(self._relay_out[j] for j in sorted(self._relay_out))))
+            self.counters["relayed_out"] = self.counters.get("relayed_out", 0) + len(self._relay_out)
+            self._relay_out = {}
         self._peer_pub.put(out)
         self._sent_peer = out
 
@@ -488,7 +563,7 @@ class Firmware:
         declared = False
         while not self.stop_event.is_set():
             self._peer_pub.put(hello)
-            if not declared and self.world_alive() and all(j in self.heard for j in peers):
+            if not declared and self.world_alive() and all(j in self.heard for j in self.nbrs):
                 self.bus.token(self.keys.alive_agent(self.me))
                 declared = True
             if declared and len(self.peers_alive()) == len(peers):
@@ -539,7 +614,7 @@ class Firmware:
         deadline = time.monotonic() + timeout_s
         with self._heard_cond:
             while True:
-                live = [j for j in self.peers_alive() if j in self.members]
+                live = [j for j in self.peers_alive() if j in self.members and j in self.nbrs]
                 missing = [j for j in live if self.heard.get(j, -10) < expect]
                 if not missing:
                     return

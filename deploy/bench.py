@@ -391,15 +391,22 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
 def messages_per_tick(sc) -> dict:
     """Zenoh deliveries per tick by design, without the recorder: the world's N sensor messages (a scan
     carrying the tick's speed, or the speed alone) and its clock every ``CLOCK_EVERY`` ticks (to N agents
-    and the launcher); each agent's peer message to N − 1 peers, its command, its telemetry every
+    and the launcher); each agent's peer message to its direct neighbours (N − 1 under ``link.topology =
+    "all"``, 2K under ``"ring:K"``) every tick_hz/peer_hz ticks, its command, its telemetry every
     tick_hz/telemetry_hz ticks (to the launcher). Recording adds one delivery of every message (and of the
-    ground truth, published every tick but sent only when someone listens)."""
+    ground truth, published every tick but sent only when someone listens). ``peer``: the peer deliveries
+    alone; ``relayed_per_message``: how many relayed envelopes a peer message carries at most (ring:K)."""
+    from protocol.link import neighbours, relayed_origins
     from world.node import CLOCK_EVERY
     n = sc.n_robots
     tel = sc.physics.tick_hz / sc.agent.telemetry_hz
     world = n + (n + 1) / CLOCK_EVERY
-    agents = n * (n - 1) + n + n / tel
-    return {"world": round(world, 2), "agents": round(agents, 2), "total": round(world + agents, 2)}
+    topo = sc.link.topology
+    peer = sum(len(neighbours(k, n, topo)) for k in range(n)) * sc.agent.peer_hz / sc.physics.tick_hz
+    agents = peer + n + n / tel
+    return {"world": round(world, 2), "agents": round(agents, 2), "total": round(world + agents, 2),
+            "peer": round(peer, 2), "topology": topo,
+            "relayed_per_message": max(len(relayed_origins(k, n, topo)) for k in range(n))}
 
 
 def main(argv: list[str] | None = None) -> int:

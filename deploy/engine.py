@@ -69,6 +69,7 @@ class MemoryNet:
         self._tokens: dict[str, object] = {}                # key -> declaring bus
         self._watchers: list[tuple[zenoh.KeyExpr, Liveliness]] = []
         self.delivered = 0
+        self.delivered_by_kind: dict[str, int] = {}   # deliveries by kind (peer, scan, cmd, ...)
         self.put_ns: dict[str, int] = {}     # wall time in publishers' puts (encode, tag, every receiver's checks
                                              # and handler), by kind: scan, speed, cmd, peer, telemetry, ...
 
@@ -150,9 +151,18 @@ class _MemoryPublisher:
             return seq
         t0 = _clock_ns()
         data = encode(msg, self._src, seq)
+        before = net.delivered
         net.put(self._bus, self.key, data if self._keyring is None else self._keyring.sign(data))
         net.put_ns[self._kind] = net.put_ns.get(self._kind, 0) + _clock_ns() - t0
+        net.delivered_by_kind[self._kind] = net.delivered_by_kind.get(self._kind, 0) + net.delivered - before
         return seq
+
+    def seal(self, msg) -> bytes:
+        """``protocol.bus.Publisher.seal``: the envelope, sequence and tag, not sent."""
+        seq = self._seq
+        self._seq += 1
+        data = encode(msg, self._src, seq)
+        return data if self._keyring is None else self._keyring.sign(data)
 
     def undeclare(self) -> None:
         pass
@@ -524,7 +534,10 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     if summary is not None:
         summary_path = run_dir / "summary.json"
         data = json.loads(summary_path.read_text())
-        data["engine"] = "inprocess"
+        data["engine"] = summary["engine"] = "inprocess"
+        if eng is not None and eng.t_sim > 0:     # what the in-memory network carried, per tick by kind
+            ticks = eng.t_sim * sc.physics.tick_hz
+            data["deliveries_per_tick"] = summary["deliveries_per_tick"] = {
+                k: round(v / ticks, 3) for k, v in sorted(eng.net.delivered_by_kind.items())}
         summary_path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-        summary["engine"] = "inprocess"
     return RunResult(run_dir, run_exit_code(code, summary, stop), wall_s, summary, recording)

@@ -47,6 +47,14 @@ class Publisher:
         self._pub.put(data if self._keyring is None else self._keyring.sign(data))
         return seq
 
+    def seal(self, msg: Message) -> bytes:
+        """``msg``'s envelope as ``put`` would send it (this publisher's next sequence number, its tag),
+        not sent: for a message that travels inside another (a relay forwards it byte for byte)."""
+        seq = self._seq
+        self._seq += 1
+        data = encode(msg, self._src, seq)
+        return data if self._keyring is None else self._keyring.sign(data)
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 

@@ -20,12 +20,53 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["LinkModel", "LinkReceiver", "LinkFault", "CLOCKS"]
+__all__ = ["LinkModel", "LinkReceiver", "LinkFault", "CLOCKS", "TOPOLOGIES", "ring_k", "neighbours", "relayed_origins"]
 
 CLOCKS = ("lockstep", "realtime")
 _PACK = struct.Struct("<qqqq")
 _U = struct.Struct("<QQ")
 _TWO64 = float(2**64)
+
+
+TOPOLOGIES = ("all", "ring:K")
+"""``[link] topology``: who hears whom directly. ``"all"``: every agent hears every other. ``"ring:K"``: with
+the robots on a ring in index order, each hears only its K nearest neighbours each way; what it does not
+hear directly reaches it relayed (:func:`relayed_origins`)."""
+
+
+def ring_k(topology: str) -> int | None:
+    """K of ``"ring:K"`` (an int ≥ 1), None for ``"all"``; ValueError naming the value otherwise."""
+    if topology == "all":
+        return None
+    head, _, tail = str(topology).partition(":")
+    if head == "ring" and tail.isdigit() and int(tail) >= 1:
+        return int(tail)
+    raise ValueError(f"must be 'all' or 'ring:K' with K >= 1 (each robot hears its K nearest each way), got {str(topology)[:40]!r}")
+
+
+def _ring_distance(i: int, j: int, n: int) -> int:
+    d = abs(i - j) % n
+    return min(d, n - d)
+
+
+def neighbours(me: int, n: int, topology: str) -> tuple[int, ...]:
+    """The robots ``me`` hears directly (robot order); every other robot under ``"all"``, and under a ring
+    as wide as the formation (2K + 1 ≥ N)."""
+    k = ring_k(topology)
+    return tuple(j for j in range(n) if j != me and (k is None or _ring_distance(me, j, n) <= k))
+
+
+def relayed_origins(me: int, n: int, topology: str) -> tuple[int, ...]:
+    """The robots whose messages ``me`` relays, on a ring of K: those at ring distance mK (m ≥ 1) below
+    ⌊N/2⌋. Robot j's message then reaches the robots at distance d ≤ K directly and those farther through
+    the relays at K, 2K, … on their side, one relay per K of distance (a hop each): every robot hears every
+    other within ⌈d/K⌉ − 1 relays, and a message carries at most 2⌈⌊N/2⌋/K⌉ relayed ones. Empty under
+    ``"all"``."""
+    k = ring_k(topology)
+    if k is None:
+        return ()
+    far = n // 2
+    return tuple(j for j in range(n) if j != me and _ring_distance(me, j, n) % k == 0 and _ring_distance(me, j, n) < far)
 
 
 @dataclass(frozen=True, slots=True)

@@ -402,11 +402,17 @@ class PeerObservation(Message):
     * ``force_tick``, ``force_tangent_n``: the force k applied from tick ``force_tick`` on, in the
       tangent axes of its estimate of that tick (N); ``force_valid`` False when there is none.
 
-    Version 2 replaced version 1's Algorithm-1 candidate (d_min and angles to each recipient).
+    * ``relayed``: under a ``ring:K`` topology (:func:`protocol.link.relayed_origins`), the newest
+      messages of robots that k relays, each its sender's envelope byte for byte (its own tag: a relay
+      cannot alter what it forwards, only drop it); at most ``MAX_RELAYED`` of them. Empty under ``"all"``.
+
+    Version 2 replaced version 1's Algorithm-1 candidate (d_min and angles to each recipient); version 3
+    added ``relayed`` (a version-2 message has none).
     """
 
     TYPE: ClassVar[str] = "peer_observation"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
+    MAX_RELAYED: ClassVar[int] = 64
 
     robot_id: int
     tick: int
@@ -423,6 +429,7 @@ class PeerObservation(Message):
     force_tick: int
     force_tangent_n: tuple[float, ...]
     force_valid: bool
+    relayed: tuple[bytes, ...] = ()
 
     def __post_init__(self) -> None:
         n = "PeerObservation"
@@ -443,18 +450,24 @@ class PeerObservation(Message):
         s(self, "force_tick", _int(n, "force_tick", self.force_tick))
         s(self, "force_tangent_n", _float_list(n, "force_tangent_n", self.force_tangent_n, size=2))
         s(self, "force_valid", _bool(n, "force_valid", self.force_valid))
+        r = self.relayed
+        if isinstance(r, (str, bytes, Mapping)) or not hasattr(r, "__len__"):
+            raise ValueError(f"{n}.relayed: must be a list of envelopes (bytes), got {type(r).__name__}")
+        if len(r) > self.MAX_RELAYED:
+            raise ValueError(f"{n}.relayed: at most {self.MAX_RELAYED} envelopes, got {len(r)}")
+        s(self, "relayed", tuple(bytes(_bytes(n, "relayed[]", e)) for e in r))
 
     __eq__ = _fields_eq
 
     @classmethod
-    def from_body(cls, body: Mapping[str, Any], version: int = 2) -> "PeerObservation":
+    def from_body(cls, body: Mapping[str, Any], version: int = 3) -> "PeerObservation":
         if version < 2:
             raise ValueError(f"PeerObservation: version {version} (Algorithm-1 candidate) is no longer understood")
         return super(PeerObservation, cls).from_body(body, version)
 
     def to_body(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
-        for f in ("positions_tangent_m", "var_centre_m2", "force_tangent_n"):
+        for f in ("positions_tangent_m", "var_centre_m2", "force_tangent_n", "relayed"):
             d[f] = list(d[f])
         return d
 

@@ -24,7 +24,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .link import LinkModel
+from .link import LinkModel, ring_k
 
 __all__ = [
     "ScenarioError",
@@ -211,13 +211,16 @@ class LinkConfig:
     """``[link]``: agent-to-agent link model (see :mod:`protocol.link`): fixed delay (s), uniform
     jitter in [0, jitter_s) (s), loss probability in [0, 1); ``burst_p_enter`` > 0 adds Gilbert-Elliott
     burst loss on every link for the whole run (per message: good -> bad with ``burst_p_enter``, bad ->
-    good with ``burst_p_exit``; a bad link loses the message)."""
+    good with ``burst_p_exit``; a bad link loses the message). ``topology``: ``"all"`` (every agent hears
+    every other) or ``"ring:K"`` (each hears its K nearest neighbours by index each way, the rest relayed;
+    :func:`protocol.link.relayed_origins`)."""
 
     delay_s: float = 0.0
     jitter_s: float = 0.0
     loss: float = 0.0
     burst_p_enter: float = 0.0
     burst_p_exit: float = 0.3
+    topology: str = "all"       # "all" or "ring:K" (protocol.link.TOPOLOGIES): who hears whom directly
 
 
 @dataclass(frozen=True)
@@ -672,10 +675,15 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
                         shape_chart=t.choice("shape_chart", GainsConfig.shape_chart, SHAPE_CHARTS))
 
     # [link]
-    t = _Table("link", data.get("link"), ("delay_s", "jitter_s", "loss", "burst_p_enter", "burst_p_exit"))
+    t = _Table("link", data.get("link"), ("delay_s", "jitter_s", "loss", "burst_p_enter", "burst_p_exit", "topology"))
+    topology = t.raw("topology", LinkConfig.topology)
+    try:
+        ring_k(topology)
+    except ValueError as exc:
+        raise ScenarioError(f"link.topology: {exc}") from None
     link = LinkConfig(t.float("delay_s", 0.0, ge=0.0), t.float("jitter_s", 0.0, ge=0.0),
                       t.float("loss", 0.0, ge=0.0, lt=1.0), t.float("burst_p_enter", 0.0, ge=0.0, le=1.0),
-                      t.float("burst_p_exit", LinkConfig.burst_p_exit, gt=0.0, le=1.0))
+                      t.float("burst_p_exit", LinkConfig.burst_p_exit, gt=0.0, le=1.0), topology)
 
     # [[plan]]
     raw_plan = data.get("plan")

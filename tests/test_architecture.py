@@ -58,6 +58,9 @@ class _RecordingBus:
     def subscribe(self, key, expect, handler, allow=None, remote_only=False):
         self.subscribed.append(key)
 
+    def receiver(self, key, expect, handler, allow=None):
+        return lambda key_expr, raw: None
+
     def liveliness(self, key):
         from protocol.bus import Liveliness
         self.liveliness_keys.append(key)

@@ -56,6 +56,7 @@ CASES = {
                                                                 "--set", "link.loss=0.2", *NOISE_1CM)),
     "hexagon6-kill5-at-6s": (SCEN / "hexagon6.toml", ("--set", "run.duration_s=7.5", "--fault", "kill:5:6")),
     "paper-scan-dropout-0.5s": (SHORT, ("--set", "run.duration_s=4", "--fault", "scan_dropout:1:1.5:0.5")),
+    "ring10-ring2-relays": (SCEN / "ring10.toml", ("--set", "run.duration_s=3.2", "--set", "link.topology=ring:2")),
 }
 
 
@@ -85,6 +86,9 @@ def test_inprocess_truth_is_byte_identical_to_the_multiprocess_lockstep_run(case
         if "loss" in case:
             tel = [json.loads(x) for x in (run / "telemetry.jsonl").read_text().splitlines()]
             assert max(r["counters"].get("link_lost", 0) for r in tel) > 0, run
+        if "relays" in case:
+            tel = [json.loads(x) for x in (run / "telemetry.jsonl").read_text().splitlines()]
+            assert min(r["counters"].get("relayed_in", 0) for r in tel if r["tick"] > 50) > 0, run
 
 
 def test_inprocess_refuses_real_time_in_one_line(tmp_path):

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from deploy.summary import read_truth_csv
+from judge import assert_no_contact, assert_segment_met
 
 ROOT = Path(__file__).resolve().parents[1]
 SCEN = ROOT / "deploy" / "scenarios"
@@ -51,17 +52,6 @@ def _skip_if_overloaded(summary: dict, faulted: tuple[int, ...] = ()) -> None:
     robots = len([k for k in summary["exit_codes"] if k.startswith("agent")]) - len(faulted)
     if stale > REALTIME_OVERLOAD * ticks * max(1, robots):
         pytest.skip(f"host overloaded: {stale} stale commands of the robots no fault hit (> {REALTIME_OVERLOAD:.0%})")
-
-
-def assert_no_contact(summary: dict, radius_m: float = 0.1) -> None:
-    assert summary["collisions"] == 0
-    assert summary["min_robot_robot"] > 2 * radius_m
-    assert summary["min_robot_boundary"] > radius_m
-
-
-def assert_segment_met(seg: dict, rel: float = 0.02) -> None:
-    assert abs(seg["dc_final"] - seg["dc_desired"]) <= rel * seg["dc_desired"], seg
-    assert seg["pair_error_final"] <= rel, seg
 
 
 def lost_events(events: list[dict]) -> list[tuple[str, int, float]]:
@@ -116,25 +106,6 @@ def test_square_restarted_agent_rejoins_and_the_full_shape_resumes(tmp_path):
     assert np.allclose(g["s_final"], g["s_desired"], rtol=0.02, atol=0.02), g
     assert (out / "agent-3.restart1.log").exists()
     assert any(e.get("source") == "launcher" and e.get("action") == "start" for e in ev)
-
-
-def test_paper_scan_dropout_of_robot_0_is_ridden_out(tmp_path):
-    s, ev, _ = run(tmp_path, PAPER20, "--fault", "scan_dropout:0:9:0.5")
-    assert [e["kind"] for e in ev if e["event"] == "fault"] == ["scan_dropout"]
-    assert s["degraded"] is None
-    assert_no_contact(s)
-    assert_segment_met(s["segments"][-1])
-
-
-def test_square_link_partition_is_ridden_out(tmp_path, capsys):
-    s, ev, out = run(tmp_path, "square4.toml", "--fault", "link_partition:0,1/2,3:4:1", "--set", "run.duration_s=14")
-    assert s["degraded"] is None
-    assert_no_contact(s)
-    assert_segment_met(s["segments"][-1])
-    tel = [json.loads(x) for x in (out / "telemetry.jsonl").read_text().splitlines()]
-    last = {r["robot"]: r["counters"] for r in tel if r["tick"] >= 0}
-    # 50 ticks × 2 peers across the cut
-    assert all(c.get("link_fault_lost", 0) == 100 for c in last.values()), {k: c.get("link_fault_lost") for k, c in last.items()}
 
 
 def test_pause_in_real_time_is_ridden_out(tmp_path):

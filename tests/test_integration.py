@@ -15,7 +15,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
@@ -25,6 +24,7 @@ from protocol.keys import Keys
 from protocol.messages import Clock, PeerObservation
 from protocol.zenoh_config import free_tcp_port, make_config
 from processes import processes_mentioning
+from judge import assert_meets_table_ii
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
@@ -36,26 +36,6 @@ RUN_TIMEOUT_S = 240
 def shoreline(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
-
-
-def run_scenario(tmp: Path, *args: str) -> dict:
-    out = tmp / "run"
-    res = shoreline("run", *args, "--out", str(out), "--no-progress", "--no-mcap", "--no-figures")  # (own tests)
-    assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
-    return json.loads((out / "summary.json").read_text())
-
-
-def assert_meets_table_ii(summary: dict, rel: float, angle_tol: float) -> None:
-    """The issue's acceptance criteria, on ground truth."""
-    assert summary["collisions"] == 0
-    assert summary["min_dc_minus_Z"] > 0.0
-    for seg in summary["segments"]:
-        d0 = seg["dc_desired"]
-        assert abs(seg["dc_final"] - d0) <= rel * d0, seg
-        for k in (0, 1):
-            assert abs(seg["s_final"][k] - seg["s_desired"][k]) <= rel * seg["s_desired"][k], seg
-        assert abs(seg["s_final"][2] - seg["s_desired"][2]) <= angle_tol, seg
-        assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
 
 
 @pytest.fixture(scope="module")
@@ -89,50 +69,6 @@ def test_paper_demo_rerun_with_the_same_seed_gives_byte_identical_truth(paper_lo
     res = shoreline("run", "--out", str(again), "--no-progress")
     assert res.returncode == 0, res.stderr
     assert (again / "truth.csv").read_bytes() == (paper_lockstep_run / "truth.csv").read_bytes()
-
-
-NOISE_1CM = ("--set", "sensor.range_noise_m=0.01", "--set", "sensor.speed_noise_m_s=0.01")
-
-
-def assert_pairs_within(summary: dict, rel: float) -> None:
-    for seg in summary["segments"]:
-        assert seg["pair_error_final"] <= rel, seg
-
-
-def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_reproducible(tmp_path):
-    """The paper demo twice with σ = 1 cm range and 1 cm/s speed noise, 50 ms delay and 20 % loss on
-    every agent link: the plan met to 2 % on ground truth, and byte-identical truth."""
-    link = ("--set", "link.delay_s=0.05", "--set", "link.loss=0.2")
-    outs = [tmp_path / "a", tmp_path / "b"]
-    # (the paper's first three segments, 20 s; the rerun stops at 15 s: its truth is the first run's prefix)
-    for out, more in zip(outs, ([], ["--set", "run.duration_s=15"])):
-        res = shoreline("run", str(PAPER20), *link, *NOISE_1CM, *more, "--out", str(out), "--no-progress",
-                        "--no-mcap", "--no-figures")
-        assert res.returncode == (4 if more else 0), res.stderr    # (15 s cuts the 14-20 s segment short: missed)
-    rerun = (outs[1] / "truth.csv").read_bytes()
-    assert len(rerun) > 0.7 * (outs[0] / "truth.csv").stat().st_size
-    assert (outs[0] / "truth.csv").read_bytes()[:len(rerun)] == rerun
-    tel = [json.loads(x) for x in (outs[0] / "telemetry.jsonl").read_text().splitlines()]
-    assert max(r["counters"].get("link_lost", 0) for r in tel) > 0
-    assert max(r["counters"].get("filter_replayed_ticks", 0) for r in tel) > 0   # late frames fused at their tick
-    s = json.loads((outs[0] / "summary.json").read_text())
-    assert_meets_table_ii(s, rel=0.02, angle_tol=0.04)
-    assert_pairs_within(s, 0.02)
-
-
-def test_four_robots_with_centimetre_noise_100ms_delay_and_30_percent_loss(tmp_path):
-    """square4 (robot 3's own view occluded) with σ = 1 cm, 100 ms delay and 30 % loss on every link."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"), *NOISE_1CM,
-                     "--set", "link.delay_s=0.1", "--set", "link.loss=0.3")
-    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
-    for seg in s["segments"]:
-        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.02 * seg["dc_desired"], seg
-    assert_pairs_within(s, 0.02)
-
-
-def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
-    s = run_scenario(tmp_path, str(PAPER20), "--set", "robots.sensor_spin_rad_s=0.5")
-    assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
 
 
 REALTIME_OVERLOAD = 0.10   # above this fraction of commands missing their actuation instant, the host is not real time
@@ -331,22 +267,6 @@ def test_ctrl_c_stops_everything_cleanly_and_keeps_the_record(tmp_path):
     assert len((out / "truth.csv").read_text().splitlines()) >= 52
 
 
-def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
-    """N = 4 (5 shape variables, one added pair barrier). Robot 3 starts behind the others, its own
-    closest-point fix occluded: it has no frame measurement of its own and steers on the shared
-    filter's estimate, fed by its peers' measurements (same-tick exchange)."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "square4.toml"))
-    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
-    for seg in s["segments"]:
-        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
-        assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
-    tel = [json.loads(x) for x in (tmp_path / "run" / "telemetry.jsonl").read_text().splitlines()]
-    r3 = [r for r in tel if r["robot"] == 3]
-    blind_and_active = [r for r in r3 if r["mode"] == "active" and r["counters"]["own_frames_missing"] > 0]
-    assert blind_and_active, "robot 3 never steered without a frame measurement of its own"
-    assert r3[-1]["counters"]["filter_frames"] > r3[-1]["counters"]["own_frames"], "no peer measurement fused"
-
-
 def test_study_sweeps_a_link_grid_and_tabulates_each_run(tmp_path):
     import csv
     out = tmp_path / "study"
@@ -367,22 +287,3 @@ def test_study_with_an_invalid_grid_value_starts_nothing(tmp_path):
     assert not (tmp_path / "s").exists()
 
 
-def test_six_robot_hexagon_grows_on_plan(tmp_path):
-    """N = 6 (9 shape variables, 6 added pair barriers): seven processes in lockstep on loopback."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "hexagon6.toml"), "--set", "run.duration_s=15")
-    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
-    for seg in s["segments"]:
-        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
-        assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
-        assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
-
-
-def test_ten_robot_ring_holds_shape_and_distance(tmp_path):
-    """N = 10 (17 shape variables, 28 added pair barriers): eleven processes in lockstep on loopback."""
-    s = run_scenario(tmp_path, str(ROOT / "deploy" / "scenarios" / "ring10.toml"), "--set", "run.duration_s=6")
-    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
-    seg = s["segments"][0]          # (the 6 s growth is not reached in this short run)
-    assert seg["reached"] and not any(x["reached"] for x in s["segments"][1:]), s["segments"]
-    assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
-    assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
-    assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg

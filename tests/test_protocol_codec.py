@@ -1,7 +1,7 @@
 """Messages and codec: exact round trips, validation naming the field, a decoder that never raises."""
 
+import dataclasses
 import math
-import time
 
 import msgpack
 import numpy as np
@@ -66,7 +66,7 @@ def test_every_message_round_trips_exactly(msg):
 def test_every_message_class_is_registered_with_its_version():
     assert set(MESSAGE_TYPES) == {"scan", "speed", "force_command", "peer_observation", "telemetry", "clock",
                                   "ground_truth", "run_control", "fault_request"}
-    assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 2, "scan": 2}
+    assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 3, "scan": 2}
 
 
 def test_scan_arrays_are_float32_int8_read_only_and_inf_survives():
@@ -91,6 +91,25 @@ def test_peer_observation_nan_positions_of_unseen_robots_round_trip():
     p = samples()[4]
     out = Decoder().decode(encode(p, "agent/1", 0)).msg
     assert math.isnan(out.positions_tangent_m[4]) and out.positions_tangent_m[:4] == p.positions_tangent_m[:4]
+
+
+def test_peer_observation_relays_envelopes_byte_for_byte_and_a_version_2_message_still_decodes():
+    p = samples()[4]
+    inner = encode(dataclasses.replace(p, robot_id=2), "agent/2", 7)
+    outer = dataclasses.replace(p, relayed=(inner,))
+    out = Decoder().decode(encode(outer, "agent/1", 0))
+    assert out.version == 3 and out.msg.relayed == (inner,)
+    assert Decoder().decode(out.msg.relayed[0]).msg.robot_id == 2
+    env = msgpack.unpackb(encode(p, "agent/1", 1))
+    env["v"] = 2
+    del env["body"]["relayed"]
+    old = Decoder().decode(msgpack.packb(env, use_bin_type=True))
+    assert old is not None and old.version == 2 and old.msg.relayed == ()
+    d = Decoder()
+    env["body"]["relayed"] = ["not bytes"]
+    assert d.decode(msgpack.packb(env, use_bin_type=True)) is None and "relayed" in d.last_error
+    env["body"]["relayed"] = [b"x"] * (PeerObservation.MAX_RELAYED + 1)
+    assert d.decode(msgpack.packb(env, use_bin_type=True)) is None and "at most" in d.last_error
 
 
 def test_numpy_scalars_are_normalised_so_messages_pack():
@@ -226,19 +245,6 @@ def test_encode_rejects_non_messages_and_bad_envelope_fields():
         encode(samples()[1], "w", "1")
     with pytest.raises(ValueError, match="src"):
         encode(samples()[1], 3, 1)
-
-
-def test_360_ray_scan_encode_plus_decode_is_well_under_100_us():
-    s = make_scan()
-    d = Decoder()
-    n = 2000
-    best = math.inf
-    for _ in range(3):  # best of 3 to ride out a busy machine
-        t0 = time.perf_counter()
-        for i in range(n):
-            d.decode(encode(s, "world", i))
-        best = min(best, (time.perf_counter() - t0) / n)
-    assert best < 100e-6, f"{best * 1e6:.1f} us per scan"   # (a sanity bound; the bench has the figure)
 
 
 def test_a_scan_carries_its_ticks_speed_and_a_version_1_scan_still_decodes():

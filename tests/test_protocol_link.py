@@ -139,3 +139,49 @@ def test_realtime_zero_delay_is_due_at_once():
 def test_invalid_receiver_parameters_raise_naming_them(kw, field):
     with pytest.raises(ValueError, match=field):
         LinkReceiver(LinkModel(), dst=0, **kw)
+
+
+# -- topology: who hears whom directly, who relays whom (ring:K) ---------------------------------------
+
+def _reach(n: int, topology: str, origin: int) -> dict[int, int]:
+    """Relays each robot needs to hear ``origin``'s message, by flooding the design: a robot hears a
+    message when a neighbour of it sent it (the origin) or relays it (and has it)."""
+    from protocol.link import neighbours, relayed_origins
+    got = {origin: 0}
+    hop = 0
+    while len(got) < n:
+        senders = [f for f in got if f == origin or origin in relayed_origins(f, n, topology)]
+        new = {i for i in range(n) if i not in got and any(f in neighbours(i, n, topology) for f in senders)}
+        assert new, f"{topology}, N = {n}: robots {sorted(set(range(n)) - set(got))} never hear robot {origin}"
+        for i in new:
+            got[i] = hop
+        hop += 1
+    return got
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 6, 7, 10, 11, 20])
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_ring_topology_reaches_every_robot_within_its_hops_and_bounds_the_relays(n, k):
+    from protocol.link import neighbours, relayed_origins
+    topo = f"ring:{k}"
+    for me in range(n):
+        nb = neighbours(me, n, topo)
+        assert me not in nb and len(nb) == min(2 * k, n - 1)
+        assert len(relayed_origins(me, n, topo)) <= 2 * -(-(n // 2) // k)
+    for origin in range(n):
+        for robot, relays in _reach(n, topo, origin).items():
+            d = min(abs(robot - origin), n - abs(robot - origin))
+            assert relays == max(0, -(-d // k) - 1), (origin, robot)     # ⌈d/K⌉ − 1 relays
+
+
+def test_all_topology_hears_everyone_directly_and_relays_nothing():
+    from protocol.link import neighbours, relayed_origins
+    assert neighbours(2, 5, "all") == (0, 1, 3, 4) and relayed_origins(2, 5, "all") == ()
+    assert neighbours(0, 5, "ring:2") == (1, 2, 3, 4) and relayed_origins(0, 5, "ring:2") == ()   # 2K + 1 ≥ N
+
+
+@pytest.mark.parametrize("bad", ["ring", "ring:0", "ring:-1", "ring:x", "star:2", "", "ring:2:3"])
+def test_a_bad_topology_is_refused_naming_it(bad):
+    from protocol.link import ring_k
+    with pytest.raises(ValueError, match="ring:K"):
+        ring_k(bad)

@@ -184,6 +184,7 @@ class WorldSim:
         self._braking: dict[int, float] = {}   # robot -> deceleration of the driver's brake [m/s²]
         self._substeps = 0
         self.min_robot_robot_m = math.inf
+        self._pair_rows = np.triu_indices(n, 1)
         self.min_robot_boundary_m = math.inf
         self._track_min_distances(initial=True)
 
@@ -384,12 +385,14 @@ class WorldSim:
     def _track_min_distances(self, initial: bool = False) -> None:
         bodies = self._bodies
         n = len(bodies)
+        if n > 1:
+            p = np.array([tuple(b.position) for b in bodies])
+            iu, ju = self._pair_rows
+            d = float(np.min(np.hypot(p[iu, 0] - p[ju, 0], p[iu, 1] - p[ju, 1])))
+            if d < self.min_robot_robot_m:
+                self.min_robot_robot_m = d
         for i in range(n):
             pi = bodies[i].position
-            for j in range(i + 1, n):
-                d = (pi - bodies[j].position).length
-                if d < self.min_robot_robot_m:
-                    self.min_robot_robot_m = d
             # only shapes nearer than the current minimum can lower it: a cheap, local query
             reach = 1e9 if initial else min(self.min_robot_boundary_m, 1e9)
             info = self.space.point_query_nearest(pi, reach, self._boundary_query)

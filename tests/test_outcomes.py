@@ -1,0 +1,135 @@
+"""Formation outcomes, judged on ground truth, run on the in-process engine (``deploy/engine.py``).
+
+The engine runs the product's own firmware and world — the same ``Firmware`` and ``World`` step
+functions, envelopes, link model and delivery order — in one process; ``tests/test_engine.py`` shows its
+truth.csv byte-identical to the multi-process lockstep run. What these tests judge is what the firmware
+achieves (shapes, distances, contacts, under noise, delay, loss and sensor/link faults), so they run
+where it is cheapest. What needs processes and Zenoh (the launcher, process faults, security, joining,
+recording, real time, hosts, the paper demo itself) stays in the multi-process tests.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.engine import run_inprocess
+from deploy.params import load_scenario_file
+from judge import assert_meets_table_ii, assert_no_contact, assert_pairs_within, assert_segment_met
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = ROOT / "deploy" / "scenarios"
+PAPER20 = ROOT / "tests" / "scenarios" / "paper20.toml"   # the paper's first three segments (0-20 s)
+NOISE_1CM = ("sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01")
+
+
+def run(tmp: Path, scenario: Path, *overrides: str, faults: tuple[str, ...] = (), expect: int = 0) -> dict:
+    """One in-process run (``shoreline run --engine inprocess``); its summary.json."""
+    sc = load_scenario_file(scenario, list(overrides), list(faults))
+    res = run_inprocess(sc, tmp / "run", progress=False, record=False, figures=False)
+    assert res.exit_code == expect, (res.exit_code, (res.summary or {}).get("verdict"))
+    return json.loads((tmp / "run" / "summary.json").read_text())
+
+
+def telemetry(tmp: Path) -> list[dict]:
+    return [json.loads(x) for x in (tmp / "run" / "telemetry.jsonl").read_text().splitlines()]
+
+
+def test_paper_demo_with_centimetre_noise_and_a_lossy_delayed_link_is_met_and_reproducible(tmp_path):
+    """The paper's first 20 s twice with σ = 1 cm range and 1 cm/s speed noise, 50 ms delay and 20 % loss on
+    every agent link: the plan met to 2 % on ground truth, and byte-identical truth (the rerun stops at
+    15 s: its truth is the first run's prefix)."""
+    link = ("link.delay_s=0.05", "link.loss=0.2")
+    s = run(tmp_path / "a", PAPER20, *link, *NOISE_1CM)
+    run(tmp_path / "b", PAPER20, *link, *NOISE_1CM, "run.duration_s=15", expect=4)   # (15 s cuts a segment short)
+    first = (tmp_path / "a" / "run" / "truth.csv").read_bytes()
+    rerun = (tmp_path / "b" / "run" / "truth.csv").read_bytes()
+    assert len(rerun) > 0.7 * len(first) and first[:len(rerun)] == rerun
+    tel = telemetry(tmp_path / "a")
+    assert max(r["counters"].get("link_lost", 0) for r in tel) > 0
+    assert max(r["counters"].get("filter_replayed_ticks", 0) for r in tel) > 0   # late frames fused at their tick
+    assert_meets_table_ii(s, rel=0.02, angle_tol=0.04)
+    assert_pairs_within(s, 0.02)
+
+
+def test_four_robots_with_centimetre_noise_100ms_delay_and_30_percent_loss(tmp_path):
+    """square4 (robot 3's own view occluded) with σ = 1 cm, 100 ms delay and 30 % loss on every link."""
+    s = run(tmp_path, SCEN / "square4.toml", *NOISE_1CM, "link.delay_s=0.1", "link.loss=0.3")
+    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
+    for seg in s["segments"]:
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.02 * seg["dc_desired"], seg
+    assert_pairs_within(s, 0.02)
+
+
+def test_paper_demo_with_every_sensor_frame_spinning(tmp_path):
+    s = run(tmp_path, PAPER20, "robots.sensor_spin_rad_s=0.5")
+    assert_meets_table_ii(s, rel=0.01, angle_tol=0.02)
+
+
+def test_four_robot_formation_with_an_occluded_robot_follows_its_plan(tmp_path):
+    """N = 4 (5 shape variables, one added pair barrier). Robot 3 starts behind the others, its own
+    closest-point fix occluded: it has no frame measurement of its own and steers on the shared
+    filter's estimate, fed by its peers' measurements (same-tick exchange)."""
+    s = run(tmp_path, SCEN / "square4.toml")
+    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
+    for seg in s["segments"]:
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
+        assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
+    r3 = [r for r in telemetry(tmp_path) if r["robot"] == 3]
+    blind_and_active = [r for r in r3 if r["mode"] == "active" and r["counters"]["own_frames_missing"] > 0]
+    assert blind_and_active, "robot 3 never steered without a frame measurement of its own"
+    assert r3[-1]["counters"]["filter_frames"] > r3[-1]["counters"]["own_frames"], "no peer measurement fused"
+
+
+def test_six_robot_hexagon_grows_on_plan(tmp_path):
+    """N = 6 (9 shape variables, every pair barriered)."""
+    s = run(tmp_path, SCEN / "hexagon6.toml", "run.duration_s=15")
+    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
+    for seg in s["segments"]:
+        assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
+        assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
+        assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
+
+
+def test_ten_robot_ring_holds_shape_and_distance(tmp_path):
+    """N = 10 (17 shape variables, 45 pair barriers)."""
+    s = run(tmp_path, SCEN / "ring10.toml", "run.duration_s=6")
+    assert s["collisions"] == 0 and s["min_dc_minus_Z"] > 0.0
+    seg = s["segments"][0]          # (the 6 s growth is not reached in this short run)
+    assert seg["reached"] and not any(x["reached"] for x in s["segments"][1:]), s["segments"]
+    assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.01 * seg["dc_desired"], seg
+    assert np.allclose(seg["s_final"], seg["s_desired"], rtol=0.01, atol=0.02), seg
+    assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
+
+
+def test_paper_scan_dropout_of_robot_0_is_ridden_out(tmp_path):
+    s = run(tmp_path, PAPER20, faults=("scan_dropout:0:9:0.5",))
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert [e["kind"] for e in events if e["event"] == "fault"] == ["scan_dropout"]
+    assert s["degraded"] is None
+    assert_no_contact(s)
+    assert_segment_met(s["segments"][-1])
+
+
+def test_square_link_partition_is_ridden_out(tmp_path):
+    s = run(tmp_path, SCEN / "square4.toml", "run.duration_s=14", faults=("link_partition:0,1/2,3:4:1",))
+    assert s["degraded"] is None
+    assert_no_contact(s)
+    assert_segment_met(s["segments"][-1])
+    last = {r["robot"]: r["counters"] for r in telemetry(tmp_path) if r["tick"] >= 0}
+    # 50 ticks × 2 peers across the cut
+    assert all(c.get("link_fault_lost", 0) == 100 for c in last.values()), {k: c.get("link_fault_lost") for k, c in last.items()}
+
+
+def test_ten_robot_ring_hearing_only_two_neighbours_each_way_holds_with_centimetre_noise(tmp_path):
+    """link.topology = "ring:2": each robot hears 4 of 9 peers directly, the rest relayed (their senders'
+    envelopes, one tick a relay); σ = 1 cm and 1 cm/s; peer deliveries N·2K = 40 a tick, not N(N − 1) = 90."""
+    s = run(tmp_path, SCEN / "ring10.toml", "run.duration_s=6", "link.topology=ring:2", *NOISE_1CM)
+    assert_no_contact(s)
+    assert s["min_dc_minus_Z"] > 0.0
+    assert_segment_met(s["segments"][0])
+    assert s["deliveries_per_tick"]["peer"] == pytest.approx(40.0, abs=0.5)
+    last = {r["robot"]: r["counters"] for r in telemetry(tmp_path) if r["tick"] >= 0}
+    assert all(c.get("relayed_in", 0) > 0 and c.get("relayed_malformed", 0) == 0 for c in last.values()), last
