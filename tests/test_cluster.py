@@ -140,11 +140,12 @@ def _free_port() -> int:
 
 
 @pytest.mark.parametrize("address, says", [
-    (f"tcp://127.0.0.1:{_free_port()}", "nothing listens there"),
-    ("127.0.0.1", "not a scheduler address"),
+    ("tcp://127.0.0.1:FREE_PORT", "nothing listens there"),      # (the port picked in the test: test ids are
+    ("127.0.0.1", "not a scheduler address"),                    # the same in every pytest-xdist worker)
     ("bogus://127.0.0.1:8786", "not a scheduler address"),
 ])
 def test_a_bad_scheduler_address_is_one_line_and_touches_nothing(tmp_path, address, says):
+    address = address.replace("FREE_PORT", str(_free_port()))
     res = study(tmp_path / "s", "--dask", address, "--dask-timeout-s", "5")
     assert res.returncode == 2, res.stdout + res.stderr
     assert says in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
