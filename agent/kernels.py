@@ -443,3 +443,203 @@ def frame_update(x, P, q, seen, var_centre, var_angle, var_dist, kappa, var_kapp
             Pn[r, c] = v
             Pn[c, r] = v
     return xn, Pn, True, ll
+
+
+# -- segmentation of an unlabelled scan (agent.perception.segment_scan) ------------------------------------
+
+@njit(cache=True)
+def _wrap_pi(a):
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def _disc_test(rr, ux, uy, radius, sigma, res_k, res_floor, step_tol, reject_tol):
+    """Fit a disc of known radius to the points (rr·u); (centre x, centre y, rms residual, in front):
+    rms of |P − c| − ρ, and whether the centre lies behind the points as seen from the sensor (the
+    mean of (c − P)·P̂ ≥ 0: a disc seen from outside, not a concave piece of curve)."""
+    n = rr.size
+    cx, cy = fit_disc(rr, ux, uy, radius, step_tol, reject_tol)
+    sse = 0.0
+    behind = 0.0
+    for m in range(n):
+        px = rr[m] * ux[m]
+        py = rr[m] * uy[m]
+        d = math.hypot(px - cx, py - cy) - radius
+        sse += d * d
+        behind += (cx - px) * ux[m] + (cy - py) * uy[m]
+    rms = math.sqrt(sse / n)
+    return cx, cy, rms, behind / n >= 0.0
+
+
+@njit(cache=True)
+def _expected_rays(cx, cy, radius, bearings):
+    """How many rays of the scan a whole disc of radius ρ centred at c would return (bearing within
+    asin(ρ/|c|) of the centre's bearing)."""
+    d = math.hypot(cx, cy)
+    if d <= radius:
+        return bearings.size
+    half = math.asin(radius / d)
+    th = math.atan2(cy, cx)
+    cnt = 0
+    for m in range(bearings.size):
+        if abs(_wrap_pi(bearings[m] - th)) < half:
+            cnt += 1
+    return cnt
+
+
+@njit(cache=True)
+def segment_scan(r, bearings, wraps, radius, sigma, jump_factor, jump_sigma_k, res_k, res_floor,
+                 step_tol, reject_tol):
+    """Split a scan into boundary returns and robot discs of known radius, from the ranges alone.
+
+    1. Breakpoints: consecutive returns further apart than ``jump_factor`` ray spacings at their range
+       (+ ``jump_sigma_k``·σ) start a new segment (a full scan wraps across its seam).
+    2. Each segment: a chord (first to last point) no longer than a disc's diameter (+ 6σ) is a disc
+       candidate: a circle fit of radius ρ (``fit_disc``) with rms residual ≤ res_k·σ + res_floor, the
+       centre behind the points, and the arc test — the segment has no more rays than a whole disc there
+       would return, and (unless a nearer return hides one end) no fewer than that minus one (two returns
+       only count for a disc so far away that it returns at most three). A segment
+       up to two diameters long is tried as two discs touching in range (the best split with both fits
+       passing). Anything longer is boundary. A segment up to two diameters that fails is boundary when a
+       nearer return hides one of its ends (a sliver seen past robots) and it has ≥ 5 returns; otherwise
+       (too few returns to tell, or in front of both neighbours like a robot) it is gated out.
+
+    Returns ``(cls (M,), centres (D, 2), info (D, 4))``: cls −1 no return, −2 boundary, −3 gated out, d ≥ 0
+    disc d; info rows (rays, rms residual m, complete (neither end hidden by a nearer return), first ray).
+    """
+    M = r.size
+    valid = np.zeros(M, dtype=np.bool_)
+    ux = np.empty(M)
+    uy = np.empty(M)
+    for m in range(M):
+        valid[m] = math.isfinite(r[m])
+        ux[m] = math.cos(bearings[m])
+        uy[m] = math.sin(bearings[m])
+    inc = abs(bearings[1] - bearings[0]) if M > 1 else 2.0 * math.pi
+    linked = np.zeros(M, dtype=np.bool_)          # ray m and m + 1 in one segment
+    for m in range(M):
+        nxt = m + 1
+        if nxt == M:
+            if not wraps:
+                continue
+            nxt = 0
+        if not (valid[m] and valid[nxt]):
+            continue
+        chord = math.hypot(r[m] * ux[m] - r[nxt] * ux[nxt], r[m] * uy[m] - r[nxt] * uy[nxt])
+        thr = jump_factor * min(r[m], r[nxt]) * inc + jump_sigma_k * sigma
+        linked[m] = chord <= thr
+    cls = np.full(M, -1, dtype=np.int64)
+    centres = np.empty((2 * M, 2))
+    info = np.empty((2 * M, 4))
+    nd = 0
+    # start right after a break (or at 0 when every ray links to the next: one closed segment)
+    s0 = 0
+    for m in range(M):
+        if not linked[m]:
+            s0 = (m + 1) % M
+            break
+    idx = np.empty(M, dtype=np.int64)
+    i = 0
+    diam_tol = 2.0 * radius + 6.0 * sigma + 1e-3
+    while i < M:
+        m0 = (s0 + i) % M
+        if not valid[m0]:
+            i += 1
+            continue
+        L = 0
+        while True:
+            m = (s0 + i + L) % M
+            idx[L] = m
+            L += 1
+            if not linked[m] or L >= M:
+                break
+        i += L
+        first = idx[0]
+        last = idx[L - 1]
+        ext = math.hypot(r[first] * ux[first] - r[last] * ux[last], r[first] * uy[first] - r[last] * uy[last])
+        # ends hidden by a nearer return (the neighbour outside the segment is valid and nearer)
+        before = (first - 1) % M
+        after = (last + 1) % M
+        hid_lo = (wraps or first > 0) and valid[before] and r[before] < r[first]
+        hid_hi = (wraps or last < M - 1) and valid[after] and r[after] < r[last]
+        kind = -2
+        if L < M and ext <= diam_tol:
+            if L >= 2:
+                rr = np.empty(L)
+                uxs = np.empty(L)
+                uys = np.empty(L)
+                for a in range(L):
+                    rr[a] = r[idx[a]]
+                    uxs[a] = ux[idx[a]]
+                    uys[a] = uy[idx[a]]
+                cx, cy, rms, front = _disc_test(rr, uxs, uys, radius, sigma, res_k, res_floor, step_tol, reject_tol)
+                ok = front and rms <= res_k * sigma + res_floor
+                if ok:
+                    n_exp = _expected_rays(cx, cy, radius, bearings)
+                    if L > n_exp + 1 or (not (hid_lo or hid_hi) and L < n_exp - 1) or (L == 2 and n_exp > 3):
+                        ok = False
+                if ok:
+                    centres[nd, 0] = cx
+                    centres[nd, 1] = cy
+                    info[nd, 0] = L
+                    info[nd, 1] = rms
+                    info[nd, 2] = 0.0 if (hid_lo or hid_hi) else 1.0
+                    info[nd, 3] = first
+                    for a in range(L):
+                        cls[idx[a]] = nd
+                    nd += 1
+                    continue
+            # not a disc: a sliver of boundary seen past nearer returns, or something sticking out in front
+            # of its surroundings (a disc the tests could not confirm): gated out
+            kind = -2 if L >= 5 and (hid_lo or hid_hi) else -3
+        elif L < M and ext <= 2.0 * diam_tol and L >= 6:
+            best = np.inf
+            bk = -1
+            bc = np.zeros(6)
+            for k in range(3, L - 2):
+                ok2 = True
+                sse = 0.0
+                out = np.zeros(6)
+                for side in range(2):
+                    a0 = 0 if side == 0 else k
+                    a1 = k if side == 0 else L
+                    n = a1 - a0
+                    rr = np.empty(n)
+                    uxs = np.empty(n)
+                    uys = np.empty(n)
+                    for a in range(n):
+                        rr[a] = r[idx[a0 + a]]
+                        uxs[a] = ux[idx[a0 + a]]
+                        uys[a] = uy[idx[a0 + a]]
+                    cx, cy, rms, front = _disc_test(rr, uxs, uys, radius, sigma, res_k, res_floor, step_tol,
+                                                    reject_tol)
+                    if not front or rms > res_k * sigma + res_floor or n > _expected_rays(cx, cy, radius, bearings) + 1:
+                        ok2 = False
+                        break
+                    sse += rms * rms * n
+                    out[3 * side] = cx
+                    out[3 * side + 1] = cy
+                    out[3 * side + 2] = rms
+                if ok2 and sse < best:
+                    best = sse
+                    bk = k
+                    bc[:] = out
+            if bk >= 0:
+                for side in range(2):
+                    a0 = 0 if side == 0 else bk
+                    a1 = bk if side == 0 else L
+                    centres[nd, 0] = bc[3 * side]
+                    centres[nd, 1] = bc[3 * side + 1]
+                    info[nd, 0] = a1 - a0
+                    info[nd, 1] = bc[3 * side + 2]
+                    info[nd, 2] = 0.0
+                    info[nd, 3] = idx[a0]
+                    for a in range(a0, a1):
+                        cls[idx[a]] = nd
+                    nd += 1
+                continue
+            if not (hid_lo or hid_hi):
+                kind = -3    # in front of both neighbours and no pair of discs: not boundary either
+        for a in range(L):
+            cls[idx[a]] = kind
+    return cls, centres[:nd].copy(), info[:nd].copy()

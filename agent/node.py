@@ -28,11 +28,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.association import LABEL_UNASSIGNED, Perceiver
 from agent.control import Gains, lyapunov
 from agent.core import AgentCore, CoreConfig
 from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
 from agent.membership import from_wire, label_lookup, outsiders_seen, reduced_plan, to_wire
+from agent.perception import LABEL_GATED
 from agent.supervisor import ACTIVE, STOPPED, Inputs, Supervisor
 from agent.tasks import Scheduler, task_table
 from protocol.auth import KeyRing, Senders
@@ -214,6 +216,9 @@ class Firmware:
         self.keys = Keys(p.run_id)
         self.me = p.robot_id
         self.hal = EmulatorHAL(bus, self.keys, self.me)
+        # a scan without labels (a real scanner's): robots found and told apart here, in the run's ids
+        self.perceiver = Perceiver(self.me, p.n_robots, p.radius_m, p.direction, p.range_noise_m)
+        self._hint_tick = -1
         self.members: tuple[int, ...] = tuple(range(p.n_robots))
         self.core: AgentCore | None = None
         self._lut = None
@@ -370,7 +375,10 @@ class Firmware:
             core.acknowledge(sp.tick, sp.applied_cmd_tick)
         if sc is not None and sc.tick != self._scan_tick_done:
             self._scan_tick_done = sc.tick
-            labels = self._lut[np.asarray(sc.labels, dtype=np.int64) + 2]
+            if sc.labels is None:
+                labels = self._core_labels(self._perceive_unlabelled(sc))
+            else:
+                labels = self._lut[np.asarray(sc.labels, dtype=np.int64) + 2]
             self.out = core.perceive(self.tick, sc.t_us, sc.ranges_m, labels, sc.angle_min_rad,
                                      sc.angle_increment_rad, speed)
         elif sp is not None and sp.tick != self._speed_tick_done:
@@ -378,10 +386,38 @@ class Firmware:
         if sp is not None:
             self._speed_tick_done = sp.tick
 
+    def _perceive_unlabelled(self, sc) -> np.ndarray:
+        """Run-id labels of a ranges-only scan (``agent.association``), with the shared estimate of the
+        last tick as the gate for members without a track. Times are the world ticks' (one clock with
+        the peers' messages in both clock modes)."""
+        core = self.core
+        fused, axes = None, None
+        if core is not None and core.fused is not None and core.fused.x is not None:
+            n = core.cfg.n_robots
+            q = core.fused.x[:2 * n].reshape(n, 2)
+            fused = {j: q[i] for i, j in enumerate(self.members)}
+            axes = core.axes_body
+        lab = self.perceiver.label(sc.tick, self._tick_us(sc.tick), sc.ranges_m, sc.angle_min_rad,
+                                   sc.angle_increment_rad, self.members, fused, axes)
+        self._hint_tick = self.tick
+        return lab
+
+    def _core_labels(self, run_labels: np.ndarray) -> np.ndarray:
+        """Run-id labels → the core's (member indices, outsiders, −3 for gated returns and unassigned discs)."""
+        lab = np.asarray(run_labels, dtype=np.int64)
+        out = self._lut[np.clip(lab, -2, self.p.n_robots - 1) + 2]
+        out[(lab == LABEL_GATED) | (lab == LABEL_UNASSIGNED)] = LABEL_GATED
+        return out
+
+    def _tick_us(self, tick: int) -> int:
+        return int(round(tick * 1e6 / self.p.tick_hz))
+
     def _drain_link(self) -> None:
         now = self.tick if self.p.clock == "lockstep" else time.monotonic_ns() // 1000
         with self._link_lock:
             due = self.link.pop_due(now)
+        for src, _, m in due:
+            self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m)
         if self.core is None:
             return
         for src, _, m in due:
@@ -410,6 +446,13 @@ class Firmware:
         else:
             out = self.out if self.out is not None and self.out.tick == self.tick else self.core.outgoing(self.tick, now_us)
             out = to_wire(out, self.members, self.p.n_robots)
+            hint = self.perceiver.hint_tangent_m
+            if not out.valid and hint is not None and self._hint_tick == self.tick:
+                # no frame measurement (no identities yet): say at least where this robot is in its own
+                # estimate of the tangent frame, so that the peers can tell which of their discs it is
+                pos = list(out.positions_tangent_m)
+                pos[2 * self.me:2 * self.me + 2] = [float(hint[0]), float(hint[1])]
+                out = dataclasses.replace(out, positions_tangent_m=tuple(pos))
         self._peer_pub.put(out)
         self._sent_peer = out
 
@@ -473,6 +516,10 @@ class Firmware:
             counters.update({f"filter_{k}": v for k, v in self.core.filter.counters.items()})
             counters.update(self.core.counters)
         e["members"] = list(self.members)
+        if self.perceiver.last_tick >= 0:      # what this robot took each return of its last scan for
+            e["assoc_tick"] = float(self.perceiver.last_tick)
+            e["assoc_runs"] = list(self.perceiver.last_runs)
+            counters.update({f"assoc_{k}": v for k, v in self.perceiver.counters.items()})
         counters["rejected"] = self.bus.rejected_total()
         self._sent_tel = Telemetry(robot_id=self.me, tick=self.tick, t_us=now_us, mode=self.sup.mode,
                                    estimates=e, loops=self.sched.stats(), counters=counters)
@@ -632,7 +679,8 @@ class Firmware:
                 "tick_busy_ms": {q: float(np.percentile(busy, v)) for q, v in (("p50", 50), ("p99", 99))}
                 | {"max": float(busy.max())},
                 "period_jitter_ms_p99": float(np.percentile(jit, 99)) if jit else None,
-                "loops": self.sched.stats(), "counters": dict(self.counters)}
+                "loops": self.sched.stats(), "counters": dict(self.counters),
+                "perception": dict(self.perceiver.counters)}
 
     def _world_gone(self) -> None:
         """The world's token is gone: fail safe (STOPPED: no more commands) and stop. Logs how long after

@@ -11,6 +11,9 @@ neighbour of ray ``0``; both routines below handle that seam.
 
 * :func:`locate_robots` — step 1: the centre ``R_ji`` of every robot seen, by a least-squares fit of a
   circle of known radius to its hit rays (sub-ray accuracy).
+* :func:`segment_scan` — for a scan without labels (a real scanner's): which returns are robot discs of
+  the known radius and which the boundary, from the geometry alone (breakpoints, circle fits with a
+  residual and an arc test); which disc is which peer is :mod:`agent.association`'s job.
 * :func:`closest_boundary_point` — steps 3–5 and 10: discrete minimum of ``|R_I(α) − query|`` over
   the boundary rays (eq. 2), then a local polynomial fit of the boundary around it giving the exact
   closest point of the fitted curve, the outward normal and the signed curvature κ.
@@ -33,6 +36,15 @@ E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
 from protocol.messages import LABEL_BOUNDARY, LABEL_NONE as LABEL_NO_RETURN  # noqa: E402  (one definition)
 
 from agent import kernels  # noqa: E402  (the compiled inner loops)
+
+# Segmentation of an unlabelled scan (see segment_scan).
+SEG_JUMP_FACTOR = 4.0      # consecutive returns further apart than this × (range × increment) ...
+SEG_JUMP_SIGMA = 6.0       # ... + this × σ (two noisy ranges differ by ~√2 σ) start a new segment
+SEG_RES_SIGMA = 3.0        # a disc's circle fit passes with an rms residual ≤ this × σ ...
+SEG_RES_FLOOR_M = 2e-3     # ... + this (float32 ranges and the polyline's chords, far below a robot)
+LABEL_GATED = -3
+"""Core label of a return gated out: neither boundary nor robot (a segment too short to tell, a boundary
+return right at a disc's edge). The boundary fit and the centre fits skip it, the boundary run stops at it."""
 
 # Fit-window defaults (see closest_boundary_point).
 HALF_WINDOW_RAYS = 6.0   # half-width of the fit window, in ray spacings (range × increment) at the minimum
@@ -201,6 +213,55 @@ def locate_robots(
     ks, centres = kernels.locate_all(r, lab, bearings, float(radius_m), CENTRE_STEP_TOL_M, CENTRE_REJECT_TOL_M)
     out: dict[int, NDArray[np.float64]] = {int(k): centres[i] for i, k in enumerate(ks)}
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Segmentation of a scan without labels
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Segmentation:
+    """What :func:`segment_scan` found, body frame.
+
+    * ``cls`` (M,) int: −1 no return, −2 boundary, −3 gated out (``LABEL_GATED``), d ≥ 0 disc d;
+    * ``centres_m`` (D, 2): fitted centre of each disc (m);
+    * ``rays`` (D,), ``rms_m`` (D,): returns on each disc and the circle fit's rms residual (m);
+    * ``complete`` (D,): neither end of the disc's returns is hidden by a nearer return.
+    """
+
+    cls: NDArray[np.int64]
+    centres_m: NDArray[np.float64]
+    rays: NDArray[np.int64]
+    rms_m: NDArray[np.float64]
+    complete: NDArray[np.bool_]
+
+
+def segment_scan(
+    ranges_m: NDArray[np.floating],
+    angle_min_rad: float,
+    angle_increment_rad: float,
+    radius_m: float,
+    range_noise_m: float = 0.0,
+) -> Segmentation:
+    """Robot discs of radius ``radius_m`` and boundary returns of a scan with ranges only.
+
+    Breakpoints on range jumps (``SEG_JUMP_FACTOR`` ray spacings + ``SEG_JUMP_SIGMA`` σ); a segment no
+    longer than a disc's diameter is a disc when its circle fit passes the residual test
+    (``SEG_RES_SIGMA`` σ + ``SEG_RES_FLOOR_M``), has its centre behind the returns, and passes the arc test
+    (as many returns as a whole disc there gives, or fewer when a nearer return hides an end: a disc partly
+    hidden by another); up to two diameters, two discs touching in range (the best split). Longer
+    segments are boundary; short ones that fail are boundary from 5 returns and gated out below. The
+    compiled kernel is :func:`agent.kernels.segment_scan`.
+    """
+    r = np.ascontiguousarray(ranges_m, dtype=float)
+    if r.ndim != 1 or r.size < 2:
+        raise ValueError(f"ranges_m must be a 1-D array of at least 2 rays, got shape {r.shape}")
+    bearings = _bearings(r.size, angle_min_rad, angle_increment_rad)
+    wraps = _is_full_circle(r.size, abs(angle_increment_rad))
+    cls, centres, info = kernels.segment_scan(r, bearings, wraps, float(radius_m), float(range_noise_m),
+                                              SEG_JUMP_FACTOR, SEG_JUMP_SIGMA, SEG_RES_SIGMA, SEG_RES_FLOOR_M,
+                                              CENTRE_STEP_TOL_M, CENTRE_REJECT_TOL_M)
+    return Segmentation(cls, centres, info[:, 0].astype(np.int64), info[:, 1].copy(), info[:, 2] > 0.5)
 
 
 # --------------------------------------------------------------------------------------------

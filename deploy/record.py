@@ -82,11 +82,11 @@ def _pose(x: float = 0.0, y: float = 0.0, angle_rad: float = 0.0) -> fm.Pose:
 
 
 def laser_scan(m: Scan) -> fm.LaserScan:
-    """The scan in its own sensor frame ``sensor_K``; labels as intensities."""
+    """The scan in its own sensor frame ``sensor_K``; labels as intensities (none for a ranges-only scan)."""
     end = m.angle_min_rad + m.angle_increment_rad * (m.n_rays - 1)
     return fm.LaserScan(timestamp=_stamp(m.t_us), frame_id=f"sensor_{m.robot_id}", pose=_pose(),
                         start_angle=m.angle_min_rad, end_angle=end, ranges=m.ranges_m.astype(float).tolist(),
-                        intensities=m.labels.astype(float).tolist())
+                        intensities=[] if m.labels is None else m.labels.astype(float).tolist())
 
 
 def frame_transforms(m: GroundTruth) -> fm.FrameTransforms:

@@ -200,10 +200,15 @@ class Scan(Message):
     reported no reading) and ``applied_cmd_tick`` (as in :class:`Speed`). A scan that carries them *is*
     that tick's :class:`Speed` (with ``scan_tick = tick``): the world sends one message per robot on a
     tick with a scan, not two (``speed_m_s`` None: no speed inside, a version-1 sender).
+    
+    Version 3 makes ``labels`` optional: ``None`` is a real scanner's scan, ranges only (the default,
+    ``[sensor] labels = false``; the firmware finds the robots in the ranges itself). On the wire a
+    scan without labels has no ``labels`` field; version-1 and -2 recordings always carry them and still
+    decode as before.
     """
 
     TYPE: ClassVar[str] = "scan"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
 
     robot_id: int
     tick: int
@@ -212,7 +217,7 @@ class Scan(Message):
     angle_increment_rad: float
     max_range_m: float
     ranges_m: np.ndarray
-    labels: np.ndarray
+    labels: np.ndarray | None
     speed_m_s: float | None = None
     applied_cmd_tick: int = -2
 
@@ -235,6 +240,9 @@ class Scan(Message):
         if r.ndim != 1 or r.size == 0:
             raise ValueError(f"{n}.ranges_m: must be a non-empty 1-D array, got shape {r.shape}")
         lab = self.labels
+        if lab is None:
+            s(self, "ranges_m", _readonly(r))
+            return
         if not isinstance(lab, np.ndarray) or lab.dtype != _I8:
             try:
                 lab_any = np.asarray(lab)
@@ -262,7 +270,7 @@ class Scan(Message):
         return self.angle_min_rad + self.angle_increment_rad * np.arange(self.n_rays)
 
     def to_body(self) -> dict[str, Any]:
-        return {
+        body = {
             "robot_id": self.robot_id,
             "tick": self.tick,
             "t_us": self.t_us,
@@ -270,16 +278,19 @@ class Scan(Message):
             "angle_increment_rad": self.angle_increment_rad,
             "max_range_m": self.max_range_m,
             "ranges_m": self.ranges_m.tobytes(),
-            "labels": self.labels.tobytes(),
             "speed_m_s": self.speed_m_s,
             "applied_cmd_tick": self.applied_cmd_tick,
         }
+        if self.labels is not None:
+            body["labels"] = self.labels.tobytes()
+        return body
 
     @classmethod
     def from_body(cls, body: Mapping[str, Any], version: int = 1) -> "Scan":
         n = "Scan"
         rb = _bytes(n, "ranges_m", _get(n, body, "ranges_m"))
-        lb = _bytes(n, "labels", _get(n, body, "labels"))
+        # version ≤ 2: labels always there; version 3: absent = ranges only
+        lb = _bytes(n, "labels", _get(n, body, "labels")) if version < 3 or "labels" in body else None
         if len(rb) % 4:
             raise ValueError(f"{n}.ranges_m: byte length {len(rb)} is not a multiple of 4")
         return cls(
@@ -290,7 +301,7 @@ class Scan(Message):
             angle_increment_rad=_get(n, body, "angle_increment_rad"),
             max_range_m=_get(n, body, "max_range_m"),
             ranges_m=np.frombuffer(rb, dtype=_F32),
-            labels=np.frombuffer(lb, dtype=_I8),
+            labels=None if lb is None else np.frombuffer(lb, dtype=_I8),
             speed_m_s=body.get("speed_m_s"),                 # (a version-1 sender leaves both out)
             applied_cmd_tick=body.get("applied_cmd_tick", -2),
         )

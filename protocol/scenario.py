@@ -147,7 +147,10 @@ class RobotsConfig:
 class SensorConfig:
     """``[sensor]``: ``rays`` per 360° scan (angle increment 2π/rays), scans at ``scan_hz``;
     returns closer than ``min_range_m`` or farther than ``max_range_m`` are no return; Gaussian
-    noise sigmas on ranges (m) and on the speed (m/s)."""
+    noise sigmas on ranges (m) and on the speed (m/s). ``labels``: the world also sends what each
+    ray hit (boundary, robot k) — a debugging and comparison option; the default (False) is a real
+    scanner's ranges only, and the firmware finds and tells the robots apart itself
+    (``agent.association``)."""
 
     rays: int = 360
     scan_hz: float = 50.0
@@ -155,6 +158,7 @@ class SensorConfig:
     min_range_m: float = 0.1
     range_noise_m: float = 0.0
     speed_noise_m_s: float = 0.0
+    labels: bool = False
 
 
 @dataclass(frozen=True)
@@ -537,6 +541,12 @@ class _Table:
         return _check_choice(self.p(key), self.data.get(key, default), choices)
 
 
+def _check_bool(path: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ScenarioError(f"{path}: must be true or false, got {_fmt(v)}")
+    return v
+
+
 def _check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
     ratio = tick_hz / rate_hz
     r = round(ratio)
@@ -640,7 +650,7 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
 
     # [sensor]
     t = _Table("sensor", data.get("sensor"),
-               ("rays", "scan_hz", "max_range_m", "min_range_m", "range_noise_m", "speed_noise_m_s"))
+               ("rays", "scan_hz", "max_range_m", "min_range_m", "range_noise_m", "speed_noise_m_s", "labels"))
     rays = t.int("rays", SensorConfig.rays, ge=8)
     scan_hz = t.float("scan_hz", SensorConfig.scan_hz, gt=0.0)
     _check_rate_divides("sensor.scan_hz", scan_hz, tick_hz)
@@ -650,7 +660,8 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
         raise ScenarioError(f"sensor.min_range_m: must be < sensor.max_range_m = {max_r:g}, got {min_r:g}")
     sensor = SensorConfig(rays, scan_hz, max_r, min_r,
                           t.float("range_noise_m", SensorConfig.range_noise_m, ge=0.0),
-                          t.float("speed_noise_m_s", SensorConfig.speed_noise_m_s, ge=0.0))
+                          t.float("speed_noise_m_s", SensorConfig.speed_noise_m_s, ge=0.0),
+                          _check_bool("sensor.labels", t.raw("labels", SensorConfig.labels)))
 
     # [agent]
     t = _Table("agent", data.get("agent"),

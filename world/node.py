@@ -284,7 +284,7 @@ class WorldNode:
             if scan is not None:                      # one message: the scan with the tick's speed inside
                 amin, inc, ranges, labels = scan
                 out.append((self.scan_pubs[r], Scan(r, k, t_us, amin, inc, self.sc.sensor.max_range_m, ranges,
-                                                    labels, speed, acked)))
+                                                    labels if self.sc.sensor.labels else None, speed, acked)))
             else:
                 out.append((self.speed_pubs[r], Speed(r, k, t_us, speed, r_scan_tick, acked)))
         if k % CLOCK_EVERY == 0:

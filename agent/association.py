@@ -1,0 +1,351 @@
+"""Which disc is which peer: identity from an unlabelled scan (Algorithm 1, step 1, without the world's help).
+
+Pure core (no I/O, no clock: time comes in as ``t_us``). Robot ``me`` gets a scan of ranges only;
+:func:`agent.perception.segment_scan` splits it into robot discs and boundary returns, and this module
+gives each disc a robot id of the run — or none. Every vector is in ``me``'s body frame unless it says
+``_tangent`` (the formation's shared tangent frame, the one the peers' messages use). Nothing here sees a
+lab-frame quantity or a world label.
+
+Per scan, in this order:
+
+1. **Tracks** (scan to scan): each robot seen recently has a track in the body frame, an α-β filter of its
+   centre and relative velocity; its prediction gates the discs (motion between scans is centimetres,
+   robots are ≥ 2 radii apart). The pairing is greedy by distance, and a pairing that a second disc or a
+   second track could take almost as well is left *ambiguous* for this scan (the tracks coast).
+2. **The shared formation estimate** (re-acquisition): a formation member without a track is predicted
+   from the fused tangent-frame positions through the fused body axes (``agent.core.body_axes``) and
+   gated the same way.
+3. **Distance pattern** (start-up, and a lost formation estimate): the peers' frame-free messages say
+   where each sender is in the shared tangent frame (row ``sender`` of its positions); with this robot's
+   own position in its own estimate of that frame (:attr:`Perceiver.hint_tangent_m`, from the unlabelled
+   COM and the boundary fix) they form the pattern of vectors from ``me`` to every peer, which is matched
+   to the discs by a rotation about ``me`` (unknown: the body frame's heading is not known) with the
+   pairing free. Anchored at ``me`` and without reflection, a symmetric formation (triangle, square, ring)
+   has a single best match, so identities do not swap; a second match nearly as good leaves the pattern
+   ambiguous and nothing is assigned.
+4. Whatever disc is left belongs to no member. A disc still tracked under the id of a robot that left the
+   formation (a killed robot's body at rest) keeps that id — the caller maps it to an outsider to keep
+   clear of, never a peer. Other unassigned discs are gated out: neither peer nor boundary.
+
+Then every boundary return within a radius (+ noise) of an assigned disc's surface is gated out too: a
+wrong split never feeds the boundary fit with robot returns silently.
+
+Counters (:attr:`Perceiver.counters`): ``discs`` found, ``associated``, ``rejected`` (no member), ``ambiguous``,
+``reacquired`` (from the estimate or the pattern), ``track_switches`` (a re-acquired id lands far from where
+its track had it), ``gated_returns``, ``patterns`` (successful pattern matches).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.formation import tangent_axes
+from agent.perception import (LABEL_GATED, Segmentation, closest_boundary_point, scan_points, segment_scan)
+from protocol.messages import LABEL_BOUNDARY, LABEL_NONE
+
+LABEL_UNASSIGNED = -4
+"""Run-id label of a disc that no robot id was given (the caller treats it as gated out)."""
+
+TRACK_GATE_M = 0.06        # a track's gate: this + 3σ + growth while it coasts (below)
+TRACK_GATE_GROWTH_M_S2 = 25.0   # ... + this × (time since last seen)² (½ a_max, a_max = 50 N / 1 kg)
+TRACK_GATE_MAX_M = 0.3
+TRACK_LOST_US = 500_000    # a track not associated for this long is dropped (re-acquired later)
+TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative velocity
+TRACK_BETA = 0.15
+ESTIMATE_GATE_M = 0.25     # a member predicted from the shared estimate: gate (+ 3σ)
+PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ)
+AMBIGUITY_M = 0.04         # a second candidate within this (+ 2σ) of the best: ambiguous
+SELF_REPORT_MAX_US = 500_000   # peers' positions older than this are not matched
+EDGE_GATE_M = 0.01         # boundary returns within this (+ 3σ) of an assigned disc's surface are gated out
+
+
+@dataclass
+class Track:
+    centre_m: np.ndarray      # body frame, m
+    vel_m_s: np.ndarray       # body-frame rate of the centre, m/s
+    t_us: int                 # last associated scan
+
+
+def _rot(th: float) -> np.ndarray:
+    c, s = math.cos(th), math.sin(th)
+    return np.array([[c, -s], [s, c]])
+
+
+def greedy_pairs(dist: np.ndarray, gate: np.ndarray, margin: float) -> tuple[list[tuple[int, int]], set, set]:
+    """Pair rows (predictions) with columns (discs) by increasing distance within each row's ``gate``.
+
+    A pairing is *ambiguous* when another free column is within ``margin`` of it for that row, or another
+    free row is within ``margin`` of it for that column: neither is paired. Returns (pairs, ambiguous rows,
+    ambiguous columns)."""
+    d = np.where(dist <= gate[:, None], dist, np.inf)
+    pairs: list[tuple[int, int]] = []
+    amb_r: set = set()
+    amb_c: set = set()
+    if d.size == 0:
+        return pairs, amb_r, amb_c
+    d = d.copy()
+    while True:
+        flat = int(np.argmin(d))
+        i, j = divmod(flat, d.shape[1])
+        best = d[i, j]
+        if not np.isfinite(best):
+            break
+        row = d[i].copy()
+        row[j] = np.inf
+        col = d[:, j].copy()
+        col[i] = np.inf
+        if row.min() < best + margin or col.min() < best + margin:
+            amb_r.add(i)
+            amb_c.add(j)
+            if col.min() < best + margin:
+                amb_r.add(int(np.argmin(col)))
+            if row.min() < best + margin:
+                amb_c.add(int(np.argmin(row)))
+        else:
+            pairs.append((i, j))
+        d[i, :] = np.inf
+        d[:, j] = np.inf
+    return pairs, amb_r, amb_c
+
+
+def match_pattern(discs_m: np.ndarray, ref_m: np.ndarray, gate_m: float, margin_m: float
+                  ) -> tuple[dict[int, int], float] | None:
+    """Pair the reference vectors ``ref_m`` (J, 2: from this robot to each peer, any frame) with the discs
+    ``discs_m`` (K, 2: body frame) by a rotation about this robot (no translation, no reflection).
+
+    Every pairing of one disc with one vector whose lengths agree within ``gate_m`` proposes a rotation;
+    each is refined once on the pairs it matches (2-D Kabsch) and scored by (matched count, rms). Returns
+    ({reference row: disc}, rms) of the best, or None when nothing matches or a different pairing scores
+    as well within ``margin_m`` (the pattern cannot tell them apart)."""
+    K, J = discs_m.shape[0], ref_m.shape[0]
+    if K == 0 or J == 0:
+        return None
+    ln_d = np.hypot(discs_m[:, 0], discs_m[:, 1])
+    ln_r = np.hypot(ref_m[:, 0], ref_m[:, 1])
+    ang_d = np.arctan2(discs_m[:, 1], discs_m[:, 0])
+    ang_r = np.arctan2(ref_m[:, 1], ref_m[:, 0])
+    results: list[tuple[int, float, tuple]] = []
+    seen: set = set()
+    for c in range(K):
+        for j in range(J):
+            if abs(ln_d[c] - ln_r[j]) > gate_m:
+                continue
+            th = ang_d[c] - ang_r[j]
+            for _ in range(2):
+                rr = ref_m @ _rot(th).T
+                dist = np.hypot(rr[:, None, 0] - discs_m[None, :, 0], rr[:, None, 1] - discs_m[None, :, 1])
+                pairs, _, _ = greedy_pairs(dist, np.full(J, gate_m), 0.0)
+                if not pairs:
+                    break
+                a = np.array([ref_m[p] for p, _ in pairs])
+                b = np.array([discs_m[q] for _, q in pairs])
+                th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+            if not pairs:
+                continue
+            key = tuple(sorted(pairs))
+            if key in seen:
+                continue
+            seen.add(key)
+            rr = ref_m @ _rot(th).T
+            res = [float(np.hypot(*(rr[p] - discs_m[q]))) for p, q in pairs]
+            results.append((len(pairs), math.sqrt(sum(x * x for x in res) / len(res)), key))
+    if not results:
+        return None
+    results.sort(key=lambda t: (-t[0], t[1]))
+    n0, rms0, key0 = results[0]
+    for n1, rms1, key1 in results[1:]:
+        if n1 == n0 and rms1 < rms0 + margin_m and key1 != key0:
+            return None
+    return dict(key0), rms0
+
+
+class Perceiver:
+    """Segmentation and identity for robot ``me`` of a run of ``n_robots`` (ids are the run's).
+
+    Feed it the peers' messages (:meth:`peer_position`) and, when there is one, the shared estimate;
+    :meth:`label` turns one scan into per-ray labels in the run's ids: −1 no return, −2 boundary,
+    −3 gated out (``LABEL_GATED``), −4 a disc with no id (``LABEL_UNASSIGNED``), k ≥ 0 robot k."""
+
+    def __init__(self, me: int, n_robots: int, radius_m: float, direction: int, range_noise_m: float = 0.0):
+        self.me, self.n, self.radius_m = int(me), int(n_robots), float(radius_m)
+        self.direction, self.sigma = int(direction), float(range_noise_m)
+        self.tracks: dict[int, Track] = {}
+        self.reports: dict[int, tuple[int, np.ndarray]] = {}     # peer -> (t_us, its position, tangent frame)
+        self.hint_tangent_m: np.ndarray | None = None           # this robot's position, its own tangent frame
+        self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
+                         "track_switches": 0, "gated_returns": 0, "patterns": 0}
+        self.last_runs: list[float] = []                         # the last scan's labels, run-length
+        self.last_tick = -1
+
+    # -- inputs ---------------------------------------------------------------------------------------
+    def peer_position(self, src: int, t_us: int, positions_tangent_m) -> None:
+        """A peer's message (the run's ids, 2N positions): row ``src`` is where the sender is in its
+        estimate of the shared tangent frame (NaN: it does not know)."""
+        if not 0 <= src < self.n or src == self.me or len(positions_tangent_m) != 2 * self.n:
+            return
+        q = np.asarray(positions_tangent_m[2 * src:2 * src + 2], dtype=float)
+        if np.all(np.isfinite(q)):
+            self.reports[src] = (int(t_us), q)
+
+    # -- one scan ---------------------------------------------------------------------------------------
+    def label(self, tick: int, t_us: int, ranges_m, angle_min_rad: float, angle_increment_rad: float,
+              members: tuple[int, ...], fused_tangent_m: dict[int, np.ndarray] | None = None,
+              axes_body: np.ndarray | None = None) -> np.ndarray:
+        """Per-ray labels (run ids) of one scan. ``members``: the formation (run ids, ``me`` among them);
+        ``fused_tangent_m``: the shared estimate's positions (run id → tangent frame, m), or None;
+        ``axes_body``: the tangent axes in this robot's body frame (columns x_o, y_o), or None."""
+        r = np.asarray(ranges_m, dtype=float)
+        seg = segment_scan(r, angle_min_rad, angle_increment_rad, self.radius_m, self.sigma)
+        D = seg.centres_m
+        K = D.shape[0]
+        c = self.counters
+        c["discs"] += K
+        sig3 = 3.0 * self.sigma
+        margin = AMBIGUITY_M + 2.0 * self.sigma
+        owner = np.full(K, -1, dtype=np.int64)         # run id per disc
+        ambiguous: set = set()
+        # 1. tracks
+        for j in [j for j, tr in self.tracks.items() if t_us - tr.t_us > TRACK_LOST_US]:
+            del self.tracks[j]
+        ids = list(self.tracks)
+        if ids and K:
+            pred = np.array([self.tracks[j].centre_m + self.tracks[j].vel_m_s * (t_us - self.tracks[j].t_us) * 1e-6
+                             for j in ids])
+            dt = np.array([(t_us - self.tracks[j].t_us) * 1e-6 for j in ids])
+            gate = np.minimum(TRACK_GATE_M + sig3 + TRACK_GATE_GROWTH_M_S2 * dt * dt, TRACK_GATE_MAX_M)
+            dist = np.hypot(pred[:, None, 0] - D[None, :, 0], pred[:, None, 1] - D[None, :, 1])
+            pairs, amb_r, amb_c = greedy_pairs(dist, gate, margin)
+            for i, d in pairs:
+                owner[d] = ids[i]
+            ambiguous |= amb_c
+            c["ambiguous"] += len(amb_r)
+        # 2. the shared estimate, 3. the distance pattern: members without an id this scan
+        want = [j for j in members if j != self.me and j not in owner and j not in self.tracks]
+        free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
+        if want and free:
+            got = self._reacquire(want, free, D, fused_tangent_m, axes_body, seg, r, angle_min_rad,
+                                  angle_increment_rad, members, t_us)
+            for j, d in got.items():
+                tr = self.tracks.get(j)
+                if tr is not None and np.hypot(*(tr.centre_m - D[d])) > 2.0 * TRACK_GATE_MAX_M:
+                    c["track_switches"] += 1
+                owner[d] = j
+                c["reacquired"] += 1
+        self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
+        # tracks follow what was assigned
+        for d in range(K):
+            j = int(owner[d])
+            if j < 0:
+                continue
+            tr = self.tracks.get(j)
+            if tr is None or j not in ids:
+                self.tracks[j] = Track(D[d].copy(), np.zeros(2), int(t_us))
+                continue
+            h = (t_us - tr.t_us) * 1e-6
+            pred = tr.centre_m + tr.vel_m_s * h
+            res = D[d] - pred
+            tr.centre_m = pred + TRACK_ALPHA * res
+            if h > 0:
+                tr.vel_m_s = tr.vel_m_s + (TRACK_BETA / h) * res
+            tr.t_us = int(t_us)
+        # labels
+        lab = np.where(seg.cls == -1, LABEL_NONE, np.where(seg.cls == -2, LABEL_BOUNDARY, LABEL_GATED)).astype(np.int64)
+        member_set = set(members)
+        for d in range(K):
+            rays = seg.cls == d
+            j = int(owner[d])
+            if j >= 0:
+                lab[rays] = j
+                if j in member_set:
+                    c["associated"] += 1
+                else:
+                    c["rejected"] += 1
+            else:
+                lab[rays] = LABEL_UNASSIGNED
+                if d in ambiguous:
+                    c["ambiguous"] += 1
+                else:
+                    c["rejected"] += 1
+        # boundary returns at an assigned disc's surface: gated out
+        assigned = D[owner >= 0]
+        if assigned.size:
+            pts, _ = scan_points(r, np.zeros(r.size, dtype=np.int64), angle_min_rad, angle_increment_rad)
+            b = np.flatnonzero(lab == LABEL_BOUNDARY)
+            if b.size:
+                gap = np.hypot(pts[b, None, 0] - assigned[None, :, 0], pts[b, None, 1] - assigned[None, :, 1]).min(axis=1)
+                near = b[gap < self.radius_m + EDGE_GATE_M + sig3]
+                lab[near] = LABEL_GATED
+                c["gated_returns"] += int(near.size)
+        self.last_tick = int(tick)
+        self.last_runs = run_length(lab)
+        return lab
+
+    # -- helpers ------------------------------------------------------------------------------------------
+    def _reacquire(self, want, free, D, fused, axes_body, seg, r, amin, inc, members, t_us) -> dict[int, int]:
+        sig3 = 3.0 * self.sigma
+        margin = AMBIGUITY_M + 2.0 * self.sigma
+        Df = D[free]
+        if fused is not None and self.me in fused and all(j in fused for j in want):
+            q_me = fused[self.me]
+            if axes_body is not None:
+                pred = np.array([axes_body @ (fused[j] - q_me) for j in want])
+                dist = np.hypot(pred[:, None, 0] - Df[None, :, 0], pred[:, None, 1] - Df[None, :, 1])
+                pairs, amb_r, _ = greedy_pairs(dist, np.full(len(want), ESTIMATE_GATE_M + sig3), margin)
+                self.counters["ambiguous"] += len(amb_r)
+                return {want[i]: free[d] for i, d in pairs}
+            ref = np.array([fused[j] - q_me for j in want])
+        else:
+            fresh = [j for j in want if j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US]
+            if not fresh or self.hint_tangent_m is None:
+                return {}
+            want = fresh
+            ref = np.array([self.reports[j][1] - self.hint_tangent_m for j in want])
+        m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
+        if m is None:
+            self.counters["ambiguous"] += 1
+            return {}
+        self.counters["patterns"] += 1
+        return {want[i]: free[d] for i, d in m[0].items()}
+
+    def _update_hint(self, members, D, seg: Segmentation, r, amin, inc) -> None:
+        """This robot's position in its own estimate of the shared tangent frame, from the unlabelled scan:
+        the COM of itself and the discs (only when it sees exactly one per other member and nothing else),
+        the boundary point closest to it and the tangent axes there. None when it cannot tell."""
+        self.hint_tangent_m = None
+        if D.shape[0] != len(members) - 1:
+            return
+        com = np.vstack([np.zeros((1, 2)), D]).mean(axis=0)
+        lab = np.where(seg.cls == -2, LABEL_BOUNDARY, LABEL_GATED)
+        pts, _ = scan_points(r, lab, amin, inc)
+        fix = closest_boundary_point(pts, lab, com, angle_increment_rad=inc, range_noise_m=self.sigma)
+        if fix is None:
+            return
+        axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
+        self.hint_tangent_m = (np.zeros(2) - fix.point_m) @ axes
+
+
+def run_length(lab: np.ndarray) -> list[float]:
+    """A scan's labels as flat (first ray, count, label) triples, no-return rays left out (telemetry)."""
+    lab = np.asarray(lab)
+    out: list[float] = []
+    if lab.size == 0:
+        return out
+    edges = np.flatnonzero(np.diff(lab)) + 1
+    starts = np.concatenate(([0], edges))
+    ends = np.concatenate((edges, [lab.size]))
+    for a, b in zip(starts, ends):
+        v = int(lab[a])
+        if v != LABEL_NONE:
+            out.extend((float(a), float(b - a), float(v)))
+    return out
+
+
+def expand_runs(runs, n_rays: int) -> np.ndarray:
+    """Inverse of :func:`run_length`: per-ray labels (−1 where no run covers a ray)."""
+    lab = np.full(n_rays, LABEL_NONE, dtype=np.int64)
+    v = np.asarray(runs, dtype=float).reshape(-1, 3)
+    for a, n, k in v:
+        lab[int(a):int(a) + int(n)] = int(k)
+    return lab
