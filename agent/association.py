@@ -189,6 +189,12 @@ class Perceiver:
         if np.all(np.isfinite(q)):
             self.reports[src] = (int(t_us), q)
 
+    def note_labels(self, tick: int, run_labels) -> None:
+        """A labelled scan's labels (run ids, the world's): kept for the telemetry as :meth:`label`'s are, so
+        that the oracle judges a labelled run the same way (it must find no error)."""
+        self.last_tick = int(tick)
+        self.last_runs = run_length(np.asarray(run_labels, dtype=np.int64))
+
     # -- one scan ---------------------------------------------------------------------------------------
     def label(self, tick: int, t_us: int, ranges_m, angle_min_rad: float, angle_increment_rad: float,
               members: tuple[int, ...], fused_tangent_m: dict[int, np.ndarray] | None = None,

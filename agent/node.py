@@ -378,6 +378,7 @@ class Firmware:
             if sc.labels is None:
                 labels = self._core_labels(self._perceive_unlabelled(sc))
             else:
+                self.perceiver.note_labels(sc.tick, sc.labels)
                 labels = self._lut[np.asarray(sc.labels, dtype=np.int64) + 2]
             self.out = core.perceive(self.tick, sc.t_us, sc.ranges_m, labels, sc.angle_min_rad,
                                      sc.angle_increment_rad, speed)

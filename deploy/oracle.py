@@ -112,3 +112,72 @@ def truth_series(t, P, sc, obstacle: Obstacle) -> TruthSeries:
     z = np.array([size(x) for x in s], dtype=float)
     dc = obstacle.distances(com) if P.shape[0] else np.zeros(0)
     return TruthSeries(s=s, com_m=com, d_c_m=np.asarray(dc, dtype=float), z_m=z, segment=segment_indices(t, sc))
+
+
+# ------------------------------------------------------------------------ association (issue 16)
+def true_ray_labels(sc, obstacle: Obstacle, positions, t_s: float, robots=None) -> np.ndarray:
+    """The world's label of every ray (−1 none, −2 boundary, j robot j) of the scans of ``robots`` (all by
+    default) at lab positions (N, 2) and time ``t_s``: the world's own analytic cast (``world.raycast``) with
+    the scenario's sensor headings and blind zone, noise-free (range noise does not change what a ray hit).
+    Returns (len(robots), M) int."""
+    from world.raycast import RayCaster
+    n, s = sc.n_robots, sc.sensor
+    inc = 2.0 * np.pi / s.rays
+    key = (id(obstacle), s.rays, s.max_range_m, sc.robots.radius_m)
+    caster = _CASTERS.get(key)
+    if caster is None:
+        caster = _CASTERS[key] = RayCaster(obstacle.vertices_m, inc * np.arange(s.rays), 0.0, inc, s.max_range_m,
+                                           sc.robots.radius_m)
+    robots = tuple(range(n)) if robots is None else tuple(robots)
+    spin = np.broadcast_to(np.asarray(sc.robots.sensor_spin_rad_s or (0.0,), dtype=float), (n,))
+    heads = sc.sensor_headings() + spin * float(t_s)
+    ranges, labels = caster.cast(np.asarray(positions, dtype=float), robots, heads[list(robots)])
+    labels = labels.astype(np.int64)
+    labels[ranges < s.min_range_m] = -1
+    return labels
+
+
+_CASTERS: dict = {}
+
+
+def judge_association(sc, obstacle: Obstacle, t, P, telemetry) -> dict:
+    """Each agent's segmentation and identities, as its telemetry reports them (``assoc_tick``,
+    ``assoc_runs``: the labels it gave the returns of that tick's scan, run ids), against the world's
+    true ray labels of that scan (:func:`true_ray_labels` at the truth row of that tick).
+
+    * ``segmentation_errors[robot]``: returns of a robot taken for boundary, plus boundary returns taken
+      for a robot (gated-out returns are neither: the firmware set them aside);
+    * ``association_errors[robot]``: discs given a robot id other than the robot whose returns they
+      mostly are (a killed robot's body under its own id is right; under a member's, wrong);
+    * ``association_judged[robot]``: scans judged. Telemetry records without a truth row are skipped.
+    """
+    from agent.association import expand_runs
+    t = np.asarray(t, dtype=float)
+    tick_of_row = np.rint(t * sc.physics.tick_hz).astype(np.int64)
+    row_of = {int(k): i for i, k in enumerate(tick_of_row)}
+    seg = {k: 0 for k in range(sc.n_robots)}
+    assoc = {k: 0 for k in range(sc.n_robots)}
+    judged = {k: 0 for k in range(sc.n_robots)}
+    seen: set = set()
+    for rec in telemetry:
+        est = rec.get("estimates") or {}
+        k = int(rec.get("robot", rec.get("robot_id", -1)))
+        if "assoc_runs" not in est or k not in judged:
+            continue
+        tick = int(est["assoc_tick"])
+        if (k, tick) in seen or tick not in row_of:
+            continue
+        seen.add((k, tick))
+        i = row_of[tick]
+        truth = true_ray_labels(sc, obstacle, P[i], float(t[i]), (k,))[0]
+        got = expand_runs(est["assoc_runs"], truth.size)
+        seg[k] += int(np.count_nonzero((truth >= 0) & (got == -2)) + np.count_nonzero((truth == -2) & (got >= 0)))
+        for j in np.unique(got[got >= 0]):
+            on = truth[got == j]
+            on = on[on >= 0]
+            if on.size and int(np.bincount(on).argmax()) != int(j):
+                assoc[k] += 1
+        judged[k] += 1
+    as_str = lambda d: {str(k): v for k, v in d.items()}  # noqa: E731  (JSON keys)
+    return {"association_errors": as_str(assoc), "segmentation_errors": as_str(seg),
+            "association_judged": as_str(judged)}

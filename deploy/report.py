@@ -39,6 +39,7 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
              "agents": {str(k): {"mode": v.get("mode"), "counters": v.get("counters"), "loops": v.get("loops")}
                         for k, v in (telemetry or {}).items()}}
     obstacle = obstacle_from_scenario(sc)
+    extra.update(_association_oracle(run_dir, sc, obstacle))
     summary = write_summary(run_dir, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
                             obstacle=obstacle, events=events, interrupted=interrupted)
     if figures and truth_rows(run_dir / "truth.csv") >= 2:
@@ -46,6 +47,25 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
         t, P, V = read_truth_csv(run_dir / "truth.csv")
         write_figures(run_dir, t, P, V, sc, obstacle)
     return summary
+
+
+def _association_oracle(run_dir: Path, sc: Scenario, obstacle) -> dict:
+    """``association_errors``, ``segmentation_errors`` and ``association_judged`` per robot
+    (``deploy.oracle.judge_association``) from the agents' telemetry in ``telemetry.jsonl``; empty when
+    there is none."""
+    from deploy.oracle import judge_association
+    from deploy.summary import read_truth_csv
+    tel = run_dir / "telemetry.jsonl"
+    if not tel.exists():
+        return {}
+    recs = []
+    for line in tel.read_text().splitlines():
+        try:
+            recs.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    t, P, _ = read_truth_csv(run_dir / "truth.csv")
+    return judge_association(sc, obstacle, t, P, recs)
 
 
 def format_report(summary: dict) -> str:

@@ -546,6 +546,11 @@ def format_table(summary: dict) -> str:
         f"sim {_f(summary['sim_s'], '.2f')} s, wall {_f(summary['wall_s'], '.2f')} s, "
         f"mode {summary['mode']}, seed {summary['seed']}",
     ]
+    if summary.get("association_judged"):
+        judged = sum(summary["association_judged"].values())
+        lines.append(f"association errors {sum(summary['association_errors'].values())}, segmentation errors "
+                     f"{sum(summary['segmentation_errors'].values())} returns ({judged} scans judged against the "
+                     "world's ray labels)")
     deg = summary.get("degraded")
     if deg:
         what = ", ".join(f"robot {e['robot']} {'lost' if e['event'] == 'agent_lost' else 'back'} at {e['t']:.2f} s"
