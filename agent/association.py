@@ -11,7 +11,10 @@ Per scan, in this order:
 1. **Tracks** (scan to scan): each robot seen recently has a track in the body frame, an α-β filter of its
    centre and relative velocity; its prediction gates the discs (motion between scans is centimetres,
    robots are ≥ 2 radii apart). The pairing is greedy by distance, and a pairing that a second disc or a
-   second track could take almost as well is left *ambiguous* for this scan (the tracks coast).
+   second track could take almost as well is left *ambiguous* for this scan (the tracks coast). A track
+   that finds no disc looks for its robot's returns inside a boundary segment (a robot close to the
+   boundary along the line of sight leaves no range jump to break at) and carves them out when a circle
+   fit on them passes.
 2. **The shared formation estimate** (re-acquisition): a formation member without a track is predicted
    from the fused tangent-frame positions through the fused body axes (``agent.core.body_axes``) and
    gated the same way.
@@ -31,7 +34,8 @@ Then every boundary return within a radius (+ noise) of an assigned disc's surfa
 wrong split never feeds the boundary fit with robot returns silently.
 
 Counters (:attr:`Perceiver.counters`): ``discs`` found, ``associated``, ``rejected`` (no member), ``ambiguous``,
-``reacquired`` (from the estimate or the pattern), ``track_switches`` (a re-acquired id lands far from where
+``carved`` (a tracked robot's returns taken out of a boundary segment), ``reacquired`` (from the estimate or
+the pattern), ``track_switches`` (a re-acquired id lands far from where
 its track had it), ``gated_returns``, ``patterns`` (successful pattern matches).
 """
 from __future__ import annotations
@@ -41,8 +45,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent import kernels
 from agent.formation import tangent_axes
-from agent.perception import (LABEL_GATED, Segmentation, closest_boundary_point, scan_points, segment_scan)
+from agent.perception import (CENTRE_REJECT_TOL_M, CENTRE_STEP_TOL_M, LABEL_GATED, SEG_RES_FLOOR_M, SEG_RES_SIGMA,
+                              Segmentation, closest_boundary_point, scan_points, segment_scan)
 from protocol.messages import LABEL_BOUNDARY, LABEL_NONE
 
 LABEL_UNASSIGNED = -4
@@ -79,12 +85,12 @@ def greedy_pairs(dist: np.ndarray, gate: np.ndarray, margin: float) -> tuple[lis
     A pairing is *ambiguous* when another free column is within ``margin`` of it for that row, or another
     free row is within ``margin`` of it for that column: neither is paired. Returns (pairs, ambiguous rows,
     ambiguous columns)."""
-    d = np.where(dist <= gate[:, None], dist, np.inf)
     pairs: list[tuple[int, int]] = []
     amb_r: set = set()
     amb_c: set = set()
-    if d.size == 0:
+    if dist.size == 0:
         return pairs, amb_r, amb_c
+    d = np.where(dist <= gate[:, None], dist, np.inf)
     d = d.copy()
     while True:
         flat = int(np.argmin(d))
@@ -175,7 +181,7 @@ class Perceiver:
         self.reports: dict[int, tuple[int, np.ndarray]] = {}     # peer -> (t_us, its position, tangent frame)
         self.hint_tangent_m: np.ndarray | None = None           # this robot's position, its own tangent frame
         self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
-                         "track_switches": 0, "gated_returns": 0, "patterns": 0}
+                         "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0}
         self.last_runs: list[float] = []                         # the last scan's labels, run-length
         self.last_tick = -1
 
@@ -216,7 +222,7 @@ class Perceiver:
         for j in [j for j, tr in self.tracks.items() if t_us - tr.t_us > TRACK_LOST_US]:
             del self.tracks[j]
         ids = list(self.tracks)
-        if ids and K:
+        if ids:
             pred = np.array([self.tracks[j].centre_m + self.tracks[j].vel_m_s * (t_us - self.tracks[j].t_us) * 1e-6
                              for j in ids])
             dt = np.array([(t_us - self.tracks[j].t_us) * 1e-6 for j in ids])
@@ -227,6 +233,18 @@ class Perceiver:
                 owner[d] = ids[i]
             ambiguous |= amb_c
             c["ambiguous"] += len(amb_r)
+            # a tracked robot with no disc of its own where it should be: its returns may have been merged
+            # into a boundary segment (a disc close to the boundary along the line of sight); carve them out
+            done = {i for i, _ in pairs} | amb_r
+            for i in range(len(ids)):
+                if i not in done:
+                    d = self._carve(seg, r, angle_min_rad, angle_increment_rad, pred[i], gate[i])
+                    if d is not None:
+                        D = seg.centres_m
+                        K = D.shape[0]
+                        owner = np.append(owner, ids[i])
+                        c["discs"] += 1
+                        c["carved"] += 1
         # 2. the shared estimate, 3. the distance pattern: members without an id this scan
         want = [j for j in members if j != self.me and j not in owner and j not in self.tracks]
         free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
@@ -289,6 +307,33 @@ class Perceiver:
         return lab
 
     # -- helpers ------------------------------------------------------------------------------------------
+    def _carve(self, seg: Segmentation, r, amin, inc, pred, gate) -> int | None:
+        """The returns of a boundary segment on a tracked robot's predicted disc (within its gate), made a
+        disc of their own when a circle fit on them passes the segmentation's residual test and lands in
+        the gate; ``seg`` is extended in place (its new disc's index is returned), None otherwise."""
+        pts, _ = scan_points(r, np.zeros(r.size, dtype=np.int64), amin, inc)
+        gap = np.hypot(pts[:, 0] - pred[0], pts[:, 1] - pred[1])
+        on = np.flatnonzero((gap < self.radius_m + gate) & ((seg.cls == -2) | (seg.cls == LABEL_GATED)))
+        tol = SEG_RES_SIGMA * self.sigma + SEG_RES_FLOOR_M
+        while True:                 # fit; while it fails, drop the return furthest off the circle (boundary)
+            if on.size < 2:
+                return None
+            rr = r[on]
+            b = amin + inc * on
+            cx, cy = kernels.fit_disc(np.ascontiguousarray(rr), np.cos(b), np.sin(b), self.radius_m,
+                                      CENTRE_STEP_TOL_M, CENTRE_REJECT_TOL_M)
+            res = np.abs(np.hypot(rr * np.cos(b) - cx, rr * np.sin(b) - cy) - self.radius_m)
+            if math.sqrt(float(np.mean(res * res))) <= tol:
+                break
+            on = np.delete(on, int(np.argmax(res)))
+        if (not _contiguous(on, r.size)
+                or math.hypot(cx - pred[0], cy - pred[1]) > gate):
+            return None
+        d = seg.centres_m.shape[0]
+        object.__setattr__(seg, "centres_m", np.vstack([seg.centres_m, [[cx, cy]]]))
+        seg.cls[on] = d
+        return d
+
     def _reacquire(self, want, free, D, fused, axes_body, seg, r, amin, inc, members, t_us) -> dict[int, int]:
         sig3 = 3.0 * self.sigma
         margin = AMBIGUITY_M + 2.0 * self.sigma
@@ -330,6 +375,12 @@ class Perceiver:
             return
         axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
         self.hint_tangent_m = (np.zeros(2) - fix.point_m) @ axes
+
+
+def _contiguous(rays: np.ndarray, n_rays: int) -> bool:
+    """Sorted ray indices form one run of neighbours (across the 0/2π seam too)."""
+    breaks = int(np.count_nonzero(np.diff(rays) != 1)) + int((rays[0] + n_rays - rays[-1]) != 1)
+    return breaks <= 1
 
 
 def run_length(lab: np.ndarray) -> list[float]:

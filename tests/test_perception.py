@@ -429,3 +429,336 @@ def test_compiled_boundary_run_and_poly_solve_match_the_numpy_reference():
         ref = P._closest_on_poly(coef, scale, q, -1.5, 1.5)
         got = kernels.closest_on_poly(coef, scale, float(q[0]), float(q[1]), -1.5, 1.5)
         assert abs(got - ref) < 1e-12, (trial, got, ref)
+
+
+# --------------------------------------------------------------------------------------------
+# Scans without labels (issue 16): segmentation from geometry, identity without the world's help
+# --------------------------------------------------------------------------------------------
+
+from agent.association import (  # noqa: E402
+    LABEL_UNASSIGNED,
+    Perceiver,
+    Track,
+    expand_runs,
+    match_pattern,
+    run_length,
+)
+from agent.formation import tangent_axes  # noqa: E402
+from agent.perception import LABEL_GATED, segment_scan  # noqa: E402
+
+
+def _segment(scan: Scan, noise_m: float = 0.0):
+    return segment_scan(scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, RADIUS_M, noise_m)
+
+
+def _mixed(labels: np.ndarray, cls: np.ndarray) -> int:
+    """Robot returns taken for boundary plus boundary returns taken for a robot."""
+    return int(np.count_nonzero((labels >= 0) & (cls == -2)) + np.count_nonzero((labels == -2) & (cls >= 0)))
+
+
+def _check_discs(scan: Scan, seg, robots_lab: dict, sensor_lab, heading: float, tol_m: float) -> None:
+    """Every robot seen on ≥ 3 returns gives exactly one disc, centred within ``tol_m`` of the truth, on its
+    own returns (one hidden down to 1–2 returns may be gated out instead: too few to tell a disc)."""
+    for k, c_lab in robots_lab.items():
+        rays = scan.labels == k
+        if not rays.any():
+            continue
+        ds = np.unique(seg.cls[rays])
+        if np.count_nonzero(rays) <= 2 and ds.tolist() == [LABEL_GATED]:
+            continue
+        assert ds.size == 1 and ds[0] >= 0, f"robot {k}'s returns went to {ds}"
+        d = int(ds[0])
+        assert np.array_equal(seg.cls == d, rays), f"disc {d} does not hold exactly robot {k}'s returns"
+        truth = to_body(np.asarray(c_lab) - np.asarray(sensor_lab), heading)
+        assert np.hypot(*(seg.centres_m[d] - truth)) < tol_m
+
+
+def test_segmentation_disc_in_front_of_the_closest_boundary_point():
+    sensor = np.array([-11.0, 0.0])                    # 1 m from the ellipse's vertex at (-10, 0)
+    robots = {1: np.array([-10.5, 0.0]), 2: np.array([-11.6, 0.9])}
+    for heading in (0.0, 0.7, 2.9):
+        scan = cast_scan(sensor, ELLIPSE_POLY, robots, heading_rad=heading, radius_m=RADIUS_M)
+        seg = _segment(scan)
+        assert _mixed(scan.labels, seg.cls) == 0
+        _check_discs(scan, seg, robots, sensor, heading, 1e-6)
+        lab = np.where(seg.cls >= 0, 1, np.where(seg.cls == -2, -2, LABEL_GATED))
+        fix = own_closest_point(_points(scan), lab)
+        ref = own_closest_point(_points(scan), scan.labels)
+        assert fix.occluded and ref.occluded            # the disc hides the closest point, either way
+        assert np.hypot(*(fix.point_m - ref.point_m)) < 1e-9
+
+
+def test_segmentation_two_discs_that_merge_in_range():
+    """Discs touching (centres 2.05 radii apart), nearly in line with the sensor: one hides part of the
+    other and the range jump between them is well under a breakpoint's."""
+    sensor = np.array([-13.0, 0.0])
+    for ang in (0.4, 0.6, 0.9):
+        a = sensor + np.array([1.0, 0.0])
+        b = a + 0.205 * np.array([np.cos(ang), np.sin(ang)])
+        robots = {1: a, 2: b}
+        scan = cast_scan(sensor, ELLIPSE_POLY, robots, heading_rad=0.3, radius_m=RADIUS_M)
+        assert 3 <= np.count_nonzero(scan.labels == 2) < 11       # partly hidden
+        seg = _segment(scan)
+        assert _mixed(scan.labels, seg.cls) == 0
+        _check_discs(scan, seg, robots, sensor, 0.3, 1e-6)
+
+
+def test_segmentation_touching_discs_side_by_side():
+    sensor = np.array([-13.0, 0.0])
+    robots = {1: np.array([-12.0, -0.101]), 2: np.array([-12.0, 0.101])}
+    scan = cast_scan(sensor, ELLIPSE_POLY, robots, heading_rad=-1.1, radius_m=RADIUS_M)
+    seg = _segment(scan)
+    assert _mixed(scan.labels, seg.cls) == 0
+    _check_discs(scan, seg, robots, sensor, -1.1, 1e-6)
+
+
+def test_segmentation_grazing_ray_is_never_boundary():
+    """A ray passes 10 µm inside a disc's edge: its return is the disc's (a grazing hit), never boundary."""
+    sensor = np.array([-13.0, 0.0])
+    inc = 2 * np.pi / 360
+    dist = 1.2
+    th_ray = 20 * inc
+    th_c = th_ray - np.arcsin((RADIUS_M - 1e-5) / dist)
+    robots = {1: sensor + dist * np.array([np.cos(th_c), np.sin(th_c)])}
+    scan = cast_scan(sensor, ELLIPSE_POLY, robots, heading_rad=0.0, radius_m=RADIUS_M)
+    assert scan.labels[20] == 1                          # the grazing ray does hit the disc
+    seg = _segment(scan)
+    assert seg.cls[20] != -2 and _mixed(scan.labels, seg.cls) == 0
+    _check_discs(scan, seg, robots, sensor, 0.0, 1e-6)
+
+
+def test_segmentation_disc_close_to_the_boundary_along_the_line_of_sight():
+    """A robot 5 cm off the boundary, seen obliquely: the boundary behind it is only just farther."""
+    sensor = np.array([-10.0, 2.4])                      # near the ellipse, looking along it
+    p = ELLIPSE.p(np.array([np.pi * 0.93]))[0]
+    n = p / np.hypot(*p)
+    robots = {1: p - 0.15 * np.array([n[0] * 0.25, n[1] * 4.0]) / np.hypot(n[0] * 0.25, n[1] * 4.0)}
+    gap = np.min(np.hypot(*(ELLIPSE_POLY - robots[1]).T)) - RADIUS_M
+    assert 0.0 < gap < 0.08
+    scan = cast_scan(sensor, ELLIPSE_POLY, robots, heading_rad=0.4, radius_m=RADIUS_M)
+    seg = _segment(scan)
+    assert _mixed(scan.labels, seg.cls) == 0
+    _check_discs(scan, seg, robots, sensor, 0.4, 1e-6)
+
+
+@pytest.mark.parametrize("noise_m", [0.01, 0.03])
+def test_segmentation_with_range_noise_never_mixes_returns(noise_m):
+    """Random triangles and squares of 0.6–2 m near the ellipse, σ = 1 and 3 cm: robot and boundary
+    returns are never mixed (at 3 cm some discs are gated out instead: counted, not fed to a fit)."""
+    rng = np.random.default_rng(5)
+    found = total = 0
+    for _ in range(40):
+        side = rng.uniform(0.6, 2.0)
+        n = int(rng.choice([3, 4]))
+        ang = rng.uniform(0, 2 * np.pi) + np.arange(n) * 2 * np.pi / n
+        com = np.array([-11.0 - side - rng.uniform(0.2, 1.0), rng.uniform(-1.0, 1.0)])
+        pos = com + side / np.sqrt(3) * np.column_stack((np.cos(ang), np.sin(ang)))
+        for me in range(n):
+            others = {k: pos[k] for k in range(n) if k != me}
+            scan = cast_scan(pos[me], ELLIPSE_POLY, others, heading_rad=rng.uniform(-3, 3), radius_m=RADIUS_M,
+                             noise_m=noise_m, rng=rng)
+            seg = _segment(scan, noise_m)
+            assert _mixed(scan.labels, seg.cls) == 0
+            for k in others:
+                total += 1
+                found += int(np.any(seg.cls[scan.labels == k] >= 0))
+    print(f"σ = {noise_m} m: {found} of {total} discs found")
+    assert found >= (0.97 if noise_m <= 0.01 else 0.8) * total
+
+
+# -- identity ------------------------------------------------------------------------------------
+
+def _regular(n: int, radius: float, rot: float = 0.0) -> np.ndarray:
+    a = rot + np.arange(n) * 2 * np.pi / n
+    return radius * np.column_stack((np.cos(a), np.sin(a)))
+
+
+@pytest.mark.parametrize("n", [3, 4, 6, 10])
+def test_pattern_match_of_symmetric_formations_never_swaps(n):
+    """Triangle, square4, hexagon6, ring10: every robot matches the vectors to its peers (given in a frame
+    turned by an unknown angle) to its discs; anchored at itself, the symmetric shape has one answer."""
+    rng = np.random.default_rng(n)
+    pos = _regular(n, 1.0 if n < 10 else 1.6)
+    for me in range(n):
+        for _ in range(5):
+            frame = rng.uniform(-np.pi, np.pi)            # the tangent frame's angle to the body frame
+            peers = [k for k in range(n) if k != me]
+            order = rng.permutation(len(peers))           # discs come in scan order, not id order
+            discs = np.array([pos[peers[i]] - pos[me] for i in order]) + rng.normal(0, 0.01, (n - 1, 2))
+            ref = np.array([pos[k] - pos[me] for k in peers]) @ _rot(frame).T
+            m = match_pattern(discs, ref, 0.3, 0.04)
+            assert m is not None
+            for j, d in m[0].items():
+                assert peers[order[d]] == peers[j], "identity swapped"
+
+
+def test_pattern_match_symmetric_about_me_is_ambiguous():
+    """Me in the middle of a line of three: turning by π maps the pattern onto itself; nothing is assigned."""
+    discs = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    assert match_pattern(discs, np.array([[0.0, 1.0], [0.0, -1.0]]), 0.3, 0.04) is None
+
+
+class _Formation:
+    """Robots on a circle about a COM that moves and turns; scans of robot ``me`` (test helper)."""
+
+    def __init__(self, n, radius, com=(-12.5, 0.0), heading=0.4):
+        self.n, self.radius, self.com, self.heading = n, radius, np.array(com, float), heading
+        self.turn = 0.0
+
+    def positions(self):
+        return self.com + _regular(self.n, self.radius, self.turn)
+
+    def scan(self, me, noise_m=0.0, rng=None, extra=None):
+        pos = self.positions()
+        others = {k: pos[k] for k in range(self.n) if k != me}
+        others.update(extra or {})
+        return cast_scan(pos[me], ELLIPSE_POLY, others, heading_rad=self.heading, radius_m=RADIUS_M,
+                         noise_m=noise_m, rng=rng)
+
+    def tangent(self, k):
+        """Robot k's position in the formation's tangent frame (the truth; what its message would carry)."""
+        pos = self.positions()
+        t = exact_closest(ELLIPSE, pos.mean(axis=0))
+        axes, _ = tangent_axes(t.normal, t.curvature_1_m, 1)
+        return (pos[k] - t.point_m) @ axes
+
+
+def _perceiver_run(form, me, ticks, noise_m=0.0, step=None, members=None, extra=None, rng=None):
+    """Feed ``ticks`` scans of robot ``me`` to a Perceiver, with every peer's self-report each tick; returns
+    the Perceiver and the number of returns labelled with a wrong robot id."""
+    members = tuple(range(form.n)) if members is None else members
+    p = Perceiver(me, form.n + len(extra or {}), RADIUS_M, 1, noise_m)
+    wrong = 0
+    for tick in range(ticks):
+        t_us = tick * 20_000
+        for k in members:
+            if k != me:
+                pos = np.full(2 * p.n, np.nan)
+                pos[2 * k:2 * k + 2] = form.tangent(k)
+                p.peer_position(k, t_us - 20_000, pos)
+        scan = form.scan(me, noise_m, rng, extra)
+        lab = p.label(tick, t_us, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, members)
+        wrong += int(np.count_nonzero((lab >= 0) & (scan.labels >= 0) & (lab != scan.labels)))
+        assert _mixed(scan.labels, np.where(lab >= 0, 0, lab)) == 0
+        if step is not None:
+            step(form, tick)
+    return p, wrong
+
+
+@pytest.mark.parametrize("n,radius", [(3, 0.577), (4, 0.707), (6, 1.0), (10, 1.6)])
+def test_tracks_of_a_turning_symmetric_formation_never_swap(n, radius):
+    """A regular formation turning by 0.01 rad and moving 1 cm per scan: identities found from the peers'
+    positions at the start, then tracked; after 150 scans no return carries a wrong id, every member is
+    associated every scan, nothing is ambiguous."""
+    def step(form, tick):
+        form.turn += 0.01
+        form.com = form.com + np.array([0.0, 0.01])
+
+    form = _Formation(n, radius)
+    p, wrong = _perceiver_run(form, 0, 150, step=step)
+    assert wrong == 0
+    assert p.counters["patterns"] >= 1 and p.counters["ambiguous"] == 0
+    assert p.counters["associated"] >= (150 - 1) * (n - 1) - 2 * (n - 1)   # (ring10: a disc may hide another)
+
+
+def test_tracks_with_range_noise_never_swap():
+    rng = np.random.default_rng(3)
+
+    def step(form, tick):
+        form.turn += 0.008
+
+    form = _Formation(4, 0.707)
+    p, wrong = _perceiver_run(form, 1, 120, noise_m=0.01, step=step, rng=rng)
+    assert wrong == 0 and p.counters["associated"] >= 0.95 * 119 * 3
+
+
+def test_killed_robots_disc_at_rest_is_not_a_member():
+    """Robot 3 of a square stops (killed) and leaves the formation; its disc keeps its own id from the
+    track — never a member's — and counts as rejected; the others stay associated."""
+    form = _Formation(4, 0.707)
+    p, wrong = _perceiver_run(form, 0, 5)
+    dead = form.positions()[3]
+    members = (0, 1, 2)
+    for tick in range(5, 60):
+        form.turn += 0.01
+        pos = form.positions()
+        pos[3] = dead
+        others = {k: pos[k] for k in (1, 2, 3)}
+        scan = cast_scan(pos[0], ELLIPSE_POLY, others, heading_rad=form.heading, radius_m=RADIUS_M)
+        lab = p.label(tick, tick * 20_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, members)
+        assert np.all(lab[scan.labels == 3] == 3)
+        assert np.all(lab[(scan.labels >= 0) & (scan.labels != 3)] == scan.labels[(scan.labels >= 0) & (scan.labels != 3)])
+    assert p.counters["rejected"] >= 55
+
+
+def test_stranger_disc_is_gated_out_not_a_peer():
+    """A disc that no member's track, estimate or message accounts for gets no id."""
+    form = _Formation(3, 0.577)
+    p, wrong = _perceiver_run(form, 0, 20, extra={7: np.array([-13.8, 1.1])})
+    scan = form.scan(0, extra={7: np.array([-13.8, 1.1])})
+    lab = p.label(20, 400_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, (0, 1, 2))
+    assert wrong == 0 and np.all(lab[scan.labels == 7] == LABEL_UNASSIGNED)
+
+
+def test_lost_track_is_reacquired_from_the_shared_estimate():
+    """Robot 2's track is dropped (hidden longer than the track's life); it comes back, and the fused
+    positions with the body axes name it again."""
+    form = _Formation(3, 0.577)
+    p, _ = _perceiver_run(form, 0, 5)
+    del p.tracks[2]
+    p.reports.clear()
+    pos = form.positions()
+    ex_body = to_body(np.array([1.0, 0.0]), form.heading)
+    axes = np.column_stack((ex_body, [-ex_body[1], ex_body[0]]))     # tangent frame = lab axes here
+    fused = {k: pos[k] for k in range(3)}
+    scan = form.scan(0)
+    lab = p.label(5, 100_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, (0, 1, 2), fused, axes)
+    assert np.all(lab[scan.labels >= 0] == scan.labels[scan.labels >= 0])
+    assert p.counters["reacquired"] >= 3 and p.counters["track_switches"] == 0
+
+
+def test_run_length_round_trip():
+    lab = np.array([-1, -2, -2, 3, 3, -3, -1, -1, 0])
+    assert np.array_equal(expand_runs(run_length(lab), lab.size), lab)
+
+
+def test_scan_without_labels_round_trips_and_version_2_still_decodes():
+    from protocol.codec import Decoder, encode
+    from protocol.messages import Scan as ScanMsg
+    m = ScanMsg(1, 5, 100_000, 0.0, 0.1, 30.0, np.array([1.0, np.inf, 2.5]), None, 0.5, 4)
+    got = Decoder(expect=ScanMsg).decode(encode(m, "world", 0)).msg
+    assert got == m and got.labels is None and "labels" not in m.to_body()
+    body = ScanMsg(1, 5, 100_000, 0.0, 0.1, 30.0, np.ones(3), np.array([-2, 0, -1]), 0.5, 4).to_body()
+    old = ScanMsg.from_body(body, 2)
+    assert old.labels.tolist() == [-2, 0, -1]
+    del body["labels"]
+    with pytest.raises(ValueError, match="labels"):
+        ScanMsg.from_body(body, 2)                       # a version-2 scan always had labels
+
+
+def test_sensor_labels_default_off_and_checked():
+    from pathlib import Path
+
+    from deploy.params import load_scenario_file
+    from protocol.scenario import ScenarioError
+    paper = Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "paper.toml"
+    assert load_scenario_file(paper).sensor.labels is False
+    assert load_scenario_file(paper, ["sensor.labels=true"]).sensor.labels is True
+    with pytest.raises(ScenarioError, match="sensor.labels: must be true or false"):
+        load_scenario_file(paper, ["sensor.labels=1"])
+
+
+def test_tracked_disc_merged_into_the_boundary_is_carved_out():
+    """A robot 0.1–0.3 m off the boundary seen obliquely from 3.8 m: its three returns and the boundary's
+    behind it are one segment (no range jump to break at), so segmentation alone calls them boundary. With
+    the robot's track, its returns are carved out, and no robot return feeds the boundary."""
+    sensor = np.array([-9.399309189762697, 6.5114236132940055])
+    robot = np.array([-6.67869765082259, 3.8850686753498875])
+    scan = cast_scan(sensor, ELLIPSE_POLY, {1: robot}, heading_rad=0.0, radius_m=RADIUS_M)
+    rays = scan.labels == 1
+    assert np.count_nonzero(rays) == 3 and np.all(_segment(scan).cls[rays] == -2)
+    p = Perceiver(0, 3, RADIUS_M, 1)
+    p.tracks[1] = Track(robot - sensor + np.array([0.01, -0.005]), np.zeros(2), 0)
+    lab = p.label(1, 20_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, (0, 1, 2))
+    assert np.all(lab[rays] == 1) and p.counters["carved"] == 1
+    assert _mixed(scan.labels, np.where(lab >= 0, 0, lab)) == 0
