@@ -54,17 +54,20 @@ from protocol.messages import LABEL_BOUNDARY, LABEL_NONE
 LABEL_UNASSIGNED = -4
 """Run-id label of a disc that no robot id was given (the caller treats it as gated out)."""
 
-TRACK_GATE_M = 0.06        # a track's gate: this + 3σ + growth while it coasts (below)
+TRACK_GATE_M = 0.08        # a track's gate: this + 3σ + growth while it coasts (below)
 TRACK_GATE_GROWTH_M_S2 = 25.0   # ... + this × (time since last seen)² (½ a_max, a_max = 50 N / 1 kg)
-TRACK_GATE_MAX_M = 0.3
+TRACK_GATE_MAX_M = 0.35
 TRACK_LOST_US = 500_000    # a track not associated for this long is dropped (re-acquired later)
-TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative velocity
-TRACK_BETA = 0.15
+TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative velocity (with the known input)
+TRACK_BETA = 0.3
 ESTIMATE_GATE_M = 0.25     # a member predicted from the shared estimate: gate (+ 3σ)
 PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ)
 AMBIGUITY_M = 0.04         # a second candidate within this (+ 2σ) of the best: ambiguous
 SELF_REPORT_MAX_US = 500_000   # peers' positions older than this are not matched
 EDGE_GATE_M = 0.01         # boundary returns within this (+ 3σ) of an assigned disc's surface are gated out
+
+
+_ZERO = np.zeros(2)
 
 
 @dataclass
@@ -204,10 +207,14 @@ class Perceiver:
     # -- one scan ---------------------------------------------------------------------------------------
     def label(self, tick: int, t_us: int, ranges_m, angle_min_rad: float, angle_increment_rad: float,
               members: tuple[int, ...], fused_tangent_m: dict[int, np.ndarray] | None = None,
-              axes_body: np.ndarray | None = None) -> np.ndarray:
+              axes_body: np.ndarray | None = None, accel_body: dict[int, np.ndarray] | None = None) -> np.ndarray:
         """Per-ray labels (run ids) of one scan. ``members``: the formation (run ids, ``me`` among them);
         ``fused_tangent_m``: the shared estimate's positions (run id → tangent frame, m), or None;
-        ``axes_body``: the tangent axes in this robot's body frame (columns x_o, y_o), or None."""
+        ``axes_body``: the tangent axes in this robot's body frame (columns x_o, y_o), or None;
+        ``accel_body``: each member's acceleration relative to this robot's since the last scan (run id →
+        body frame, m/s²: law (19)'s forces, which every robot computes for all), or None (taken as 0).
+        A plan switch's force step moves robots by centimetres a tick more than their last velocity says."""
+        acc = accel_body or {}
         r = np.asarray(ranges_m, dtype=float)
         seg = segment_scan(r, angle_min_rad, angle_increment_rad, self.radius_m, self.sigma)
         D = seg.centres_m
@@ -218,20 +225,23 @@ class Perceiver:
         margin = AMBIGUITY_M + 2.0 * self.sigma
         owner = np.full(K, -1, dtype=np.int64)         # run id per disc
         ambiguous: set = set()
+        amb_ids: set = set()
+        restart: set = set()                           # ids re-acquired this scan: their tracks start afresh
         # 1. tracks
         for j in [j for j, tr in self.tracks.items() if t_us - tr.t_us > TRACK_LOST_US]:
             del self.tracks[j]
         ids = list(self.tracks)
         if ids:
-            pred = np.array([self.tracks[j].centre_m + self.tracks[j].vel_m_s * (t_us - self.tracks[j].t_us) * 1e-6
-                             for j in ids])
             dt = np.array([(t_us - self.tracks[j].t_us) * 1e-6 for j in ids])
+            pred = np.array([self.tracks[j].centre_m + self.tracks[j].vel_m_s * h + 0.5 * acc.get(j, _ZERO) * h * h
+                             for j, h in zip(ids, dt)])
             gate = np.minimum(TRACK_GATE_M + sig3 + TRACK_GATE_GROWTH_M_S2 * dt * dt, TRACK_GATE_MAX_M)
             dist = np.hypot(pred[:, None, 0] - D[None, :, 0], pred[:, None, 1] - D[None, :, 1])
             pairs, amb_r, amb_c = greedy_pairs(dist, gate, margin)
             for i, d in pairs:
                 owner[d] = ids[i]
             ambiguous |= amb_c
+            amb_ids |= {ids[i] for i in amb_r}
             c["ambiguous"] += len(amb_r)
             # a tracked robot with no disc of its own where it should be: its returns may have been merged
             # into a boundary segment (a disc close to the boundary along the line of sight); carve them out
@@ -246,15 +256,18 @@ class Perceiver:
                         c["discs"] += 1
                         c["carved"] += 1
         # 2. the shared estimate, 3. the distance pattern: members without an id this scan
-        want = [j for j in members if j != self.me and j not in owner and j not in self.tracks]
+        # (a coasting track is re-acquired too: after a lost scan or a force step it may be off its disc)
+        want = [j for j in members if j != self.me and j not in owner and j not in amb_ids]
         free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
         if want and free:
             got = self._reacquire(want, free, D, fused_tangent_m, axes_body, seg, r, angle_min_rad,
                                   angle_increment_rad, members, t_us)
             for j, d in got.items():
+                restart.add(j)
                 tr = self.tracks.get(j)
                 if tr is not None and np.hypot(*(tr.centre_m - D[d])) > 2.0 * TRACK_GATE_MAX_M:
                     c["track_switches"] += 1
+                    del self.tracks[j]            # restarted at the new disc below
                 owner[d] = j
                 c["reacquired"] += 1
         self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
@@ -264,15 +277,17 @@ class Perceiver:
             if j < 0:
                 continue
             tr = self.tracks.get(j)
-            if tr is None or j not in ids:
-                self.tracks[j] = Track(D[d].copy(), np.zeros(2), int(t_us))
+            if tr is None or j not in ids or j in restart:
+                v = np.zeros(2) if tr is None else tr.vel_m_s + acc.get(j, _ZERO) * (t_us - tr.t_us) * 1e-6
+                self.tracks[j] = Track(D[d].copy(), v, int(t_us))
                 continue
             h = (t_us - tr.t_us) * 1e-6
-            pred = tr.centre_m + tr.vel_m_s * h
+            a = acc.get(j, _ZERO)
+            pred = tr.centre_m + tr.vel_m_s * h + 0.5 * a * h * h
             res = D[d] - pred
             tr.centre_m = pred + TRACK_ALPHA * res
             if h > 0:
-                tr.vel_m_s = tr.vel_m_s + (TRACK_BETA / h) * res
+                tr.vel_m_s = tr.vel_m_s + a * h + (TRACK_BETA / h) * res
             tr.t_us = int(t_us)
         # labels
         lab = np.where(seg.cls == -1, LABEL_NONE, np.where(seg.cls == -2, LABEL_BOUNDARY, LABEL_GATED)).astype(np.int64)

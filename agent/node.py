@@ -219,6 +219,7 @@ class Firmware:
         # a scan without labels (a real scanner's): robots found and told apart here, in the run's ids
         self.perceiver = Perceiver(self.me, p.n_robots, p.radius_m, p.direction, p.range_noise_m)
         self._hint_tick = -1
+        self._accel_body: dict[int, np.ndarray] = {}   # members' accelerations relative to this robot (law (19))
         self.members: tuple[int, ...] = tuple(range(p.n_robots))
         self.core: AgentCore | None = None
         self._lut = None
@@ -399,7 +400,7 @@ class Firmware:
             fused = {j: q[i] for i, j in enumerate(self.members)}
             axes = core.axes_body
         lab = self.perceiver.label(sc.tick, self._tick_us(sc.tick), sc.ranges_m, sc.angle_min_rad,
-                                   sc.angle_increment_rad, self.members, fused, axes)
+                                   sc.angle_increment_rad, self.members, fused, axes, self._accel_body)
         self._hint_tick = self.tick
         return lab
 
@@ -483,6 +484,10 @@ class Firmware:
         was_launching = self.core.launching
         res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE, avoid_body=avoid)
         self.force_body = res.force_body_n
+        axes, f = self.core.axes_body, res.forces_o
+        me_i = self.members.index(self.me)
+        self._accel_body = ({} if f is None or axes is None else
+                            {j: axes @ (f[i] - f[me_i]) for i, j in enumerate(self.members) if j != self.me})
         if self.core.launching != was_launching:
             log.info("t=%.3f %s", now_us * 1e-6, "start-up: formation (nearly) at rest, moving it off along the "
                      "boundary before law (19) takes over" if self.core.launching else

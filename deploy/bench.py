@@ -100,6 +100,30 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     core = AgentCore(core_config(sc, 0))
     rows.append(("agent_perceive_us", "agent: perception + frame measurement (perceive)",
                  *_time(lambda: core.perceive(0, t_us, r, lab, a0, inc, 1.0), n)))
+    # the same scan without labels (the default): segmentation and identities first (agent.association),
+    # with the tracks warm from the recorded run (the peers' messages start them, as in the firmware)
+    from agent.association import Perceiver
+    from agent.perception import LABEL_GATED
+    cfg = core_config(sc, 0)
+    perceiver = Perceiver(0, N, cfg.radius_m, cfg.direction, cfg.range_noise_m)
+    for k in range(warm):
+        for j in range(1, N):
+            perceiver.peer_position(j, scans[k][0] - 20_000, msgs[max(k - 1, 0)][j].positions_tangent_m)
+        rk = scans[k][1]
+        perceiver.label(k, scans[k][0], rk[0], rk[2], rk[3], tuple(range(N)))
+    t_w, (r_w, lab_w, a0_w, inc_w) = scans[warm]
+
+    def unlabelled():
+        run = perceiver.label(warm, t_w, r_w, a0_w, inc_w, tuple(range(N)))
+        core.perceive(0, t_w, r_w, np.where(run >= -2, run, LABEL_GATED), a0_w, inc_w, 1.0)
+
+    rows.append(("agent_perceive_unlabelled_us", "agent: perception without labels (segment + identify + perceive)",
+                 *_time(unlabelled, n)))
+    rows.append(("agent_perceive_labelled_same_scan_us", "agent: perception with labels, the same scan",
+                 *_time(lambda: core.perceive(0, t_w, r_w, lab_w, a0_w, inc_w, 1.0), n)))
+    ok = np.array_equal(perceiver.label(warm, t_w, r_w, a0_w, inc_w, tuple(range(N)))[lab_w >= 0], lab_w[lab_w >= 0])
+    rows.append(("agent_unlabelled_ids_ok", "agent: the unlabelled scan's robot returns all given the world's ids "
+                 "(1 = yes)", float(ok), float(ok)))
 
     def fresh_core(upto: int) -> AgentCore:
         c = AgentCore(core_config(sc, 0))
