@@ -66,7 +66,7 @@ def test_every_message_round_trips_exactly(msg):
 def test_every_message_class_is_registered_with_its_version():
     assert set(MESSAGE_TYPES) == {"scan", "speed", "force_command", "peer_observation", "telemetry", "clock",
                                   "ground_truth", "run_control", "fault_request"}
-    assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 2, "scan": 2}
+    assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 2, "scan": 3}
 
 
 def test_scan_arrays_are_float32_int8_read_only_and_inf_survives():
@@ -246,7 +246,7 @@ def test_a_scan_carries_its_ticks_speed_and_a_version_1_scan_still_decodes():
     with_speed = Scan(base.robot_id, 12, base.t_us, base.angle_min_rad, base.angle_increment_rad, base.max_range_m,
                       base.ranges_m, base.labels, speed_m_s=0.75, applied_cmd_tick=11)
     out = Decoder().decode(encode(with_speed, "world", 1))
-    assert out is not None and out.version == 2 and out.msg == with_speed
+    assert out is not None and out.version == 3 and out.msg == with_speed
     sp = out.msg.speed()
     assert (sp.tick, sp.scan_tick, sp.speed_m_s, sp.applied_cmd_tick) == (12, 12, 0.75, 11)
     dropped = Scan(0, 3, 0, 0.0, 0.1, 30.0, base.ranges_m, base.labels, speed_m_s=float("nan"))   # no reading
@@ -258,5 +258,13 @@ def test_a_scan_carries_its_ticks_speed_and_a_version_1_scan_still_decodes():
     old = msgpack.packb({"type": "scan", "v": 1, "src": "world", "seq": 2, "body": body}, use_bin_type=True)
     out = Decoder().decode(old)
     assert out is not None and out.msg.speed() is None and out.msg == base
+    # a version-2 recording (labels always inside) decodes as it did; a version-3 scan without labels has none
+    v2 = msgpack.packb({"type": "scan", "v": 2, "src": "world", "seq": 3, "body": with_speed.to_body()},
+                       use_bin_type=True)
+    assert Decoder().decode(v2).msg == with_speed
+    bare = Scan(base.robot_id, 12, base.t_us, base.angle_min_rad, base.angle_increment_rad, base.max_range_m,
+                base.ranges_m, None, speed_m_s=0.75, applied_cmd_tick=11)
+    out = Decoder().decode(encode(bare, "world", 4))
+    assert out.version == 3 and out.msg.labels is None and out.msg == bare
     with pytest.raises(ValueError, match="speed_m_s"):
         Scan(0, 0, 0, 0.0, 0.1, 30.0, base.ranges_m, base.labels, speed_m_s="fast")
