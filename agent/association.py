@@ -182,10 +182,11 @@ class Perceiver:
         self.direction, self.sigma = int(direction), float(range_noise_m)
         self.tracks: dict[int, Track] = {}
         self.reports: dict[int, tuple[int, np.ndarray]] = {}     # peer -> (t_us, its position, tangent frame)
-        self.hint_tangent_m: np.ndarray | None = None           # this robot's position, its own tangent frame
+        self._hint_in = None                                     # what hint_tangent_m is computed from, if asked
+        self._hint: np.ndarray | None = None
         self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
                          "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0}
-        self.last_runs: list[float] = []                         # the last scan's labels, run-length
+        self.last_labels = np.zeros(0, dtype=np.int64)           # the last scan's labels (run ids)
         self.last_tick = -1
 
     # -- inputs ---------------------------------------------------------------------------------------
@@ -202,7 +203,12 @@ class Perceiver:
         """A labelled scan's labels (run ids, the world's): kept for the telemetry as :meth:`label`'s are, so
         that the oracle judges a labelled run the same way (it must find no error)."""
         self.last_tick = int(tick)
-        self.last_runs = run_length(np.asarray(run_labels, dtype=np.int64))
+        self.last_labels = np.asarray(run_labels, dtype=np.int64)
+
+    @property
+    def last_runs(self) -> list[float]:
+        """The last scan's labels, run-length encoded (:func:`run_length`, for the telemetry)."""
+        return run_length(self.last_labels)
 
     # -- one scan ---------------------------------------------------------------------------------------
     def label(self, tick: int, t_us: int, ranges_m, angle_min_rad: float, angle_increment_rad: float,
@@ -318,7 +324,7 @@ class Perceiver:
                 lab[near] = LABEL_GATED
                 c["gated_returns"] += int(near.size)
         self.last_tick = int(tick)
-        self.last_runs = run_length(lab)
+        self.last_labels = lab
         return lab
 
     # -- helpers ------------------------------------------------------------------------------------------
@@ -376,20 +382,31 @@ class Perceiver:
         return {want[i]: free[d] for i, d in m[0].items()}
 
     def _update_hint(self, members, D, seg: Segmentation, r, amin, inc) -> None:
-        """This robot's position in its own estimate of the shared tangent frame, from the unlabelled scan:
-        the COM of itself and the discs (only when it sees exactly one per other member and nothing else),
-        the boundary point closest to it and the tangent axes there. None when it cannot tell."""
-        self.hint_tangent_m = None
-        if D.shape[0] != len(members) - 1:
-            return
-        com = np.vstack([np.zeros((1, 2)), D]).mean(axis=0)
-        lab = np.where(seg.cls == -2, LABEL_BOUNDARY, LABEL_GATED)
-        pts, _ = scan_points(r, lab, amin, inc)
-        fix = closest_boundary_point(pts, lab, com, angle_increment_rad=inc, range_noise_m=self.sigma)
-        if fix is None:
-            return
-        axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
-        self.hint_tangent_m = (np.zeros(2) - fix.point_m) @ axes
+        self._hint_in = None
+        self._hint = None
+        if D.shape[0] == len(members) - 1:
+            self._hint_in = (D.copy(), seg.cls.copy(), r, amin, inc)
+
+    @property
+    def hint_tangent_m(self) -> np.ndarray | None:
+        """This robot's position in its own estimate of the shared tangent frame, from the last unlabelled
+        scan: the COM of itself and the discs (only when it saw exactly one per other member and nothing
+        else), the boundary point closest to it and the tangent axes there; None when it cannot tell.
+        Computed when asked (the firmware asks only when it has no frame measurement to send)."""
+        if self._hint_in is None:
+            return None
+        if self._hint is None:
+            D, cls, r, amin, inc = self._hint_in
+            com = np.vstack([np.zeros((1, 2)), D]).mean(axis=0)
+            lab = np.where(cls == -2, LABEL_BOUNDARY, LABEL_GATED)
+            pts, _ = scan_points(r, lab, amin, inc)
+            fix = closest_boundary_point(pts, lab, com, angle_increment_rad=inc, range_noise_m=self.sigma)
+            if fix is None:
+                self._hint_in = None
+                return None
+            axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
+            self._hint = (np.zeros(2) - fix.point_m) @ axes
+        return self._hint
 
 
 def _contiguous(rays: np.ndarray, n_rays: int) -> bool:

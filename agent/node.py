@@ -448,8 +448,8 @@ class Firmware:
         else:
             out = self.out if self.out is not None and self.out.tick == self.tick else self.core.outgoing(self.tick, now_us)
             out = to_wire(out, self.members, self.p.n_robots)
-            hint = self.perceiver.hint_tangent_m
-            if not out.valid and hint is not None and self._hint_tick == self.tick:
+            hint = self.perceiver.hint_tangent_m if not out.valid and self._hint_tick == self.tick else None
+            if hint is not None:
                 # no frame measurement (no identities yet): say at least where this robot is in its own
                 # estimate of the tangent frame, so that the peers can tell which of their discs it is
                 pos = list(out.positions_tangent_m)
