@@ -19,9 +19,10 @@ Per scan, in this order:
    from the fused tangent-frame positions through the fused body axes (``agent.core.body_axes``) and
    gated the same way.
 3. **Distance pattern** (start-up, and a lost formation estimate): the peers' frame-free messages say
-   where each sender is in the shared tangent frame (row ``sender`` of its positions); with this robot's
-   own position in its own estimate of that frame (:attr:`Perceiver.hint_tangent_m`, from the unlabelled
-   COM and the boundary fix) they form the pattern of vectors from ``me`` to every peer, which is matched
+   where each sender is relative to the formation's COM on the shared tangent axes (row ``sender`` of its
+   positions, less their mean; or that row alone, sent before the sender has any identity); with this
+   robot's own position the same way (:attr:`Perceiver.hint_tangent_m`, from the unlabelled COM of what
+   it sees and its boundary fix's axes) they form the pattern of vectors from ``me`` to every peer, which is matched
    to the discs by a rotation about ``me`` (unknown: the body frame's heading is not known) with the
    pairing free. Anchored at ``me`` and without reflection, a symmetric formation (triangle, square, ring)
    has a single best match, so identities do not swap; a second match nearly as good leaves the pattern
@@ -61,7 +62,7 @@ TRACK_LOST_US = 500_000    # a track not associated for this long is dropped (re
 TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative velocity (with the known input)
 TRACK_BETA = 0.3
 ESTIMATE_GATE_M = 0.25     # a member predicted from the shared estimate: gate (+ 3σ)
-PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ)
+PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ) ...
 AMBIGUITY_M = 0.04         # a second candidate within this (+ 2σ) of the best: ambiguous
 SELF_REPORT_MAX_US = 500_000   # peers' positions older than this are not matched
 EDGE_GATE_M = 0.01         # boundary returns within this (+ 3σ) of an assigned disc's surface are gated out
@@ -190,14 +191,24 @@ class Perceiver:
         self.last_tick = -1
 
     # -- inputs ---------------------------------------------------------------------------------------
-    def peer_position(self, src: int, t_us: int, positions_tangent_m) -> None:
-        """A peer's message (the run's ids, 2N positions): row ``src`` is where the sender is in its
-        estimate of the shared tangent frame (NaN: it does not know)."""
+    def peer_position(self, src: int, t_us: int, positions_tangent_m, valid: bool) -> None:
+        """A peer's message (the run's ids, 2N positions, NaN for robots it does not place). With a frame
+        measurement (``valid``) its rows are the formation in the sender's tangent frame; without, row
+        ``src`` alone may be there: the sender's position relative to the COM of what it sees, on the
+        axes of its own estimate of the frame (:attr:`hint_tangent_m`). Either way what is kept is the
+        sender's position relative to the formation's COM: that does not depend on where the sender put
+        the frame's origin (the closest point, which a robot whose view of it is occluded gets wrong by
+        decimetres), only on the axes (a few degrees at worst)."""
         if not 0 <= src < self.n or src == self.me or len(positions_tangent_m) != 2 * self.n:
             return
-        q = np.asarray(positions_tangent_m[2 * src:2 * src + 2], dtype=float)
-        if np.all(np.isfinite(q)):
-            self.reports[src] = (int(t_us), q)
+        rows = np.asarray(positions_tangent_m, dtype=float).reshape(self.n, 2)
+        q = rows[src]
+        if not np.all(np.isfinite(q)):
+            return
+        if valid:
+            seen = np.all(np.isfinite(rows), axis=1)
+            q = q - rows[seen].mean(axis=0)
+        self.reports[src] = (int(t_us), q)
 
     def note_labels(self, tick: int, run_labels) -> None:
         """A labelled scan's labels (run ids, the world's): kept for the telemetry as :meth:`label`'s are, so
@@ -370,10 +381,11 @@ class Perceiver:
             ref = np.array([fused[j] - q_me for j in want])
         else:
             fresh = [j for j in want if j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US]
-            if not fresh or self.hint_tangent_m is None:
+            hint = self.hint_tangent_m
+            if not fresh or hint is None:
                 return {}
             want = fresh
-            ref = np.array([self.reports[j][1] - self.hint_tangent_m for j in want])
+            ref = np.array([self.reports[j][1] - hint for j in want])
         m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
         if m is None:
             self.counters["ambiguous"] += 1
@@ -389,10 +401,11 @@ class Perceiver:
 
     @property
     def hint_tangent_m(self) -> np.ndarray | None:
-        """This robot's position in its own estimate of the shared tangent frame, from the last unlabelled
-        scan: the COM of itself and the discs (only when it saw exactly one per other member and nothing
-        else), the boundary point closest to it and the tangent axes there; None when it cannot tell.
-        Computed when asked (the firmware asks only when it has no frame measurement to send)."""
+        """This robot's position relative to the formation's COM, on the axes of its own estimate of the
+        shared tangent frame, from the last unlabelled scan: the COM of itself and the discs (only when it
+        saw exactly one per other member and nothing else), the boundary point closest to it and the
+        tangent axes there; None when it cannot tell. Computed when asked (the firmware asks only when it
+        has no frame measurement to send, and sends this in its own row)."""
         if self._hint_in is None:
             return None
         if self._hint is None:
@@ -405,7 +418,7 @@ class Perceiver:
                 self._hint_in = None
                 return None
             axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
-            self._hint = (np.zeros(2) - fix.point_m) @ axes
+            self._hint = (np.zeros(2) - com) @ axes
         return self._hint
 
 

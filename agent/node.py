@@ -419,7 +419,7 @@ class Firmware:
         with self._link_lock:
             due = self.link.pop_due(now)
         for src, _, m in due:
-            self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m)
+            self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid)
         if self.core is None:
             return
         for src, _, m in due:
@@ -450,8 +450,9 @@ class Firmware:
             out = to_wire(out, self.members, self.p.n_robots)
             hint = self.perceiver.hint_tangent_m if not out.valid and self._hint_tick == self.tick else None
             if hint is not None:
-                # no frame measurement (no identities yet): say at least where this robot is in its own
-                # estimate of the tangent frame, so that the peers can tell which of their discs it is
+                # no frame measurement (no identities yet): say at least where this robot is relative to the
+                # COM of what it sees, on its own estimate of the tangent axes, so that the peers can tell
+                # which of their discs it is
                 pos = list(out.positions_tangent_m)
                 pos[2 * self.me:2 * self.me + 2] = [float(hint[0]), float(hint[1])]
                 out = dataclasses.replace(out, positions_tangent_m=tuple(pos))

@@ -101,14 +101,16 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     rows.append(("agent_perceive_us", "agent: perception + frame measurement (perceive)",
                  *_time(lambda: core.perceive(0, t_us, r, lab, a0, inc, 1.0), n)))
     # the same scan without labels (the default): segmentation and identities first (agent.association),
-    # with the tracks warm from the recorded run (the peers' messages start them, as in the firmware)
-    from agent.association import Perceiver
-    from agent.perception import LABEL_GATED
+    # in the steady state: the tracks started from the recorded run's first scan (start-up, by the peers'
+    # messages, is timed by nothing here: it happens once) and followed over the warm-up scans
+    from agent.association import Perceiver, Track
+    from agent.perception import LABEL_GATED, locate_robots
     cfg = core_config(sc, 0)
     perceiver = Perceiver(0, N, cfg.radius_m, cfg.direction, cfg.range_noise_m)
-    for k in range(warm):
-        for j in range(1, N):
-            perceiver.peer_position(j, scans[k][0] - 20_000, msgs[max(k - 1, 0)][j].positions_tangent_m)
+    t0, (r0, lab0, a00, inc0) = scans[0]
+    for j, c in locate_robots(r0, lab0, a00, inc0, cfg.radius_m).items():
+        perceiver.tracks[j] = Track(np.asarray(c, dtype=float), np.zeros(2), t0)
+    for k in range(1, warm):
         rk = scans[k][1]
         perceiver.label(k, scans[k][0], rk[0], rk[2], rk[3], tuple(range(N)))
     t_w, (r_w, lab_w, a0_w, inc_w) = scans[warm]
@@ -121,9 +123,9 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
                  *_time(unlabelled, n)))
     rows.append(("agent_perceive_labelled_same_scan_us", "agent: perception with labels, the same scan",
                  *_time(lambda: core.perceive(0, t_w, r_w, lab_w, a0_w, inc_w, 1.0), n)))
-    ok = np.array_equal(perceiver.label(warm, t_w, r_w, a0_w, inc_w, tuple(range(N)))[lab_w >= 0], lab_w[lab_w >= 0])
-    rows.append(("agent_unlabelled_ids_ok", "agent: the unlabelled scan's robot returns all given the world's ids "
-                 "(1 = yes)", float(ok), float(ok)))
+    got = perceiver.label(warm, t_w, r_w, a0_w, inc_w, tuple(range(N)))
+    wrong = float(np.count_nonzero((got >= 0) & (lab_w >= 0) & (got != lab_w)))
+    rows.append(("agent_unlabelled_wrong_ids", "agent: returns given a wrong robot id on that scan (count)", wrong, wrong))
 
     def fresh_core(upto: int) -> AgentCore:
         c = AgentCore(core_config(sc, 0))

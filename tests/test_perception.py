@@ -616,11 +616,12 @@ class _Formation:
                          noise_m=noise_m, rng=rng)
 
     def tangent(self, k):
-        """Robot k's position in the formation's tangent frame (the truth; what its message would carry)."""
+        """Robot k's position relative to the COM on the tangent axes (the truth; what its message carries
+        before it has identities)."""
         pos = self.positions()
         t = exact_closest(ELLIPSE, pos.mean(axis=0))
         axes, _ = tangent_axes(t.normal, t.curvature_1_m, 1)
-        return (pos[k] - t.point_m) @ axes
+        return (pos[k] - pos.mean(axis=0)) @ axes
 
 
 def _perceiver_run(form, me, ticks, noise_m=0.0, step=None, members=None, extra=None, rng=None):
@@ -635,7 +636,7 @@ def _perceiver_run(form, me, ticks, noise_m=0.0, step=None, members=None, extra=
             if k != me:
                 pos = np.full(2 * p.n, np.nan)
                 pos[2 * k:2 * k + 2] = form.tangent(k)
-                p.peer_position(k, t_us - 20_000, pos)
+                p.peer_position(k, t_us - 20_000, pos, False)
         scan = form.scan(me, noise_m, rng, extra)
         lab = p.label(tick, t_us, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, members)
         wrong += int(np.count_nonzero((lab >= 0) & (scan.labels >= 0) & (lab != scan.labels)))
