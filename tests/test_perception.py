@@ -763,3 +763,35 @@ def test_tracked_disc_merged_into_the_boundary_is_carved_out():
     lab = p.label(1, 20_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, (0, 1, 2))
     assert np.all(lab[rays] == 1) and p.counters["carved"] == 1
     assert _mixed(scan.labels, np.where(lab >= 0, 0, lab)) == 0
+
+
+def test_oracle_judges_telemetered_labels_against_the_worlds_rays():
+    """deploy.oracle.judge_association: the world's own labels score no error; a swapped pair of ids is two
+    association errors; a robot's returns reported as boundary are segmentation errors; gated-out ones
+    are not."""
+    from pathlib import Path
+
+    from deploy.oracle import judge_association, obstacle_from_scenario, true_ray_labels
+    from deploy.params import load_scenario_file
+    sc = load_scenario_file(Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "paper.toml")
+    ob = obstacle_from_scenario(sc)
+    P = np.asarray(sc.robots.positions_m, dtype=float)
+    t, PP = np.array([0.0, 0.02]), np.stack([P, P])
+    truth = true_ray_labels(sc, ob, P, 0.0)
+    assert sorted(set(truth[0][truth[0] >= 0].tolist())) == [1, 2]
+
+    def tel(robot, lab):
+        return {"robot": robot, "estimates": {"assoc_tick": 0.0, "assoc_runs": run_length(lab)}}
+
+    ok = judge_association(sc, ob, t, PP, [tel(k, truth[k]) for k in range(3)])
+    assert ok["association_errors"] == {"0": 0, "1": 0, "2": 0} and ok["association_judged"]["0"] == 1
+    assert ok["segmentation_errors"] == {"0": 0, "1": 0, "2": 0}
+    swapped = truth[0].copy()
+    swapped[truth[0] == 1], swapped[truth[0] == 2] = 2, 1
+    as_boundary = truth[1].copy()
+    as_boundary[truth[1] == 0] = -2
+    gated = truth[2].copy()
+    gated[truth[2] == 0] = LABEL_GATED
+    bad = judge_association(sc, ob, t, PP, [tel(0, swapped), tel(1, as_boundary), tel(2, gated)])
+    assert bad["association_errors"] == {"0": 2, "1": 0, "2": 0}
+    assert bad["segmentation_errors"] == {"0": 0, "1": int(np.count_nonzero(truth[1] == 0)), "2": 0}
