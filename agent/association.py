@@ -20,13 +20,14 @@ Per scan, in this order:
    gated the same way.
 3. **Distance pattern** (start-up, and a lost formation estimate): the peers' frame-free messages say
    where each sender is relative to the formation's COM on the shared tangent axes (row ``sender`` of its
-   positions, less their mean; or that row alone, sent before the sender has any identity); with this
-   robot's own position the same way (:attr:`Perceiver.hint_tangent_m`, from the unlabelled COM of what
-   it sees and its boundary fix's axes) they form the pattern of vectors from ``me`` to every peer, which is matched
-   to the discs by a rotation about ``me`` (unknown: the body frame's heading is not known) with the
-   pairing free. Anchored at ``me`` and without reflection, a symmetric formation (triangle, square, ring)
-   has a single best match, so identities do not swap; a second match nearly as good leaves the pattern
-   ambiguous and nothing is assigned.
+   positions, less their mean; or that row alone, sent before the sender has any identity, from the
+   unlabelled COM of what it sees and the axes of its unoccluded boundary fix:
+   :attr:`Perceiver.hint_tangent_m`). This robot turns that pattern about the COM of what it sees onto
+   its discs (the turn is unknown: the body frame's heading is not known), pairing free. Its own place is
+   not a disc, so a turn that maps a symmetric formation (triangle, square, ring) onto itself matches one
+   robot fewer and loses: identities do not swap. A second match nearly as good leaves the pattern
+   ambiguous and nothing is assigned. With a shared estimate but no body axes yet, the fused positions
+   are matched the same way, about this robot (they share one frame with its own).
 4. Whatever disc is left belongs to no member. A disc still tracked under the id of a robot that left the
    formation (a killed robot's body at rest) keeps that id — the caller maps it to an outsider to keep
    clear of, never a peer. Other unassigned discs are gated out: neither peer nor boundary.
@@ -122,8 +123,9 @@ def greedy_pairs(dist: np.ndarray, gate: np.ndarray, margin: float) -> tuple[lis
 
 def match_pattern(discs_m: np.ndarray, ref_m: np.ndarray, gate_m: float, margin_m: float
                   ) -> tuple[dict[int, int], float] | None:
-    """Pair the reference vectors ``ref_m`` (J, 2: from this robot to each peer, any frame) with the discs
-    ``discs_m`` (K, 2: body frame) by a rotation about this robot (no translation, no reflection).
+    """Pair the reference vectors ``ref_m`` (J, 2: from the origin to each peer, any frame) with the discs
+    ``discs_m`` (K, 2: body frame, the same origin: this robot, or the COM of what it sees) by a rotation
+    about the origin (no translation, no reflection).
 
     Every pairing of one disc with one vector whose lengths agree within ``gate_m`` proposes a rotation;
     each is refined once on the pairs it matches (2-D Kabsch) and scored by (matched count, rms). Returns
@@ -381,11 +383,15 @@ class Perceiver:
             ref = np.array([fused[j] - q_me for j in want])
         else:
             fresh = [j for j in want if j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US]
-            hint = self.hint_tangent_m
-            if not fresh or hint is None:
+            if not fresh or D.shape[0] != len(members) - 1:
                 return {}
+            # about the COM of what this robot sees (itself and one disc per other member): the peers' own
+            # positions relative to the COM, turned onto the discs; this robot's place is not a disc, so a
+            # turn of a symmetric formation onto itself matches one robot fewer and loses
+            com = D.sum(axis=0) / len(members)
             want = fresh
-            ref = np.array([self.reports[j][1] - hint for j in want])
+            Df = Df - com
+            ref = np.array([self.reports[j][1] for j in want])
         m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
         if m is None:
             self.counters["ambiguous"] += 1
@@ -404,7 +410,7 @@ class Perceiver:
         """This robot's position relative to the formation's COM, on the axes of its own estimate of the
         shared tangent frame, from the last unlabelled scan: the COM of itself and the discs (only when it
         saw exactly one per other member and nothing else), the boundary point closest to it and the
-        tangent axes there; None when it cannot tell. Computed when asked (the firmware asks only when it
+        tangent axes there; None when it cannot tell or its view of that point is occluded. Computed when asked (the firmware asks only when it
         has no frame measurement to send, and sends this in its own row)."""
         if self._hint_in is None:
             return None
@@ -414,7 +420,7 @@ class Perceiver:
             lab = np.where(cls == -2, LABEL_BOUNDARY, LABEL_GATED)
             pts, _ = scan_points(r, lab, amin, inc)
             fix = closest_boundary_point(pts, lab, com, angle_increment_rad=inc, range_noise_m=self.sigma)
-            if fix is None:
+            if fix is None or fix.occluded:     # (an occluded fix's axes may be off by tenths of a radian)
                 self._hint_in = None
                 return None
             axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
