@@ -70,6 +70,7 @@ EDGE_GATE_M = 0.01         # boundary returns within this (+ 3σ) of an assigned
 
 
 _ZERO = np.zeros(2)
+_CLS_LABELS = np.array([LABEL_GATED, LABEL_BOUNDARY, LABEL_NONE], dtype=np.int64)   # segment_scan's −3, −2, −1
 
 
 @dataclass
@@ -89,36 +90,13 @@ def greedy_pairs(dist: np.ndarray, gate: np.ndarray, margin: float) -> tuple[lis
 
     A pairing is *ambiguous* when another free column is within ``margin`` of it for that row, or another
     free row is within ``margin`` of it for that column: neither is paired. Returns (pairs, ambiguous rows,
-    ambiguous columns)."""
-    pairs: list[tuple[int, int]] = []
-    amb_r: set = set()
-    amb_c: set = set()
+    ambiguous columns). Compiled: :func:`agent.kernels.greedy_pairs`."""
     if dist.size == 0:
-        return pairs, amb_r, amb_c
-    d = np.where(dist <= gate[:, None], dist, np.inf)
-    d = d.copy()
-    while True:
-        flat = int(np.argmin(d))
-        i, j = divmod(flat, d.shape[1])
-        best = d[i, j]
-        if not np.isfinite(best):
-            break
-        row = d[i].copy()
-        row[j] = np.inf
-        col = d[:, j].copy()
-        col[i] = np.inf
-        if row.min() < best + margin or col.min() < best + margin:
-            amb_r.add(i)
-            amb_c.add(j)
-            if col.min() < best + margin:
-                amb_r.add(int(np.argmin(col)))
-            if row.min() < best + margin:
-                amb_c.add(int(np.argmin(row)))
-        else:
-            pairs.append((i, j))
-        d[i, :] = np.inf
-        d[:, j] = np.inf
-    return pairs, amb_r, amb_c
+        return [], set(), set()
+    pairs, amb_r, amb_c = kernels.greedy_pairs(np.ascontiguousarray(dist, dtype=float),
+                                               np.ascontiguousarray(gate, dtype=float), float(margin))
+    return ([(int(a), int(b)) for a, b in pairs], set(np.flatnonzero(amb_r).tolist()),
+            set(np.flatnonzero(amb_c).tolist()))
 
 
 def match_pattern(discs_m: np.ndarray, ref_m: np.ndarray, gate_m: float, margin_m: float
@@ -187,6 +165,8 @@ class Perceiver:
         self.reports: dict[int, tuple[int, np.ndarray]] = {}     # peer -> (t_us, its position, tangent frame)
         self._hint_in = None                                     # what hint_tangent_m is computed from, if asked
         self._hint: np.ndarray | None = None
+        self._trig_key: tuple | None = None
+        self._trig_val: tuple = ()
         self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
                          "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0}
         self.last_labels = np.zeros(0, dtype=np.int64)           # the last scan's labels (run ids)
@@ -251,9 +231,10 @@ class Perceiver:
             del self.tracks[j]
         ids = list(self.tracks)
         if ids:
-            dt = np.array([(t_us - self.tracks[j].t_us) * 1e-6 for j in ids])
-            pred = np.array([self.tracks[j].centre_m + self.tracks[j].vel_m_s * h + 0.5 * acc.get(j, _ZERO) * h * h
-                             for j, h in zip(ids, dt)])
+            trs = [self.tracks[j] for j in ids]
+            dt = (t_us - np.array([tr.t_us for tr in trs], dtype=float)) * 1e-6
+            pred = (np.array([tr.centre_m for tr in trs]) + np.array([tr.vel_m_s for tr in trs]) * dt[:, None]
+                    + 0.5 * np.array([acc.get(j, _ZERO) for j in ids]) * (dt * dt)[:, None])
             gate = np.minimum(TRACK_GATE_M + sig3 + TRACK_GATE_GROWTH_M_S2 * dt * dt, TRACK_GATE_MAX_M)
             dist = np.hypot(pred[:, None, 0] - D[None, :, 0], pred[:, None, 1] - D[None, :, 1])
             pairs, amb_r, amb_c = greedy_pairs(dist, gate, margin)
@@ -276,7 +257,8 @@ class Perceiver:
                         c["carved"] += 1
         # 2. the shared estimate, 3. the distance pattern: members without an id this scan
         # (a coasting track is re-acquired too: after a lost scan or a force step it may be off its disc)
-        want = [j for j in members if j != self.me and j not in owner and j not in amb_ids]
+        owned = set(owner.tolist())
+        want = [j for j in members if j != self.me and j not in owned and j not in amb_ids]
         free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
         if want and free:
             got = self._reacquire(want, free, D, fused_tangent_m, axes_body, seg, r, angle_min_rad,
@@ -290,49 +272,46 @@ class Perceiver:
                 owner[d] = j
                 c["reacquired"] += 1
         self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
-        # tracks follow what was assigned
-        for d in range(K):
+        # tracks follow what was assigned: the α-β update of the ones that were tracked, the others (re)started
+        upd = [(i, int(np.flatnonzero(owner == j)[0])) for i, j in enumerate(ids) if j in owned and j not in restart]
+        if upd:
+            ii = np.array([i for i, _ in upd])
+            dd = np.array([d for _, d in upd])
+            h = dt[ii]
+            res = D[dd] - pred[ii]
+            for (i, _), cen, rr_, hh in zip(upd, pred[ii] + TRACK_ALPHA * res, res, h):
+                tr = trs[i]
+                a = acc.get(ids[i], _ZERO)
+                tr.centre_m = cen
+                if hh > 0:
+                    tr.vel_m_s = tr.vel_m_s + a * hh + (TRACK_BETA / hh) * rr_
+                tr.t_us = int(t_us)
+        done_ids = {ids[i] for i, _ in upd}
+        for d in np.flatnonzero(owner >= 0):
             j = int(owner[d])
-            if j < 0:
+            if j in done_ids:
                 continue
             tr = self.tracks.get(j)
-            if tr is None or j not in ids or j in restart:
-                v = np.zeros(2) if tr is None else tr.vel_m_s + acc.get(j, _ZERO) * (t_us - tr.t_us) * 1e-6
-                self.tracks[j] = Track(D[d].copy(), v, int(t_us))
-                continue
-            h = (t_us - tr.t_us) * 1e-6
-            a = acc.get(j, _ZERO)
-            pred = tr.centre_m + tr.vel_m_s * h + 0.5 * a * h * h
-            res = D[d] - pred
-            tr.centre_m = pred + TRACK_ALPHA * res
-            if h > 0:
-                tr.vel_m_s = tr.vel_m_s + a * h + (TRACK_BETA / h) * res
-            tr.t_us = int(t_us)
+            v = np.zeros(2) if tr is None else tr.vel_m_s + acc.get(j, _ZERO) * (t_us - tr.t_us) * 1e-6
+            self.tracks[j] = Track(D[d].copy(), v, int(t_us))
         # labels
-        lab = np.where(seg.cls == -1, LABEL_NONE, np.where(seg.cls == -2, LABEL_BOUNDARY, LABEL_GATED)).astype(np.int64)
+        lab = _CLS_LABELS[np.clip(seg.cls, -3, -1) + 3]
+        on = seg.cls >= 0
+        lab[on] = np.where(owner >= 0, owner, LABEL_UNASSIGNED)[seg.cls[on]]
         member_set = set(members)
-        for d in range(K):
-            rays = seg.cls == d
-            j = int(owner[d])
-            if j >= 0:
-                lab[rays] = j
-                if j in member_set:
-                    c["associated"] += 1
-                else:
-                    c["rejected"] += 1
-            else:
-                lab[rays] = LABEL_UNASSIGNED
-                if d in ambiguous:
-                    c["ambiguous"] += 1
-                else:
-                    c["rejected"] += 1
+        n_assoc = sum(1 for j in owner.tolist() if j in member_set)
+        n_amb = sum(1 for d in ambiguous if d < K and owner[d] < 0)
+        c["associated"] += n_assoc
+        c["ambiguous"] += n_amb
+        c["rejected"] += K - n_assoc - n_amb
         # boundary returns at an assigned disc's surface: gated out
         assigned = D[owner >= 0]
         if assigned.size:
-            pts, _ = scan_points(r, np.zeros(r.size, dtype=np.int64), angle_min_rad, angle_increment_rad)
             b = np.flatnonzero(lab == LABEL_BOUNDARY)
             if b.size:
-                gap = np.hypot(pts[b, None, 0] - assigned[None, :, 0], pts[b, None, 1] - assigned[None, :, 1]).min(axis=1)
+                cs, sn = self._trig(r.size, angle_min_rad, angle_increment_rad)
+                px, py = r[b] * cs[b], r[b] * sn[b]
+                gap = np.hypot(px[:, None] - assigned[None, :, 0], py[:, None] - assigned[None, :, 1]).min(axis=1)
                 near = b[gap < self.radius_m + EDGE_GATE_M + sig3]
                 lab[near] = LABEL_GATED
                 c["gated_returns"] += int(near.size)
@@ -341,6 +320,14 @@ class Perceiver:
         return lab
 
     # -- helpers ------------------------------------------------------------------------------------------
+    def _trig(self, n: int, amin: float, inc: float) -> tuple[np.ndarray, np.ndarray]:
+        """cos and sin of the scan's bearings (cached: a robot's scanner does not change)."""
+        key = (n, amin, inc)
+        if self._trig_key != key:
+            b = amin + inc * np.arange(n, dtype=float)
+            self._trig_key, self._trig_val = key, (np.cos(b), np.sin(b))
+        return self._trig_val
+
     def _carve(self, seg: Segmentation, r, amin, inc, pred, gate) -> int | None:
         """The returns of a boundary segment on a tracked robot's predicted disc (within its gate), made a
         disc of their own when a circle fit on them passes the segmentation's residual test and lands in
@@ -386,12 +373,24 @@ class Perceiver:
             if not fresh or D.shape[0] != len(members) - 1:
                 return {}
             # about the COM of what this robot sees (itself and one disc per other member): the peers' own
-            # positions relative to the COM, turned onto the discs; this robot's place is not a disc, so a
-            # turn of a symmetric formation onto itself matches one robot fewer and loses
+            # positions relative to the COM, turned onto the discs. A turn that maps a symmetric formation
+            # onto itself is told apart by this robot's own place: with its own unoccluded estimate of the
+            # axes it is one more point of the pattern (it must land on the body origin); without, only a
+            # report from every peer does it (that turn puts one peer on this robot's place, not on a disc)
             com = D.sum(axis=0) / len(members)
+            hint = self.hint_tangent_m
+            if hint is None and len(fresh) < len(members) - 1:
+                return {}
             want = fresh
             Df = Df - com
             ref = np.array([self.reports[j][1] for j in want])
+            if hint is not None:
+                m = match_pattern(np.vstack([Df, -com]), np.vstack([ref, hint]), PATTERN_GATE_M + sig3, margin)
+                if m is None or m[0].get(len(want)) != len(free):
+                    self.counters["ambiguous"] += 1
+                    return {}
+                self.counters["patterns"] += 1
+                return {want[i]: free[d] for i, d in m[0].items() if i < len(want)}
         m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
         if m is None:
             self.counters["ambiguous"] += 1
@@ -403,7 +402,7 @@ class Perceiver:
         self._hint_in = None
         self._hint = None
         if D.shape[0] == len(members) - 1:
-            self._hint_in = (D.copy(), seg.cls.copy(), r, amin, inc)
+            self._hint_in = (D, seg.cls, r, amin, inc)     # (this scan's own arrays: not changed later)
 
     @property
     def hint_tangent_m(self) -> np.ndarray | None:

@@ -474,17 +474,18 @@ def _disc_test(rr, ux, uy, radius, sigma, res_k, res_floor, step_tol, reject_tol
 @njit(cache=True)
 def _expected_rays(cx, cy, radius, bearings):
     """How many rays of the scan a whole disc of radius ρ centred at c would return (bearing within
-    asin(ρ/|c|) of the centre's bearing)."""
+    asin(ρ/|c|) of the centre's bearing): the integers in an interval of ray indices (rays are uniform)."""
     d = math.hypot(cx, cy)
-    if d <= radius:
-        return bearings.size
+    M = bearings.size
+    if d <= radius or M < 2:
+        return M
     half = math.asin(radius / d)
-    th = math.atan2(cy, cx)
-    cnt = 0
-    for m in range(bearings.size):
-        if abs(_wrap_pi(bearings[m] - th)) < half:
-            cnt += 1
-    return cnt
+    inc = bearings[1] - bearings[0]
+    rel = _wrap_pi(math.atan2(cy, cx) - bearings[0]) / inc     # the centre's bearing in ray indices
+    w = half / abs(inc)
+    lo = math.floor(rel - w) + 1                                # first index strictly inside
+    hi = math.ceil(rel + w) - 1                                 # last index strictly inside
+    return min(max(hi - lo + 1, 0), M)
 
 
 @njit(cache=True)
@@ -643,3 +644,59 @@ def segment_scan(r, bearings, wraps, radius, sigma, jump_factor, jump_sigma_k, r
         for a in range(L):
             cls[idx[a]] = kind
     return cls, centres[:nd].copy(), info[:nd].copy()
+
+
+@njit(cache=True)
+def greedy_pairs(dist, gate, margin):
+    """``agent.association.greedy_pairs``: rows (predictions) paired with columns (discs) by increasing distance
+    within each row's gate; a pairing that another free column or row takes within ``margin`` of it is left
+    ambiguous. Returns (pairs (P, 2) int64, ambiguous rows (R,) bool, ambiguous columns (C,) bool)."""
+    R, C = dist.shape
+    d = np.empty((R, C))
+    for i in range(R):
+        for j in range(C):
+            d[i, j] = dist[i, j] if dist[i, j] <= gate[i] else np.inf
+    pairs = np.empty((min(R, C), 2), dtype=np.int64)
+    amb_r = np.zeros(R, dtype=np.bool_)
+    amb_c = np.zeros(C, dtype=np.bool_)
+    n = 0
+    for _ in range(min(R, C)):
+        best = np.inf
+        bi = -1
+        bj = -1
+        for i in range(R):
+            for j in range(C):
+                if d[i, j] < best:
+                    best = d[i, j]
+                    bi = i
+                    bj = j
+        if bi < 0:
+            break
+        rmin = np.inf
+        rarg = -1
+        for j in range(C):
+            if j != bj and d[bi, j] < rmin:
+                rmin = d[bi, j]
+                rarg = j
+        cmin = np.inf
+        carg = -1
+        for i in range(R):
+            if i != bi and d[i, bj] < cmin:
+                cmin = d[i, bj]
+                carg = i
+        if rmin < best + margin or cmin < best + margin:
+            amb_r[bi] = True
+            amb_c[bj] = True
+            if cmin < best + margin:
+                amb_r[carg] = True
+            if rmin < best + margin:
+                amb_c[rarg] = True
+        else:
+            pairs[n, 0] = bi
+            pairs[n, 1] = bj
+            n += 1
+        for j in range(C):
+            d[bi, j] = np.inf
+        for i in range(R):
+            d[i, bj] = np.inf
+    return pairs[:n].copy(), amb_r, amb_c
