@@ -21,8 +21,7 @@ Per scan, in this order:
 3. **Distance pattern** (start-up, and a lost formation estimate): the peers' frame-free messages say
    where each sender is relative to the formation's COM on the shared tangent axes (row ``sender`` of its
    positions, less their mean; or that row alone, sent before the sender has any identity, from the
-   unlabelled COM of what it sees and the axes of its unoccluded boundary fix:
-   :attr:`Perceiver.hint_tangent_m`). This robot turns that pattern about the COM of what it sees onto
+   unlabelled COM of what it sees and the axes of its boundary fix: :attr:`Perceiver.hint_tangent_m`). This robot turns that pattern about the COM of what it sees onto
    its discs (the turn is unknown: the body frame's heading is not known), pairing free. Its own place is
    not a disc, so a turn that maps a symmetric formation (triangle, square, ring) onto itself matches one
    robot fewer and loses: identities do not swap. A second match nearly as good leaves the pattern
@@ -374,9 +373,9 @@ class Perceiver:
                 return {}
             # about the COM of what this robot sees (itself and one disc per other member): the peers' own
             # positions relative to the COM, turned onto the discs. A turn that maps a symmetric formation
-            # onto itself is told apart by this robot's own place: with its own unoccluded estimate of the
-            # axes it is one more point of the pattern (it must land on the body origin); without, only a
-            # report from every peer does it (that turn puts one peer on this robot's place, not on a disc)
+            # onto itself is told apart by this robot's own place: with its own estimate of the axes it is
+            # one more point of the pattern (it must land on the body origin); without, only a report from
+            # every peer does it (that turn puts one peer on this robot's place, not on a disc)
             com = D.sum(axis=0) / len(members)
             hint = self.hint_tangent_m
             if hint is None and len(fresh) < len(members) - 1:
@@ -409,7 +408,7 @@ class Perceiver:
         """This robot's position relative to the formation's COM, on the axes of its own estimate of the
         shared tangent frame, from the last unlabelled scan: the COM of itself and the discs (only when it
         saw exactly one per other member and nothing else), the boundary point closest to it and the
-        tangent axes there; None when it cannot tell or its view of that point is occluded. Computed when asked (the firmware asks only when it
+        tangent axes there; None when it cannot tell. Computed when asked (the firmware asks only when it
         has no frame measurement to send, and sends this in its own row)."""
         if self._hint_in is None:
             return None
@@ -419,7 +418,8 @@ class Perceiver:
             lab = np.where(cls == -2, LABEL_BOUNDARY, LABEL_GATED)
             pts, _ = scan_points(r, lab, amin, inc)
             fix = closest_boundary_point(pts, lab, com, angle_increment_rad=inc, range_noise_m=self.sigma)
-            if fix is None or fix.occluded:     # (an occluded fix's axes may be off by tenths of a radian)
+            if fix is None:     # (an occluded fix still gives the axes to within a few degrees: the origin,
+                                # which it gets wrong, does not enter a position relative to the COM)
                 self._hint_in = None
                 return None
             axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
