@@ -21,12 +21,13 @@ Per scan, in this order:
 3. **Distance pattern** (start-up, and a lost formation estimate): the peers' frame-free messages say
    where each sender is relative to the formation's COM on the shared tangent axes (row ``sender`` of its
    positions, less their mean; or that row alone, sent before the sender has any identity, from the
-   unlabelled COM of what it sees and the axes of its boundary fix: :attr:`Perceiver.hint_tangent_m`). This robot turns that pattern about the COM of what it sees onto
-   its discs (the turn is unknown: the body frame's heading is not known), pairing free. Its own place is
-   not a disc, so a turn that maps a symmetric formation (triangle, square, ring) onto itself matches one
-   robot fewer and loses: identities do not swap. A second match nearly as good leaves the pattern
-   ambiguous and nothing is assigned. With a shared estimate but no body axes yet, the fused positions
-   are matched the same way, about this robot (they share one frame with its own).
+   unlabelled COM of what it sees and the axes of its boundary fix: :attr:`Perceiver.hint_tangent_m`).
+   Less this robot's own position the same way, they are the vectors from ``me`` to every peer, which are
+   turned about ``me`` onto the discs (the turn is unknown: the body frame's heading is not known),
+   pairing free. Anchored at ``me`` and without reflection, a symmetric formation (triangle, square,
+   ring) has one best match, so identities do not swap; a second match nearly as good leaves the
+   pattern ambiguous and nothing is assigned. With a shared estimate but no body axes yet, the fused
+   positions are matched the same way (they share one frame with this robot's own).
 4. Whatever disc is left belongs to no member. A disc still tracked under the id of a robot that left the
    formation (a killed robot's body at rest) keeps that id — the caller maps it to an outsider to keep
    clear of, never a peer. Other unassigned discs are gated out: neither peer nor boundary.
@@ -369,27 +370,13 @@ class Perceiver:
             ref = np.array([fused[j] - q_me for j in want])
         else:
             fresh = [j for j in want if j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US]
-            if not fresh or D.shape[0] != len(members) - 1:
-                return {}
-            # about the COM of what this robot sees (itself and one disc per other member): the peers' own
-            # positions relative to the COM, turned onto the discs. A turn that maps a symmetric formation
-            # onto itself is told apart by this robot's own place: with its own estimate of the axes it is
-            # one more point of the pattern (it must land on the body origin); without, only a report from
-            # every peer does it (that turn puts one peer on this robot's place, not on a disc)
-            com = D.sum(axis=0) / len(members)
             hint = self.hint_tangent_m
-            if hint is None and len(fresh) < len(members) - 1:
+            if not fresh or hint is None:
                 return {}
+            # from this robot to each peer, relative positions to the COM on the tangent axes (each robot's
+            # own estimate of them), turned about this robot onto the discs
             want = fresh
-            Df = Df - com
-            ref = np.array([self.reports[j][1] for j in want])
-            if hint is not None:
-                m = match_pattern(np.vstack([Df, -com]), np.vstack([ref, hint]), PATTERN_GATE_M + sig3, margin)
-                if m is None or m[0].get(len(want)) != len(free):
-                    self.counters["ambiguous"] += 1
-                    return {}
-                self.counters["patterns"] += 1
-                return {want[i]: free[d] for i, d in m[0].items() if i < len(want)}
+            ref = np.array([self.reports[j][1] - hint for j in want])
         m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
         if m is None:
             self.counters["ambiguous"] += 1
