@@ -1,0 +1,445 @@
+"""Which disc is which peer: identity from an unlabelled scan (Algorithm 1, step 1, without the world's help).
+
+Pure core (no I/O, no clock: time comes in as ``t_us``). Robot ``me`` gets a scan of ranges only;
+:func:`agent.perception.segment_scan` splits it into robot discs and boundary returns, and this module
+gives each disc a robot id of the run — or none. Every vector is in ``me``'s body frame unless it says
+``_tangent`` (the formation's shared tangent frame, the one the peers' messages use). Nothing here sees a
+lab-frame quantity or a world label.
+
+Per scan, in this order:
+
+1. **Tracks** (scan to scan): each robot seen recently has a track in the body frame, an α-β filter of its
+   centre and relative velocity; its prediction gates the discs (motion between scans is centimetres,
+   robots are ≥ 2 radii apart). The pairing is greedy by distance, and a pairing that a second disc or a
+   second track could take almost as well is left *ambiguous* for this scan (the tracks coast). A track
+   that finds no disc looks for its robot's returns inside a boundary segment (a robot close to the
+   boundary along the line of sight leaves no range jump to break at) and carves them out when a circle
+   fit on them passes.
+2. **The shared formation estimate** (re-acquisition): a formation member without a track is predicted
+   from the fused tangent-frame positions through the fused body axes (``agent.core.body_axes``) and
+   gated the same way.
+3. **Distance pattern** (start-up, and a lost formation estimate): the peers' frame-free messages say
+   where each sender is relative to the formation's COM on the shared tangent axes (row ``sender`` of its
+   positions, less their mean; or that row alone, sent before the sender has any identity, from the
+   unlabelled COM of what it sees and the axes of its boundary fix: :attr:`Perceiver.hint_tangent_m`).
+   Less this robot's own position the same way, they are the vectors from ``me`` to every peer, which are
+   turned about ``me`` onto the discs (the turn is unknown: the body frame's heading is not known),
+   pairing free. Anchored at ``me`` and without reflection, a symmetric formation (triangle, square,
+   ring) has one best match, so identities do not swap; a second match nearly as good leaves the
+   pattern ambiguous and nothing is assigned. With a shared estimate but no body axes yet, the fused
+   positions are matched the same way (they share one frame with this robot's own).
+4. Whatever disc is left belongs to no member. A disc still tracked under the id of a robot that left the
+   formation (a killed robot's body at rest) keeps that id — the caller maps it to an outsider to keep
+   clear of, never a peer. Other unassigned discs are gated out: neither peer nor boundary.
+
+Then every boundary return within a radius (+ noise) of an assigned disc's surface is gated out too: a
+wrong split never feeds the boundary fit with robot returns silently.
+
+Counters (:attr:`Perceiver.counters`): ``discs`` found, ``associated``, ``rejected`` (no member), ``ambiguous``,
+``carved`` (a tracked robot's returns taken out of a boundary segment), ``reacquired`` (from the estimate or
+the pattern), ``track_switches`` (a re-acquired id lands far from where
+its track had it), ``gated_returns``, ``patterns`` (successful pattern matches).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent import kernels
+from agent.formation import tangent_axes
+from agent.perception import (CENTRE_REJECT_TOL_M, CENTRE_STEP_TOL_M, LABEL_GATED, SEG_RES_FLOOR_M, SEG_RES_SIGMA,
+                              Segmentation, closest_boundary_point, scan_points, segment_scan)
+from protocol.messages import LABEL_BOUNDARY, LABEL_NONE
+
+LABEL_UNASSIGNED = -4
+"""Run-id label of a disc that no robot id was given (the caller treats it as gated out)."""
+
+TRACK_GATE_M = 0.08        # a track's gate: this + 3σ + growth while it coasts (below)
+TRACK_GATE_GROWTH_M_S2 = 25.0   # ... + this × (time since last seen)² (½ a_max, a_max = 50 N / 1 kg)
+TRACK_GATE_MAX_M = 0.35
+TRACK_LOST_US = 500_000    # a track not associated for this long is dropped (re-acquired later)
+TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative velocity (with the known input)
+TRACK_BETA = 0.3
+ESTIMATE_GATE_M = 0.25     # a member predicted from the shared estimate: gate (+ 3σ)
+PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ) ...
+AMBIGUITY_M = 0.04         # a second candidate within this (+ 2σ) of the best: ambiguous
+SELF_REPORT_MAX_US = 500_000   # peers' positions older than this are not matched
+EDGE_GATE_M = 0.01         # boundary returns within this (+ 3σ) of an assigned disc's surface are gated out
+
+
+_ZERO = np.zeros(2)
+_CLS_LABELS = np.array([LABEL_GATED, LABEL_BOUNDARY, LABEL_NONE], dtype=np.int64)   # segment_scan's −3, −2, −1
+
+
+@dataclass
+class Track:
+    centre_m: np.ndarray      # body frame, m
+    vel_m_s: np.ndarray       # body-frame rate of the centre, m/s
+    t_us: int                 # last associated scan
+
+
+def _rot(th: float) -> np.ndarray:
+    c, s = math.cos(th), math.sin(th)
+    return np.array([[c, -s], [s, c]])
+
+
+def greedy_pairs(dist: np.ndarray, gate: np.ndarray, margin: float) -> tuple[list[tuple[int, int]], set, set]:
+    """Pair rows (predictions) with columns (discs) by increasing distance within each row's ``gate``.
+
+    A pairing is *ambiguous* when another free column is within ``margin`` of it for that row, or another
+    free row is within ``margin`` of it for that column: neither is paired. Returns (pairs, ambiguous rows,
+    ambiguous columns). Compiled: :func:`agent.kernels.greedy_pairs`."""
+    if dist.size == 0:
+        return [], set(), set()
+    pairs, amb_r, amb_c = kernels.greedy_pairs(np.ascontiguousarray(dist, dtype=float),
+                                               np.ascontiguousarray(gate, dtype=float), float(margin))
+    return ([(int(a), int(b)) for a, b in pairs], set(np.flatnonzero(amb_r).tolist()),
+            set(np.flatnonzero(amb_c).tolist()))
+
+
+def match_pattern(discs_m: np.ndarray, ref_m: np.ndarray, gate_m: float, margin_m: float
+                  ) -> tuple[dict[int, int], float] | None:
+    """Pair the reference vectors ``ref_m`` (J, 2: from the origin to each peer, any frame) with the discs
+    ``discs_m`` (K, 2: body frame, the same origin: this robot, or the COM of what it sees) by a rotation
+    about the origin (no translation, no reflection).
+
+    Every pairing of one disc with one vector whose lengths agree within ``gate_m`` proposes a rotation;
+    each is refined once on the pairs it matches (2-D Kabsch) and scored by (matched count, rms). Returns
+    ({reference row: disc}, rms) of the best, or None when nothing matches or a different pairing scores
+    as well within ``margin_m`` (the pattern cannot tell them apart)."""
+    K, J = discs_m.shape[0], ref_m.shape[0]
+    if K == 0 or J == 0:
+        return None
+    ln_d = np.hypot(discs_m[:, 0], discs_m[:, 1])
+    ln_r = np.hypot(ref_m[:, 0], ref_m[:, 1])
+    ang_d = np.arctan2(discs_m[:, 1], discs_m[:, 0])
+    ang_r = np.arctan2(ref_m[:, 1], ref_m[:, 0])
+    results: list[tuple[int, float, tuple]] = []
+    seen: set = set()
+    for c in range(K):
+        for j in range(J):
+            if abs(ln_d[c] - ln_r[j]) > gate_m:
+                continue
+            th = ang_d[c] - ang_r[j]
+            for _ in range(2):
+                rr = ref_m @ _rot(th).T
+                dist = np.hypot(rr[:, None, 0] - discs_m[None, :, 0], rr[:, None, 1] - discs_m[None, :, 1])
+                pairs, _, _ = greedy_pairs(dist, np.full(J, gate_m), 0.0)
+                if not pairs:
+                    break
+                a = np.array([ref_m[p] for p, _ in pairs])
+                b = np.array([discs_m[q] for _, q in pairs])
+                th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+            if not pairs:
+                continue
+            key = tuple(sorted(pairs))
+            if key in seen:
+                continue
+            seen.add(key)
+            rr = ref_m @ _rot(th).T
+            res = [float(np.hypot(*(rr[p] - discs_m[q]))) for p, q in pairs]
+            results.append((len(pairs), math.sqrt(sum(x * x for x in res) / len(res)), key))
+    if not results:
+        return None
+    results.sort(key=lambda t: (-t[0], t[1]))
+    n0, rms0, key0 = results[0]
+    for n1, rms1, key1 in results[1:]:
+        if n1 == n0 and rms1 < rms0 + margin_m and key1 != key0:
+            return None
+    return dict(key0), rms0
+
+
+class Perceiver:
+    """Segmentation and identity for robot ``me`` of a run of ``n_robots`` (ids are the run's).
+
+    Feed it the peers' messages (:meth:`peer_position`) and, when there is one, the shared estimate;
+    :meth:`label` turns one scan into per-ray labels in the run's ids: −1 no return, −2 boundary,
+    −3 gated out (``LABEL_GATED``), −4 a disc with no id (``LABEL_UNASSIGNED``), k ≥ 0 robot k."""
+
+    def __init__(self, me: int, n_robots: int, radius_m: float, direction: int, range_noise_m: float = 0.0):
+        self.me, self.n, self.radius_m = int(me), int(n_robots), float(radius_m)
+        self.direction, self.sigma = int(direction), float(range_noise_m)
+        self.tracks: dict[int, Track] = {}
+        self.reports: dict[int, tuple[int, np.ndarray]] = {}     # peer -> (t_us, its position, tangent frame)
+        self._hint_in = None                                     # what hint_tangent_m is computed from, if asked
+        self._hint: np.ndarray | None = None
+        self._trig_key: tuple | None = None
+        self._trig_val: tuple = ()
+        self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
+                         "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0}
+        self.last_labels = np.zeros(0, dtype=np.int64)           # the last scan's labels (run ids)
+        self.last_tick = -1
+
+    # -- inputs ---------------------------------------------------------------------------------------
+    def peer_position(self, src: int, t_us: int, positions_tangent_m, valid: bool) -> None:
+        """A peer's message (the run's ids, 2N positions, NaN for robots it does not place). With a frame
+        measurement (``valid``) its rows are the formation in the sender's tangent frame; without, row
+        ``src`` alone may be there: the sender's position relative to the COM of what it sees, on the
+        axes of its own estimate of the frame (:attr:`hint_tangent_m`). Either way what is kept is the
+        sender's position relative to the formation's COM: that does not depend on where the sender put
+        the frame's origin (the closest point, which a robot whose view of it is occluded gets wrong by
+        decimetres), only on the axes (a few degrees at worst)."""
+        if not 0 <= src < self.n or src == self.me or len(positions_tangent_m) != 2 * self.n:
+            return
+        rows = np.asarray(positions_tangent_m, dtype=float).reshape(self.n, 2)
+        q = rows[src]
+        if not np.all(np.isfinite(q)):
+            return
+        if valid:
+            seen = np.all(np.isfinite(rows), axis=1)
+            q = q - rows[seen].mean(axis=0)
+        self.reports[src] = (int(t_us), q)
+
+    def note_labels(self, tick: int, run_labels) -> None:
+        """A labelled scan's labels (run ids, the world's): kept for the telemetry as :meth:`label`'s are, so
+        that the oracle judges a labelled run the same way (it must find no error)."""
+        self.last_tick = int(tick)
+        self.last_labels = np.asarray(run_labels, dtype=np.int64)
+
+    @property
+    def last_runs(self) -> list[float]:
+        """The last scan's labels, run-length encoded (:func:`run_length`, for the telemetry)."""
+        return run_length(self.last_labels)
+
+    # -- one scan ---------------------------------------------------------------------------------------
+    def label(self, tick: int, t_us: int, ranges_m, angle_min_rad: float, angle_increment_rad: float,
+              members: tuple[int, ...], fused_tangent_m: dict[int, np.ndarray] | None = None,
+              axes_body: np.ndarray | None = None, accel_body: dict[int, np.ndarray] | None = None) -> np.ndarray:
+        """Per-ray labels (run ids) of one scan. ``members``: the formation (run ids, ``me`` among them);
+        ``fused_tangent_m``: the shared estimate's positions (run id → tangent frame, m), or None;
+        ``axes_body``: the tangent axes in this robot's body frame (columns x_o, y_o), or None;
+        ``accel_body``: each member's acceleration relative to this robot's since the last scan (run id →
+        body frame, m/s²: law (19)'s forces, which every robot computes for all), or None (taken as 0).
+        A plan switch's force step moves robots by centimetres a tick more than their last velocity says."""
+        acc = accel_body or {}
+        r = np.asarray(ranges_m, dtype=float)
+        seg = segment_scan(r, angle_min_rad, angle_increment_rad, self.radius_m, self.sigma)
+        D = seg.centres_m
+        K = D.shape[0]
+        c = self.counters
+        c["discs"] += K
+        sig3 = 3.0 * self.sigma
+        margin = AMBIGUITY_M + 2.0 * self.sigma
+        owner = np.full(K, -1, dtype=np.int64)         # run id per disc
+        ambiguous: set = set()
+        amb_ids: set = set()
+        restart: set = set()                           # ids re-acquired this scan: their tracks start afresh
+        # 1. tracks
+        for j in [j for j, tr in self.tracks.items() if t_us - tr.t_us > TRACK_LOST_US]:
+            del self.tracks[j]
+        ids = list(self.tracks)
+        if ids:
+            trs = [self.tracks[j] for j in ids]
+            dt = (t_us - np.array([tr.t_us for tr in trs], dtype=float)) * 1e-6
+            pred = (np.array([tr.centre_m for tr in trs]) + np.array([tr.vel_m_s for tr in trs]) * dt[:, None]
+                    + 0.5 * np.array([acc.get(j, _ZERO) for j in ids]) * (dt * dt)[:, None])
+            gate = np.minimum(TRACK_GATE_M + sig3 + TRACK_GATE_GROWTH_M_S2 * dt * dt, TRACK_GATE_MAX_M)
+            dist = np.hypot(pred[:, None, 0] - D[None, :, 0], pred[:, None, 1] - D[None, :, 1])
+            pairs, amb_r, amb_c = greedy_pairs(dist, gate, margin)
+            for i, d in pairs:
+                owner[d] = ids[i]
+            ambiguous |= amb_c
+            amb_ids |= {ids[i] for i in amb_r}
+            c["ambiguous"] += len(amb_r)
+            # a tracked robot with no disc of its own where it should be: its returns may have been merged
+            # into a boundary segment (a disc close to the boundary along the line of sight); carve them out
+            done = {i for i, _ in pairs} | amb_r
+            for i in range(len(ids)):
+                if i not in done:
+                    d = self._carve(seg, r, angle_min_rad, angle_increment_rad, pred[i], gate[i])
+                    if d is not None:
+                        D = seg.centres_m
+                        K = D.shape[0]
+                        owner = np.append(owner, ids[i])
+                        c["discs"] += 1
+                        c["carved"] += 1
+        # 2. the shared estimate, 3. the distance pattern: members without an id this scan
+        # (a coasting track is re-acquired too: after a lost scan or a force step it may be off its disc)
+        owned = set(owner.tolist())
+        want = [j for j in members if j != self.me and j not in owned and j not in amb_ids]
+        free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
+        if want and free:
+            got = self._reacquire(want, free, D, fused_tangent_m, axes_body, seg, r, angle_min_rad,
+                                  angle_increment_rad, members, t_us)
+            for j, d in got.items():
+                restart.add(j)
+                tr = self.tracks.get(j)
+                if tr is not None and np.hypot(*(tr.centre_m - D[d])) > 2.0 * TRACK_GATE_MAX_M:
+                    c["track_switches"] += 1
+                    del self.tracks[j]            # restarted at the new disc below
+                owner[d] = j
+                c["reacquired"] += 1
+        self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
+        # tracks follow what was assigned: the α-β update of the ones that were tracked, the others (re)started
+        upd = [(i, int(np.flatnonzero(owner == j)[0])) for i, j in enumerate(ids) if j in owned and j not in restart]
+        if upd:
+            ii = np.array([i for i, _ in upd])
+            dd = np.array([d for _, d in upd])
+            h = dt[ii]
+            res = D[dd] - pred[ii]
+            for (i, _), cen, rr_, hh in zip(upd, pred[ii] + TRACK_ALPHA * res, res, h):
+                tr = trs[i]
+                a = acc.get(ids[i], _ZERO)
+                tr.centre_m = cen
+                if hh > 0:
+                    tr.vel_m_s = tr.vel_m_s + a * hh + (TRACK_BETA / hh) * rr_
+                tr.t_us = int(t_us)
+        done_ids = {ids[i] for i, _ in upd}
+        for d in np.flatnonzero(owner >= 0):
+            j = int(owner[d])
+            if j in done_ids:
+                continue
+            tr = self.tracks.get(j)
+            v = np.zeros(2) if tr is None else tr.vel_m_s + acc.get(j, _ZERO) * (t_us - tr.t_us) * 1e-6
+            self.tracks[j] = Track(D[d].copy(), v, int(t_us))
+        # labels
+        lab = _CLS_LABELS[np.clip(seg.cls, -3, -1) + 3]
+        on = seg.cls >= 0
+        lab[on] = np.where(owner >= 0, owner, LABEL_UNASSIGNED)[seg.cls[on]]
+        member_set = set(members)
+        n_assoc = sum(1 for j in owner.tolist() if j in member_set)
+        n_amb = sum(1 for d in ambiguous if d < K and owner[d] < 0)
+        c["associated"] += n_assoc
+        c["ambiguous"] += n_amb
+        c["rejected"] += K - n_assoc - n_amb
+        # boundary returns at an assigned disc's surface: gated out
+        assigned = D[owner >= 0]
+        if assigned.size:
+            b = np.flatnonzero(lab == LABEL_BOUNDARY)
+            if b.size:
+                cs, sn = self._trig(r.size, angle_min_rad, angle_increment_rad)
+                px, py = r[b] * cs[b], r[b] * sn[b]
+                gap = np.hypot(px[:, None] - assigned[None, :, 0], py[:, None] - assigned[None, :, 1]).min(axis=1)
+                near = b[gap < self.radius_m + EDGE_GATE_M + sig3]
+                lab[near] = LABEL_GATED
+                c["gated_returns"] += int(near.size)
+        self.last_tick = int(tick)
+        self.last_labels = lab
+        return lab
+
+    # -- helpers ------------------------------------------------------------------------------------------
+    def _trig(self, n: int, amin: float, inc: float) -> tuple[np.ndarray, np.ndarray]:
+        """cos and sin of the scan's bearings (cached: a robot's scanner does not change)."""
+        key = (n, amin, inc)
+        if self._trig_key != key:
+            b = amin + inc * np.arange(n, dtype=float)
+            self._trig_key, self._trig_val = key, (np.cos(b), np.sin(b))
+        return self._trig_val
+
+    def _carve(self, seg: Segmentation, r, amin, inc, pred, gate) -> int | None:
+        """The returns of a boundary segment on a tracked robot's predicted disc (within its gate), made a
+        disc of their own when a circle fit on them passes the segmentation's residual test and lands in
+        the gate; ``seg`` is extended in place (its new disc's index is returned), None otherwise."""
+        pts, _ = scan_points(r, np.zeros(r.size, dtype=np.int64), amin, inc)
+        gap = np.hypot(pts[:, 0] - pred[0], pts[:, 1] - pred[1])
+        on = np.flatnonzero((gap < self.radius_m + gate) & ((seg.cls == -2) | (seg.cls == LABEL_GATED)))
+        tol = SEG_RES_SIGMA * self.sigma + SEG_RES_FLOOR_M
+        while True:                 # fit; while it fails, drop the return furthest off the circle (boundary)
+            if on.size < 2:
+                return None
+            rr = r[on]
+            b = amin + inc * on
+            cx, cy = kernels.fit_disc(np.ascontiguousarray(rr), np.cos(b), np.sin(b), self.radius_m,
+                                      CENTRE_STEP_TOL_M, CENTRE_REJECT_TOL_M)
+            res = np.abs(np.hypot(rr * np.cos(b) - cx, rr * np.sin(b) - cy) - self.radius_m)
+            if math.sqrt(float(np.mean(res * res))) <= tol:
+                break
+            on = np.delete(on, int(np.argmax(res)))
+        if (not _contiguous(on, r.size)
+                or math.hypot(cx - pred[0], cy - pred[1]) > gate):
+            return None
+        d = seg.centres_m.shape[0]
+        object.__setattr__(seg, "centres_m", np.vstack([seg.centres_m, [[cx, cy]]]))
+        seg.cls[on] = d
+        return d
+
+    def _reacquire(self, want, free, D, fused, axes_body, seg, r, amin, inc, members, t_us) -> dict[int, int]:
+        sig3 = 3.0 * self.sigma
+        margin = AMBIGUITY_M + 2.0 * self.sigma
+        Df = D[free]
+        if fused is not None and self.me in fused and all(j in fused for j in want):
+            q_me = fused[self.me]
+            if axes_body is not None:
+                pred = np.array([axes_body @ (fused[j] - q_me) for j in want])
+                dist = np.hypot(pred[:, None, 0] - Df[None, :, 0], pred[:, None, 1] - Df[None, :, 1])
+                pairs, amb_r, _ = greedy_pairs(dist, np.full(len(want), ESTIMATE_GATE_M + sig3), margin)
+                self.counters["ambiguous"] += len(amb_r)
+                return {want[i]: free[d] for i, d in pairs}
+            ref = np.array([fused[j] - q_me for j in want])
+        else:
+            fresh = [j for j in want if j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US]
+            hint = self.hint_tangent_m
+            if not fresh or hint is None:
+                return {}
+            # from this robot to each peer, relative positions to the COM on the tangent axes (each robot's
+            # own estimate of them), turned about this robot onto the discs
+            want = fresh
+            ref = np.array([self.reports[j][1] - hint for j in want])
+        m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
+        if m is None:
+            self.counters["ambiguous"] += 1
+            return {}
+        self.counters["patterns"] += 1
+        return {want[i]: free[d] for i, d in m[0].items()}
+
+    def _update_hint(self, members, D, seg: Segmentation, r, amin, inc) -> None:
+        self._hint_in = None
+        self._hint = None
+        if D.shape[0] == len(members) - 1:
+            self._hint_in = (D, seg.cls, r, amin, inc)     # (this scan's own arrays: not changed later)
+
+    @property
+    def hint_tangent_m(self) -> np.ndarray | None:
+        """This robot's position relative to the formation's COM, on the axes of its own estimate of the
+        shared tangent frame, from the last unlabelled scan: the COM of itself and the discs (only when it
+        saw exactly one per other member and nothing else), the boundary point closest to it and the
+        tangent axes there; None when it cannot tell. Computed when asked (the firmware asks only when it
+        has no frame measurement to send, and sends this in its own row)."""
+        if self._hint_in is None:
+            return None
+        if self._hint is None:
+            D, cls, r, amin, inc = self._hint_in
+            com = np.vstack([np.zeros((1, 2)), D]).mean(axis=0)
+            lab = np.where(cls == -2, LABEL_BOUNDARY, LABEL_GATED)
+            pts, _ = scan_points(r, lab, amin, inc)
+            fix = closest_boundary_point(pts, lab, com, angle_increment_rad=inc, range_noise_m=self.sigma)
+            if fix is None:     # (an occluded fix still gives the axes to within a few degrees: the origin,
+                                # which it gets wrong, does not enter a position relative to the COM)
+                self._hint_in = None
+                return None
+            axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
+            self._hint = (np.zeros(2) - com) @ axes
+        return self._hint
+
+
+def _contiguous(rays: np.ndarray, n_rays: int) -> bool:
+    """Sorted ray indices form one run of neighbours (across the 0/2π seam too)."""
+    breaks = int(np.count_nonzero(np.diff(rays) != 1)) + int((rays[0] + n_rays - rays[-1]) != 1)
+    return breaks <= 1
+
+
+def run_length(lab: np.ndarray) -> list[float]:
+    """A scan's labels as flat (first ray, count, label) triples, no-return rays left out (telemetry)."""
+    lab = np.asarray(lab)
+    out: list[float] = []
+    if lab.size == 0:
+        return out
+    edges = np.flatnonzero(np.diff(lab)) + 1
+    starts = np.concatenate(([0], edges))
+    ends = np.concatenate((edges, [lab.size]))
+    for a, b in zip(starts, ends):
+        v = int(lab[a])
+        if v != LABEL_NONE:
+            out.extend((float(a), float(b - a), float(v)))
+    return out
+
+
+def expand_runs(runs, n_rays: int) -> np.ndarray:
+    """Inverse of :func:`run_length`: per-ray labels (−1 where no run covers a ray)."""
+    lab = np.full(n_rays, LABEL_NONE, dtype=np.int64)
+    v = np.asarray(runs, dtype=float).reshape(-1, 3)
+    for a, n, k in v:
+        lab[int(a):int(a) + int(n)] = int(k)
+    return lab
