@@ -19,7 +19,9 @@ def test_messages_per_tick_counts_one_sensor_message_per_robot():
     paper = bench.messages_per_tick(bench._scenario("paper"))
     # 3 scans carrying their speeds + the clock every 5th tick to 3 agents and the launcher; 3 × 2 peer
     # deliveries + 3 commands + telemetry every 5th tick
-    assert paper == {"world": 3.8, "agents": 9.6, "total": 13.4}
+    assert paper == {"world": 3.8, "agents": 9.6, "total": 13.4, "peer": 6.0, "topology": "all", "relayed_per_message": 0}
+    ring = bench.messages_per_tick(bench._scenario("ring10", ["link.topology=ring:2"]))
+    assert ring["peer"] == 40.0 and ring["relayed_per_message"] == 4      # N·2K, not N(N − 1) = 90
 
 
 def test_scaling_figure_is_drawn(tmp_path):
