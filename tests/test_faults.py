@@ -43,9 +43,10 @@ def run(tmp: Path, scenario: str, *args: str, expect: int | tuple[int, ...] = 0)
 
 
 def _skip_if_overloaded(summary: dict, faulted: tuple[int, ...] = (), run_dir: Path | None = None) -> None:
-    """A real-time run under the real-time policy is judged whatever the host's load. Where the host
-    refused the policy and the run missed over REALTIME_OVERLOAD of the actuation instants, it measures
-    the host, not the firmware: skipped, naming the figure and why (``tests/realtime_host.py``). The
+    """A real-time run under the real-time policy is judged whatever normal-priority load the host
+    carries. A run that missed over REALTIME_OVERLOAD of the actuation instants (policy refused, or
+    another real-time load on the cores) measures the host, not the firmware: skipped, naming the figure
+    and why (``tests/realtime_host.py``). The
     robots a fault hit are not counted (a paused agent's commands are late by design)."""
     w = summary["world"]
     ticks = max(1, round(summary["sim_s"] * 50))

@@ -77,9 +77,10 @@ REALTIME_OVERLOAD = 0.10   # without the real-time policy, above this fraction o
 
 def test_paper_demo_in_real_time(tmp_path):
     """The plan met in real time. Under the real-time policy (SCHED_FIFO, issue 19) it is judged whatever
-    the host's load. Where the host refuses the policy the world's count of commands that missed their
-    actuation instant decides: above 10 % (at normal priority two copies of this suite at once missed
-    ~50 %) the run says nothing about the firmware and the test skips, naming the figure and why."""
+    normal-priority load the host carries. The world's count of commands that missed their actuation
+    instant decides whether the host kept time: above 10 % (at normal priority two copies of this suite at
+    once missed ~50 %; two real-time runs at once 33-79 %) the run says nothing about the firmware and the
+    test skips, naming the figure and why."""
     out = tmp_path / "run"
     res = shoreline("run", str(PAPER20), "--clock", "realtime", "--out", str(out), "--no-progress", "--no-mcap",
                     "--no-figures")
