@@ -91,6 +91,9 @@ class FilterConfig:
     speed_floor_m_s: float = 2e-3      # ... never below this (quantisation, timing)
     init_velocity_sigma_m_s: float = 3.0
     init_ticks: int = 4                # positions-only ticks before the along-track root is chosen
+    choose_wait_ticks: int = 5         # ... then up to this many more for every heard robot's speed
+    guess_sigma_frac: float = 0.5      # a guessed (not yet heard) force: acceleration σ = frac·|f| ...
+    guess_sigma_n: float = 1.0         # ... + this (N, unit mass), until the robot's own report replaces it
     gate_prob: float = 0.9999
     diverge_ticks: int = 10            # consecutive ticks with every frame measurement rejected
     max_position_sigma_m: float = 0.5
@@ -138,6 +141,7 @@ class _Post:
     alt: tuple[np.ndarray, np.ndarray] | None = None   # the other along-track root's (x, P)
     llr: float = 0.0              # log-likelihood ratio of the speeds, alt against the main hypothesis
     turn_rad: float = 0.0         # how far the tangent axes turned since the previous tick
+    heard: frozenset = frozenset()  # robots whose frames arrived since (re)initialisation (warm-up)
 
 
 @dataclass(frozen=True)
@@ -345,19 +349,25 @@ class FormationFilter:
             st = formation_state(x[:2 * n].reshape(n, 2), x[2 * n:4 * n].reshape(n, 2), float(x[4 * n]))
         return FusedEstimate(tick, post.status, st, x, post.P)
 
-    def _forces(self, tick: int) -> np.ndarray:
-        """Forces (N, 2) applied from ``tick``: heard, else guessed, else zero."""
+    def _forces(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
+        """Forces (N, 2) applied from ``tick``: heard, else guessed, else zero; and each robot's
+        acceleration variance for a guess (0 where heard)."""
         F = np.zeros((self.n, 2))
+        var = np.zeros(self.n)
         s = self.slots.get(tick)
         if s is not None:
-            for j, (f, _) in s.forces.items():
+            for j, (f, actual) in s.forces.items():
                 if 0 <= j < self.n:
                     F[j] = f
-        return F
+                    if not actual:
+                        var[j] = (self.cfg.guess_sigma_frac * float(np.hypot(*f)) + self.cfg.guess_sigma_n) ** 2
+        return F, var
 
-    def _predict(self, x: np.ndarray, P0: np.ndarray, held_f: np.ndarray, F_new: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """x, P at the next tick and the held force in the new axes (the turn is ``self._turn``)."""
+    def _predict(self, x: np.ndarray, P0: np.ndarray, held_f: np.ndarray, F_new: np.ndarray,
+                 guess_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, P at the next tick and the held force in the new axes (the turn is ``self._turn``).
+        ``guess_var`` (N,): the acceleration variance of each robot's guessed force, taken as held
+        over the tick."""
         cfg, n = self.cfg, self.n
         dt = cfg.tick_s
         X = np.vstack([x[None, :], x[None, :] + np.diag(self._fd)])
@@ -383,6 +393,12 @@ class FormationFilter:
         P[2 * n + i, 2 * n + i] += qvv
         P[i, 2 * n + i] += qpv
         P[2 * n + i, i] += qpv
+        if np.any(guess_var > 0.0):
+            g = np.repeat(guess_var, 2)
+            P[i, i] += g * dt ** 4 / 4.0
+            P[2 * n + i, 2 * n + i] += g * dt ** 2
+            P[i, 2 * n + i] += g * dt ** 3 / 2.0
+            P[2 * n + i, i] += g * dt ** 3 / 2.0
         travelled = abs(float(np.mean(xn[2 * n:4 * n:2]))) * dt
         P[4 * n, 4 * n] += cfg.kappa_walk_1_m ** 2 * travelled + 1e-10
         held = _rotate_into(F_new, float(th[0]))
@@ -454,7 +470,7 @@ class FormationFilter:
         iv = 2 * n + np.arange(2 * n)
         P[iv, iv] = self.cfg.init_velocity_sigma_m_s ** 2
         P[4 * n, 4 * n] = 1.0 / kd
-        return _Post(x, P, np.zeros((n, 2)), WARMING, 0, 0)
+        return _Post(x, P, np.zeros((n, 2)), WARMING, 0, 0, heard=frozenset(slot.frames))
 
     def _choose_along_track(self, x: np.ndarray, P: np.ndarray, speeds: dict) -> tuple[np.ndarray, np.ndarray]:
         """Set the one mode positions cannot see, a common along-track motion w_j += δ b_j with
@@ -509,10 +525,11 @@ class FormationFilter:
             alt = (x + delta_b * v, P)
         return x + delta * v, P, alt
 
-    def _filter_tick(self, x, P, held, F, slot: _Slot, speeds: bool):
-        """Predict with the forces F, fuse the tick's frames (and speeds): x, P, held, frames offered,
-        frames accepted, the measurements' log-likelihood."""
-        x, P, held = self._predict(x, P, held, F)
+    def _filter_tick(self, x, P, held, forces: tuple[np.ndarray, np.ndarray], slot: _Slot, speeds: bool):
+        """Predict with the forces (``_forces``: F and the guesses' variances), fuse the tick's frames
+        (and speeds): x, P, held, frames offered, frames accepted, the measurements' log-likelihood."""
+        F, guess_var = forces
+        x, P, held = self._predict(x, P, held, F, guess_var)
         frames = [slot.frames[j] for j in sorted(slot.frames)]
         x, P, accepted, ll = self._fuse_frames(x, P, frames)
         offered = len(frames)
@@ -555,7 +572,12 @@ class FormationFilter:
             elif llr < -cfg.root_switch_llr or age > cfg.root_test_ticks:
                 alt, llr = None, 0.0
         status = prev.status
-        if status == WARMING and age >= cfg.init_ticks and slot.speeds:
+        heard = prev.heard | frozenset(slot.frames) if status == WARMING else prev.heard
+        # the along-track root from the speeds of every robot heard in the warm-up (real time: a peer's
+        # message lands a tick or two late; a root from this robot's speed alone can be far off and the
+        # first forces would act on it), or, after choose_wait_ticks more, from those there are
+        if (status == WARMING and age >= cfg.init_ticks and slot.speeds
+                and (heard <= slot.speeds.keys() or age >= cfg.init_ticks + cfg.choose_wait_ticks)):
             x, P, alt = self._choose_along_track(x, P, slot.speeds)
             llr = 0.0
             status = OK
@@ -564,4 +586,4 @@ class FormationFilter:
         if run >= cfg.diverge_ticks or pos_sigma > cfg.max_position_sigma_m or not np.all(np.isfinite(x)):
             self.counters["resets"] += 1
             return _Post(None, None, np.zeros((n, 2)), DIVERGED, 0, 0)
-        return _Post(x, P, held, status, age, run, alt, llr, self._turn)
+        return _Post(x, P, held, status, age, run, alt, llr, self._turn, heard)

@@ -265,3 +265,66 @@ def test_a_gross_frame_is_gated_out_and_the_rest_fused_as_without_it():
     # and a frame alone that disagrees is rejected: the state is left as it was
     xs, Ps, acc1, ll1 = filt._fuse_frames(x, P, [frames[2]])
     assert acc1 == 0 and ll1 < 0 and np.array_equal(xs, x) and np.array_equal(Ps, P)
+
+
+def _warm_up(cfg, ticks, speed_due, rng):
+    """Frames of every robot on time; robot 0's speed on time, the peers' speeds of tick k at
+    ``speed_due(k)`` (None: never). The statuses after each tick's advance."""
+    f = FormationFilter(cfg)
+    x = _initial_state([0.8, 0.3])
+    late, statuses = [], []
+    for k in range(ticks):
+        if k > 0:
+            x = _propagate(x[None], _forces(k - 1)[None], DT, N)[0][0]
+            x[:2 * N:2] -= x[:2 * N:2].mean()
+        for j in range(N):
+            f.add_frame(_measure(x, j, k, rng))
+            speed = float(np.hypot(*x[2 * N + 2 * j:2 * N + 2 * j + 2]))
+            due = k if j == 0 else speed_due(k)
+            if due == k:
+                f.add_speed(k, j, speed)
+            elif due is not None:
+                late.append((due, k, j, speed))
+        for due, kk, j, speed in [e for e in late if e[0] == k]:
+            f.add_speed(kk, j, speed)
+        for j in range(N):
+            f.set_force(k, j, _forces(k)[j], actual=True)
+        statuses.append(f.advance(k).status)
+    return statuses
+
+
+def test_along_track_root_waits_for_the_speeds_of_every_robot_heard_in_the_warm_up():
+    """In real time a peer's message lands a tick or two late. The root is not chosen from this robot's
+    speed alone (the first forces would act on it): the filter stays warming until the peers' speeds of
+    the tick arrive, then replays from it; a peer that never reports is waited for choose_wait_ticks."""
+    cfg = _cfg()
+    k0 = cfg.init_ticks
+    on_time = _warm_up(cfg, k0 + 10, lambda k: k, np.random.default_rng(3))
+    assert on_time[k0 - 1] == WARMING and on_time[k0] == OK
+    two_late = _warm_up(cfg, k0 + 10, lambda k: k + 2, np.random.default_rng(3))
+    assert two_late[k0:k0 + 2] == [WARMING, WARMING] and two_late[k0 + 2] == OK
+    never = _warm_up(cfg, k0 + cfg.choose_wait_ticks + 3, lambda k: None, np.random.default_rng(3))
+    w = k0 + cfg.choose_wait_ticks
+    assert set(never[k0:w]) == {WARMING} and never[w] == OK
+
+
+def test_a_guessed_force_widens_the_prediction_until_the_robot_reports_it():
+    """A peer's force not yet heard is this robot's guess: the prediction's velocity variance grows by
+    the guess's (guess_sigma_frac·|f| + guess_sigma_n)²·Δt²; the report replaces it exactly."""
+    cfg = _cfg()
+    heard, _, _ = _simulate(cfg, _initial_state([0.8, 0.3]), 40, np.random.default_rng(5))
+    guessed, _, _ = _simulate(cfg, _initial_state([0.8, 0.3]), 40, np.random.default_rng(5))
+    k = heard.head + 1
+    f1 = 5.0 * np.array([0.6, -0.8])
+    for f, actual in ((heard, True), (guessed, False)):
+        f.advance(k)
+        f.set_force(k, 1, f1, actual=actual)
+    a, b = heard.advance(k + 1), guessed.advance(k + 1)
+    iv = 2 * N + 2                                  # robot 1's velocity rows
+    extra = np.diag(b.P)[iv:iv + 2] - np.diag(a.P)[iv:iv + 2]
+    sigma = cfg.guess_sigma_frac * 5.0 + cfg.guess_sigma_n
+    assert np.allclose(extra, (sigma * DT) ** 2, rtol=1e-6), extra     # no frames at k + 1: the prediction
+    assert np.array_equal(a.x, b.x)                                   # the guess moves nothing, it widens
+    guessed.set_force(k, 1, f1, actual=True)
+    c = guessed.advance(k + 1)
+    assert np.array_equal(c.x, a.x) and np.array_equal(c.P, a.P)
