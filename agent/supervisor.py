@@ -6,9 +6,12 @@
                                                                      └────── FAILSAFE ◀────┘
     any ──(stop command, or the world gone)──▶ STOPPED
 
-Failsafe: the commanded force is zero. A real robot would brake, but braking needs the velocity's
-direction, which is exactly what a robot without a valid estimate does not know; the world's command
-watchdog zeroes the force the same way when commands stop arriving.
+Failsafe (and warm-up): the agent commands zero force, so its robot coasts while the agent still talks.
+Braking needs the velocity's direction, which is exactly what a robot without a valid estimate does not
+know. Braking is the motor driver's (the world's) failsafe instead, ``physics.failsafe``: when a robot's
+commands stop arriving (``physics.command_timeout_s``) or its agent is gone, the driver brakes it to rest
+at ``physics.brake_decel_m_s2`` by default, or coasts it (``"coast"``); an agent left without a formation
+(fewer than 3 members) asks for the brake itself with a command in mode ``"brake"``.
 
 Every input has a named timeout: ``scan_timeout_us`` (newest scan), ``speed_timeout_us`` (newest
 speedometer reading) and ``estimate_timeout_us`` (newest valid estimate).

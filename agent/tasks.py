@@ -1,6 +1,10 @@
 """The agent's task table and a fixed-rate scheduler that never bursts to catch up.
 
-One table holds every loop's rate and time budget (ArduPilot's SCHED_TASK idea). The scheduler is
+One table holds every loop's rate and time budget (ArduPilot's SCHED_TASK idea): sensor (perception of
+the newest scan into this robot's frame measurement), peer (publish it), estimator (the formation's
+shared filter, ``agent.fusion``, over every member's messages), control (law (19) at the fused state),
+telemetry. The paper's per-robot Algorithms 1–2 are not the loop: the firmware perceives, shares and
+fuses one estimate for the whole formation (``agent.core``). The scheduler is
 driven by a time in integer microseconds — the world's tick time under lockstep, the wall clock in
 real time — and runs, in table order, every task whose next due time has come. A task that comes due
 more than one period late runs once; the periods it missed are counted as *skipped* and its next due
@@ -31,10 +35,10 @@ def task_table(sensor_hz: float, estimator_hz: float, peer_hz: float, control_hz
                telemetry_hz: float) -> tuple[TaskSpec, ...]:
     """THE table of the agent's loops, in the order they run within one instant."""
     return (
-        TaskSpec("sensor", sensor_hz, 4_000),        # newest scan + speed; perception (Alg. 1 steps 1–5)
-        TaskSpec("peer", peer_hz, 1_000),            # publish this robot's Algorithm-1 message (steps 6–7)
-        TaskSpec("estimator", estimator_hz, 3_000),  # Alg. 1 steps 8–10, Alg. 2, eq. (7)
-        TaskSpec("control", control_hz, 3_000),      # law (19) → own force
+        TaskSpec("sensor", sensor_hz, 4_000),        # newest scan + speed; perception → own frame measurement
+        TaskSpec("peer", peer_hz, 1_000),            # publish this robot's PeerObservation (measurement, speed, force)
+        TaskSpec("estimator", estimator_hz, 3_000),  # fuse every member's messages: the shared filter (agent.fusion)
+        TaskSpec("control", control_hz, 3_000),      # supervisor, then law (19) at the fused state → own force
         TaskSpec("telemetry", telemetry_hz, 1_000),
     )
 
