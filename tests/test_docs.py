@@ -100,3 +100,18 @@ def test_every_command_the_readme_shows_runs(cmd, tmp_path):
     assert done.returncode == 0, f"`{cmd}` exited {done.returncode}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
     if cmd.split()[0].endswith("shoreline") and cmd.split()[1:2] == ["run"]:
         assert "PLAN MET" in done.stdout, done.stdout[-3000:]
+
+
+def test_every_performance_table_is_dated_and_says_how_to_regenerate_it():
+    """A section of the performance page with a table names the commit measured, the date, the machine
+    and the command that regenerates it."""
+    text = (ROOT / "docs" / "performance" / "index.md").read_text(encoding="utf-8")
+    sections = re.split(r"\n(?=#{2,3} )", text)
+    tables = [s for s in sections if re.search(r"^\|.*\|\s*$", s, flags=re.M)]
+    assert tables, "no tables on the performance page"
+    for s in tables:
+        title = s.splitlines()[0]
+        assert re.search(r"[Cc]ommit `[0-9a-f]{7,40}`", s), f"{title}: no commit named"
+        assert re.search(r"\b20\d\d-\d\d-\d\d\b", s), f"{title}: no date"
+        assert "machine" in s, f"{title}: no machine named"
+        assert re.search(r"`(shoreline|python -m) [^`]+`", s), f"{title}: no command that regenerates it"
