@@ -63,6 +63,8 @@ _I8 = np.dtype("i1")
 
 
 def _int(cls_name: str, name: str, value: Any, minimum: int | None = None) -> int:
+    if type(value) is int and (minimum is None or value >= minimum):    # (the decoder's ints: fast path)
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"{cls_name}.{name}: must be an int, got {type(value).__name__}")
     value = int(value)
@@ -72,12 +74,16 @@ def _int(cls_name: str, name: str, value: Any, minimum: int | None = None) -> in
 
 
 def _float(cls_name: str, name: str, value: Any) -> float:
+    if type(value) is float:
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"{cls_name}.{name}: must be a float, got {type(value).__name__}")
     return float(value)
 
 
 def _bool(cls_name: str, name: str, value: Any) -> bool:
+    if type(value) is bool:
+        return value
     if not isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{cls_name}.{name}: must be a bool, got {type(value).__name__}")
     return bool(value)
@@ -99,10 +105,19 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 _PLAIN_FLOAT = frozenset((float,))
+_SEQUENCES = (list, tuple)
+
+
+def _not_a_list(value: Any) -> bool:
+    """Not a list-like field value (a str, bytes or map, or no length). Lists and tuples, what the
+    decoder and the firmware pass, skip the abstract-class check (its cost was most of a decode)."""
+    if type(value) in _SEQUENCES:
+        return False
+    return isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__")
 
 
 def _float_list(cls_name: str, name: str, value: Any, size: int | None = None) -> tuple[float, ...]:
-    if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__"):
+    if _not_a_list(value):
         raise ValueError(f"{cls_name}.{name}: must be a list of floats, got {type(value).__name__}")
     out = tuple(value)
     if not set(map(type, out)) <= _PLAIN_FLOAT:      # (the decoder's floats: no element to convert or check)
@@ -462,7 +477,7 @@ class PeerObservation(Message):
         s(self, "force_tangent_n", _float_list(n, "force_tangent_n", self.force_tangent_n, size=2))
         s(self, "force_valid", _bool(n, "force_valid", self.force_valid))
         r = self.relayed
-        if isinstance(r, (str, bytes, Mapping)) or not hasattr(r, "__len__"):
+        if _not_a_list(r):
             raise ValueError(f"{n}.relayed: must be a list of envelopes (bytes), got {type(r).__name__}")
         if len(r) > self.MAX_RELAYED:
             raise ValueError(f"{n}.relayed: at most {self.MAX_RELAYED} envelopes, got {len(r)}")
