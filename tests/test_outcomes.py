@@ -133,3 +133,18 @@ def test_ten_robot_ring_hearing_only_two_neighbours_each_way_holds_with_centimet
     assert s["deliveries_per_tick"]["peer"] == pytest.approx(40.0, abs=0.5)
     last = {r["robot"]: r["counters"] for r in telemetry(tmp_path) if r["tick"] >= 0}
     assert all(c.get("relayed_in", 0) > 0 and c.get("relayed_malformed", 0) == 0 for c in last.values()), last
+
+
+def test_ten_robot_ring_hearing_two_neighbours_each_way_loses_a_robot_and_re_forms(tmp_path):
+    """ring:2 and a kill: robot 4 is gone at 2 s. Its neighbours lose one direct peer and the relays that
+    passed through it; membership follows liveliness, so the survivors take their places in the ring
+    without it, each still hearing (or relayed) the other eight, and meet the plan by 6 s at σ = 1 cm."""
+    s = run(tmp_path, SCEN / "ring10.toml", "run.duration_s=6", "link.topology=ring:2", *NOISE_1CM,
+            faults=("kill:4:2",))
+    assert s["degraded"]["members_final"] == [0, 1, 2, 3, 5, 6, 7, 8, 9], s["degraded"]
+    assert_no_contact(s)
+    g = s["segments"][0]
+    assert g["members"] == [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    assert_segment_met(g)
+    last = {r["robot"]: r["counters"] for r in telemetry(tmp_path) if r["tick"] >= 0 and r["robot"] != 4}
+    assert all(c.get("relayed_in", 0) > 0 and c.get("relayed_malformed", 0) == 0 for c in last.values()), last
