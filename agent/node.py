@@ -35,8 +35,10 @@ import signal
 import threading
 import time
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from pydantic import AfterValidator
 
 from agent.association import LABEL_UNASSIGNED, Perceiver
 from agent.control import Gains, lyapunov
@@ -54,7 +56,10 @@ from protocol.keys import Keys
 from protocol.link import LinkFault, LinkModel, LinkReceiver, neighbours, relayed_origins, ring_k
 from protocol.messages import REALTIME_ACTUATION_PHASE, ForceCommand, PeerObservation, RunControl, Telemetry
 from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread_policies, tune_session_threads
-from protocol.scenario import SHAPE_CHARTS, SHAPE_DAMPING, AgentConfig, LinkConfig
+from protocol.scenario import (AGENT_RATES, DcM, FaultDuration, FaultT, Groups, LinkFaultKind, Probability, RadiusM,
+                               RangeNoiseM, ScanHz, ShapeS, SpeedNoiseMS, StartS, TickHz, AgentConfig, LinkConfig,
+                               check_rate_divides)
+from protocol.schema import Clock, ClockMode, check, declarations, doc, integer, real
 
 log = logging.getLogger("shoreline.agent")
 
@@ -72,35 +77,50 @@ PHASE_2 = ("estimator", "control")
 AFTER_ACTUATION = ("telemetry",)    # off the critical path: after the command has gone
 
 
+def _direction(v: int) -> int:
+    if v not in (1, -1):
+        raise ValueError(f"must be 1 or -1, got {v!r}")
+    return v
+
+
+Direction = Annotated[int, integer("", "+1 ccw, −1 cw round the obstacle"), AfterValidator(_direction)]
+PlanEntry = tuple[StartS, ShapeS, DcM]
+LinkFaultEntry = tuple[LinkFaultKind, FaultT, FaultDuration,
+                       Annotated[int, integer("", "robot index (-1: every link)", ge=-1)], Groups, Probability,
+                       Probability]
+
+
 @dataclass(frozen=True)
 class AgentParams:
-    """Everything the firmware is configured with (robot frame / formation level only)."""
+    """Everything the firmware is configured with (robot frame / formation level only). Each field is
+    declared once (``protocol.schema``); the tables and the fields it shares with the scenario carry the
+    scenario's declarations, so that the firmware and the scenario parser take the same values."""
 
-    run_id: str
-    robot_id: int
-    n_robots: int
-    radius_m: float
-    direction: int                      # +1 ccw, −1 cw round the obstacle
-    clock: str                          # "lockstep" | "realtime"
-    tick_hz: float
-    sensor_hz: float
+    run_id: Annotated[str, doc("the run's id, first segment of every key", strict=True, min_length=1)]
+    robot_id: Annotated[int, integer("", "this robot's index, 0..n_robots-1", ge=0)]
+    n_robots: Annotated[int, integer("", "formation size N", ge=3)]
+    radius_m: RadiusM
+    direction: Direction                # +1 ccw, −1 cw round the obstacle
+    clock: ClockMode                    # Clock.LOCKSTEP | Clock.REALTIME
+    tick_hz: TickHz
+    sensor_hz: ScanHz
     agent: AgentConfig                  # the scenario's [agent] table as it is: rates and timeouts
     gains: Gains                        # the scenario's [gains]
     link: LinkConfig                    # the scenario's [link]: delay, jitter, loss
-    plan: tuple[tuple[float, tuple[float, ...], float], ...]   # (t_start_s, s⁰, d⁰)
-    link_seed: int = 0                  # the link model's seed (derived from the run seed, not it)
-    link_faults: tuple = ()             # scheduled link faults (the link layer's emulation, not the firmware's):
-                                        # (kind, t_s, duration_s, robot, groups, p_enter, p_exit)
-    max_force_n: float = 50.0           # actuator saturation (norm), N
-    range_noise_m: float = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
-    speed_noise_m_s: float = 0.0        # the speedometer's datasheet noise (σ): weights its readings
+    plan: Annotated[tuple[PlanEntry, ...], doc("(t_start_s, s⁰, d⁰) of each segment", min_length=1)]
+    link_seed: Annotated[int, integer("", "the link model's seed (derived from the run seed, not it)", ge=0)] = 0
+    link_faults: tuple[LinkFaultEntry, ...] = ()   # scheduled link faults (the link layer's emulation, not the
+                                        # firmware's): (kind, t_s, duration_s, robot, groups, p_enter, p_exit)
+    max_force_n: Annotated[float, real("N", "actuator saturation (norm)", gt=0.0)] = 50.0
+    range_noise_m: RangeNoiseM = 0.0          # the LIDAR's datasheet range noise (σ): sizes the boundary fit
+    speed_noise_m_s: SpeedNoiseMS = 0.0       # the speedometer's datasheet noise (σ): weights its readings
 
     def core_config(self) -> CoreConfig:
         """What the per-tick core (``agent.core``) needs of these parameters."""
         return CoreConfig(
             robot_id=self.robot_id, n_robots=self.n_robots, radius_m=self.radius_m, direction=self.direction,
             tick_s=1.0 / self.tick_hz, control_s=1.0 / self.agent.control_hz,
-            actuation_phase=0.0 if self.clock == "lockstep" else REALTIME_ACTUATION_PHASE,
+            actuation_phase=0.0 if self.clock == Clock.LOCKSTEP else REALTIME_ACTUATION_PHASE,
             gains=self.gains, plan=self.plan, max_force_n=self.max_force_n, range_noise_m=self.range_noise_m,
             speed_noise_m_s=self.speed_noise_m_s)
 
@@ -111,30 +131,44 @@ class AgentParams:
 
     @classmethod
     def from_json(cls, text: str) -> "AgentParams":
-        """Parse a parameter file; a missing or unknown field raises ValueError naming it."""
+        """Parse a parameter file, checked against the declarations; a missing, unknown or bad field
+        raises ValueError naming it (``agent parameters: gains.k1: must be a number > 0, got 0.0``)."""
         try:
             d = json.loads(text)
         except (json.JSONDecodeError, RecursionError) as exc:
             raise ValueError(f"agent parameters: not valid JSON ({str(exc).splitlines()[0]})") from None
         if not isinstance(d, dict):
             raise ValueError(f"agent parameters: must be a JSON object, got {type(d).__name__}")
-        fields_ = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(fields_))
+        decls = declarations(cls)
+        unknown = sorted(set(d) - set(decls))
         if unknown:
             raise ValueError(f"agent parameters: unknown field {str(unknown[0])[:40]!r}")
-        for name, f in fields_.items():
-            if name not in d:
-                if f.default is dataclasses.MISSING:
-                    raise ValueError(f"agent parameters: missing field {name!r}")
-                continue
-            d[name] = _check_param(name, d[name])
-        p = cls(**d)
-        if not 0 <= p.robot_id < p.n_robots or p.n_robots < 3:
+        for name, f in decls.items():
+            if name not in d and f.default is dataclasses.MISSING:
+                raise ValueError(f"agent parameters: missing field {name!r}")
+        for name, table in _TABLES.items():     # the tables come whole: no default taken for a missing key
+            names = set(declarations(table))
+            if not isinstance(d[name], dict) or set(d[name]) != names:
+                raise ValueError(f"agent parameters: {name}: must be an object with exactly {sorted(names)}")
+        p = check(cls, "", d, error=_ParamError)
+        if not p.robot_id < p.n_robots:
             raise ValueError(f"agent parameters: robot_id {p.robot_id} of n_robots {p.n_robots} (N >= 3)")
         if any(len(s0) != 2 * p.n_robots - 3 for _, s0, _ in p.plan):
             raise ValueError(f"agent parameters: plan: every s must have 2N-3 = {2 * p.n_robots - 3} entries")
+        try:
+            check_rate_divides("sensor_hz", p.sensor_hz, p.tick_hz)
+            for k in AGENT_RATES:
+                check_rate_divides(f"agent.{k}", getattr(p.agent, k), p.tick_hz)
+        except ValueError as exc:
+            raise ValueError(f"agent parameters: {exc}") from None
         return p
 
+
+class _ParamError(ValueError):
+    """A parameter-file field's one-line error, in the parameter file's own form."""
+
+    def __init__(self, message: str):
+        super().__init__("agent parameters: " + message.lstrip("."))
 
 
 def link_faults(p: AgentParams) -> tuple[LinkFault, ...]:
@@ -147,85 +181,7 @@ def link_faults(p: AgentParams) -> tuple[LinkFault, ...]:
     return tuple(out)
 
 
-_INT_PARAMS = {"robot_id": 0, "n_robots": 3, "link_seed": 0, "agent.rt_priority": 0}
-_POSITIVE_PARAMS = {"radius_m", "tick_hz", "sensor_hz", "max_force_n", "agent.control_hz", "agent.estimator_hz",
-                    "agent.peer_hz", "agent.telemetry_hz", "agent.peer_timeout_s", "agent.scan_timeout_s"}
 _TABLES = {"gains": Gains, "agent": AgentConfig, "link": LinkConfig}
-
-
-def _number(name: str, v, ge: float | None = None, gt: float | None = None, lt: float | None = None) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"agent parameters: {name}: must be a finite number, got {str(v)[:40]!r}")
-    if (ge is not None and v < ge) or (gt is not None and v <= gt) or (lt is not None and v >= lt):
-        raise ValueError(f"agent parameters: {name}: out of range, got {v!r}")
-    return float(v)
-
-
-def _check_param(name: str, v):
-    """One firmware parameter's value, type- and range-checked (ValueError naming the field)."""
-    if name in _INT_PARAMS:
-        if isinstance(v, bool) or not isinstance(v, int) or v < _INT_PARAMS[name]:
-            raise ValueError(f"agent parameters: {name}: must be an int >= {_INT_PARAMS[name]}, got {str(v)[:40]!r}")
-        return v
-    if name == "run_id":
-        if not isinstance(v, str) or not v:
-            raise ValueError(f"agent parameters: run_id: must be a non-empty str, got {str(v)[:40]!r}")
-        return v
-    if name == "clock":
-        if v not in ("lockstep", "realtime"):
-            raise ValueError(f"agent parameters: clock: must be 'lockstep' or 'realtime', got {str(v)[:40]!r}")
-        return v
-    if name == "direction":
-        if isinstance(v, bool) or v not in (1, -1):
-            raise ValueError(f"agent parameters: direction: must be 1 or -1, got {str(v)[:40]!r}")
-        return int(v)
-    if name in _TABLES:
-        cls = _TABLES[name]
-        names = {f.name for f in dataclasses.fields(cls)}
-        if not isinstance(v, dict) or set(v) != names:
-            raise ValueError(f"agent parameters: {name}: must be an object with exactly {sorted(names)}")
-        return cls(**{k: _check_param(f"{name}.{k}", x) for k, x in v.items()})
-    if name == "plan":
-        if not isinstance(v, list) or not v:
-            raise ValueError("agent parameters: plan: must be a non-empty list of [t_start_s, s, dc_m]")
-        out = []
-        for i, seg in enumerate(v):
-            if not isinstance(seg, list) or len(seg) != 3 or not isinstance(seg[1], list):
-                raise ValueError(f"agent parameters: plan[{i}]: must be [t_start_s, [s...], dc_m]")
-            out.append((_number(f"plan[{i}].t_start_s", seg[0], ge=0.0),
-                        tuple(_number(f"plan[{i}].s", x, gt=0.0) for x in seg[1]),
-                        _number(f"plan[{i}].dc_m", seg[2], gt=0.0)))
-        return tuple(out)
-    if name in ("gains.shape_damping", "gains.shape_chart"):
-        choices = SHAPE_DAMPING if name == "gains.shape_damping" else SHAPE_CHARTS
-        if v not in choices:
-            raise ValueError(f"agent parameters: {name}: must be one of {list(choices)}, got {str(v)[:40]!r}")
-        return v
-    if name == "link.loss":
-        return _number(name, v, ge=0.0, lt=1.0)
-    if name == "link.topology":
-        try:
-            ring_k(v)
-        except ValueError as exc:
-            raise ValueError(f"agent parameters: {name}: {exc}") from None
-        return v
-    if name == "link_faults":
-        if not isinstance(v, list):
-            raise ValueError("agent parameters: link_faults: must be a list")
-        out = []
-        for i, f in enumerate(v):
-            if (not isinstance(f, list) or len(f) != 7 or f[0] not in ("link_partition", "burst_loss")
-                    or not isinstance(f[4], list) or not all(isinstance(g, list) for g in f[4])):
-                raise ValueError(f"agent parameters: link_faults[{i}]: must be [kind, t_s, duration_s, robot, "
-                                 "groups, p_enter, p_exit]")
-            groups = tuple(tuple(int(_number(f"link_faults[{i}].groups", r, ge=0)) for r in g) for g in f[4])
-            out.append((f[0], _number(f"link_faults[{i}].t_s", f[1], ge=0.0),
-                        _number(f"link_faults[{i}].duration_s", f[2], gt=0.0),
-                        int(_number(f"link_faults[{i}].robot", f[3], ge=-1)), groups,
-                        _number(f"link_faults[{i}].p_enter", f[5], gt=0.0, lt=1.000001),
-                        _number(f"link_faults[{i}].p_exit", f[6], gt=0.0, lt=1.000001)))
-        return tuple(out)
-    return _number(name, v, gt=0.0) if name in _POSITIVE_PARAMS else _number(name, v, ge=0.0)
 
 
 class Firmware:

@@ -16,15 +16,18 @@ must be > 0 m and angles in (0, 2π) rad; see :func:`shape_variable_kinds`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Annotated, Any, Literal, Mapping, Sequence
 
 import numpy as np
+from pydantic import AfterValidator
 
 from .link import LinkModel, ring_k
+from .schema import Clock, ClockMode, check, doc, fmt, integer, key_text as _key_text, real
 
 __all__ = [
     "ScenarioError",
@@ -93,7 +96,32 @@ class ScenarioError(ValueError):
 
 
 # --------------------------------------------------------------------------------------------
-# Section dataclasses (plain frozen containers; ``parse_scenario`` is what validates).
+# Section dataclasses: each field declared once (type, default, bounds, unit, doc; protocol.schema).
+# ``parse_scenario`` checks each section against these declarations, then the rules between fields.
+
+
+def _int64(v: int) -> int:
+    if not -(2**63) <= v < 2**63:
+        raise ValueError(f"must be a 64-bit integer, got {v}")
+    return v
+
+
+def _topology(v: str) -> str:
+    ring_k(v)           # ValueError naming the allowed forms
+    return v
+
+
+Priority = Annotated[int, integer("", "SCHED_FIFO priority in real time, 1–99 (0: off; protocol.rtsched)",
+                                  ge=0, le=99)]
+Rate = Annotated[float, real("Hz", "loop rate; must divide physics.tick_hz", gt=0.0)]
+Probability = Annotated[float, real("", "Gilbert-Elliott per-message probability", gt=0.0, le=1.0)]
+XY = tuple[float, float]
+# Declarations the firmware's parameter file shares (agent.node.AgentParams: the same field, one declaration)
+RadiusM = Annotated[float, real("m", "robot radius", gt=0.0)]
+TickHz = Annotated[float, real("Hz", "world<->agent exchange rate", gt=0.0)]
+ScanHz = Annotated[float, real("Hz", "scan rate; must divide physics.tick_hz", gt=0.0)]
+RangeNoiseM = Annotated[float, real("m", "Gaussian range noise σ", ge=0.0)]
+SpeedNoiseMS = Annotated[float, real("m/s", "Gaussian speedometer noise σ", ge=0.0)]
 
 
 @dataclass(frozen=True)
@@ -108,12 +136,14 @@ class RunConfig:
     start at m × the cycle's length (``duration_s`` if given, else the last segment's start + 4 s), and
     the run lasts ``repeat`` cycles; every segment of every cycle is judged."""
 
-    seed: int = 7
-    clock: str = "lockstep"
-    direction: str = "ccw"
-    duration_s: float | None = None
-    plan_tolerance_pct: float = 2.0
-    repeat: int = 1
+    seed: Annotated[int, integer("", "owns every random draw of the run (64-bit)"), AfterValidator(_int64)] = 7
+    clock: Annotated[ClockMode, doc("lockstep: the world waits for every agent each tick; realtime: wall clock")] = \
+        Clock.LOCKSTEP
+    direction: Annotated[Literal["ccw", "cw"], doc("travel round the obstacle, seen from outside")] = "ccw"
+    duration_s: Annotated[float | None, real("s", "run length (absent: the plan's last start + 4 s)", gt=0.0)] = None
+    plan_tolerance_pct: Annotated[float, real("%", "the verdict's bar on d_c and the pair distances",
+                                              gt=0.0, le=100.0)] = 2.0
+    repeat: Annotated[int, integer("", "the plan cycled this many times (a soak)", ge=1)] = 1
 
 
 @dataclass(frozen=True)
@@ -123,12 +153,13 @@ class ObstacleConfig:
     "curve": closed smooth curve (periodic spline) through ``points_m``; "polygon": closed polygon
     with vertices ``points_m``. ``segments``: polyline resolution used by physics and ray cast."""
 
-    kind: str = "ellipse"
-    center_m: tuple[float, float] = (0.0, 0.0)
-    semi_axes_m: tuple[float, float] = (10.0, 5.0)
-    rotation_rad: float = 0.0
-    points_m: tuple[tuple[float, float], ...] | None = None
-    segments: int = 2000
+    kind: Annotated[Literal["ellipse", "curve", "polygon"], doc("the obstacle's shape")] = "ellipse"
+    center_m: Annotated[XY, doc("ellipse centre, lab frame", "m")] = (0.0, 0.0)
+    semi_axes_m: Annotated[XY, doc("ellipse semi-axes along its own x and y, each > 0", "m")] = (10.0, 5.0)
+    rotation_rad: Annotated[float, real("rad", "ellipse x-axis from the lab x-axis, ccw")] = 0.0
+    points_m: Annotated[tuple[XY, ...] | None, doc("curve/polygon: >= 3 [x, y] points, lab frame (required)",
+                                                    "m")] = None
+    segments: Annotated[int, integer("", "polyline resolution of physics and ray cast", ge=16)] = 2000
 
 
 @dataclass(frozen=True)
@@ -139,11 +170,15 @@ class RobotsConfig:
     rate at which each sensor frame turns in the lab frame, one per robot (a scalar in the file
     is expanded)."""
 
-    positions_m: tuple[tuple[float, float], ...]
-    velocities_m_s: tuple[tuple[float, float], ...]
-    radius_m: float = 0.1
-    sensor_heading_rad: tuple[float, ...] | None = None
-    sensor_spin_rad_s: tuple[float, ...] = ()
+    positions_m: Annotated[tuple[XY, ...], doc(f"one [x, y] per robot, lab frame; 3..{MAX_ROBOTS} robots, "
+                                               "no two closer than 2 radius_m", "m")]
+    velocities_m_s: Annotated[tuple[XY, ...], doc("one [vx, vy] per robot, lab frame", "m/s")]
+    radius_m: RadiusM = 0.1
+    sensor_heading_rad: Annotated[tuple[float, ...] | None,
+                                  doc("sensor x-axis in the lab frame at t = 0, one per robot (absent: "
+                                      "random from run.seed)", "rad")] = None
+    sensor_spin_rad_s: Annotated[tuple[float, ...], doc("sensor frame's turn rate in the lab frame: one "
+                                                         "number or one per robot", "rad/s")] = ()
 
 
 @dataclass(frozen=True)
@@ -155,13 +190,13 @@ class SensorConfig:
     scanner's ranges only, and the firmware finds and tells the robots apart itself
     (``agent.association``)."""
 
-    rays: int = 360
-    scan_hz: float = 50.0
-    max_range_m: float = 30.0
-    min_range_m: float = 0.1
-    range_noise_m: float = 0.0
-    speed_noise_m_s: float = 0.0
-    labels: bool = False
+    rays: Annotated[int, integer("", "rays per 360° scan", ge=8)] = 360
+    scan_hz: ScanHz = 50.0
+    max_range_m: Annotated[float, real("m", "farther is no return", gt=0.0)] = 30.0
+    min_range_m: Annotated[float, real("m", "closer is no return; < max_range_m", ge=0.0)] = 0.1
+    range_noise_m: RangeNoiseM = 0.0
+    speed_noise_m_s: SpeedNoiseMS = 0.0
+    labels: Annotated[bool, doc("the world also sends what each ray hit (debugging)", strict=True)] = False
 
 
 @dataclass(frozen=True)
@@ -173,12 +208,13 @@ class PhysicsConfig:
     frictionless point mass). The failsafe also takes over a robot whose agent is gone, and a robot
     whose agent asks for it (a command in mode "brake")."""
 
-    step_s: float = 0.002
-    tick_hz: float = 50.0
-    command_timeout_s: float = 0.2
-    failsafe: str = "brake"
-    brake_decel_m_s2: float = 2.0
-    rt_priority: int = 60
+    step_s: Annotated[float, real("s", "pymunk step; 1/tick_hz must be an integer multiple of it", gt=0.0)] = 0.002
+    tick_hz: TickHz = 50.0
+    command_timeout_s: Annotated[float, real("s", "wall time after which the failsafe takes a silent "
+                                                  "agent's robot over", gt=0.0)] = 0.2
+    failsafe: Annotated[Literal["brake", "coast"], doc("the motor driver's failsafe")] = "brake"
+    brake_decel_m_s2: Annotated[float, real("m/s²", "the failsafe's braking", gt=0.0)] = 2.0
+    rt_priority: Priority = 60
 
 
 @dataclass(frozen=True)
@@ -188,13 +224,13 @@ class AgentConfig:
     ``physics.rt_priority``; 0: off, see :mod:`protocol.rtsched`). The firmware's parameter file carries
     this table as it is."""
 
-    control_hz: float = 50.0
-    estimator_hz: float = 50.0
-    peer_hz: float = 50.0
-    telemetry_hz: float = 10.0
-    peer_timeout_s: float = 0.2
-    scan_timeout_s: float = 0.2
-    rt_priority: int = 50
+    control_hz: Rate = 50.0
+    estimator_hz: Rate = 50.0
+    peer_hz: Rate = 50.0
+    telemetry_hz: Rate = 10.0
+    peer_timeout_s: Annotated[float, real("s", "a silent peer's timeout", gt=0.0)] = 0.2
+    scan_timeout_s: Annotated[float, real("s", "a stale scan's timeout", gt=0.0)] = 0.2
+    rt_priority: Priority = 50
 
 
 SHAPE_DAMPING = ("kinetic", "euclidean")
@@ -207,14 +243,16 @@ class GainsConfig:
     barrier functions h̃(w) = k_w (w - w0)²/w and h_i(s) = k_s (s - s0)²/s; k_pair scales the
     extra pairwise collision barrier (0 disables it)."""
 
-    k1: float = 2.0
-    k2: float = 8.0
-    k3: float = 6.0
-    k_w: float = 10.0
-    k_s: float = 3.0
-    k_pair: float = 1.0
-    shape_damping: str = "kinetic"   # "kinetic" (−k₃(vᵢ − v_c), scales) | "euclidean" (the paper's −k₃ ṡ)
-    shape_chart: str = "auto"        # "auto" (fan root/baseline chosen for conditioning) | "paper" (robots 0, 1)
+    k1: Annotated[float, real("", "control-law gain k1 (eqs. 17-20)", gt=0.0)] = 2.0
+    k2: Annotated[float, real("", "control-law gain k2 (eqs. 17-20)", gt=0.0)] = 8.0
+    k3: Annotated[float, real("", "control-law gain k3 (eqs. 17-20)", gt=0.0)] = 6.0
+    k_w: Annotated[float, real("", "scale of the barrier h̃(w) = k_w (w - w0)²/w", ge=0.0)] = 10.0
+    k_s: Annotated[float, real("", "scale of the barrier h_i(s) = k_s (s - s0)²/s", ge=0.0)] = 3.0
+    k_pair: Annotated[float, real("", "scale of the pairwise collision barrier (0: off)", ge=0.0)] = 1.0
+    shape_damping: Annotated[Literal["kinetic", "euclidean"],
+                             doc("kinetic: −k₃(vᵢ − v_c), scales; euclidean: the paper's −k₃ ṡ")] = "kinetic"
+    shape_chart: Annotated[Literal["auto", "paper"],
+                           doc("auto: fan root/baseline chosen for conditioning; paper: robots 0, 1")] = "auto"
 
 
 @dataclass(frozen=True)
@@ -226,12 +264,21 @@ class LinkConfig:
     every other) or ``"ring:K"`` (each hears its K nearest neighbours by index each way, the rest relayed;
     :func:`protocol.link.relayed_origins`)."""
 
-    delay_s: float = 0.0
-    jitter_s: float = 0.0
-    loss: float = 0.0
-    burst_p_enter: float = 0.0
-    burst_p_exit: float = 0.3
-    topology: str = "all"       # "all" or "ring:K" (protocol.link.TOPOLOGIES): who hears whom directly
+    delay_s: Annotated[float, real("s", "fixed delay of every message", ge=0.0)] = 0.0
+    jitter_s: Annotated[float, real("s", "uniform extra delay in [0, jitter_s)", ge=0.0)] = 0.0
+    loss: Annotated[float, real("", "independent loss probability", ge=0.0, lt=1.0)] = 0.0
+    burst_p_enter: Annotated[float, real("", "burst loss all run: good -> bad per message (0: off)",
+                                         ge=0.0, le=1.0)] = 0.0
+    burst_p_exit: Annotated[float, real("", "burst loss: bad -> good per message", gt=0.0, le=1.0)] = 0.3
+    topology: Annotated[str, doc("'all' or 'ring:K': who hears whom directly (protocol.link)", strict=True),
+                        AfterValidator(_topology)] = "all"
+
+
+StartS = Annotated[float, real("s", "start of the segment; the first starts at 0, then strictly increasing",
+                               ge=0.0)]
+DcM = Annotated[float, real("m", "desired distance from the formation's COM to the boundary; > Z(s)", gt=0.0)]
+ShapeS = Annotated[tuple[Annotated[float, real("", "", gt=0.0)], ...], doc("desired shape: 2N-3 fan variables, distances > 0 m, angles in "
+                                         "(0, 2π) rad (module doc)")]
 
 
 @dataclass(frozen=True)
@@ -240,9 +287,9 @@ class Segment:
     desired shape ``s`` (2N-3 entries, see the module doc) and desired distance ``dc_m`` from the
     formation's COM to the closest boundary point."""
 
-    t_start_s: float
-    s: tuple[float, ...]
-    dc_m: float
+    t_start_s: StartS
+    s: ShapeS
+    dc_m: DcM
 
 
 FAULT_KINDS = ("kill", "pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
@@ -259,6 +306,12 @@ SENSOR_FAULTS = ("scan_dropout", "scan_freeze", "speed_dropout", "speed_bias")
 """Faults the world applies to what it publishes."""
 LINK_FAULTS = ("link_partition", "burst_loss")
 """Faults of the agent-to-agent links (the link layer, :mod:`protocol.link`)."""
+FaultT = Annotated[float, real("s", "sim time of the fault; before the run's end", ge=0.0)]
+FaultDuration = Annotated[float, real("s", "how long it lasts (the kinds that last; required for them)", gt=0.0)]
+RobotId = Annotated[int, integer("", "robot index, 0..N-1", ge=0)]
+Groups = Annotated[tuple[tuple[RobotId, ...], ...],
+                   doc("link_partition: >= 2 groups of robot ids, each robot in one group at most")]
+LinkFaultKind = Literal["link_partition", "burst_loss"]
 
 
 @dataclass(frozen=True)
@@ -268,14 +321,15 @@ class Fault:
     speed_bias (m/s); ``groups`` the link_partition's robot groups; ``p_enter``/``p_exit`` the
     burst_loss's Gilbert-Elliott per-message probabilities of entering / leaving the lossy state."""
 
-    t_s: float
-    kind: str
-    robot: int = -1
-    duration_s: float = 0.0
-    value: float = 0.0
-    groups: tuple[tuple[int, ...], ...] = ()
-    p_enter: float = 0.1
-    p_exit: float = 0.3
+    t_s: FaultT
+    kind: Annotated[Literal[FAULT_KINDS], doc("what happens (DESIGN.md \"Faults\")")]
+    robot: Annotated[int, integer("", "robot index, 0..N-1 (the kinds that need one; absent: none, -1)",
+                                  ge=0)] = -1
+    duration_s: FaultDuration = 0.0
+    value: Annotated[float, real("m/s", "speed_bias only: the bias (required)")] = 0.0
+    groups: Groups = ()
+    p_enter: Annotated[Probability, doc("burst_loss only: good -> bad per message")] = 0.1
+    p_exit: Annotated[Probability, doc("burst_loss only: bad -> good per message")] = 0.3
 
     def ticks(self, tick_hz: float) -> tuple[int, int]:
         """[first, end) world ticks the fault is in force (end = first + 1 for the instant kinds)."""
@@ -420,61 +474,23 @@ def shape_variable_kinds(n_robots: int) -> tuple[str, ...]:
 
 
 # --------------------------------------------------------------------------------------------
-# Parsing helpers
-
-
-_REQUIRED = object()
+# Parsing: each section checked against its declarations (protocol.schema.check), then the rules
+# between fields and the lists whose length is N's, by hand below.
 
 
 def _fmt(v: Any) -> str:
-    """repr of an offending value, kept short so that the error stays one readable line."""
-    r = " ".join(repr(v).split())
-    return r if len(r) <= 60 else r[:57] + "..."
+    return fmt(v)
 
 
-def _range_text(ge=None, gt=None, le=None, lt=None) -> str:
-    if (ge is not None or gt is not None) and (le is not None or lt is not None):
-        lo = f"[{ge:g}" if ge is not None else f"({gt:g}"
-        hi = f"{le:g}]" if le is not None else f"{lt:g})"
-        return f"in {lo}, {hi}"
-    if ge is not None:
-        return f">= {ge:g}"
-    if gt is not None:
-        return f"> {gt:g}"
-    if le is not None:
-        return f"<= {le:g}"
-    if lt is not None:
-        return f"< {lt:g}"
-    return ""
+def _check_float(path: str, v: Any, gt=None, lt=None, what: str = "a number", range_text: str = "") -> float:
+    desc = f"must be {what}" + (f" {range_text}" if range_text else "")
+    if not _is_number(v) or not math.isfinite(v) or (gt is not None and v <= gt) or (lt is not None and v >= lt):
+        raise ScenarioError(f"{path}: {desc}, got {_fmt(float(v) if _is_number(v) else v)}")
+    return float(v)
 
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _check_float(path: str, v: Any, ge=None, gt=None, le=None, lt=None, what: str = "a number",
-                 range_text: str | None = None) -> float:
-    rng = _range_text(ge, gt, le, lt) if range_text is None else range_text
-    desc = f"must be {what}" + (f" {rng}" if rng else "")
-    if not _is_number(v) or not math.isfinite(v):
-        raise ScenarioError(f"{path}: {desc}, got {_fmt(v)}")
-    v = float(v)
-    if (ge is not None and v < ge) or (gt is not None and v <= gt) or (le is not None and v > le) or (lt is not None and v >= lt):
-        raise ScenarioError(f"{path}: {desc}, got {_fmt(v)}")
-    return v
-
-
-def _check_int(path: str, v: Any, ge=None) -> int:
-    desc = "must be an integer" + (f" >= {ge}" if ge is not None else "")
-    if isinstance(v, bool) or not isinstance(v, int) or (ge is not None and v < ge):
-        raise ScenarioError(f"{path}: {desc}, got {_fmt(v)}")
-    return v
-
-
-def _check_choice(path: str, v: Any, choices: tuple[str, ...]) -> str:
-    if not isinstance(v, str) or v not in choices:
-        raise ScenarioError(f"{path}: {_fmt(v)} is not one of {', '.join(map(repr, choices))}")
-    return v
 
 
 def _check_list(path: str, v: Any, n: int | None = None, min_len: int | None = None, what: str = "a list") -> list:
@@ -503,10 +519,34 @@ def _check_points(path: str, v: Any, n: int | None = None, min_len: int | None =
     return tuple(_check_xy(f"{path}[{i}]", p) for i, p in enumerate(v))
 
 
-def _key_text(k: Any) -> str:
-    """A key as it may appear in a one-line error: plain if it is a plain name, else its repr (cut)."""
-    k = str(k)
-    return k if k.isidentifier() else repr(k[:40])
+def _per_robot(path: str, v: Any, n: int, scalar_ok: bool) -> tuple[float, ...]:
+    """One number per robot (or, with ``scalar_ok``, one number for all)."""
+    if scalar_ok and not isinstance(v, (list, tuple)):
+        return (_check_float(path, v, what="a number or a list (one per robot)"),) * n
+    v = _check_list(path, v, what="a list of angles (one per robot)")
+    if len(v) != n:
+        raise ScenarioError(f"{path}: must {'be a number or ' if scalar_ok else ''}have {n} entries "
+                            f"(one per robot), got {len(v)}")
+    return tuple(_check_float(f"{path}[{i}]", x) for i, x in enumerate(v))
+
+
+def _table(path: str, data: Any) -> Mapping[str, Any]:
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"{path}: must be a table, got {_fmt(data)}")
+    return data
+
+
+def _required(path: str, t: Mapping[str, Any], key: str, hint: str) -> Any:
+    if key not in t:
+        raise ScenarioError(f"{path}.{key}: required ({hint})")
+    return t[key]
+
+
+def _section(cls: type, path: str, t: Mapping[str, Any], by_hand: tuple[str, ...] = (), **kw):
+    """``t`` checked against ``cls``'s declarations, except the keys ``by_hand`` (checked by the caller)."""
+    return check(cls, path, {k: v for k, v in t.items() if k not in by_hand} if by_hand else t, ScenarioError, **kw)
 
 
 RETIRED_AGENT_KEYS = ("diff_window", "diff_order")
@@ -514,56 +554,9 @@ RETIRED_AGENT_KEYS = ("diff_window", "diff_order")
 ignored, so that scenario files written for earlier versions still run."""
 
 
-class _Table:
-    """A TOML table being read: typed getters with defaults, and a check for unknown keys."""
-
-    def __init__(self, path: str, data: Any, allowed: tuple[str, ...], retired: tuple[str, ...] = ()):
-        """``retired``: keys of earlier versions, still accepted (and ignored) so old files load."""
-        if data is None:
-            data = {}
-        if not isinstance(data, Mapping):
-            raise ScenarioError(f"{path}: must be a table, got {_fmt(data)}")
-        self.path = path
-        self.data = data
-        self.allowed = allowed
-        for k in data:
-            if k not in allowed and k not in retired:
-                raise ScenarioError(f"{path}.{_key_text(k)}: unknown key (allowed: {', '.join(allowed)})")
-
-    def p(self, key: str) -> str:
-        return f"{self.path}.{key}"
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def raw(self, key: str, default: Any = _REQUIRED, hint: str = "") -> Any:
-        if key in self.data:
-            return self.data[key]
-        if default is _REQUIRED:
-            raise ScenarioError(f"{self.p(key)}: required{' (' + hint + ')' if hint else ''}")
-        return default
-
-    def float(self, key: str, default: Any = _REQUIRED, **bounds) -> float:
-        if key not in self.data and default is not _REQUIRED:
-            return default
-        return _check_float(self.p(key), self.raw(key), **bounds)
-
-    def int(self, key: str, default: Any = _REQUIRED, ge=None) -> int:
-        if key not in self.data and default is not _REQUIRED:
-            return default
-        return _check_int(self.p(key), self.raw(key), ge=ge)
-
-    def choice(self, key: str, default: str, choices: tuple[str, ...]) -> str:
-        return _check_choice(self.p(key), self.data.get(key, default), choices)
-
-
-def _check_bool(path: str, v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise ScenarioError(f"{path}: must be true or false, got {_fmt(v)}")
-    return v
-
-
-def _check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
+def check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
+    """A loop rate must divide ``physics.tick_hz`` into an integer number of ticks (the parser and the
+    firmware's parameter file both check this)."""
     ratio = tick_hz / rate_hz
     r = round(ratio)
     if r < 1 or abs(ratio - r) > 1e-9 * max(1.0, ratio):
@@ -573,7 +566,11 @@ def _check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
         )
 
 
+AGENT_RATES = ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz")
 _SECTIONS = ("run", "obstacle", "robots", "sensor", "physics", "agent", "gains", "link", "plan", "fault")
+SECTIONS = {"run": RunConfig, "obstacle": ObstacleConfig, "robots": RobotsConfig, "sensor": SensorConfig,
+            "physics": PhysicsConfig, "agent": AgentConfig, "gains": GainsConfig, "link": LinkConfig}
+"""The scenario's tables and their declarations (``[[plan]]`` is :class:`Segment`, ``[[fault]]`` :class:`Fault`)."""
 
 
 def parse_scenario(data: Mapping[str, Any]) -> Scenario:
@@ -584,183 +581,112 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     for k in data:
         if k not in _SECTIONS:
             raise ScenarioError(f"{_key_text(k)}: unknown section (allowed: {', '.join(_SECTIONS)})")
+    run = _section(RunConfig, "run", _table("run", data.get("run")))
 
-    # [run]
-    t = _Table("run", data.get("run"), ("seed", "clock", "direction", "duration_s", "plan_tolerance_pct",
-                                            "repeat"))
-    seed = t.int("seed", RunConfig.seed)
-    if not -(2**63) <= seed < 2**63:
-        raise ScenarioError(f"run.seed: must be a 64-bit integer, got {seed}")
-    run_clock = t.choice("clock", RunConfig.clock, ("lockstep", "realtime"))
-    direction = t.choice("direction", RunConfig.direction, ("ccw", "cw"))
-    duration_s = t.float("duration_s", None, gt=0.0)
-    tolerance_pct = t.float("plan_tolerance_pct", RunConfig.plan_tolerance_pct, gt=0.0, le=100.0)
-    repeat = t.int("repeat", RunConfig.repeat, ge=1)
-
-    # [obstacle]
-    t = _Table("obstacle", data.get("obstacle"),
-               ("kind", "center_m", "semi_axes_m", "rotation_rad", "points_m", "segments"))
-    kind = t.choice("kind", ObstacleConfig.kind, ("ellipse", "curve", "polygon"))
-    segments = t.int("segments", ObstacleConfig.segments, ge=16)
-    if kind == "ellipse":
-        if t.has("points_m"):
+    # [obstacle]: the ellipse's parameters or the points, by kind
+    t = _table("obstacle", data.get("obstacle"))
+    obstacle = _section(ObstacleConfig, "obstacle", t, by_hand=("center_m", "semi_axes_m", "points_m"))
+    if obstacle.kind == "ellipse":
+        if "points_m" in t:
             raise ScenarioError("obstacle.points_m: only for kind 'curve' or 'polygon' (kind is 'ellipse')")
-        center = _check_xy("obstacle.center_m", t.data["center_m"]) if t.has("center_m") else ObstacleConfig.center_m
-        if t.has("semi_axes_m"):
-            ax = _check_list("obstacle.semi_axes_m", t.data["semi_axes_m"], n=2, what="a list [a, b]")
-            axes = tuple(_check_float(f"obstacle.semi_axes_m[{i}]", a, gt=0.0) for i, a in enumerate(ax))
-        else:
-            axes = ObstacleConfig.semi_axes_m
-        rotation = t.float("rotation_rad", ObstacleConfig.rotation_rad)
-        obstacle = ObstacleConfig(kind, center, axes, rotation, None, segments)  # type: ignore[arg-type]
+        center = _check_xy("obstacle.center_m", t["center_m"]) if "center_m" in t else obstacle.center_m
+        axes = obstacle.semi_axes_m
+        if "semi_axes_m" in t:
+            ax = _check_list("obstacle.semi_axes_m", t["semi_axes_m"], n=2, what="a list [a, b]")
+            axes = tuple(_check_float(f"obstacle.semi_axes_m[{i}]", a, gt=0.0, range_text="> 0") for i, a in enumerate(ax))
+        obstacle = dataclasses.replace(obstacle, center_m=center, semi_axes_m=axes)
     else:
         for k in ("center_m", "semi_axes_m", "rotation_rad"):
-            if t.has(k):
-                raise ScenarioError(f"obstacle.{k}: only for kind 'ellipse' (kind is {kind!r}; give points_m)")
-        pts = _check_points("obstacle.points_m", t.raw("points_m", hint=f"list of [x, y] in metres for kind {kind!r}"), min_len=3)
-        obstacle = ObstacleConfig(kind=kind, points_m=pts, segments=segments)
+            if k in t:
+                raise ScenarioError(f"obstacle.{k}: only for kind 'ellipse' (kind is {obstacle.kind!r}; give points_m)")
+        pts = _check_points("obstacle.points_m", _required("obstacle", t, "points_m", f"list of [x, y] in metres for "
+                                                          f"kind {obstacle.kind!r}"), min_len=3)
+        obstacle = dataclasses.replace(obstacle, points_m=pts)
 
-    # [robots]
-    t = _Table("robots", data.get("robots"),
-               ("radius_m", "positions_m", "velocities_m_s", "sensor_heading_rad", "sensor_spin_rad_s"))
-    radius = t.float("radius_m", RobotsConfig.radius_m, gt=0.0)
-    pos = _check_points("robots.positions_m", t.raw("positions_m", hint="list of [x, y] in metres, one per robot"))
+    # [robots]: N from positions_m
+    t = _table("robots", data.get("robots"))
+    radius = _section(RobotsConfig, "robots", {**t, "positions_m": (), "velocities_m_s": (), "sensor_heading_rad": None,
+                                               "sensor_spin_rad_s": ()}).radius_m
+    pos = _check_points("robots.positions_m", _required("robots", t, "positions_m", "list of [x, y] in metres, one per robot"))
     n = len(pos)
     if n < 3:
         raise ScenarioError(f"robots.positions_m: N >= 3 robots required, got {n}")
     if n > MAX_ROBOTS:
         raise ScenarioError(f"robots.positions_m: at most {MAX_ROBOTS} robots (int8 scan labels), got {n}")
-    vel = _check_points("robots.velocities_m_s", t.raw("velocities_m_s", hint="list of [vx, vy] in m/s, one per robot"), n=n)
+    vel = _check_points("robots.velocities_m_s", _required("robots", t, "velocities_m_s", "list of [vx, vy] in m/s, "
+                                                           "one per robot"), n=n)
     for i in range(n):
         for j in range(i + 1, n):
             d = math.dist(pos[i], pos[j])
             if d < 2.0 * radius:
                 raise ScenarioError(
                     f"robots.positions_m: robots {i} and {j} overlap (distance {d:g} m < 2 * radius_m = {2 * radius:g} m)")
-    heading = None
-    if t.has("sensor_heading_rad"):
-        h = _check_list("robots.sensor_heading_rad", t.data["sensor_heading_rad"], what="a list of angles (one per robot)")
-        if len(h) != n:
-            raise ScenarioError(f"robots.sensor_heading_rad: must have {n} entries (one per robot), got {len(h)}")
-        heading = tuple(_check_float(f"robots.sensor_heading_rad[{i}]", x) for i, x in enumerate(h))
-    spin_raw = t.data.get("sensor_spin_rad_s", 0.0)
-    if isinstance(spin_raw, (list, tuple)):
-        if len(spin_raw) != n:
-            raise ScenarioError(f"robots.sensor_spin_rad_s: must be a number or have {n} entries (one per robot), got {len(spin_raw)}")
-        spin = tuple(_check_float(f"robots.sensor_spin_rad_s[{i}]", x) for i, x in enumerate(spin_raw))
-    else:
-        spin = (_check_float("robots.sensor_spin_rad_s", spin_raw, what="a number or a list (one per robot)"),) * n
+    heading = _per_robot("robots.sensor_heading_rad", t["sensor_heading_rad"], n, False) \
+        if "sensor_heading_rad" in t else None
+    spin = _per_robot("robots.sensor_spin_rad_s", t.get("sensor_spin_rad_s", 0.0), n, True)
     robots = RobotsConfig(pos, vel, radius, heading, spin)
 
     # [physics] (before the rates that must divide tick_hz)
-    t = _Table("physics", data.get("physics"), ("step_s", "tick_hz", "command_timeout_s", "failsafe",
-                                                "brake_decel_m_s2", "rt_priority"))
-    step_s = t.float("step_s", PhysicsConfig.step_s, gt=0.0)
-    tick_hz = t.float("tick_hz", PhysicsConfig.tick_hz, gt=0.0)
-    cmd_to = t.float("command_timeout_s", PhysicsConfig.command_timeout_s, gt=0.0)
-    failsafe = t.choice("failsafe", PhysicsConfig.failsafe, ("brake", "coast"))
-    brake = t.float("brake_decel_m_s2", PhysicsConfig.brake_decel_m_s2, gt=0.0)
-    q = 1.0 / (tick_hz * step_s)
+    physics = _section(PhysicsConfig, "physics", _table("physics", data.get("physics")))
+    q = 1.0 / (physics.tick_hz * physics.step_s)
     if round(q) < 1 or abs(q - round(q)) > 1e-6 * max(1.0, q):
-        raise ScenarioError(
-            f"physics.step_s: the tick period 1/physics.tick_hz = {1.0 / tick_hz:g} s must be an integer multiple of step_s, got {step_s:g}")
-    world_prio = _check_priority("physics.rt_priority", t, PhysicsConfig.rt_priority)
-    physics = PhysicsConfig(step_s, tick_hz, cmd_to, failsafe, brake, world_prio)
+        raise ScenarioError(f"physics.step_s: the tick period 1/physics.tick_hz = {1.0 / physics.tick_hz:g} s must be "
+                            f"an integer multiple of step_s, got {physics.step_s:g}")
 
     # [sensor]
-    t = _Table("sensor", data.get("sensor"),
-               ("rays", "scan_hz", "max_range_m", "min_range_m", "range_noise_m", "speed_noise_m_s", "labels"))
-    rays = t.int("rays", SensorConfig.rays, ge=8)
-    scan_hz = t.float("scan_hz", SensorConfig.scan_hz, gt=0.0)
-    _check_rate_divides("sensor.scan_hz", scan_hz, tick_hz)
-    max_r = t.float("max_range_m", SensorConfig.max_range_m, gt=0.0)
-    min_r = t.float("min_range_m", SensorConfig.min_range_m, ge=0.0)
-    if min_r >= max_r:
-        raise ScenarioError(f"sensor.min_range_m: must be < sensor.max_range_m = {max_r:g}, got {min_r:g}")
-    sensor = SensorConfig(rays, scan_hz, max_r, min_r,
-                          t.float("range_noise_m", SensorConfig.range_noise_m, ge=0.0),
-                          t.float("speed_noise_m_s", SensorConfig.speed_noise_m_s, ge=0.0),
-                          _check_bool("sensor.labels", t.raw("labels", SensorConfig.labels)))
+    sensor = _section(SensorConfig, "sensor", _table("sensor", data.get("sensor")))
+    check_rate_divides("sensor.scan_hz", sensor.scan_hz, physics.tick_hz)
+    if sensor.min_range_m >= sensor.max_range_m:
+        raise ScenarioError(f"sensor.min_range_m: must be < sensor.max_range_m = {sensor.max_range_m:g}, "
+                            f"got {sensor.min_range_m:g}")
 
     # [agent]
-    t = _Table("agent", data.get("agent"),
-               ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz", "peer_timeout_s", "scan_timeout_s",
-                "rt_priority"), retired=RETIRED_AGENT_KEYS)
-    rates = {}
-    for k in ("control_hz", "estimator_hz", "peer_hz", "telemetry_hz"):
-        rates[k] = t.float(k, getattr(AgentConfig, k), gt=0.0)
-        _check_rate_divides(f"agent.{k}", rates[k], tick_hz)
-    agent = AgentConfig(**rates,
-                        peer_timeout_s=t.float("peer_timeout_s", AgentConfig.peer_timeout_s, gt=0.0),
-                        scan_timeout_s=t.float("scan_timeout_s", AgentConfig.scan_timeout_s, gt=0.0),
-                        rt_priority=_check_priority("agent.rt_priority", t, AgentConfig.rt_priority))
-    if agent.rt_priority and world_prio and not world_prio > agent.rt_priority:
+    agent = _section(AgentConfig, "agent", _table("agent", data.get("agent")), retired=RETIRED_AGENT_KEYS)
+    for k in AGENT_RATES:
+        check_rate_divides(f"agent.{k}", getattr(agent, k), physics.tick_hz)
+    if agent.rt_priority and physics.rt_priority and not physics.rt_priority > agent.rt_priority:
         raise ScenarioError(f"physics.rt_priority: the world runs above the agents: must exceed agent.rt_priority = "
-                            f"{agent.rt_priority}, got {world_prio}")
-
-    # [gains]
-    t = _Table("gains", data.get("gains"), ("k1", "k2", "k3", "k_w", "k_s", "k_pair", "shape_damping", "shape_chart"))
-    gains = GainsConfig(**{k: t.float(k, getattr(GainsConfig, k), gt=0.0) for k in ("k1", "k2", "k3")},
-                        **{k: t.float(k, getattr(GainsConfig, k), ge=0.0) for k in ("k_w", "k_s", "k_pair")},
-                        shape_damping=t.choice("shape_damping", GainsConfig.shape_damping, SHAPE_DAMPING),
-                        shape_chart=t.choice("shape_chart", GainsConfig.shape_chart, SHAPE_CHARTS))
-
-    # [link]
-    t = _Table("link", data.get("link"), ("delay_s", "jitter_s", "loss", "burst_p_enter", "burst_p_exit", "topology"))
-    topology = t.raw("topology", LinkConfig.topology)
-    try:
-        ring_k(topology)
-    except ValueError as exc:
-        raise ScenarioError(f"link.topology: {exc}") from None
-    link = LinkConfig(t.float("delay_s", 0.0, ge=0.0), t.float("jitter_s", 0.0, ge=0.0),
-                      t.float("loss", 0.0, ge=0.0, lt=1.0), t.float("burst_p_enter", 0.0, ge=0.0, le=1.0),
-                      t.float("burst_p_exit", LinkConfig.burst_p_exit, gt=0.0, le=1.0), topology)
-
-    # [[plan]]
-    raw_plan = data.get("plan")
-    if raw_plan is None:
-        raise ScenarioError("plan: required (at least one [[plan]] segment with t_start_s = 0)")
-    if not isinstance(raw_plan, (list, tuple)) or not raw_plan:
-        raise ScenarioError(f"plan: must be a non-empty array of tables ([[plan]]), got {_fmt(raw_plan)}")
-    kinds = shape_variable_kinds(n)
-    plan = []
-    for i, seg in enumerate(raw_plan):
-        st = _Table(f"plan[{i}]", seg, ("t_start_s", "s", "dc_m"))
-        t0 = st.float("t_start_s", ge=0.0)
-        if i == 0 and t0 != 0.0:
-            raise ScenarioError(f"plan[0].t_start_s: the first segment must start at 0, got {t0:g}")
-        if i > 0 and t0 <= plan[-1].t_start_s:
-            raise ScenarioError(
-                f"plan[{i}].t_start_s: segments must be sorted by strictly increasing start, got {t0:g} after {plan[-1].t_start_s:g}")
-        s_raw = _check_list(f"plan[{i}].s", st.raw("s", hint=f"{2 * n - 3} shape variables"), what="a list of numbers")
-        if len(s_raw) != 2 * n - 3:
-            raise ScenarioError(f"plan[{i}].s: must have 2N-3 = {2 * n - 3} entries for N = {n} robots, got {len(s_raw)}")
-        s = []
-        for j, (x, kind_j) in enumerate(zip(s_raw, kinds)):
-            if kind_j == "distance":
-                s.append(_check_float(f"plan[{i}].s[{j}]", x, gt=0.0, what="a shape distance", range_text="> 0 m"))
-            else:
-                s.append(_check_float(f"plan[{i}].s[{j}]", x, gt=0.0, lt=TWO_PI, what="a shape angle",
-                                        range_text="in (0, 2π) rad"))
-        dc = st.float("dc_m", gt=0.0)
-        z = formation_size(s)
-        if not z < dc:
-            raise ScenarioError(f"plan[{i}].dc_m: must exceed the formation size Z(s) = {z:.3f} m, got {dc}")
-        plan.append(Segment(t0, tuple(s), dc))
-    run_cfg = RunConfig(seed, run_clock, direction, duration_s, tolerance_pct, repeat)
-    if repeat > 1:
-        plan = _repeat_plan(plan, duration_s, repeat)
-    end_s = (duration_s if duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S) * \
-        (repeat if duration_s is not None else 1)
+                            f"{agent.rt_priority}, got {physics.rt_priority}")
+    gains = _section(GainsConfig, "gains", _table("gains", data.get("gains")))
+    link = _section(LinkConfig, "link", _table("link", data.get("link")))
+    plan = _parse_plan(data.get("plan"), n)
+    if run.repeat > 1:
+        plan = _repeat_plan(plan, run.duration_s, run.repeat)
+    end_s = (run.duration_s if run.duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S) * \
+        (run.repeat if run.duration_s is not None else 1)
     faults = _parse_faults(data.get("fault"), n, end_s)
-    return Scenario(run_cfg, obstacle, robots, sensor, physics, agent, gains, link, tuple(plan), faults)
+    return Scenario(run, obstacle, robots, sensor, physics, agent, gains, link, tuple(plan), faults)
 
 
-def _check_priority(path: str, t: "_Table", default: int) -> int:
-    v = t.int(path.split(".")[1], default, ge=0)
-    if v > 99:
-        raise ScenarioError(f"{path}: a SCHED_FIFO priority is 1–99 (0: off), got {v}")
-    return v
+def _parse_plan(raw: Any, n: int) -> list[Segment]:
+    """``[[plan]]``: sorted segments from 0; the shape's 2N-3 entries by kind; d⁰ beyond the formation's size."""
+    if raw is None:
+        raise ScenarioError("plan: required (at least one [[plan]] segment with t_start_s = 0)")
+    if not isinstance(raw, (list, tuple)) or not raw:
+        raise ScenarioError(f"plan: must be a non-empty array of tables ([[plan]]), got {_fmt(raw)}")
+    kinds = shape_variable_kinds(n)
+    plan: list[Segment] = []
+    for i, st in enumerate(raw):
+        path = f"plan[{i}]"
+        st = _table(path, st)
+        seg = _section(Segment, path, {**st, "s": ()})
+        if i == 0 and seg.t_start_s != 0.0:
+            raise ScenarioError(f"plan[0].t_start_s: the first segment must start at 0, got {seg.t_start_s:g}")
+        if i > 0 and seg.t_start_s <= plan[-1].t_start_s:
+            raise ScenarioError(f"{path}.t_start_s: segments must be sorted by strictly increasing start, got "
+                                f"{seg.t_start_s:g} after {plan[-1].t_start_s:g}")
+        s_raw = _check_list(f"{path}.s", _required(path, st, "s", f"{2 * n - 3} shape variables"), what="a list of numbers")
+        if len(s_raw) != 2 * n - 3:
+            raise ScenarioError(f"{path}.s: must have 2N-3 = {2 * n - 3} entries for N = {n} robots, got {len(s_raw)}")
+        s = tuple(_check_float(f"{path}.s[{j}]", x, gt=0.0, what="a shape distance", range_text="> 0 m")
+                  if kind_j == "distance" else
+                  _check_float(f"{path}.s[{j}]", x, gt=0.0, lt=TWO_PI, what="a shape angle", range_text="in (0, 2π) rad")
+                  for j, (x, kind_j) in enumerate(zip(s_raw, kinds)))
+        z = formation_size(s)
+        if not z < seg.dc_m:
+            raise ScenarioError(f"{path}.dc_m: must exceed the formation size Z(s) = {z:.3f} m, got {seg.dc_m}")
+        plan.append(dataclasses.replace(seg, s=s))
+    return plan
 
 
 def plan_cycle_s(plan: Sequence[Segment], duration_s: float | None) -> float:
@@ -776,63 +702,44 @@ def _repeat_plan(plan: list[Segment], duration_s: float | None, repeat: int) -> 
 
 
 def _parse_faults(raw: Any, n: int, end_s: float) -> tuple[Fault, ...]:
-    """``[[fault]]`` entries, validated against N robots and the run's length; sorted by time."""
+    """``[[fault]]`` entries, validated against N robots and the run's length; sorted by time. Each
+    field is checked by its declaration; which fields a kind needs, and N's bounds, here."""
     if raw is None:
         return ()
     if not isinstance(raw, (list, tuple)):
         raise ScenarioError(f"fault: must be an array of tables ([[fault]]), got {_fmt(raw)}")
     out = []
-    for i, f in enumerate(raw):
-        t = _Table(f"fault[{i}]", f, ("t_s", "kind", "robot", "duration_s", "value", "groups", "p_enter", "p_exit"))
-        kind = _check_choice(t.p("kind"), t.raw("kind", hint="one of " + ", ".join(FAULT_KINDS)), FAULT_KINDS)
-        t_s = t.float("t_s", ge=0.0)
-        if t_s >= end_s:
-            raise ScenarioError(f"fault[{i}].t_s: must be before the end of the run ({end_s:g} s), got {t_s:g}")
-        robot = -1
-        if kind in _FAULT_NEEDS_ROBOT:
-            robot = t.int("robot", ge=0)
-            if robot >= n:
-                raise ScenarioError(f"fault[{i}].robot: must be in 0..{n - 1} (N = {n}), got {robot}")
-        elif t.has("robot"):
-            raise ScenarioError(f"fault[{i}].robot: not used by kind {kind!r}")
-        duration = 0.0
-        if kind in LASTING_FAULTS:
-            duration = t.float("duration_s", gt=0.0)
-        elif t.has("duration_s"):
-            raise ScenarioError(f"fault[{i}].duration_s: not used by kind {kind!r} (it does not last)")
-        value = 0.0
-        if kind == "speed_bias":
-            value = t.float("value")
-        elif t.has("value"):
-            raise ScenarioError(f"fault[{i}].value: only for kind 'speed_bias'")
-        groups: tuple[tuple[int, ...], ...] = ()
-        if kind == "link_partition":
-            g = _check_list(t.p("groups"), t.raw("groups", hint="e.g. [[0, 1], [2, 3]]"), min_len=2,
-                            what="a list of robot groups")
+    for i, t in enumerate(raw):
+        path = f"fault[{i}]"
+        t = _table(path, t)
+        if "kind" not in t:
+            raise ScenarioError(f"{path}.kind: required (one of {', '.join(FAULT_KINDS)})")
+        f = _section(Fault, path, t)
+        if f.t_s >= end_s:
+            raise ScenarioError(f"{path}.t_s: must be before the end of the run ({end_s:g} s), got {f.t_s:g}")
+        uses = {"robot": f.kind in _FAULT_NEEDS_ROBOT, "duration_s": f.kind in LASTING_FAULTS,
+                "value": f.kind == "speed_bias", "groups": f.kind == "link_partition",
+                "p_enter": f.kind == "burst_loss", "p_exit": f.kind == "burst_loss"}
+        for k, used in uses.items():
+            if used and k not in t and k not in ("p_enter", "p_exit"):
+                raise ScenarioError(f"{path}.{k}: required" + (" (e.g. [[0, 1], [2, 3]])" if k == "groups" else ""))
+            if not used and k in t:
+                raise ScenarioError(f"{path}.{k}: " + {"robot": f"not used by kind {f.kind!r}",
+                                                       "duration_s": f"not used by kind {f.kind!r} (it does not last)",
+                                                       "value": "only for kind 'speed_bias'",
+                                                       "groups": "only for kind 'link_partition'"}.get(k, "only for kind 'burst_loss'"))
+        if uses["robot"] and f.robot >= n:
+            raise ScenarioError(f"{path}.robot: must be in 0..{n - 1} (N = {n}), got {f.robot}")
+        if uses["groups"]:
+            if len(f.groups) < 2 or not all(f.groups):
+                raise ScenarioError(f"{path}.groups: must be at least 2 non-empty groups of robot ids, got {_fmt(t['groups'])}")
             seen: set[int] = set()
-            gs = []
-            for a, grp in enumerate(g):
-                grp = _check_list(f"{t.p('groups')}[{a}]", grp, min_len=1, what="a list of robot ids")
-                ids = []
+            for a, grp in enumerate(f.groups):
                 for b, r in enumerate(grp):
-                    r = _check_int(f"{t.p('groups')}[{a}][{b}]", r, ge=0)
                     if r >= n or r in seen:
-                        raise ScenarioError(f"{t.p('groups')}[{a}][{b}]: robot {r} is out of 0..{n - 1} or in two groups")
+                        raise ScenarioError(f"{path}.groups[{a}][{b}]: robot {r} is out of 0..{n - 1} or in two groups")
                     seen.add(r)
-                    ids.append(r)
-                gs.append(tuple(ids))
-            groups = tuple(gs)
-        elif t.has("groups"):
-            raise ScenarioError(f"fault[{i}].groups: only for kind 'link_partition'")
-        p_enter, p_exit = Fault.p_enter, Fault.p_exit
-        if kind == "burst_loss":
-            p_enter = t.float("p_enter", Fault.p_enter, gt=0.0, le=1.0)
-            p_exit = t.float("p_exit", Fault.p_exit, gt=0.0, le=1.0)
-        else:
-            for k in ("p_enter", "p_exit"):
-                if t.has(k):
-                    raise ScenarioError(f"fault[{i}].{k}: only for kind 'burst_loss'")
-        out.append(Fault(t_s, kind, robot, duration, value, groups, p_enter, p_exit))
+        out.append(f)
     return tuple(sorted(out, key=lambda f: f.t_s))
 
 
