@@ -8,7 +8,9 @@ import tomllib
 from pathlib import Path
 
 from protocol.link import LinkModel
-from protocol.scenario import LINK_FAULTS, Scenario, ScenarioError, parse_fault_flag, parse_scenario
+from protocol.scenario import (LINK_FAULTS, RETIRED_AGENT_KEYS, SECTIONS, Scenario, ScenarioError, parse_fault_flag,
+                               parse_scenario)
+from protocol.schema import declarations
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "scenarios"
 PAPER_SCENARIO = BUNDLED_DIR / "paper.toml"
@@ -54,13 +56,20 @@ def error_line(message: str) -> str:
 
 
 def apply_override(data: dict, assignment: str) -> None:
-    """``section.key=value`` (a TOML value, or a bare word as a string) into the raw scenario table."""
+    """``section.key=value`` (a TOML value, or a bare word as a string) into the raw scenario table. The key
+    must be declared (``protocol.scenario.SECTIONS``); the value is checked with the scenario."""
     if "=" not in assignment:
         raise ScenarioError(f"--set {assignment!r}: expected section.key=value")
     path, raw = assignment.split("=", 1)
     parts = path.strip().split(".")
     if len(parts) != 2 or not all(parts):
         raise ScenarioError(f"--set {assignment!r}: the key must be section.key, e.g. link.delay_s")
+    if parts[0] not in SECTIONS:
+        raise ScenarioError(f"--set {assignment!r}: {parts[0]}: not a table --set can change "
+                            f"(one of {', '.join(SECTIONS)})")
+    decls = declarations(SECTIONS[parts[0]])
+    if parts[1] not in decls and not (parts[0] == "agent" and parts[1] in RETIRED_AGENT_KEYS):
+        raise ScenarioError(f"--set {assignment!r}: {parts[0]}.{parts[1]}: unknown key (allowed: {', '.join(decls)})")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:

@@ -20,9 +20,11 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
+from .schema import Clock
+
 __all__ = ["LinkModel", "LinkReceiver", "LinkFault", "CLOCKS", "TOPOLOGIES", "ring_k", "neighbours", "relayed_origins"]
 
-CLOCKS = ("lockstep", "realtime")
+CLOCKS = tuple(Clock)   # the values of protocol.schema.Clock
 _PACK = struct.Struct("<qqqq")
 _U = struct.Struct("<QQ")
 _TWO64 = float(2**64)

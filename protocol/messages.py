@@ -30,6 +30,8 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
+from .schema import Clock
+
 __all__ = [
     "Message",
     "Scan",
@@ -51,7 +53,7 @@ LABEL_NONE = -1
 """Scan label of a ray with no return (its range is ``inf``)."""
 LABEL_BOUNDARY = -2
 """Scan label of a ray that hit the obstacle boundary."""
-CLOCK_MODES = ("lockstep", "realtime")
+CLOCK_MODES = tuple(Clock)   # the values of protocol.schema.Clock
 RUN_COMMANDS = ("start", "stop")
 
 _F32 = np.dtype("<f4")

@@ -27,7 +27,7 @@ import numpy as np
 from pydantic import AfterValidator
 
 from .link import LinkModel, ring_k
-from .schema import Clock, ClockMode, check, doc, fmt, integer, key_text as _key_text, real
+from .schema import Clock, ClockMode, check, doc, fmt, integer, key_text as _key_text, real, reference_table
 
 __all__ = [
     "ScenarioError",
@@ -558,7 +558,7 @@ def check_rate_divides(path: str, rate_hz: float, tick_hz: float) -> None:
     """A loop rate must divide ``physics.tick_hz`` into an integer number of ticks (the parser and the
     firmware's parameter file both check this)."""
     ratio = tick_hz / rate_hz
-    r = round(ratio)
+    r = round(ratio) if math.isfinite(ratio) else 0      # a rate of 5e-324 Hz: no integer number of ticks
     if r < 1 or abs(ratio - r) > 1e-9 * max(1.0, ratio):
         raise ScenarioError(
             f"{path}: must divide physics.tick_hz = {tick_hz:g} Hz into an integer number of ticks "
@@ -628,7 +628,8 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
 
     # [physics] (before the rates that must divide tick_hz)
     physics = _section(PhysicsConfig, "physics", _table("physics", data.get("physics")))
-    q = 1.0 / (physics.tick_hz * physics.step_s)
+    period = physics.tick_hz * physics.step_s      # 5e-324 Hz × 0.002 s underflows to 0: not a whole number of steps
+    q = 1.0 / period if period > 0.0 and math.isfinite(1.0 / period) else 0.0
     if round(q) < 1 or abs(q - round(q)) > 1e-6 * max(1.0, q):
         raise ScenarioError(f"physics.step_s: the tick period 1/physics.tick_hz = {1.0 / physics.tick_hz:g} s must be "
                             f"an integer multiple of step_s, got {physics.step_s:g}")
@@ -796,3 +797,40 @@ def _fault_dict(f: Fault) -> dict[str, Any]:
     if f.kind == "burst_loss":
         d["p_enter"], d["p_exit"] = f.p_enter, f.p_exit
     return d
+
+
+def scenario_reference() -> str:
+    """``docs/scenario-reference.md``: every scenario field as declared (type, default, range, unit, meaning),
+    a table a section. Generated, never edited: ``python -m protocol.scenario docs/scenario-reference.md``
+    (tests/test_protocol_scenario.py checks that the committed file is current)."""
+    out = ["# Scenario reference", "",
+           "Generated from the declarations in `protocol/scenario.py` by `python -m protocol.scenario "
+           "docs/scenario-reference.md`; do not edit (a test checks that this file is current).", "",
+           "A scenario is a TOML file; every key below is optional unless its default says *required*. "
+           "Unknown keys are errors; every error is one line naming the field.", ""]
+    tables = list(SECTIONS.items()) + [("plan[i]", Segment), ("fault[i]", Fault)]
+    for name, cls in tables:
+        head = name if name in SECTIONS else f"[{name[:-3]}]"
+        out += [f"## `[{head}]`" if name in SECTIONS else f"## `[{head}]`", "",
+                " ".join(cls.__doc__.split()).replace("``", "`"), ""]
+        out += reference_table(name, cls) + [""]
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m protocol.scenario [OUT]``: write the scenario reference to OUT (default: stdout)."""
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m protocol.scenario",
+                                 description="Write the scenario reference (docs/scenario-reference.md).")
+    ap.add_argument("out", nargs="?", type=Path, help="file to write (default: stdout)")
+    args = ap.parse_args(argv)
+    text = scenario_reference()
+    if args.out is None:
+        print(text, end="")
+    else:
+        args.out.write_text(text, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
