@@ -59,7 +59,7 @@ from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread
 from protocol.scenario import (AGENT_RATES, DcM, FaultDuration, FaultT, Groups, LinkFaultKind, Probability, RadiusM,
                                RangeNoiseM, ScanHz, ShapeS, SpeedNoiseMS, StartS, TickHz, AgentConfig, LinkConfig,
                                check_rate_divides)
-from protocol.schema import Clock, ClockMode, check, declarations, doc, integer, real
+from protocol.schema import ClockMode, ClockModeField, check, declarations, doc, integer, real
 
 log = logging.getLogger("shoreline.agent")
 
@@ -101,7 +101,7 @@ class AgentParams:
     n_robots: Annotated[int, integer("", "formation size N", ge=3)]
     radius_m: RadiusM
     direction: Direction                # +1 ccw, −1 cw round the obstacle
-    clock: Annotated[ClockMode, doc("the run's clock (run.clock)")]
+    clock: Annotated[ClockModeField, doc("the run's clock (run.clock)")]
     tick_hz: TickHz
     sensor_hz: ScanHz
     agent: AgentConfig                  # the scenario's [agent] table as it is: rates and timeouts
@@ -121,7 +121,7 @@ class AgentParams:
         return CoreConfig(
             robot_id=self.robot_id, n_robots=self.n_robots, radius_m=self.radius_m, direction=self.direction,
             tick_s=1.0 / self.tick_hz, control_s=1.0 / self.agent.control_hz,
-            actuation_phase=0.0 if self.clock == Clock.LOCKSTEP else REALTIME_ACTUATION_PHASE,
+            actuation_phase=0.0 if self.clock == ClockMode.LOCKSTEP else REALTIME_ACTUATION_PHASE,
             gains=self.gains, plan=self.plan, max_force_n=self.max_force_n, range_noise_m=self.range_noise_m,
             speed_noise_m_s=self.speed_noise_m_s)
 
@@ -227,7 +227,7 @@ class Firmware:
         self.stop_event = threading.Event()
         self.world_seen = False
         self.counters = {"late_scan": 0, "late_peer": 0, "est_fail": 0, "lyapunov_increase": 0, "ticks": 0}
-        if p.clock == Clock.REALTIME:
+        if p.clock == ClockMode.REALTIME:
             self.counters.update(ticks_skipped=0, tick_overruns=0, late_commands=0)
         self.rt = RtState()                  # what the host granted (run_agent fills it in)
         self.gc = GcPacer()
@@ -291,7 +291,7 @@ class Firmware:
         could start, so every survivor decides at the same tick); in real time, no message for
         ``agent.peer_timeout_s``. A robot that is alive and talking again rejoins."""
         live = set(self.peers_alive())
-        lockstep = self.p.clock == Clock.LOCKSTEP
+        lockstep = self.p.clock == ClockMode.LOCKSTEP
         now = time.monotonic()
         timeout = self.p.agent.peer_timeout_s
 
@@ -333,7 +333,7 @@ class Firmware:
             with self._link_lock:
                 self._relay_raw[(src, m.tick)] = m.relayed[0]   # its plain envelope, relayed once delivered
         if m.tick >= 0:   # (tick < 0: a readiness hello)
-            sent = m.tick if self.p.clock == Clock.LOCKSTEP else time.monotonic_ns() // 1000
+            sent = m.tick if self.p.clock == ClockMode.LOCKSTEP else time.monotonic_ns() // 1000
             # the link model's per-message key is the sender's tick, not the envelope seq: the number of
             # readiness hellos before the start (hence the seq) depends on process timing, the tick does
             # not. Offered before it counts as heard: a tick that waited for it must find it in the link.
@@ -416,7 +416,7 @@ class Firmware:
         return int(round(tick * 1e6 / self.p.tick_hz))
 
     def _drain_link(self) -> None:
-        now = self.tick if self.p.clock == Clock.LOCKSTEP else time.monotonic_ns() // 1000
+        now = self.tick if self.p.clock == ClockMode.LOCKSTEP else time.monotonic_ns() // 1000
         with self._link_lock:
             due = self.link.pop_due(now)
         for src, _, m in due:
@@ -515,7 +515,7 @@ class Firmware:
     def _supervise(self, now_us: int) -> str:
         last_scan = self.scan.t_us if self.scan is not None else None
         last_speed = self.speed.t_us if self.speed is not None else None
-        mode = self.sup.step(Inputs(now_us=now_us, world_alive=self.world_alive() or self.p.clock == Clock.LOCKSTEP,
+        mode = self.sup.step(Inputs(now_us=now_us, world_alive=self.world_alive() or self.p.clock == ClockMode.LOCKSTEP,
                                     peers_alive=True, ticking=self.tick >= 0, stop=self.stop_event.is_set(),
                                     last_scan_us=last_scan, last_speed_us=last_speed,
                                     last_estimate_ok_us=self.last_ok_us))
@@ -528,7 +528,7 @@ class Firmware:
         mode = self._supervise(now_us)
         # when the world starts applying this command: at the tick under lockstep, at the tick's
         # actuation instant in real time (the core evaluates the law for that instant)
-        t_world = now_us if self.p.clock == Clock.LOCKSTEP else now_us + self._act_offset_us
+        t_world = now_us if self.p.clock == ClockMode.LOCKSTEP else now_us + self._act_offset_us
         if self._deadline_ns is not None and time.monotonic_ns() > self._deadline_ns:
             # overrun: this instant is lost; the command acts from the next one, and the force held
             # until then is the one acting now (the prediction's held force)
@@ -658,7 +658,7 @@ class Firmware:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self.counters["late_peer"] += 1
-                    if self.p.clock == Clock.LOCKSTEP:
+                    if self.p.clock == ClockMode.LOCKSTEP:
                         log.warning("tick %d: no message of tick %d from peers %s within %.1f s", tick, expect,
                                     missing, timeout_s)
                     return
@@ -676,7 +676,7 @@ class Firmware:
             self._t_first_tick = time.monotonic()
         self.world_seen = True
         self._update_members(sp.tick)
-        if self.p.clock == Clock.LOCKSTEP and self.tick >= 0 and sp.tick != self.tick + 1:
+        if self.p.clock == ClockMode.LOCKSTEP and self.tick >= 0 and sp.tick != self.tick + 1:
             log.warning("lockstep: tick jumped %d -> %d", self.tick, sp.tick)
         self.tick, self.now_us = sp.tick, sp.t_us
 
@@ -690,7 +690,7 @@ class Firmware:
     def tick_act(self, t_rx_ns: int | None = None) -> tuple[ForceCommand | None, Telemetry | None]:
         """Phase 2 (in lockstep every live peer's message due by now must be in): estimate and control,
         the command goes out, then the diagnostics and telemetry; returns (command, telemetry) sent."""
-        lockstep = self.p.clock == Clock.LOCKSTEP
+        lockstep = self.p.clock == ClockMode.LOCKSTEP
         ran = self._ran + self.sched.run_due(self.now_us, only=PHASE_2)
         cmd = None
         if lockstep or "control" in ran:
@@ -713,7 +713,7 @@ class Firmware:
         """Tick-driven main loop over Zenoh, both clocks (see the module docstring): the waits and their
         deadlines around the step functions. In real time a tick that arrives while the previous one is
         still being processed is skipped (counted by the scheduler)."""
-        lockstep = self.p.clock == Clock.LOCKSTEP
+        lockstep = self.p.clock == ClockMode.LOCKSTEP
         last = -1
         period_s = 1.0 / self.p.tick_hz
         while not self.stop_event.is_set():
@@ -813,7 +813,7 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
     """Open the session, run the firmware until stop, close everything in the main flow; with
     ``stats_path`` the loop's figures (``Firmware.loop_stats``) are written there as JSON at the end."""
     rt = RtState()
-    if p.clock == Clock.REALTIME:    # before the session opens: its threads inherit the policy
+    if p.clock == ClockMode.REALTIME:    # before the session opens: its threads inherit the policy
         from agent import kernels
         kernels.warm()           # the kernels loaded at boot, not in the first tick (≈ 0.4 s: the watchdog's)
         rt = enter_realtime(p.agent.rt_priority, 1 + p.robot_id, 1 + p.n_robots, log)

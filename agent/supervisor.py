@@ -15,9 +15,22 @@ speedometer reading) and ``estimate_timeout_us`` (newest valid estimate).
 """
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 
-BOOT, WAIT, WARMUP, ACTIVE, FAILSAFE, STOPPED = "boot", "wait", "warmup", "active", "failsafe", "stopped"
+
+class Mode(enum.StrEnum):
+    """The supervisor's modes (the diagram above); a ``StrEnum``, so telemetry and logs carry the plain string."""
+
+    BOOT = "boot"
+    WAIT = "wait"
+    WARMUP = "warmup"
+    ACTIVE = "active"
+    FAILSAFE = "failsafe"
+    STOPPED = "stopped"
+
+
+BOOT, WAIT, WARMUP, ACTIVE, FAILSAFE, STOPPED = Mode
 
 
 @dataclass(frozen=True)

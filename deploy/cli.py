@@ -20,7 +20,7 @@ from pathlib import Path
 from deploy.params import PAPER_SCENARIO, agent_params, error_line, load_scenario_file  # noqa: F401 (re-exported)
 from deploy.engine import ENGINES
 from protocol.scenario import ScenarioError
-from protocol.schema import Clock
+from protocol.schema import ClockMode
 from protocol.zenoh_config import add_cli_arguments, config_from_args, config_mode, load_config_file, validate_endpoint
 
 
@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
                    help="scenario TOML file or bundled name (`shoreline scenarios`; default: paper)")
     r.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
-    r.add_argument("--clock", choices=tuple(Clock), default=None, help="override run.clock")
+    r.add_argument("--clock", choices=tuple(ClockMode), default=None, help="override run.clock")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one scenario field, e.g. --set link.delay_s=0.05 (repeatable)")
     r.add_argument("--repeat-plan", type=int, default=None, metavar="M",
@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a fixed override for every run (repeatable)")
     st.add_argument("--out", type=Path, default=None, help="study directory (default: a new folder under runs/)")
-    st.add_argument("--clock", choices=tuple(Clock), default=None, help="override run.clock")
+    st.add_argument("--clock", choices=tuple(ClockMode), default=None, help="override run.clock")
     st.add_argument("--jobs", type=int, default=1, metavar="J",
                     help="grid points run at a time on this host (each with its own run id and ports; default 1)")
     st.add_argument("--dask", default=None, metavar="SCHEDULER_ADDRESS",
@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO,
                        help="scenario TOML file or bundled name (default: paper)")
         s.add_argument("--run-id", default="shoreline", help="first segment of every key expression")
-        s.add_argument("--clock", choices=tuple(Clock), default=None)
+        s.add_argument("--clock", choices=tuple(ClockMode), default=None)
         s.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
         add_cli_arguments(s)
         s.add_argument("--key-dir", type=Path, default=None,
@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--hosts", type=Path, required=True, metavar="FILE.toml",
                     help="which host runs the world and which the agents, and the links (e.g. deploy/zenoh/hosts3.toml)")
     ho.add_argument("--out", type=Path, default=None, help="run directory (default: a new folder under runs/)")
-    ho.add_argument("--clock", choices=tuple(Clock), default=None, help="override run.clock")
+    ho.add_argument("--clock", choices=tuple(ClockMode), default=None, help="override run.clock")
     ho.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override one scenario field (repeatable)")
     ho.add_argument("--run-id", default=None, help="the run's id (default: random)")

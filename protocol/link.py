@@ -20,11 +20,11 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-from .schema import Clock
+from .schema import ClockMode
 
 __all__ = ["LinkModel", "LinkReceiver", "LinkFault", "CLOCKS", "TOPOLOGIES", "ring_k", "neighbours", "relayed_origins"]
 
-CLOCKS = tuple(Clock)   # the values of protocol.schema.Clock
+CLOCKS = tuple(ClockMode)   # the values of protocol.schema.ClockMode
 _PACK = struct.Struct("<qqqq")
 _U = struct.Struct("<QQ")
 _TWO64 = float(2**64)
@@ -227,7 +227,7 @@ class LinkReceiver:
 
     def due_time(self, sent: int, delay_s: float) -> int:
         """Delivery time (tick or µs, see the class doc) of a message sent at ``sent``."""
-        if self.clock == "lockstep":
+        if self.clock == ClockMode.LOCKSTEP:
             return sent + math.ceil(delay_s * self.tick_hz - 1e-9)
         return sent + round(delay_s * 1e6)
 

@@ -30,7 +30,7 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
-from .schema import Clock
+from .schema import ClockMode
 
 __all__ = [
     "Message",
@@ -53,7 +53,7 @@ LABEL_NONE = -1
 """Scan label of a ray with no return (its range is ``inf``)."""
 LABEL_BOUNDARY = -2
 """Scan label of a ray that hit the obstacle boundary."""
-CLOCK_MODES = tuple(Clock)   # the values of protocol.schema.Clock
+CLOCK_MODES = tuple(ClockMode)   # the values of protocol.schema.ClockMode
 RUN_COMMANDS = ("start", "stop")
 
 _F32 = np.dtype("<f4")

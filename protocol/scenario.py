@@ -27,7 +27,7 @@ import numpy as np
 from pydantic import AfterValidator
 
 from .link import LinkModel, ring_k
-from .schema import Clock, ClockMode, check, doc, fmt, integer, key_text as _key_text, real, reference_table
+from .schema import ClockMode, ClockModeField, check, doc, fmt, integer, key_text as _key_text, real, reference_table
 
 __all__ = [
     "ScenarioError",
@@ -137,8 +137,8 @@ class RunConfig:
     the run lasts ``repeat`` cycles; every segment of every cycle is judged."""
 
     seed: Annotated[int, integer("", "owns every random draw of the run (64-bit)"), AfterValidator(_int64)] = 7
-    clock: Annotated[ClockMode, doc("lockstep: the world waits for every agent each tick; realtime: wall clock")] = \
-        Clock.LOCKSTEP
+    clock: Annotated[ClockModeField, doc("lockstep: the world waits for every agent each tick; realtime: wall clock")] = \
+        ClockMode.LOCKSTEP
     direction: Annotated[Literal["ccw", "cw"], doc("travel round the obstacle, seen from outside")] = "ccw"
     duration_s: Annotated[float | None, real("s", "run length (absent: the plan's last start + 4 s)", gt=0.0)] = None
     plan_tolerance_pct: Annotated[float, real("%", "the verdict's bar on d_c and the pair distances",

@@ -11,7 +11,7 @@ check (``agent.node.AgentParams``), the ``--set`` override's key check and the s
 table (``docs/scenario-reference.md``). Errors are one line naming the field, written here from the
 declaration (``gains.k1: must be a number > 0, got 0.0``), not pydantic's own text.
 
-``Clock`` is the run's clock mode, declared once; a ``StrEnum``, so it compares, formats, and encodes
+``ClockMode`` is the run's clock mode, declared once; a ``StrEnum``, so it compares, formats, and encodes
 (JSON, msgpack) as its plain string value.
 """
 from __future__ import annotations
@@ -27,11 +27,11 @@ from typing import Annotated, Any, Literal, Mapping
 from pydantic import BeforeValidator, Field, TypeAdapter, ValidationError
 from pydantic.fields import FieldInfo
 
-__all__ = ["Clock", "ClockMode", "real", "integer", "doc", "check", "declarations", "Decl", "reference_table", "fmt",
+__all__ = ["ClockMode", "ClockModeField", "real", "integer", "doc", "check", "declarations", "Decl", "reference_table", "fmt",
            "range_text", "Annotated", "Literal"]
 
 
-class Clock(enum.StrEnum):
+class ClockMode(enum.StrEnum):
     """The run's clock: the world waits for every agent each tick (``lockstep``: a run is a pure function
     of scenario + seed), or ticks on the wall clock (``realtime``)."""
 
@@ -45,8 +45,8 @@ def _plain_str(v: Any) -> Any:
     return v
 
 
-ClockMode = Annotated[Clock, BeforeValidator(_plain_str)]
-"""A :class:`Clock` field: only its string values are taken (not bytes, not numbers)."""
+ClockModeField = Annotated[ClockMode, BeforeValidator(_plain_str)]
+"""A :class:`ClockMode` field: only its string values are taken (not bytes, not numbers)."""
 
 
 def real(unit: str, text: str, **bounds) -> FieldInfo:

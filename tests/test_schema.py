@@ -19,7 +19,7 @@ from agent.node import AgentParams
 from deploy.params import PAPER_SCENARIO, agent_params, apply_override, load_scenario_file
 from protocol.scenario import (SECTIONS, AgentConfig, Fault, GainsConfig, LinkConfig, ScenarioError, Segment,
                                parse_scenario, scenario_reference)
-from protocol.schema import Clock, declarations
+from protocol.schema import ClockMode, declarations
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = tomllib.loads(PAPER_SCENARIO.read_text())
@@ -116,11 +116,11 @@ def test_set_value_is_checked_by_the_same_declaration():
 
 def test_clock_is_one_enum_whose_encodings_are_its_string():
     sc = load_scenario_file(PAPER_SCENARIO, ["run.clock=realtime"])
-    assert sc.run.clock is Clock.REALTIME and sc.run.clock == "realtime" and f"{sc.run.clock}" == "realtime"
+    assert sc.run.clock is ClockMode.REALTIME and sc.run.clock == "realtime" and f"{sc.run.clock}" == "realtime"
     assert json.dumps(dataclasses.asdict(sc.run)) == json.dumps(dataclasses.asdict(sc.run) | {"clock": "realtime"})
     assert msgpack.packb(sc.run.clock) == msgpack.packb("realtime")
     p = agent_params(sc, 0, "r", sc.run.clock)
-    assert AgentParams.from_json(p.to_json()).clock is Clock.REALTIME
+    assert AgentParams.from_json(p.to_json()).clock is ClockMode.REALTIME
     for bad in (b"lockstep", 1, None):
         with pytest.raises(ScenarioError, match="run.clock: .* is not one of 'lockstep', 'realtime'"):
             load_scenario_file(PAPER_SCENARIO, [f"run.clock={json.dumps(bad) if bad is not None else '[]'}"]) \

@@ -49,6 +49,7 @@ from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, Fo
                                Scan, Speed)
 from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread_policies, tune_session_threads
 from protocol.scenario import LASTING_FAULTS, SENSOR_FAULTS, Scenario
+from protocol.schema import ClockMode
 from world.geometry import Obstacle
 from world.sim import WorldSim
 
@@ -116,7 +117,7 @@ class WorldNode:
         self.stop = threading.Event()
         self.counters = {"late_ticks": 0, "command_waits_timed_out": 0, "watchdog_zeroed": 0, "stale_commands": 0,
                          "missed_no_command": 0}
-        if self.mode == "realtime":
+        if self.mode == ClockMode.REALTIME:
             self.counters.update(slipped_ticks=0, slipped_ms=0.0)
         self.rt = RtState()       # what the host granted (run_world fills it in)
         self.gc = GcPacer()
@@ -242,7 +243,7 @@ class WorldNode:
         in sample_sensors); process faults are requested from the launcher. In lockstep the world waits
         for a kill to take effect (the agent's liveliness token gone) and for a restarted agent to be
         ready, so a fault hits the same tick in every run."""
-        lockstep = self.mode == "lockstep"
+        lockstep = self.mode == ClockMode.LOCKSTEP
         for f, k0, k1 in self._faults:
             if k == k0:
                 rec = {"kind": f.kind, "robot": f.robot, "tick": k, "duration_s": f.duration_s}
@@ -438,7 +439,7 @@ class WorldNode:
         log.info("start: %s, %d ticks, agents alive %s", self.mode, self.sc.n_ticks, self.live_agents())
         self._wall0 = time.monotonic_ns()
         self._truth = open(self.out / "truth.csv", "w", encoding="utf-8", newline="\n")
-        if self.mode == "realtime":     # no file I/O on the tick thread (a write can block in the kernel)
+        if self.mode == ClockMode.REALTIME:     # no file I/O on the tick thread (a write can block in the kernel)
             self._truth = BackgroundFile(self._truth)
         self._truth.write(",".join(truth_header(self.n)) + "\n")
 
@@ -455,7 +456,7 @@ class WorldNode:
                 return False
         self.live_agents()   # logs agents that went away
         readings = self.sample_sensors(k)
-        if self.mode == "realtime":
+        if self.mode == ClockMode.REALTIME:
             lag_us = self._pace(self._wall0, k * self.tick_us)
             if lag_us > self.tick_us:       # stalled: slip the schedule, no burst (module docstring)
                 self.counters["late_ticks"] += 1
@@ -474,7 +475,7 @@ class WorldNode:
         """Tick k's inputs and the physics to t_(k+1): lockstep waits for every live agent's command of
         tick k and applies them; real time runs every substep at its wall time and applies the newest
         commands at the tick's actuation instant (protocol.messages.REALTIME_ACTUATION_PHASE)."""
-        if self.mode == "lockstep":
+        if self.mode == ClockMode.LOCKSTEP:
             self.wait_commands(k)
             self.apply_commands(k, watchdog=False)
             self.sim.step(self.tick_us / 1e6)
@@ -500,7 +501,7 @@ class WorldNode:
                 "min_robot_boundary_m": self.sim.min_robot_boundary_m, **self.counters}
         if self.fault_log:
             info["faults"] = self.fault_log
-        if self.mode == "realtime":
+        if self.mode == ClockMode.REALTIME:
             info["realtime"] = self.rt.as_dict() | {"gc": self.gc.stats()}
         if self.stale_by_robot:
             info["stale_by_robot"] = {str(r): n for r, n in sorted(self.stale_by_robot.items())}
@@ -567,7 +568,7 @@ def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | Non
               autostart: bool = False, keyring=None) -> int:
     import signal
     rt = RtState()
-    if (clock or sc.run.clock) == "realtime":   # before the session opens: its threads inherit the policy
+    if (clock or sc.run.clock) == ClockMode.REALTIME:   # before the session opens: its threads inherit the policy
         rt = enter_realtime(sc.physics.rt_priority, 0, 1 + sc.n_robots, log)
     bus = Bus(config, "world", keyring)
     node = None
