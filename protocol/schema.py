@@ -27,8 +27,8 @@ from typing import Annotated, Any, Literal, Mapping
 from pydantic import BeforeValidator, Field, TypeAdapter, ValidationError
 from pydantic.fields import FieldInfo
 
-__all__ = ["ClockMode", "ClockModeField", "real", "integer", "doc", "check", "declarations", "Decl", "reference_table", "fmt",
-           "range_text", "Annotated", "Literal"]
+__all__ = ["ClockMode", "ClockModeField", "real", "integer", "doc", "check", "declarations", "Decl", "message",
+           "reference_table", "fmt", "range_text", "key_text"]
 
 
 class ClockMode(enum.StrEnum):

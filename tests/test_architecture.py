@@ -147,3 +147,17 @@ def test_the_firmware_uses_only_what_the_hal_declares():
             if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute) and n.value.attr == "hal"}
     assert used and used <= declared, used - declared
     assert declared <= {n for n in dir(EmulatorHAL) if not n.startswith("_")}
+
+
+@pytest.mark.parametrize("package", ["agent", "world", "protocol"])
+def test_clock_modes_are_compared_as_the_enum_never_as_bare_strings(package):
+    """``protocol.schema.ClockMode`` is the one declaration of the clock modes: a comparison with the
+    literal "lockstep" or "realtime" would be a second one."""
+    bad = []
+    for path in sorted((ROOT / package).glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Compare):
+                for side in [node.left, *node.comparators]:
+                    if isinstance(side, ast.Constant) and side.value in ("lockstep", "realtime"):
+                        bad.append(f"{path.name}:{node.lineno}")
+    assert not bad, bad
