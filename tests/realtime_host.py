@@ -27,12 +27,14 @@ def policy_refused(world: dict, run_dir: Path | None = None) -> str | None:
 def skip_unless_kept_time(world: dict, missed: float, bar: float, what: str, run_dir: Path | None = None) -> None:
     """Skip (naming ``what`` could not be checked, the figure and why) when the run missed more than ``bar``
     of the actuation instants. Under the policy that takes another real-time load on the same cores
-    (two real-time runs at once on this 2-core host missed 33-79 %); without it, any load. Below the bar
-    the test asserts, policy or not."""
+    (two real-time runs at once on this 2-core host missed 33-79 %) or a host whose cores slowed under
+    load (both vCPUs busy: each tick's work took ~1.6x longer and 19-74 % were missed); without the
+    policy, any load. Below the bar the test asserts, policy or not."""
     if missed <= bar:
         return
     why = policy_refused(world, run_dir)
     cause = (f"real-time policy refused ({why})" if why is not None
-             else "under the real-time policy: another real-time load shared the cores")
+             else "under the real-time policy: the cores were not the run's (another real-time load, or a "
+                  "host slowed by its load: on this 2-vCPU machine every tick took ~1.6x longer with both busy)")
     pytest.skip(f"the host missed {100 * missed:.0f} % of the actuation instants (> {100 * bar:.0f} %), {cause}: "
                 f"could not check {what}")
