@@ -64,8 +64,12 @@ TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative veloc
 TRACK_BETA = 0.3
 ESTIMATE_GATE_M = 0.25     # a member predicted from the shared estimate: gate (+ 3σ)
 PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ) ...
+PATTERN_ACCEPT_M = 0.05    # ... and is accepted only with an rms within this (+ 3σ): a wrong anchor fits worse
 AMBIGUITY_M = 0.04         # a second candidate within this (+ 2σ) of the best: ambiguous
 SELF_REPORT_MAX_US = 500_000   # peers' positions older than this are not matched
+XCHECK_US = 200_000        # the tracked ids are checked against the shared estimate this often ...
+XCHECK_M = 0.15            # ... and found inconsistent above this rms (+ 3σ) ...
+XCHECK_STRIKES = 2         # ... this many checks running: then every member's track is dropped, re-acquired
 EDGE_GATE_M = 0.01         # boundary returns within this (+ 3σ) of an assigned disc's surface are gated out
 
 
@@ -168,7 +172,9 @@ class Perceiver:
         self._trig_key: tuple | None = None
         self._trig_val: tuple = ()
         self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
-                         "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0}
+                         "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0, "inconsistent": 0}
+        self._xcheck_us = -XCHECK_US
+        self._xcheck_bad = 0
         self.last_labels = np.zeros(0, dtype=np.int64)           # the last scan's labels (run ids)
         self.last_tick = -1
 
@@ -255,6 +261,22 @@ class Perceiver:
                         owner = np.append(owner, ids[i])
                         c["discs"] += 1
                         c["carved"] += 1
+        # cross-check (every XCHECK_US): do the tracked ids fit the shared estimate's shape? A wrong start-up
+        # match is tracked as faithfully as a right one; the body axes are then fitted to the wrong ids too,
+        # so the check is rotation-free and the re-acquisition that follows matches the estimate's pattern
+        if fused_tangent_m is not None and t_us - self._xcheck_us >= XCHECK_US:
+            self._xcheck_us = int(t_us)
+            if self._inconsistent(owner, D, members, fused_tangent_m):
+                self._xcheck_bad += 1
+            else:
+                self._xcheck_bad = 0
+            if self._xcheck_bad >= XCHECK_STRIKES:
+                self._xcheck_bad = 0
+                c["inconsistent"] += 1
+                for j in members:
+                    self.tracks.pop(j, None)
+                owner[np.isin(owner, np.asarray(members, dtype=np.int64))] = -1
+                axes_body = None
         # 2. the shared estimate, 3. the distance pattern: members without an id this scan
         # (a coasting track is re-acquired too: after a lost scan or a force step it may be off its disc)
         owned = set(owner.tolist())
@@ -273,23 +295,28 @@ class Perceiver:
                 c["reacquired"] += 1
         self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
         # tracks follow what was assigned: the α-β update of the ones that were tracked, the others (re)started
-        upd = [(i, int(np.flatnonzero(owner == j)[0])) for i, j in enumerate(ids) if j in owned and j not in restart]
+        owner_l = owner.tolist()
+        disc_of = {j: d for d, j in reversed(list(enumerate(owner_l))) if j >= 0}     # (the first disc of each id)
+        upd = [(i, disc_of[j]) for i, j in enumerate(ids) if j in owned and j not in restart]
         if upd:
             ii = np.array([i for i, _ in upd])
             dd = np.array([d for _, d in upd])
             h = dt[ii]
             res = D[dd] - pred[ii]
-            for (i, _), cen, rr_, hh in zip(upd, pred[ii] + TRACK_ALPHA * res, res, h):
+            cen = pred[ii] + TRACK_ALPHA * res
+            moved = h > 0
+            vel = np.array([trs[i].vel_m_s for i, _ in upd])
+            a = np.array([acc.get(ids[i], _ZERO) for i, _ in upd])
+            hs = np.where(moved, h, 1.0)[:, None]
+            vel = np.where(moved[:, None], vel + a * hs + (TRACK_BETA / hs) * res, vel)
+            for k, (i, _) in enumerate(upd):
                 tr = trs[i]
-                a = acc.get(ids[i], _ZERO)
-                tr.centre_m = cen
-                if hh > 0:
-                    tr.vel_m_s = tr.vel_m_s + a * hh + (TRACK_BETA / hh) * rr_
+                tr.centre_m = cen[k]
+                tr.vel_m_s = vel[k]
                 tr.t_us = int(t_us)
         done_ids = {ids[i] for i, _ in upd}
-        for d in np.flatnonzero(owner >= 0):
-            j = int(owner[d])
-            if j in done_ids:
+        for d, j in enumerate(owner_l):
+            if j < 0 or j in done_ids:
                 continue
             tr = self.tracks.get(j)
             v = np.zeros(2) if tr is None else tr.vel_m_s + acc.get(j, _ZERO) * (t_us - tr.t_us) * 1e-6
@@ -299,7 +326,7 @@ class Perceiver:
         on = seg.cls >= 0
         lab[on] = np.where(owner >= 0, owner, LABEL_UNASSIGNED)[seg.cls[on]]
         member_set = set(members)
-        n_assoc = sum(1 for j in owner.tolist() if j in member_set)
+        n_assoc = sum(1 for j in owner_l if j in member_set)
         n_amb = sum(1 for d in ambiguous if d < K and owner[d] < 0)
         c["associated"] += n_assoc
         c["ambiguous"] += n_amb
@@ -320,6 +347,21 @@ class Perceiver:
         return lab
 
     # -- helpers ------------------------------------------------------------------------------------------
+    def _inconsistent(self, owner: np.ndarray, D: np.ndarray, members, fused) -> bool:
+        """The discs under member ids do not fit the shared estimate: rms over them of the best rotation of
+        the fused q_j − q_me onto the discs above XCHECK_M (+ 3σ). Needs three such discs."""
+        if self.me not in fused:
+            return False
+        q_me = fused[self.me]
+        pairs = [(int(j), d) for d, j in enumerate(owner.tolist()) if j != self.me and j in fused and j in members]
+        if len(pairs) < 3:
+            return False
+        a = np.array([fused[j] - q_me for j, _ in pairs])
+        b = D[[d for _, d in pairs]]
+        th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+        res = a @ _rot(th).T - b
+        return math.sqrt(float(np.mean(np.sum(res * res, axis=1)))) > XCHECK_M + 3.0 * self.sigma
+
     def _trig(self, n: int, amin: float, inc: float) -> tuple[np.ndarray, np.ndarray]:
         """cos and sin of the scan's bearings (cached: a robot's scanner does not change)."""
         key = (n, amin, inc)
@@ -370,19 +412,41 @@ class Perceiver:
             ref = np.array([fused[j] - q_me for j in want])
         else:
             fresh = [j for j in want if j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US]
-            hint = self.hint_tangent_m
-            if not fresh or hint is None:
+            if not fresh:
                 return {}
             # from this robot to each peer, relative positions to the COM on the tangent axes (each robot's
-            # own estimate of them), turned about this robot onto the discs
-            want = fresh
-            ref = np.array([self.reports[j][1] - hint for j in want])
+            # own estimate of them), turned about this robot onto the discs; anchored at each estimate of
+            # this robot's own place, accepted only when the best fits tightly and no other anchor fits a
+            # different pairing (a wrong anchor shifts every vector alike: no rotation absorbs it)
+            got = [m for m in (match_pattern(Df, np.array([self.reports[j][1] - a for j in fresh]),
+                                             PATTERN_GATE_M + sig3, margin)
+                               for a in self.own_places_tangent_m(members, t_us))
+                   if m is not None and m[1] <= PATTERN_ACCEPT_M + sig3]
+            if not got or any(g[0] != got[0][0] for g in got[1:]):
+                self.counters["ambiguous"] += 1
+                return {}
+            self.counters["patterns"] += 1
+            return {fresh[i]: free[d] for i, d in min(got, key=lambda g: g[1])[0].items()}
         m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
         if m is None:
             self.counters["ambiguous"] += 1
             return {}
         self.counters["patterns"] += 1
         return {want[i]: free[d] for i, d in m[0].items()}
+
+    def own_places_tangent_m(self, members, t_us: int) -> list[np.ndarray]:
+        """Estimates of this robot's position relative to the formation's COM on the shared tangent axes,
+        the anchors of the pattern match: its own :attr:`hint_tangent_m` (its boundary fix's axes, which an
+        occluded view turns by tens of degrees) and, when every other member has reported, minus the sum
+        of their positions (positions relative to the COM sum to zero; one peer's bad report shifts it)."""
+        out = []
+        hint = self.hint_tangent_m
+        if hint is not None:
+            out.append(hint)
+        others = [j for j in members if j != self.me]
+        if others and all(j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US for j in others):
+            out.append(-np.sum([self.reports[j][1] for j in others], axis=0))
+        return out
 
     def _update_hint(self, members, D, seg: Segmentation, r, amin, inc) -> None:
         self._hint_in = None
