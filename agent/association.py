@@ -64,7 +64,7 @@ TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative veloc
 TRACK_BETA = 0.3
 ESTIMATE_GATE_M = 0.25     # a member predicted from the shared estimate: gate (+ 3σ)
 PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ) ...
-PATTERN_ACCEPT_M = 0.05    # ... and is accepted only with an rms within this (+ 3σ): a wrong anchor fits worse
+PATTERN_ACCEPT_M = 0.05    # ... and is accepted only with a median residual within this (+ 3σ)
 AMBIGUITY_M = 0.04         # a second candidate within this (+ 2σ) of the best: ambiguous
 SELF_REPORT_MAX_US = 500_000   # peers' positions older than this are not matched
 XCHECK_US = 200_000        # the tracked ids are checked against the shared estimate this often ...
@@ -417,11 +417,16 @@ class Perceiver:
             # from this robot to each peer, relative positions to the COM on the tangent axes (each robot's
             # own estimate of them), turned about this robot onto the discs; anchored at each estimate of
             # this robot's own place, accepted only when the best fits tightly and no other anchor fits a
-            # different pairing (a wrong anchor shifts every vector alike: no rotation absorbs it)
-            got = [m for m in (match_pattern(Df, np.array([self.reports[j][1] - a for j in fresh]),
-                                             PATTERN_GATE_M + sig3, margin)
-                               for a in self.own_places_tangent_m(members, t_us))
-                   if m is not None and m[1] <= PATTERN_ACCEPT_M + sig3]
+            # different pairing. A wrong anchor shifts every vector alike (no rotation absorbs it), a peer's
+            # bad report (its own fix occluded) one vector: the test is on the median residual
+            got = []
+            for a in self.own_places_tangent_m(members, t_us):
+                ref = np.array([self.reports[j][1] - a for j in fresh])
+                m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
+                if m is not None:
+                    med = _median_residual(ref, Df, m[0])
+                    if med <= PATTERN_ACCEPT_M + sig3:
+                        got.append((m[0], med))
             if not got or any(g[0] != got[0][0] for g in got[1:]):
                 self.counters["ambiguous"] += 1
                 return {}
@@ -476,6 +481,14 @@ class Perceiver:
             axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
             self._hint = (np.zeros(2) - com) @ axes
         return self._hint
+
+
+def _median_residual(ref: np.ndarray, discs: np.ndarray, pairs: dict[int, int]) -> float:
+    """Median distance from each paired disc to its reference vector under the best rotation (2-D Kabsch)."""
+    a = ref[list(pairs)]
+    b = discs[list(pairs.values())]
+    th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+    return float(np.median(np.hypot(*(a @ _rot(th).T - b).T)))
 
 
 def _contiguous(rays: np.ndarray, n_rays: int) -> bool:

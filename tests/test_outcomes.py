@@ -104,6 +104,19 @@ def test_ten_robot_ring_holds_shape_and_distance(tmp_path):
     assert seg["dc_settle_s"] is not None and seg["dc_settle_s"] <= 5.0, seg
 
 
+def test_ten_robot_ring_names_every_disc_right_from_start_up_without_labels(tmp_path):
+    """ring10 on ranges only with σ = 1 cm and 1 cm/s: robot 5's own boundary fix is occluded at the start
+    (its estimate of the tangent axes turned by ~20°, enough for its peers' pattern to match one place
+    round the ring). No agent gives any disc a wrong id at any judged scan, from the first, nor takes robot
+    returns for boundary; robot 5 named its peers by the pattern and never had to be corrected."""
+    s = run(tmp_path, SCEN / "ring10.toml", "sensor.labels=false", "run.duration_s=2", *NOISE_1CM)
+    assert all(v == 0 for v in s["association_errors"].values()), s["association_errors"]
+    assert all(v == 0 for v in s["segmentation_errors"].values()), s["segmentation_errors"]
+    assert all(v >= 15 for v in s["association_judged"].values()), s["association_judged"]
+    r5 = [r for r in telemetry(tmp_path) if r["robot"] == 5 and "assoc_patterns" in r["counters"]]
+    assert r5[-1]["counters"]["assoc_patterns"] >= 1 and r5[-1]["counters"]["assoc_inconsistent"] == 0
+
+
 def test_paper_scan_dropout_of_robot_0_is_ridden_out(tmp_path):
     s = run(tmp_path, PAPER20, faults=("scan_dropout:0:9:0.5",))
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]

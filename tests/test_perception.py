@@ -5,6 +5,7 @@ Run with ``-s`` to see the measured errors. Error scale: the ray spacing at the 
 """
 from __future__ import annotations
 
+import math
 import os
 import sys
 
@@ -438,6 +439,7 @@ def test_compiled_boundary_run_and_poly_solve_match_the_numpy_reference():
 from agent.association import (  # noqa: E402
     LABEL_UNASSIGNED,
     Perceiver,
+    XCHECK_US,
     Track,
     expand_runs,
     match_pattern,
@@ -795,3 +797,68 @@ def test_oracle_judges_telemetered_labels_against_the_worlds_rays():
     bad = judge_association(sc, ob, t, PP, [tel(0, swapped), tel(1, as_boundary), tel(2, gated)])
     assert bad["association_errors"] == {"0": 2, "1": 0, "2": 0}
     assert bad["segmentation_errors"] == {"0": 0, "1": int(np.count_nonzero(truth[1] == 0)), "2": 0}
+
+
+class _TurnedFixPerceiver(Perceiver):
+    """A Perceiver whose own boundary fix is occluded: its own estimate of its place relative to the COM
+    (``hint_tangent_m``) comes out turned by ``turn_rad`` (ring10's robot 5 at start-up: 23°)."""
+
+    def __init__(self, *a, form=None, turn_rad=0.0, **kw):
+        super().__init__(*a, **kw)
+        self._form, self._turn = form, turn_rad
+
+    @property
+    def hint_tangent_m(self):
+        return _rot(self._turn) @ self._form.tangent(self.me)
+
+
+@pytest.mark.parametrize("all_reported", [True, False], ids=["every-peer-reported", "one-peer-silent"])
+def test_startup_with_a_turned_own_fix_takes_no_wrong_id(all_reported):
+    """Ring10, robot 5, its own fix turned by 25°: anchored at that, the vectors to its peers match the ring
+    one place round about as well as the truth. With every peer's report, minus their sum anchors the match
+    and every disc is named right; with one peer silent the turned anchor alone fits too loosely to be
+    accepted and nothing is assigned. Never a wrong id."""
+    form, me = _Formation(10, 1.3), 5
+    p = _TurnedFixPerceiver(me, 10, RADIUS_M, 1, 0.0, form=form, turn_rad=math.radians(25.0))
+    peers = [k for k in range(10) if k != me and (all_reported or k != 2)]
+    for k in peers:
+        pos = np.full(20, np.nan)
+        pos[2 * k:2 * k + 2] = form.tangent(k)
+        p.peer_position(k, 0, pos, False)
+    scan = form.scan(me)
+    lab = p.label(1, 20_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, tuple(range(10)))
+    on = (lab >= 0) & (scan.labels >= 0)
+    assert np.all(lab[on] == scan.labels[on])
+    if all_reported:
+        assert p.counters["patterns"] == 1 and np.count_nonzero(on) >= 0.9 * np.count_nonzero(scan.labels >= 0)
+    else:
+        assert p.counters["patterns"] == 0 and not np.any(on)
+
+
+@pytest.mark.parametrize("shift", [0, 1, 3])
+def test_wrong_tracked_ids_are_reacquired_from_the_shared_estimate(shift):
+    """Ring10 seen from robot 0, its tracks started under ids shifted ``shift`` places round the ring (a
+    wrong start-up match, followed faithfully since). The shared estimate (the peers' fused positions)
+    does not fit them: after two failed checks the tracks are dropped and the ids re-acquired from the
+    estimate's pattern — right from then on. Right tracks (shift 0) are never dropped."""
+    form, me, n = _Formation(10, 1.3), 0, 10
+    p = Perceiver(me, n, RADIUS_M, 1, 0.0)
+    pos = form.positions()
+    peers = [k for k in range(n) if k != me]
+    for i, k in enumerate(peers):
+        wrong = peers[(i + shift) % len(peers)]
+        p.tracks[wrong] = Track(to_body(pos[k] - pos[me], form.heading), np.zeros(2), 0)
+    ticks, last_wrong = 40, -1
+    for tick in range(1, ticks):
+        form.turn += 0.005
+        fused = {k: form.tangent(k) for k in range(n)}
+        scan = form.scan(me)
+        lab = p.label(tick, tick * 20_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad,
+                      tuple(range(n)), fused)
+        if np.any((lab >= 0) & (scan.labels >= 0) & (lab != scan.labels)):
+            last_wrong = tick
+    if shift == 0:
+        assert last_wrong == -1 and p.counters["inconsistent"] == 0
+    else:
+        assert p.counters["inconsistent"] == 1, p.counters
+        assert 0 < last_wrong <= 2 * XCHECK_US // 20_000 + 1, last_wrong
