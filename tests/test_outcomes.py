@@ -117,6 +117,24 @@ def test_ten_robot_ring_names_every_disc_right_from_start_up_without_labels(tmp_
     assert r5[-1]["counters"]["assoc_patterns"] >= 1 and r5[-1]["counters"]["assoc_inconsistent"] == 0
 
 
+def test_equilateral_triangle_heading_straight_at_the_boundary_without_labels(tmp_path):
+    """A symmetric start on ranges only: an equilateral triangle (side 1 m) 4 m off the ellipse, every robot
+    at 1 m/s straight at it (σ = 1 cm, 1 cm/s). The three look alike from everywhere but are told apart
+    anchored at each robot: no wrong id at any judged scan, no contact, on plan to 2 %."""
+    a = np.pi / 2 + np.arange(3) * 2 * np.pi / 3
+    P = np.array([-14.0, 0.0]) + np.column_stack([np.cos(a), np.sin(a)]) / np.sqrt(3.0)
+    s = run(tmp_path, ROOT / "tests" / "scenarios" / "random_start.toml", "sensor.labels=false", *NOISE_1CM,
+            f"robots.positions_m={json.dumps(P.tolist())}", "robots.velocities_m_s=[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]",
+            "run.duration_s=8")
+    assert all(v == 0 for v in s["association_errors"].values()), s["association_errors"]
+    assert all(v >= 70 for v in s["association_judged"].values()), s["association_judged"]
+    assert_no_contact(s)
+    assert s["min_dc_minus_Z"] > 0.0
+    seg = s["segments"][0]
+    assert abs(seg["dc_final"] - seg["dc_desired"]) <= 0.02 * seg["dc_desired"], seg
+    assert seg["pair_error_final"] <= 0.02, seg
+
+
 def test_paper_scan_dropout_of_robot_0_is_ridden_out(tmp_path):
     s = run(tmp_path, PAPER20, faults=("scan_dropout:0:9:0.5",))
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
