@@ -509,7 +509,11 @@ class Firmware:
         with self._heard_cond:
             self.heard[m.robot_id] = max(self.heard.get(m.robot_id, -10), m.tick)
             self._rx_wall[m.robot_id] = time.monotonic()
-        if self.core is None or m.tick < 0:
+        if m.tick < 0:
+            return
+        # (a relayed frame-free message names its sender's disc as a direct one does: ring:K without labels)
+        self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid)
+        if self.core is None:
             return
         local = from_wire(m, self.members, self.p.n_robots)
         if local is not None:
