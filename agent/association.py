@@ -26,7 +26,9 @@ Per scan, in this order:
    turned about ``me`` onto the discs (the turn is unknown: the body frame's heading is not known),
    pairing free. Anchored at ``me`` and without reflection, a symmetric formation (triangle, square,
    ring) has one best match, so identities do not swap; a second match nearly as good leaves the
-   pattern ambiguous and nothing is assigned. With a shared estimate but no body axes yet, the fused
+   pattern ambiguous and nothing is assigned. This robot's own place is anchored two ways (its own fix;
+   minus the sum of the peers' places once all have reported) and a match is accepted only on a small
+   median residual, and only if the anchors that pass agree (an occluded own fix turns the first). With a shared estimate but no body axes yet, the fused
    positions are matched the same way (they share one frame with this robot's own).
 4. Whatever disc is left belongs to no member. A disc still tracked under the id of a robot that left the
    formation (a killed robot's body at rest) keeps that id — the caller maps it to an outsider to keep
@@ -35,10 +37,14 @@ Per scan, in this order:
 Then every boundary return within a radius (+ noise) of an assigned disc's surface is gated out too: a
 wrong split never feeds the boundary fit with robot returns silently.
 
+Every 0.2 s the tracked ids are cross-checked against the shared estimate (rotation-free); two failed
+checks running drop every member's track, and the ids are re-acquired from the estimate's pattern.
+
 Counters (:attr:`Perceiver.counters`): ``discs`` found, ``associated``, ``rejected`` (no member), ``ambiguous``,
 ``carved`` (a tracked robot's returns taken out of a boundary segment), ``reacquired`` (from the estimate or
 the pattern), ``track_switches`` (a re-acquired id lands far from where
-its track had it), ``gated_returns``, ``patterns`` (successful pattern matches).
+its track had it), ``gated_returns``, ``patterns`` (successful pattern matches), ``inconsistent`` (the
+cross-check dropped the tracks).
 """
 from __future__ import annotations
 
