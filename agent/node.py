@@ -707,7 +707,7 @@ class Firmware:
                     return
                 self._heard_cond.wait(min(left, 0.05))
 
-    # -- one tick as a step function: the drivers (run_loop over Zenoh, deploy.engine in process) --
+    # -- one tick as a step function: the drivers (run_loop over Zenoh, deploy.run.engine in process) --
     def tick_begin(self, sp) -> None:
         """Start the tick that the world's Speed ``sp`` announces: bookkeeping and the formation's members
         (settled before anyone's message of this tick counts)."""

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from deploy.params import PAPER_SCENARIO, agent_params, error_line, load_scenario_file  # noqa: F401 (re-exported)
-from deploy.engine import ENGINES
+from deploy.run.engine import ENGINES
 from protocol.scenario import ScenarioError
 from protocol.zenoh_config import add_cli_arguments, config_from_args, config_mode, load_config_file, validate_endpoint
 
@@ -28,7 +28,7 @@ class UsageError(Exception):
     pass
 
 
-_DELEGATED = {"record": "deploy.record", "plot": "deploy.plots", "replay": "deploy.replay", "soak": "deploy.soak"}
+_DELEGATED = {"record": "deploy.record.record", "plot": "deploy.analysis.plots", "replay": "deploy.record.replay", "soak": "deploy.bench.soak"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -214,20 +214,20 @@ def main(argv: list[str] | None = None) -> int:
         if raw[:1] and raw[0] in ("world", "agent", "router") and argv is None:
             # a process of a run: it ends with its launcher (SIGKILLed or not), and a stop signal before its
             # own handlers are installed (imports, opening the session) exits quietly, with no traceback
-            from deploy.lifecycle import STOP_SIGNALS, die_with_parent
+            from deploy.run.lifecycle import STOP_SIGNALS, die_with_parent
             for sig in STOP_SIGNALS:
                 signal.signal(sig, _exit_on_signal)
             die_with_parent()
         stop = None
         if raw[:1] and raw[0] in ("run", "study", "hosts") and argv is None:
             # SIGINT, SIGTERM and SIGHUP stop the run: every process ends, what was recorded is summarised,
-            # the exit status is 128 + the signal (deploy.lifecycle). Installed first: a signal during the
+            # the exit status is 128 + the signal (deploy.run.lifecycle). Installed first: a signal during the
             # checks below still gives that (no process is started once it has come)
-            from deploy.lifecycle import StopRequest, handle_stop_signals
+            from deploy.run.lifecycle import StopRequest, handle_stop_signals
             stop = StopRequest()
             handle_stop_signals(stop)
         if raw[:1] == ["bench"]:
-            from deploy.bench import main as bench_main
+            from deploy.bench.bench import main as bench_main
             return bench_main(raw[1:])
         if raw[:1] and raw[0] in _DELEGATED:   # commands with their own parser (and --help)
             import importlib
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
             args.zenoh_mode = "router"
             zconf = config_from_args(args)
         if args.cmd == "hosts":
-            from deploy.hosts import check_can_create_namespaces, load_hosts_file, with_network
+            from deploy.run.hosts import check_can_create_namespaces, load_hosts_file, with_network
             from protocol.keys import validate_run_id
             if args.run_id is not None:
                 validate_run_id(args.run_id)
@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.cmd == "agent" and args.id is None:
             raise UsageError("shoreline agent: give --id K (with --scenario) or --params FILE")
         if args.cmd == "study":
-            from deploy.study import parse_vary, grid
+            from deploy.run.study import parse_vary, grid
             if not args.vary and args.seeds is None:
                 raise UsageError("shoreline study: give --vary SECTION.KEY=V1,V2,... or --seeds N")
             vary = parse_vary(args.vary)
@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                 if any(k == "run.seed" for k, _ in vary):
                     raise UsageError("--seeds: run.seed is already varied")
                 vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
-            from deploy.study import split_point
+            from deploy.run.study import split_point
             for point in grid(vary):   # every grid point validated before anything starts
                 load_scenario_file(*split_point(args.scenario, args.overrides + point), getattr(args, "faults", []))
         if args.cmd == "run":
@@ -330,10 +330,10 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(str(exc) or type(exc).__name__), file=sys.stderr)
         return 2
     if args.cmd == "study":
-        from deploy.study import run_study
+        from deploy.run.study import run_study
         out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-        from deploy.study import StudyIncomplete, StudyMismatch
-        from deploy.cluster import ClusterError
+        from deploy.run.study import StudyIncomplete, StudyMismatch
+        from deploy.run.cluster import ClusterError
         try:
             rows = run_study(args.scenario, args.overrides, vary, out,
                              lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
@@ -345,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         except StudyIncomplete as exc:
             print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
             return 1
-        from deploy.study import study_exit_code, verdict_counts
+        from deploy.run.study import study_exit_code, verdict_counts
         print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "
               f"table in {out / 'study.csv'}")
         if stop is not None and stop.is_set():
@@ -354,11 +354,11 @@ def main(argv: list[str] | None = None) -> int:
             return stop.exit_code
         return study_exit_code(rows)
     if args.cmd == "run":
-        from deploy.launcher import launch
-        from deploy.report import format_report
+        from deploy.run.launcher import launch
+        from deploy.analysis.report import format_report
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         if args.engine == "inprocess":
-            from deploy.engine import run_inprocess as launch   # noqa: F811 (the same call, one process)
+            from deploy.run.engine import run_inprocess as launch   # noqa: F811 (the same call, one process)
         res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
                      world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
                      zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures,
@@ -371,8 +371,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run directory: {res.run_dir}")
         return res.exit_code
     if args.cmd == "hosts":
-        from deploy.hosts import run_hosts
-        from deploy.report import format_report
+        from deploy.run.hosts import run_hosts
+        from deploy.analysis.report import format_report
         out = args.out or Path("runs") / time.strftime("hosts-%Y%m%d-%H%M%S")
         res = run_hosts(sc, plan, out, run_id=args.run_id, clock=clock, auth=not args.no_auth,
                         timeout_s=args.timeout_s, progress=not args.no_progress, stop=stop)
@@ -382,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         return res.exit_code
     if args.cmd == "router":
         _logging("router")
-        from deploy.router import run_router
+        from deploy.run.router import run_router
         return run_router(zconf, args.status_file)
     if args.cmd == "world":
         _logging("world")

@@ -170,7 +170,7 @@ class Bus:
                  allow: Allow | None = None) -> Callable[[str, bytes], None]:
         """The check pipeline of one subscription, as ``receive(concrete key, bytes)``: tag, decode, sender
         rule, replay guard, then ``handler``; each rejection counted under ``key``. ``subscribe`` feeds it
-        Zenoh's samples; an in-process bus (``deploy.replay``) feeds it recorded bytes."""
+        Zenoh's samples; an in-process bus (``deploy.record.replay``) feeds it recorded bytes."""
         decoder = Decoder(expect=expect)
         keyring = self.keyring
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from deploy import bench
-from deploy.floor import measure
+from deploy.bench.floor import measure
 
 
 def test_floor_runs_the_lockstep_message_pattern_over_real_processes():

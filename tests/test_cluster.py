@@ -177,7 +177,7 @@ def test_jobs_with_dask_is_refused_in_one_line(tmp_path):
 
 
 def test_a_worker_with_other_code_refuses_the_task(tmp_path):
-    from deploy.cluster import ClusterError, code_fingerprint, run_point_task
+    from deploy.run.cluster import ClusterError, code_fingerprint, run_point_task
     assert len(code_fingerprint()) == 16
     with pytest.raises(ClusterError, match="differ from the client's"):
         run_point_task(None, "run00", [], None, "inprocess", "0" * 16)

@@ -1,4 +1,4 @@
-"""The in-process engine (deploy/engine.py) against the multi-process product.
+"""The in-process engine (deploy/run/engine.py) against the multi-process product.
 
 The byte-identity test runs each case twice through the command line, once as the world and one agent
 process per robot over Zenoh (each run on its own free loopback ports, every process ended by the
@@ -100,7 +100,7 @@ def test_inprocess_refuses_real_time_in_one_line(tmp_path):
 def _pair(auth: bool = True):
     """Two processes' buses on one in-memory network (keys for world, launcher and agents 0..2)."""
     import secrets
-    from deploy.engine import MemoryBus, MemoryNet
+    from deploy.run.engine import MemoryBus, MemoryNet
     from protocol.auth import KeyRing, process_names
     keys = {name: secrets.token_bytes(32) for name in process_names(3)}
     ring = (lambda me: KeyRing(me, keys[me], dict(keys))) if auth else (lambda me: None)

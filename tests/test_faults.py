@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.summary import read_truth_csv
+from deploy.analysis.summary import read_truth_csv
 from realtime_host import policy_refused, skip_unless_kept_time
 from judge import assert_no_contact, assert_segment_met
 

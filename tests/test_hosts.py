@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from processes import kill_mentioning
-from deploy.hosts import (HostsError, load_hosts_file, mesh_complete, namespace_names, network_commands,
+from deploy.run.hosts import (HostsError, load_hosts_file, mesh_complete, namespace_names, network_commands,
                           parse_hosts, process_plan, with_network)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,7 +195,7 @@ def test_the_paper_plan_is_met_with_world_and_agents_in_three_namespaces(tmp_pat
 
 
 def test_the_delay_proxy_delays_each_direction_and_keeps_the_bytes():
-    """deploy.delay_proxy on loopback: an echo through it comes back intact and no sooner than two
+    """deploy.run.delay_proxy on loopback: an echo through it comes back intact and no sooner than two
     delays (one each way)."""
     import socket
     import threading
@@ -216,7 +216,7 @@ def test_the_delay_proxy_delays_each_direction_and_keeps_the_bytes():
 
     threading.Thread(target=serve_echo, daemon=True).start()
     port = free_tcp_port()
-    proxy = subprocess.Popen([sys.executable, "-m", "deploy.delay_proxy", "--listen", f"127.0.0.1:{port}",
+    proxy = subprocess.Popen([sys.executable, "-m", "deploy.run.delay_proxy", "--listen", f"127.0.0.1:{port}",
                               "--to", f"127.0.0.1:{echo.getsockname()[1]}", "--delay-ms", str(delay_ms)],
                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -251,13 +251,13 @@ def test_the_delay_proxy_delays_each_direction_and_keeps_the_bytes():
 
 
 def test_the_delay_proxy_refuses_a_bad_address_with_exit_2():
-    res = subprocess.run([sys.executable, "-m", "deploy.delay_proxy", "--listen", "nowhere", "--to", "127.0.0.1:1",
+    res = subprocess.run([sys.executable, "-m", "deploy.run.delay_proxy", "--listen", "nowhere", "--to", "127.0.0.1:1",
                           "--delay-ms", "1"], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and "--listen" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
 def _start_hosts(out: Path, run_id: str, signal_at: str | None = None) -> subprocess.Popen:
-    from deploy.lifecycle import TEST_SIGNAL_ENV
+    from deploy.run.lifecycle import TEST_SIGNAL_ENV
     env = dict(os.environ)
     env.pop(TEST_SIGNAL_ENV, None)
     if signal_at is not None:

@@ -1,5 +1,5 @@
 """Closed loop in one process: the real firmware (perception, shared filter, law, supervisor, link layer)
-and the real world on the pymunk world's noisy scans, on the in-process engine (deploy/engine.py, truth
+and the real world on the pymunk world's noisy scans, on the in-process engine (deploy/run/engine.py, truth
 byte-identical to the processes': tests/test_engine.py), judged on ground truth. No processes: the
 multi-process runs of the same kind are in test_integration.py."""
 from __future__ import annotations
@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.engine import run_inprocess
+from deploy.run.engine import run_inprocess
 from deploy.params import load_scenario_file
-from deploy.summary import read_truth_csv, summarize_arrays
+from deploy.analysis.summary import read_truth_csv, summarize_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
@@ -89,7 +89,7 @@ def test_random_admissible_starts_with_centimetre_noise_reach_the_plan(seed, tmp
 def test_a_non_convex_boundary_through_its_bays_with_centimetre_noise(tmp_path):
     """r(θ) = 8 + 1.5 cos 3θ: the closest point's curvature changes sign on the way (checked on the
     truth), and the plan is met to 1 % with σ = 1 cm."""
-    from deploy.oracle import obstacle_from_scenario, truth_state
+    from deploy.analysis.oracle import obstacle_from_scenario, truth_state
     sc = load_scenario_file(ROOT / "tests" / "scenarios" / "bays.toml",
                             ["sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01"])
     r = _Run(sc, tmp_path)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.lifecycle import TEST_SIGNAL_ENV, StopRequest
+from deploy.run.lifecycle import TEST_SIGNAL_ENV, StopRequest
 from processes import kill_mentioning, processes_mentioning, wait_gone
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,7 +69,7 @@ def test_stop_request_keeps_the_first_signal_and_gives_its_exit_status():
 def test_die_with_parent_exits_at_once_when_the_named_parent_is_gone():
     """A child whose named parent is not its parent (it died before the child asked for the signal) exits
     with 128 + SIGTERM; one started by its named parent stays."""
-    code = "from deploy.lifecycle import die_with_parent; die_with_parent(); print('alive')"
+    code = "from deploy.run.lifecycle import die_with_parent; die_with_parent(); print('alive')"
     orphan = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30,
                             env=dict(os.environ, SHORELINE_PARENT_PID="1"))
     assert orphan.returncode == 143 and "alive" not in orphan.stdout

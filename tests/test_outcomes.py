@@ -1,4 +1,4 @@
-"""Formation outcomes, judged on ground truth, run on the in-process engine (``deploy/engine.py``).
+"""Formation outcomes, judged on ground truth, run on the in-process engine (``deploy/run/engine.py``).
 
 The engine runs the product's own firmware and world — the same ``Firmware`` and ``World`` step
 functions, envelopes, link model and delivery order — in one process; ``tests/test_engine.py`` shows its
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.engine import run_inprocess
+from deploy.run.engine import run_inprocess
 from deploy.params import load_scenario_file
 from judge import assert_meets_table_ii, assert_no_contact, assert_pairs_within, assert_segment_met
 

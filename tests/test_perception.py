@@ -766,12 +766,12 @@ def test_tracked_disc_merged_into_the_boundary_is_carved_out():
 
 
 def test_oracle_judges_telemetered_labels_against_the_worlds_rays():
-    """deploy.oracle.judge_association: the world's own labels score no error; a swapped pair of ids is two
+    """deploy.analysis.oracle.judge_association: the world's own labels score no error; a swapped pair of ids is two
     association errors; a robot's returns reported as boundary are segmentation errors; gated-out ones
     are not."""
     from pathlib import Path
 
-    from deploy.oracle import judge_association, obstacle_from_scenario, true_ray_labels
+    from deploy.analysis.oracle import judge_association, obstacle_from_scenario, true_ray_labels
     from deploy.params import load_scenario_file
     sc = load_scenario_file(Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "paper.toml")
     ob = obstacle_from_scenario(sc)

@@ -126,7 +126,7 @@ class _Rig:
 
     def __init__(self, tmp: Path, *overrides: str):
         self.fifo = rtsched.set_fifo(0, rtsched.WORLD_PRIORITY) is None
-        from deploy.engine import MemoryBus, MemoryNet
+        from deploy.run.engine import MemoryBus, MemoryNet
         from protocol.keys import Keys
         from protocol.messages import Scan, Speed
         from world.node import WorldNode
@@ -220,7 +220,7 @@ def test_a_stalled_world_slips_its_schedule_instead_of_bursting(tmp_path):
 # -- the firmware's overrun rule -------------------------------------------------------------------------
 def test_an_overrun_tick_predicts_its_command_to_the_next_instant(monkeypatch):
     from agent.node import Firmware
-    from deploy.engine import MemoryBus, MemoryNet
+    from deploy.run.engine import MemoryBus, MemoryNet
     from deploy.params import agent_params
     sc = _load("run.clock=realtime")
     fw = Firmware(agent_params(sc, 0, "t", "realtime"), MemoryBus(MemoryNet(), "agent/0", None))
@@ -239,7 +239,7 @@ def test_an_overrun_tick_predicts_its_command_to_the_next_instant(monkeypatch):
 
 def test_the_tick_start_is_the_earliest_arrival_so_a_late_wake_does_not_move_the_deadline():
     from agent.node import Firmware
-    from deploy.engine import MemoryBus, MemoryNet
+    from deploy.run.engine import MemoryBus, MemoryNet
     from deploy.params import agent_params
     fw = Firmware(agent_params(_load("run.clock=realtime"), 0, "t", "realtime"), MemoryBus(MemoryNet(), "agent/0", None))
     base = 10**12                          # tick 0's reading arrived (and woke the loop) at base
@@ -303,7 +303,7 @@ def _summary(worst: float = 0.01, stale: int = 0) -> dict:
 
 
 def test_soak_judges_growth_descriptors_linearity_segments_and_missed_instants():
-    from deploy.soak import judge
+    from deploy.bench.soak import judge
     ok = judge(_samples(), _summary(), "realtime", 5.0, 2.0, 0.5, 50.0, 3)
     assert all(v["ok"] for v in ok.values()), ok
     assert ok["mcap"]["bytes_per_sim_s"] == 300_000 and ok["missed_instants"]["instants"] == 3 * 12_000

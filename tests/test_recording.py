@@ -81,8 +81,8 @@ def test_one_laser_scan_per_robot_per_scan_tick_in_its_sensor_frame(run_dir):
 
 
 def test_robot_poses_are_frame_transforms_of_every_tick_and_the_truth_matches_truth_csv(run_dir):
-    from deploy.mcap_read import open_recording, truth_arrays
-    from deploy.summary import read_truth_csv
+    from deploy.record.mcap_read import open_recording, truth_arrays
+    from deploy.analysis.summary import read_truth_csv
     path = run_dir / "run.mcap"
     counts, schemas = _topic_counts(path), _schema_of(path)
     assert schemas["/tf"] == "foxglove.FrameTransforms" and counts["/tf"] == N_TICKS + 1
@@ -97,7 +97,7 @@ def test_robot_poses_are_frame_transforms_of_every_tick_and_the_truth_matches_tr
 
 
 def test_json_channels_events_and_attachments_make_the_file_self_contained(run_dir):
-    from deploy.mcap_read import json_messages, open_recording
+    from deploy.record.mcap_read import json_messages, open_recording
     rec = open_recording(run_dir / "run.mcap")
     schemas = _schema_of(run_dir / "run.mcap")
     for k in range(N_ROBOTS):
@@ -116,7 +116,7 @@ def test_json_channels_events_and_attachments_make_the_file_self_contained(run_d
 
 def test_raw_channels_hold_the_exact_signed_envelopes(run_dir):
     """Every command the world received is on its raw channel as sent: tag and envelope, verifiable."""
-    from deploy.mcap_read import open_recording, raw_messages
+    from deploy.record.mcap_read import open_recording, raw_messages
     rec = open_recording(run_dir / "run.mcap")
     ring = KeyRing.load(run_dir / "keys", "world")
     dec = Decoder()
@@ -255,7 +255,7 @@ def test_ground_truth_sensor_headings_are_optional_and_round_trip():
 
 def test_desired_formation_has_the_plan_shape_at_the_plan_distance():
     from agent.shape import shape_from_positions
-    from deploy.record import desired_formation_lab
+    from deploy.record.record import desired_formation_lab
     from world.geometry import Obstacle
     ob = Obstacle.ellipse((0.0, 0.0), (10.0, 5.0))
     P = np.array([[-14.0, 1.0], [-14.0, -1.0], [-13.0, 0.0]])

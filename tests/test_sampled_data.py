@@ -1,5 +1,5 @@
 """Sampled-data honesty of law (19) at scale: the zero-order-hold closed loop's spectral radius, the
-chart the law chooses, and random admissible formations in any robot order (deploy/spectral.py)."""
+chart the law chooses, and random admissible formations in any robot order (deploy/analysis/spectral.py)."""
 from __future__ import annotations
 
 import dataclasses
@@ -11,7 +11,7 @@ from hypothesis import given, settings, strategies as st, HealthCheck
 from agent.control import Gains, Target, control_law
 from agent.formation import state_from_frame, tangent_axes
 from agent.shape import body_positions, shape_from_positions
-from deploy.spectral import ring_shape, spectral_radius
+from deploy.analysis.spectral import ring_shape, spectral_radius
 
 
 def _ring_dc(s0) -> float:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.study_plots import mean_ci, series, wilson
+from deploy.analysis.study_plots import mean_ci, series, wilson
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = str(ROOT / "tests" / "scenarios" / "short.toml")

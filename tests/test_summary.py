@@ -1,4 +1,4 @@
-"""Run summary, ground-truth oracle and figures (deploy/summary.py, deploy/oracle.py, deploy/plots.py)."""
+"""Run summary, ground-truth oracle and figures (deploy/analysis/summary.py, deploy/analysis/oracle.py, deploy/analysis/plots.py)."""
 import json
 import time
 from pathlib import Path
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from agent.shape import shape_from_positions, size
-from deploy.oracle import (gains_from_scenario, lyapunov_series, obstacle_from_scenario, segment_indices,
+from deploy.analysis.oracle import (gains_from_scenario, lyapunov_series, obstacle_from_scenario, segment_indices,
                            truth_state)
-from deploy.plots import write_figures
-from deploy.summary import (SEGMENT_KEYS, TOP_KEYS, format_table, lyapunov_rise, read_truth_csv, settle_time,
+from deploy.analysis.plots import write_figures
+from deploy.analysis.summary import (SEGMENT_KEYS, TOP_KEYS, format_table, lyapunov_rise, read_truth_csv, settle_time,
                             summarize, summarize_arrays, write_summary, write_truth_csv)
 from protocol.scenario import load_scenario, parse_scenario
 from tests.closed_loop import Ellipse, run
@@ -311,7 +311,7 @@ def test_figures_for_many_robots_limit_shape_panels(tmp_path):
 
 
 def test_the_verdict_is_the_exit_status_of_a_run():
-    from deploy.summary import verdict
+    from deploy.analysis.summary import verdict
     seg = {"dc_final": 1.31, "dc_desired": 1.3, "pair_deviation_final_m": 0.01}
     assert verdict({"collisions": 0, "segments": [seg]}) == (0, "")
     code, why = verdict({"collisions": 2, "segments": [seg]})
@@ -323,7 +323,7 @@ def test_the_verdict_is_the_exit_status_of_a_run():
 
 
 def test_plan_verdict_names_the_segment_the_figure_and_by_how_much():
-    from deploy.summary import plan_verdict
+    from deploy.analysis.summary import plan_verdict
     seg = {"t_start": 0.0, "t_end": 8.0, "reached": True, "dc_final": 1.31, "dc_desired": 1.3, "pair_error_final": 0.01}
     later = {"t_start": 8.0, "t_end": 8.0, "reached": False, "dc_final": None, "dc_desired": 2.0, "pair_error_final": None}
     assert plan_verdict([seg], 2.0, 8.0) == (True, "PLAN MET", [])
@@ -343,7 +343,7 @@ def test_plan_verdict_names_the_segment_the_figure_and_by_how_much():
 
 
 def test_a_missed_plan_exits_4_after_collisions_and_lost_formations():
-    from deploy.summary import verdict
+    from deploy.analysis.summary import verdict
     seg = {"dc_final": 1.31, "dc_desired": 1.3, "pair_deviation_final_m": 0.01}
     assert verdict({"collisions": 0, "segments": [seg], "plan_met": False, "verdict": "PLAN MISSED: x"}) == \
         (4, "PLAN MISSED: x")

@@ -135,7 +135,7 @@ def test_polygon_reflex_vertex_curvature_is_plus_inf_from_inside():
 
 
 def test_vectorised_distances_equal_a_brute_force_search_of_the_exact_ellipse():
-    """What the recorder uses for 30 s of samples at once (timed in deploy.bench) against the minimum
+    """What the recorder uses for 30 s of samples at once (timed in deploy.bench.bench) against the minimum
     over 400 000 points of the exact curve."""
     rng = np.random.default_rng(4)
     P = rng.uniform(-15, 15, size=(300, 2))

@@ -430,7 +430,7 @@ class WorldNode:
         self.finish()
         return 0
 
-    # -- the run as step functions: ``run`` (over Zenoh) and ``deploy.engine`` (in process) drive them --
+    # -- the run as step functions: ``run`` (over Zenoh) and ``deploy.run.engine`` (in process) drive them --
     def begin(self) -> None:
         """The run starts (after 'start'): the start event, truth.csv opened with its header."""
         self._was_alive = set(self.live_agents())

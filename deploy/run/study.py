@@ -3,7 +3,7 @@
     shoreline study deploy/scenarios/square4.toml --vary link.delay_s=0,0.05,0.1 --vary link.loss=0,0.2
 
 Every grid point is a full run (its own run directory under the study directory, its own run id): on
-the in-process engine by default (``deploy.engine``, lockstep only, truth byte-identical to the
+the in-process engine by default (``deploy.run.engine``, lockstep only, truth byte-identical to the
 processes'), or with ``--engine processes`` a multi-process run with its own ports. ``study.csv`` gets
 one row per run with the overrides and the ground-truth outcome: the worst final d_c and shape errors
 over the plan's segments, the slowest d_c settling, min(d_c − Z), collisions, V_A monotonicity, and the
@@ -16,11 +16,11 @@ distance within 2 %), mean and worst final errors and settling time, min(d_c −
 
 ``--jobs J`` runs J grid points at a time on this host (each its own run id and ports; in process, J
 worker processes, spawned); ``--dask ADDRESS`` runs each grid point as a task on a Dask cluster
-instead (``deploy.cluster``: the task carries the scenario, the client writes the run directory it
+instead (``deploy.run.cluster``: the task carries the scenario, the client writes the run directory it
 returns, so the study directory is the same wherever the points ran); an interrupted study run
 again with the same ``--out`` skips the grid points already finished (resume); the figures
 (``study_<field>.png``: final d_c error, worst pairwise error, settle time and success rate against each
-varied field, mean and 95 % interval over seeds) come from ``deploy.study_plots``.
+varied field, mean and 95 % interval over seeds) come from ``deploy.analysis.study_plots``.
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ import itertools
 import json
 from pathlib import Path
 
-from deploy.engine import ENGINES
+from deploy.run.engine import ENGINES
 from protocol.scenario import Scenario
 
 COLUMNS = ("run", "overrides", "exit_code", "plan_met", "verdict", "max_dc_err_pct", "max_s_err_pct", "max_pair_err_pct", "max_dc_settle_s",
@@ -108,12 +108,12 @@ def outcome(run_dir: Path, exit_code: int, overrides: list[str], name: str) -> d
 def run_point(sc: Scenario, run_dir: Path, overrides: list[str], clock: str | None, engine: str,
               stop=None) -> dict | None:
     """One grid point's run (no run.mcap) and its row, also left in ``run_dir/outcome.json``
-    (the mark of a finished point for a resume). ``stop`` (``deploy.lifecycle.StopRequest``):
+    (the mark of a finished point for a resume). ``stop`` (``deploy.run.lifecycle.StopRequest``):
     once set, the run is stopped and the point gets no row (a resume runs it again)."""
     if engine == "inprocess":
-        from deploy.engine import run_inprocess as launch
+        from deploy.run.engine import run_inprocess as launch
     else:
-        from deploy.launcher import launch
+        from deploy.run.launcher import launch
     res = launch(sc, run_dir, progress=False, clock=clock, record=False, stop=stop)
     if stop is not None and stop.is_set():
         print(f"{run_dir.name}  interrupted: not counted, run again on resume", flush=True)
@@ -125,9 +125,9 @@ def run_point(sc: Scenario, run_dir: Path, overrides: list[str], clock: str | No
 
 def _die_with_study(pid: int) -> None:
     """A ``--jobs`` pool worker ends with the study process ``pid``, even a SIGKILLed one, as a launcher's
-    children do (``deploy.lifecycle.die_with_parent``): no grid point runs on with nobody to collect it."""
+    children do (``deploy.run.lifecycle.die_with_parent``): no grid point runs on with nobody to collect it."""
     import os
-    from deploy.lifecycle import PARENT_ENV, die_with_parent
+    from deploy.run.lifecycle import PARENT_ENV, die_with_parent
     os.environ[PARENT_ENV] = str(pid)
     die_with_parent()
 
@@ -154,15 +154,15 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     run directory with ``outcome.json`` is a finished grid point and is not run again, provided the
     directory's ``study.json`` describes the same study (else :class:`StudyMismatch`). ``study.csv``
     and ``study_summary.csv`` are rewritten in grid order at the end; ``figures`` draws the study
-    figures (``deploy.study_plots``). ``engine``: ``"inprocess"`` (``deploy.engine``, lockstep only; J
-    runs at a time are J processes) or ``"processes"`` (``deploy.launcher``). ``stop``
-    (``deploy.lifecycle.StopRequest``): once set, no further grid point starts, the running ones are
+    figures (``deploy.analysis.study_plots``). ``engine``: ``"inprocess"`` (``deploy.run.engine``, lockstep only; J
+    runs at a time are J processes) or ``"processes"`` (``deploy.run.launcher``). ``stop``
+    (``deploy.run.lifecycle.StopRequest``): once set, no further grid point starts, the running ones are
     stopped, and an interrupted point gets no ``outcome.json`` (a resume runs it again); the table holds
     the points finished so far.
 
-    ``dask``: a Dask scheduler's address (``deploy.cluster``): every grid point to be run is a task
+    ``dask``: a Dask scheduler's address (``deploy.run.cluster``): every grid point to be run is a task
     there instead (``jobs`` is then unused), its run directory written here as it arrives; an
-    unreachable scheduler is a ``deploy.cluster.ClusterError`` before the study directory is touched,
+    unreachable scheduler is a ``deploy.run.cluster.ClusterError`` before the study directory is touched,
     and points that failed there a ``StudyIncomplete`` after the tables are written."""
     from contextlib import ExitStack
     if engine not in ENGINES:
@@ -170,7 +170,7 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     with ExitStack() as stack:
         client = None
         if dask is not None:
-            from deploy.cluster import CONNECT_TIMEOUT_S, connect
+            from deploy.run.cluster import CONNECT_TIMEOUT_S, connect
             client = connect(dask, CONNECT_TIMEOUT_S if dask_timeout_s is None else dask_timeout_s)
             stack.callback(client.close)
         return _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figures, faults, engine,
@@ -203,7 +203,7 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
         else:
             todo.append(i)
 
-    from deploy.lifecycle import StopRequest
+    from deploy.run.lifecycle import StopRequest
     stop = stop if stop is not None else StopRequest()
 
     def one(i: int) -> dict | None:
@@ -217,7 +217,7 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
 
     failures: list[str] = []
     if client is not None:
-        from deploy.cluster import run_on_cluster, write_run_dir
+        from deploy.run.cluster import run_on_cluster, write_run_dir
 
         def arrived(i: int, res: dict) -> None:
             write_run_dir(out / f"run{i:02d}", res["files"], last=DONE_JSON)
@@ -251,7 +251,7 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
     if any(a["runs"] > 1 for a in agg):
         print(format_aggregate(agg), flush=True)
     if figures and not stop.is_set():
-        from deploy.study_plots import write_study_figures
+        from deploy.analysis.study_plots import write_study_figures
         for path in write_study_figures(out, rows_done, [k for k, _ in vary if k != "run.seed"]):
             print(f"figure: {path}", flush=True)
     if failures:

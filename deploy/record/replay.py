@@ -5,7 +5,7 @@ The real firmware runs: ``agent.node.Firmware`` with its HAL, link receiver, tas
 supervisor, on :class:`ReplayBus`, an in-process stand-in for ``protocol.bus.Bus`` that implements what
 the firmware uses of it (publishers, subscriptions with their sender rules, liveliness, tokens) and
 passes every recorded sample through ``Bus.receiver``: the same tag check, decoding, sender rule and
-replay guard as over Zenoh. The recorded bytes are the raw channels of the MCAP (``deploy.record``).
+replay guard as over Zenoh. The recorded bytes are the raw channels of the MCAP (``deploy.record.record``).
 
 Lockstep recordings are fed tick by tick, as the world paces them: for tick k, the clock, every peer
 message of tick k (the link model, deterministic in lockstep from the sender's tick and the parameter
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import zenoh
 
-from deploy.mcap_read import RecordingError, open_recording, raw_messages
+from deploy.record.mcap_read import RecordingError, open_recording, raw_messages
 from protocol.auth import KeyRing, split
 from protocol.bus import Bus, Liveliness
 from protocol.codec import Decoder

@@ -1,7 +1,7 @@
 """Run summary: read ``truth.csv``, score the run against its plan, write ``summary.json``.
 
 Everything here is computed from GROUND TRUTH (lab-frame positions and inertial velocities recorded by
-the world at the control rate), through :mod:`deploy.oracle` — never from what the agents estimated.
+the world at the control rate), through :mod:`deploy.analysis.oracle` — never from what the agents estimated.
 
 ``summary.json`` has exactly these top-level keys (plus any ``extra`` the caller adds)::
 
@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.shape import body_positions, shape_from_positions, size
-from deploy.oracle import lyapunov_series, obstacle_from_scenario, truth_series
+from deploy.analysis.oracle import lyapunov_series, obstacle_from_scenario, truth_series
 
 SETTLE_REL = 0.02
 """Settling band: |x − x⁰| ≤ SETTLE_REL·|x⁰| (Table II targets are all non-zero)."""

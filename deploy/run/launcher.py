@@ -26,7 +26,7 @@ from protocol.messages import Clock, FaultRequest, RunControl, Telemetry
 from protocol.scenario import Scenario, scenario_to_dict
 from protocol.zenoh_config import free_tcp_port, make_config
 
-from deploy.lifecycle import StopRequest, child_env, signal_point
+from deploy.run.lifecycle import StopRequest, child_env, signal_point
 
 WORLD_UP_TIMEOUT_S = 30.0
 AGENTS_READY_TIMEOUT_S = 60.0
@@ -198,13 +198,13 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
 
     ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
     (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message;
-    ``record`` (default) writes ``run_dir/run.mcap`` (``deploy.record``) from this process's session.
+    ``record`` (default) writes ``run_dir/run.mcap`` (``deploy.record.record``) from this process's session.
     ``connect``: endpoints every process of the run (world, agents, launcher) also connects to, e.g. a
     recorder's or a viewer's listener, or this host's router. ``zenoh_config``: a JSON5 file used as
     every process's base config instead of the embedded default; the world still listens on
     ``world_listen`` and everyone still connects to it (see ``deploy.cli.check_run_zenoh_config``).
 
-    ``stop`` (``deploy.lifecycle``; the CLI's signal handlers set it): checked before every process is
+    ``stop`` (``deploy.run.lifecycle``; the CLI's signal handlers set it): checked before every process is
     started and in every wait. Once set, no further process starts; the run is stopped (the world
     writes its record), every started process is ended and waited for, the summary is written with
     ``interrupted: true``, and the exit status is 128 + the signal."""
@@ -285,7 +285,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
                                   config_file=zenoh_config), "launcher", keyring)
             if record:
-                from deploy.record import Recorder
+                from deploy.record.record import Recorder
                 recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None,
                                     clock=mode)
                 recorder.listen(bus)
@@ -376,7 +376,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         telemetry_log.close()
         recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
         if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
-            from deploy.foxglove_layout import write_layout
+            from deploy.record.foxglove_layout import write_layout
             recording["layout"] = str(write_layout(run_dir, sc.n_robots))
         if rt_launcher:
             from protocol.rtsched import restore_launcher
@@ -385,7 +385,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     interrupted = stop.is_set()
     exit_codes = {"world": None if world is None else world.returncode,
                   **{f"agent{k}": procs[k].returncode for k in range(sc.n_robots) if k in procs}}
-    from deploy.report import write_report
+    from deploy.analysis.report import write_report
     summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
                            figures=figures, exit_codes=exit_codes, interrupted=interrupted)
     return RunResult(run_dir, run_exit_code(code, summary, stop), wall_s, summary, recording)
@@ -398,7 +398,7 @@ def run_exit_code(code: int, summary: dict | None, stop: StopRequest | None) -> 
     if stop is not None and stop.is_set():
         return stop.exit_code
     if code == 0 and summary is not None:
-        from deploy.summary import verdict
+        from deploy.analysis.summary import verdict
         code, reason = verdict(summary)
         if code == 3:
             sys.stderr.write(f"shoreline: error: {reason}\n")

@@ -1,4 +1,4 @@
-"""Reading a ``run.mcap`` back (written by ``deploy.record``): its metadata, attachments, the JSON channels
+"""Reading a ``run.mcap`` back (written by ``deploy.record.record``): its metadata, attachments, the JSON channels
 (ground truth, telemetry) and the raw channels, with the ``mcap`` library's indexed reader.
 
 Every failure to read is a :class:`RecordingError` with a one-line reason (missing file, not an MCAP,

@@ -56,7 +56,7 @@ def code_fingerprint() -> str:
     The sources: every ``.py`` file under the packages in ``PACKAGES``, by path relative to the
     project and content. The versions: of each requirement of the ``shoreline`` distribution without an
     extra (numpy, pymunk, numba, ...: a different pymunk is a different integrator)."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     h = hashlib.sha256()
     for pkg in PACKAGES:
         for path in sorted((root / pkg).rglob("*.py")):
@@ -86,7 +86,7 @@ def run_point_task(sc, name: str, overrides: list[str], clock: str | None, engin
     if mine != fingerprint:
         raise ClusterError(f"worker {socket.gethostname()}: shoreline code or dependencies differ from the "
                            f"client's (fingerprint {mine}, client {fingerprint}); install the same commit on every host")
-    from deploy.study import run_point
+    from deploy.run.study import run_point
     with tempfile.TemporaryDirectory(prefix="shoreline-task-") as tmp:
         run_dir = Path(tmp) / name
         if engine == "inprocess":
@@ -189,7 +189,7 @@ def _collect_quietly() -> None:
 def run_on_cluster(client, points: dict[int, tuple], clock: str | None, engine: str, stop, on_result) -> list[str]:
     """Submit every grid point of ``points`` (index → (name, overrides, Scenario)) through ``client``
     (``connect``) and hand each finished one to ``on_result(index, task result)`` as it arrives (in the
-    client's thread). ``stop`` (``deploy.lifecycle.StopRequest``): once set, the remaining tasks are
+    client's thread). ``stop`` (``deploy.run.lifecycle.StopRequest``): once set, the remaining tasks are
     cancelled. Returns ``NAME: why`` for each grid point that failed on the cluster (each not counted; a resume
     runs it again)."""
     failures: list[str] = []

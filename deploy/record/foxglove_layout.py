@@ -15,7 +15,7 @@ import copy
 import json
 from pathlib import Path
 
-TEMPLATE = Path(__file__).resolve().parent / "foxglove" / "shoreline-layout.json"
+TEMPLATE = Path(__file__).resolve().parents[1] / "foxglove" / "shoreline-layout.json"
 LAYOUT_NAME = "foxglove-layout.json"
 MAX_SHAPE_PLOTS = 6        # shape variables plotted (N = 3 has 3; N = 10 has 17)
 

@@ -2,7 +2,7 @@
 
 **Stop signals** (``StopRequest``, ``handle_stop_signals``). SIGINT, SIGTERM and SIGHUP all mean "stop
 the run": the handler only records the first signal and sets an event; it never raises. The launcher
-(``deploy.launcher``), ``shoreline hosts`` and ``shoreline study`` poll the request between steps and
+(``deploy.run.launcher``), ``shoreline hosts`` and ``shoreline study`` poll the request between steps and
 in every wait, so a signal can land anywhere (inside ``subprocess.Popen``, between starting a process
 and recording it, during the shutdown) without leaving a process unrecorded or half a shutdown done:
 there is no asynchronous exception to interrupt them. The exit status is 128 + the signal (130 SIGINT,

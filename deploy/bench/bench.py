@@ -1,4 +1,4 @@
-"""Per-tick cost of every stage, measured side by side in one process (``python -m deploy.bench``).
+"""Per-tick cost of every stage, measured side by side in one process (``python -m deploy.bench.bench``).
 
 Prints median and p90 wall time per call for: the world's ray cast and physics tick, the codec on a
 360-ray scan and on a peer message, the agent's perception with its frame measurement, the shared
@@ -188,7 +188,7 @@ def ab_runs(scenario: Path, pairs: int, option: str, labels: tuple[str, str]) ->
     import json
     import tempfile
     from deploy.params import load_scenario_file
-    from deploy.launcher import launch
+    from deploy.run.launcher import launch
     sc = load_scenario_file(scenario)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -219,7 +219,7 @@ SCALING = (("paper", 3), ("hexagon6", 6), ("ring10", 10), ("ring20", 20))
 
 def _scenario(name: str, overrides: list[str] = ()):
     from deploy.params import load_scenario_file
-    return load_scenario_file(Path(__file__).resolve().parent / "scenarios" / f"{name}.toml", list(overrides))
+    return load_scenario_file(Path(__file__).resolve().parents[1] / "scenarios" / f"{name}.toml", list(overrides))
 
 
 def _short(name: str, sim_s: float) -> list[str]:
@@ -232,7 +232,7 @@ def _short(name: str, sim_s: float) -> list[str]:
 def _one_run(name: str, overrides: list[str], tmp: Path, record: bool) -> tuple[object, dict, dict, list[dict]]:
     """One launcher run (no figures): its scenario, summary, world.json and the agents' loop statistics."""
     import json
-    from deploy.launcher import launch
+    from deploy.run.launcher import launch
     sc = _scenario(name, overrides)
     res = launch(sc, tmp / name, progress=False, record=record, figures=False)
     world = json.loads((res.run_dir / "world.json").read_text())
@@ -394,9 +394,9 @@ def _timed_run(engine: str, sc, run_dir: Path) -> dict:
     """One lockstep run (no recording, no figures) on ``engine``: whole-run and loop wall time, CPU."""
     import json
     if engine == "inprocess":
-        from deploy.engine import run_inprocess as launch
+        from deploy.run.engine import run_inprocess as launch
     else:
-        from deploy.launcher import launch
+        from deploy.run.launcher import launch
     cpu0, t0 = _cpu_s(), time.monotonic()
     launch(sc, run_dir, progress=False, record=False, figures=False)
     wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
@@ -435,7 +435,7 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
     telemetry: their own work) and the rest of their step (formation bookkeeping, peer task, supervisor,
     actuation); the messages (encode, tag, and every receiver's tag check, decode and handler) by kind."""
     import tempfile
-    from deploy.engine import Engine
+    from deploy.run.engine import Engine
     from protocol.messages import RunControl
     sc = _scenario(name)
     n_ticks = min(sc.n_ticks, int(round(sim_s * sc.physics.tick_hz)))
@@ -517,7 +517,7 @@ def messages_per_tick(sc) -> dict:
 def main(argv: list[str] | None = None) -> int:
     import json
     ap = argparse.ArgumentParser(prog="shoreline bench", description=__doc__.splitlines()[0])
-    root = Path(__file__).resolve().parent / "scenarios"
+    root = Path(__file__).resolve().parents[1] / "scenarios"
     ap.add_argument("scenarios", nargs="*", type=Path, default=[root / "paper.toml", root / "ring10.toml"])
     ap.add_argument("-n", type=int, default=200, help="calls per stage")
     ap.add_argument("--json", action="store_true", help="print one JSON object (stable keys, µs) instead of tables")
@@ -532,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="with --lockstep: draw the cost per tick against N (the README's figure) to PNG")
     ap.add_argument("--floor", action="store_true",
-                    help="also measure the lockstep protocol's floor (deploy/floor.py: messages only) for N = 3 and 10")
+                    help="also measure the lockstep protocol's floor (deploy/bench/floor.py: messages only) for N = 3 and 10")
     ap.add_argument("--realtime", type=float, default=0.0, metavar="SIM_S",
                     help="also run paper, ring10 and ring20 in real time for SIM_S seconds each: miss rates, jitter")
     ap.add_argument("--load", type=int, default=0, metavar="K",
@@ -589,7 +589,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {what} cost: {out[key]['cost_pct']:+.1f} % of the lockstep wall time, "
                   f"{out[key]['cpu_cost_pct']:+.1f} % of the run's CPU time")
     if args.floor:
-        from deploy.floor import measure
+        from deploy.bench.floor import measure
         out["protocol_floor"] = {str(n): measure(n, 600 if n <= 3 else 300) for n in (3, 10)}
         if not args.json:
             for n, d in out["protocol_floor"].items():

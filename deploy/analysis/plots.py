@@ -18,7 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from agent.shape import is_angle, n_shape, size
-from deploy.oracle import TruthSeries, obstacle_from_scenario, truth_series
+from deploy.analysis.oracle import TruthSeries, obstacle_from_scenario, truth_series
 
 FORMATION_EVERY_S = 2.0
 MAX_SHAPE_PANELS = 6
@@ -157,7 +157,7 @@ def write_figures(run_dir, t, P, V, sc, obstacle=None) -> list[Path]:
     """fig3.png, fig4.png, fig5.png in ``run_dir`` from truth (t, P, V); returns their paths.
 
     V is not used (the figures need positions only); it is taken so that callers pass the
-    truth triple of :func:`deploy.summary.read_truth_csv` unchanged.
+    truth triple of :func:`deploy.analysis.summary.read_truth_csv` unchanged.
     """
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     t = np.asarray(t, dtype=float)
@@ -175,11 +175,11 @@ def write_figures(run_dir, t, P, V, sc, obstacle=None) -> list[Path]:
 def _run_inputs(source: Path):
     """(scenario, t, P, V) of a run directory (truth.csv + scenario.json) or of a run.mcap (its /truth
     channel and scenario attachment). Raises ValueError with a one-line reason."""
-    from deploy.mcap_read import RecordingError, open_recording, scenario_of, truth_arrays
+    from deploy.record.mcap_read import RecordingError, open_recording, scenario_of, truth_arrays
     source = Path(source)
     if source.is_dir() and (source / "truth.csv").is_file() and (source / "scenario.json").is_file():
         from deploy.params import load_scenario_file
-        from deploy.summary import read_truth_csv
+        from deploy.analysis.summary import read_truth_csv
         t, P, V = read_truth_csv(source / "truth.csv")
         return load_scenario_file(source / "scenario.json"), t, P, V
     if source.is_dir() and (source / "run.mcap").is_file():
@@ -196,7 +196,7 @@ def _run_inputs(source: Path):
 
 def redraw(source, out_dir=None) -> list[Path]:
     """Figs. 3–5 of a run (directory or run.mcap) into ``out_dir`` (default: the run's directory); for a
-    study directory (study.csv), the study figures (``deploy.study_plots``) and the figures of every run
+    study directory (study.csv), the study figures (``deploy.analysis.study_plots``) and the figures of every run
     in it, each in its own directory."""
     source = Path(source)
     if source.is_dir() and (source / "study.csv").is_file():
@@ -205,7 +205,7 @@ def redraw(source, out_dir=None) -> list[Path]:
             raise ValueError(f"{source}: a study directory with no run in it")
         import csv
         import json
-        from deploy.study_plots import write_study_figures
+        from deploy.analysis.study_plots import write_study_figures
         rows = list(csv.DictReader(open(source / "study.csv", newline="")))
         for r in rows:   # (csv gives strings: the measures back to numbers)
             for k, v in list(r.items()):

@@ -1,7 +1,7 @@
 """The run recorder: every message of a run into one MCAP file (``run.mcap``) that Foxglove opens and
 ``shoreline replay`` feeds back.
 
-Where it runs: inside the launcher process (``deploy.launcher``), on the launcher's Bus session, or
+Where it runs: inside the launcher process (``deploy.run.launcher``), on the launcher's Bus session, or
 standalone (``shoreline record``) joining a running run. One raw Zenoh subscription on ``{run}/**``
 hears everything; its callback only appends ``(receive ns, key, bytes)`` to a deque (no Zenoh call, no
 blocking). A writer thread decodes, converts and writes; ``close`` (main flow) drains what is left,

@@ -109,12 +109,12 @@ LAWS = {
 
 
 def main(argv=None) -> int:
-    """``python -m deploy.spectral [--n 3 6 10 20] [--rate 20 50] [--json]``: the ZOH spectral radius of
+    """``python -m deploy.analysis.spectral [--n 3 6 10 20] [--rate 20 50] [--json]``: the ZOH spectral radius of
     the paper's law and of the default law about 0.5 m-spaced rings, side by side."""
     import argparse
     import json
 
-    ap = argparse.ArgumentParser(prog="python -m deploy.spectral", description=main.__doc__)
+    ap = argparse.ArgumentParser(prog="python -m deploy.analysis.spectral", description=main.__doc__)
     ap.add_argument("--n", type=int, nargs="+", default=[3, 6, 10, 20], help="formation sizes (rings)")
     ap.add_argument("--rate", type=float, nargs="+", default=[20.0, 50.0], help="control rates, Hz")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -196,9 +196,9 @@ def plot(samples: list[dict], path: Path, title: str) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from deploy.lifecycle import StopRequest, handle_stop_signals
+    from deploy.run.lifecycle import StopRequest, handle_stop_signals
     ap = argparse.ArgumentParser(prog="shoreline soak", description=__doc__.splitlines()[0],
-                                 epilog="See the module docstring (deploy/soak.py) for the judgements.")
+                                 epilog="See the module docstring (deploy/bench/soak.py) for the judgements.")
     ap.add_argument("scenario", nargs="?", default="paper", help="scenario TOML file or bundled name (default paper)")
     ap.add_argument("--repeat-plan", type=int, required=True, metavar="M", help="cycle the plan M times (run.repeat)")
     ap.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="override run.clock")
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.repeat_plan < 1 or args.sample_s <= 0 or args.settle_s < 0:
         ap.error("--repeat-plan must be >= 1, --sample-s > 0 and --settle-s >= 0")
-    from deploy.launcher import launch
+    from deploy.run.launcher import launch
     from deploy.params import load_scenario_file
     from protocol.scenario import ScenarioError
     try:

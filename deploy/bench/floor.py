@@ -119,10 +119,10 @@ def measure(n: int, ticks: int = 1000, warmup: int = 100, auth: bool = True) -> 
         bus.subscribe(keys.cmd_all, ForceCommand, lambda d: inbox.put("cmd", d.msg.robot_id, d.msg.tick))
         live = bus.liveliness(keys.alive_agents)
         scans = [bus.publisher(keys.scan(k)) for k in range(n)]
-        root = str(Path(__file__).resolve().parents[1])
+        root = str(Path(__file__).resolve().parents[2])
         env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
         for k in range(n):
-            cmd = [sys.executable, "-m", "deploy.floor", "--agent", str(k), "--n", str(n), "--run-id", run_id,
+            cmd = [sys.executable, "-m", "deploy.bench.floor", "--agent", str(k), "--n", str(n), "--run-id", run_id,
                    "--connect", listen] + (["--key-dir", key_dir] if key_dir else [])
             procs.append(subprocess.Popen(cmd, env=env, cwd=root))
         if not live.wait_for([keys.alive_agent(k) for k in range(n)], 60.0):
@@ -178,7 +178,7 @@ def _cpu_of(pid: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deploy.floor", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m deploy.bench.floor", description=__doc__.splitlines()[0])
     ap.add_argument("--agent", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, default=3)
     ap.add_argument("--run-id", default=None, help=argparse.SUPPRESS)

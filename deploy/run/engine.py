@@ -300,7 +300,7 @@ class Engine:
         self.launcher = MemoryBus(self.net, "launcher", self._keyring("launcher"))
         self.recorder = None
         if record:
-            from deploy.record import Recorder
+            from deploy.record.record import Recorder
             self.recorder = Recorder(self.run_dir / "run.mcap", self.run_id, sc, clock="lockstep",
                                      verify=self.launcher.keyring.verify if auth else None)
             self.recorder.listen(self.launcher)
@@ -472,10 +472,10 @@ class Engine:
 def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None,
                   run_id: str | None = None, auth: bool = True, record: bool = True, figures: bool = True,
                   stop=None, **processes_only):
-    """``shoreline run --engine inprocess``: ``deploy.launcher.launch``'s call, the run in one process; a
-    ``deploy.launcher.RunResult`` (the run directory as the launcher's: truth.csv, summary.json,
+    """``shoreline run --engine inprocess``: ``deploy.run.launcher.launch``'s call, the run in one process; a
+    ``deploy.run.launcher.RunResult`` (the run directory as the launcher's: truth.csv, summary.json,
     events.jsonl, world.json, telemetry.jsonl, agent-K.stats.json, engine.log; run.mcap with ``record``).
-    ``auth=False`` skips the tags (no signing, no checks). ``stop`` (``deploy.lifecycle.StopRequest``):
+    ``auth=False`` skips the tags (no signing, no checks). ``stop`` (``deploy.run.lifecycle.StopRequest``):
     once set (a signal), the run ends after the current tick, what was recorded is summarised with
     ``interrupted: true``, and the exit status is 128 + the signal, as the launcher's. ``processes_only``:
     the launcher's Zenoh options (``world_listen``, ``connect``, ``zenoh_config``), refused when given."""
@@ -483,7 +483,7 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     if given:
         raise EngineError(f"--engine inprocess: {given[0]}: the in-process engine has no Zenoh session")
     from agent import kernels
-    from deploy.launcher import RunResult, _Progress, run_exit_code
+    from deploy.run.launcher import RunResult, _Progress, run_exit_code
     kernels.warm()
     wall0 = time.monotonic()
     run_dir = Path(run_dir)
@@ -524,10 +524,10 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     summary = None
     interrupted = stop is not None and stop.is_set()
     if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
-        from deploy.foxglove_layout import write_layout
+        from deploy.record.foxglove_layout import write_layout
         recording["layout"] = str(write_layout(run_dir, sc.n_robots))
     if (run_dir / "truth.csv").exists() or interrupted:
-        from deploy.report import write_report
+        from deploy.analysis.report import write_report
         summary = write_report(run_dir, sc, wall_s=wall_s, mode="lockstep", telemetry=eng.last_tel if eng else None,
                                recording=recording, figures=figures,
                                exit_codes=eng.exit_codes() if eng else {}, interrupted=interrupted)

@@ -25,7 +25,7 @@ Link effects, as far as this kernel allows (no ``netem``, no ``gact`` action, no
   congestion loss, not random loss; the drops are counted (``hosts.json``). TCP retransmits them, so the
   run sees latency, not lost messages;
 * **delay, in user space**: with ``delay_ms`` > 0 each router dials the others through a
-  ``deploy.delay_proxy`` in its own namespace, which releases every chunk ``delay_ms`` after reading it,
+  ``deploy.run.delay_proxy`` in its own namespace, which releases every chunk ``delay_ms`` after reading it,
   in each direction.
 
 Ground truth stays in the world's namespace's files: it writes ``truth.csv`` into the run directory
@@ -50,10 +50,10 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from deploy.lifecycle import StopRequest, child_env, signal_point
+from deploy.run.lifecycle import StopRequest, child_env, signal_point
 
-ROOT = Path(__file__).resolve().parents[1]
-ZENOH_DIR = Path(__file__).resolve().parent / "zenoh"
+ROOT = Path(__file__).resolve().parents[2]
+ZENOH_DIR = Path(__file__).resolve().parents[1] / "zenoh"
 ROUTER_CONFIG = ZENOH_DIR / "host-router.json5"
 CLIENT_CONFIG = ZENOH_DIR / "host-client.json5"
 ALLOWED_NET = ipaddress.ip_network("10.77.0.0/16")
@@ -257,7 +257,7 @@ def process_plan(plan: HostsPlan, run_dir: Path, run_id: str, clock: str, key_di
         if net.delay_ms > 0:
             local = PROXY_BASE_PORT + j
             procs.append(Proc(a.name, f"proxy-{a.name}-{b.name}", "proxy",
-                              (*py, "deploy.delay_proxy", "--listen", f"127.0.0.1:{local}",
+                              (*py, "deploy.run.delay_proxy", "--listen", f"127.0.0.1:{local}",
                                "--to", f"{b.address}:{port}", "--delay-ms", f"{net.delay_ms:g}")))
             dial[i].append(f"tcp/127.0.0.1:{local}")
         else:
@@ -374,7 +374,7 @@ def link_stats(ns: str, switch_ns: str, port: str) -> dict:
 
 
 def mesh_complete(statuses: dict[str, dict | None], n_hosts: int) -> bool:
-    """Every router's status (``deploy.router.write_status``) names all n_hosts − 1 others."""
+    """Every router's status (``deploy.run.router.write_status``) names all n_hosts − 1 others."""
     return len(statuses) == n_hosts and all(st is not None and len(st.get("routers", ())) == n_hosts - 1
                                             for st in statuses.values())
 
@@ -388,7 +388,7 @@ def _read_status(path: Path) -> dict | None:
 
 def _start(proc: Proc, ns: str, log_path: Path) -> subprocess.Popen:
     # `ip netns exec` enters the namespace and execs the command: the Popen's pid is the Python process,
-    # a child of this one (its parent-death signal is this process's death: deploy.lifecycle)
+    # a child of this one (its parent-death signal is this process's death: deploy.run.lifecycle)
     with open(log_path, "w", encoding="utf-8") as log:
         return subprocess.Popen(["ip", "netns", "exec", ns, *proc.argv], cwd=ROOT, stdout=log,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=child_env(),
@@ -586,7 +586,7 @@ def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int
     """summary.json and the figures from the world's record, and the exit status as ``shoreline run``'s."""
     summary = None
     if interrupted or ((run_dir / "truth.csv").exists() and (run_dir / "world.json").exists()):
-        from deploy.report import write_report
+        from deploy.analysis.report import write_report
         summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, interrupted=interrupted,
                                exit_codes={n: c for n, c in record["exit_codes"].items()
                                            if n == "world" or n.startswith("agent-")})
@@ -595,7 +595,7 @@ def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int
             code = 1
             sys.stderr.write(f"shoreline: error: hosts: no record of the run in {run_dir}\n")
         else:
-            from deploy.summary import verdict
+            from deploy.analysis.summary import verdict
             code, reason = verdict(summary)
             if code == 3:        # (a missed plan, 4, is the table's last line)
                 sys.stderr.write(f"shoreline: error: {reason}\n")

@@ -1,7 +1,7 @@
 """A user-space TCP forwarder that delays every byte by a fixed time: link delay between hosts where the
 kernel has no netem (ZENOH-NOTES, "Faults").
 
-    python -m deploy.delay_proxy --listen 127.0.0.1:7501 --to 10.77.0.1:7447 --delay-ms 5
+    python -m deploy.run.delay_proxy --listen 127.0.0.1:7501 --to 10.77.0.1:7447 --delay-ms 5
 
 Each accepted connection is forwarded to ``--to``; in each direction every chunk read at time t is
 written at t + delay, in order (a FIFO per direction), so the stream stays intact and a message of any
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--to", required=True, metavar="HOST:PORT")
     p.add_argument("--delay-ms", type=float, required=True)
     args = p.parse_args(argv)
-    from deploy.lifecycle import die_with_parent
+    from deploy.run.lifecycle import die_with_parent
     die_with_parent()                  # a proxy of `shoreline hosts` ends with it
     try:
         listen, to = parse_host_port("--listen", args.listen), parse_host_port("--to", args.to)
