@@ -3,7 +3,7 @@
 These are the scalar loops of :mod:`agent.perception` that numpy cannot vectorise: the per-robot circle
 fits (Gauss–Newton, then Levenberg–Marquardt on the ray model), the walk along a boundary run, and the
 Newton solve for the closest point of a fitted polynomial. Each is the same algorithm, step for step, as
-the numpy reference it replaced (``tests/test_perception.py`` holds them to it); compiled, a tick's
+the numpy reference it replaced (``tests/unit/agent/test_perception.py`` holds them to it); compiled, a tick's
 perception costs a fraction of what numpy's per-call overhead on 2-vectors did (README, "Cost per tick").
 
 Pure functions of arrays and floats: no I/O, no clock. The machine code is cached next to this file

@@ -20,7 +20,7 @@ Tick k, in the order the lockstep protocol fixes (README "Clocks"):
 
 So every firmware sees the inputs it sees in a multi-process lockstep run, in the same order once its
 link layer has ordered them, and ``truth.csv`` is byte-identical to the multi-process run's
-(tests/test_engine.py). Process faults are emulated here, where the launcher would act on processes:
+(tests/system/test_engine.py). Process faults are emulated here, where the launcher would act on processes:
 ``kill`` stops stepping the firmware and closes its bus (its liveliness token goes); ``restart`` builds
 a fresh firmware that rejoins; ``pause`` in lockstep changes nothing but wall time (the world and the
 peers wait for a paused agent), so it is recorded and otherwise ignored; ``world_kill`` ends the world

@@ -20,7 +20,7 @@ import pytest
 from protocol import rtsched
 from protocol.rtsched import GcPacer, Histogram, cpu_plan
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
 
 

@@ -24,7 +24,7 @@ from processes import kill_mentioning
 from deploy.run.hosts import (HostsError, load_hosts_file, mesh_complete, namespace_names, network_commands,
                           parse_hosts, process_plan, with_network)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 HOSTS3 = ROOT / "deploy" / "zenoh" / "hosts3.toml"
 HOSTS_RUN_TIMEOUT_S = 300
 
@@ -147,7 +147,7 @@ def _existing_namespaces() -> set[str]:
 def test_the_paper_plan_is_met_with_world_and_agents_in_three_namespaces(tmp_path):
     """The world in namespace a, agents 0 and 1 in b, agent 2 in c, a router per namespace, a 100 Mbit/s
     tbf on every link (hosts3.toml as shipped). The plan is met to 1 % on ground truth, as on one host
-    (tests/test_integration.py's bars), and every namespace and process of the run is gone afterwards.
+    (tests/system/test_integration.py's bars), and every namespace and process of the run is gone afterwards.
     (The proxy delay is tested on its own below: 1 ms per hop more than doubles this run's wall time.)"""
     why = _namespaces_unavailable()
     if why:

@@ -20,7 +20,7 @@ from deploy.analysis.summary import read_truth_csv
 from realtime_host import policy_refused, skip_unless_kept_time
 from judge import assert_no_contact, assert_segment_met
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCEN = ROOT / "deploy" / "scenarios"
 PAPER20 = str(ROOT / "tests" / "scenarios" / "paper20.toml")   # the paper's first three segments, 20 s
 SHORT = str(ROOT / "tests" / "scenarios" / "short.toml")       # 3 robots, 6 s

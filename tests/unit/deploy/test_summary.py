@@ -16,7 +16,7 @@ from protocol.scenario import load_scenario, parse_scenario
 from tests.closed_loop import Ellipse, run
 
 PI = np.pi
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 TABLE_I_R = [[-14.0, 1.0], [-14.0, -1.0], [-13.0, 0.0]]
 TABLE_I_V = [[1.0, 0.0]] * 3
 # the paper's first two segments, compressed so that the switch comes at 2 s of a 4 s run

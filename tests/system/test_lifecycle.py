@@ -21,7 +21,7 @@ import pytest
 from deploy.run.lifecycle import TEST_SIGNAL_ENV, StopRequest
 from processes import kill_mentioning, processes_mentioning, wait_gone
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"       # 3 robots, 6 s (segments at 0 and 3 s)
 GONE_WITHIN_S = 5.0
 

@@ -17,7 +17,7 @@ import pytest
 distributed = pytest.importorskip(
     "distributed", reason="the [cluster] extra is not installed (pip install -e '.[cluster]'): no Dask to run a study on")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHORT = str(ROOT / "tests" / "scenarios" / "short.toml")
 STUDY = ("--set", "run.duration_s=2", "--seeds", "2")
 START_DEADLINE_S = 120.0      # a worker's imports on a loaded 2-core machine take seconds, not minutes

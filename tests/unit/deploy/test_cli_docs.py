@@ -10,7 +10,7 @@ import pytest
 
 from deploy.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 COMMANDS = ("run", "study", "hosts", "scenarios", "check", "router", "record", "plot", "replay", "bench", "world",
             "agent", "keygen", "soak")
 FLAG = re.compile(r"(?<![\w-])(--?[a-z][a-z0-9-]*)")

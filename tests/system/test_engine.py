@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCEN = ROOT / "deploy" / "scenarios"
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"     # the paper's start and plan, shortened
 RUN_TIMEOUT_S = 240

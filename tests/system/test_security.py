@@ -23,7 +23,7 @@ import zenoh
 from protocol.auth import HEADER_BYTES, KeyRing, generate_keys, split
 from protocol.zenoh_config import free_tcp_port, make_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from deploy.analysis.study_plots import mean_ci, series, wilson
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 SHORT = str(ROOT / "tests" / "scenarios" / "short.toml")
 
 

@@ -5,7 +5,7 @@ origin (360 rays, robots of radius 0.1 m); the oracle state is tests/closed_loop
 exact ellipse closest point. Motions are exact polynomials in the lab: r(t) = r₀ + v₀ t + ½ a t².
 Run with ``-s`` to see the measured errors.
 
-Tolerances. Noise-free perception (tests/test_perception.py): closest point ≤ 1e-3 Δ (Δ = range ×
+Tolerances. Noise-free perception (tests/unit/agent/test_perception.py): closest point ≤ 1e-3 Δ (Δ = range ×
 2π/360 ≈ 0.065 m at 3.7 m), normal ≤ 2e-4 rad, curvature ≤ 5e-3 1/m; robot centres exact (1e-9 m), so
 s is exact. Rates: the order-2, W = 5, 20 ms differentiator has endpoint-slope gain Σ|w| = 114 1/s,
 so a point jitter of 3.4e-4 Δ (the measured worst, 2.4e-5 m) bounds the q̇ error by 2.7e-3 m/s; the
@@ -22,7 +22,7 @@ import sys
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
 
 from closed_loop import Ellipse, exact_state  # noqa: E402
 from synthetic_scan import cast_scan, ellipse  # noqa: E402

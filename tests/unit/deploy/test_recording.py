@@ -22,7 +22,7 @@ from protocol.auth import KeyRing, split
 from protocol.codec import Decoder, encode
 from protocol.zenoh_config import free_tcp_port
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
 LAYOUT = ROOT / "deploy" / "foxglove" / "shoreline-layout.json"
 DURATION = ["--set", "run.duration_s=3.5"]

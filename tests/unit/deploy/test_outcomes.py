@@ -1,7 +1,7 @@
 """Formation outcomes, judged on ground truth, run on the in-process engine (``deploy/run/engine.py``).
 
 The engine runs the product's own firmware and world — the same ``Firmware`` and ``World`` step
-functions, envelopes, link model and delivery order — in one process; ``tests/test_engine.py`` shows its
+functions, envelopes, link model and delivery order — in one process; ``tests/system/test_engine.py`` shows its
 truth.csv byte-identical to the multi-process lockstep run. What these tests judge is what the firmware
 achieves (shapes, distances, contacts, under noise, delay, loss and sensor/link faults), so they run
 where it is cheapest. What needs processes and Zenoh (the launcher, process faults, security, joining,
@@ -19,7 +19,7 @@ from deploy.run.engine import run_inprocess
 from deploy.params import load_scenario_file
 from judge import assert_meets_table_ii, assert_no_contact, assert_pairs_within, assert_segment_met
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 SCEN = ROOT / "deploy" / "scenarios"
 PAPER20 = ROOT / "tests" / "scenarios" / "paper20.toml"   # the paper's first three segments (0-20 s)
 NOISE_1CM = ("sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01")

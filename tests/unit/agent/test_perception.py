@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
 
 from synthetic_scan import Scan, cast_scan, ellipse, exact_closest, polar, to_body  # noqa: E402
 
@@ -742,7 +742,7 @@ def test_sensor_labels_default_off_and_checked():
 
     from deploy.params import load_scenario_file
     from protocol.scenario import ScenarioError
-    paper = Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "paper.toml"
+    paper = Path(__file__).resolve().parents[3] / "deploy" / "scenarios" / "paper.toml"
     assert load_scenario_file(paper).sensor.labels is False
     assert load_scenario_file(paper, ["sensor.labels=true"]).sensor.labels is True
     with pytest.raises(ScenarioError, match="sensor.labels: must be true or false"):
@@ -773,7 +773,7 @@ def test_oracle_judges_telemetered_labels_against_the_worlds_rays():
 
     from deploy.analysis.oracle import judge_association, obstacle_from_scenario, true_ray_labels
     from deploy.params import load_scenario_file
-    sc = load_scenario_file(Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "paper.toml")
+    sc = load_scenario_file(Path(__file__).resolve().parents[3] / "deploy" / "scenarios" / "paper.toml")
     ob = obstacle_from_scenario(sc)
     P = np.asarray(sc.robots.positions_m, dtype=float)
     t, PP = np.array([0.0, 0.02]), np.stack([P, P])

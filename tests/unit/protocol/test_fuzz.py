@@ -3,7 +3,7 @@ authentication tags), the scenario schema and the firmware parameter file.
 
 Each input either parses or is rejected with a one-line reason; nothing else may happen (no other
 exception, no crash). The default profile runs a few hundred inputs per property; the slow set,
-``HYPOTHESIS_PROFILE=slow python -m pytest tests/test_fuzz.py --hypothesis-show-statistics``, runs
+``HYPOTHESIS_PROFILE=slow python -m pytest tests/unit/protocol/test_fuzz.py --hypothesis-show-statistics``, runs
 25 000 per property (6 properties: 150 000 inputs).
 """
 from __future__ import annotations

@@ -17,7 +17,7 @@ from protocol.scenario import (
     shape_variable_kinds,
 )
 
-PAPER = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "paper.toml"
+PAPER = Path(__file__).resolve().parents[3] / "deploy" / "scenarios" / "paper.toml"
 PI3 = math.pi / 3
 
 

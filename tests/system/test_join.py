@@ -22,7 +22,7 @@ from protocol.keys import Keys
 from protocol.messages import Clock
 from protocol.zenoh_config import free_tcp_port, make_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
 FIRST_CLOCK_DEADLINE_S = 60.0
 

@@ -27,7 +27,7 @@ from processes import processes_mentioning
 from realtime_host import skip_unless_kept_time
 from judge import assert_meets_table_ii
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
 PAPER20 = ROOT / "tests" / "scenarios" / "paper20.toml"   # the paper's first three segments (0-20 s)
@@ -273,7 +273,7 @@ def test_study_sweeps_a_link_grid_and_tabulates_each_run(tmp_path):
     import csv
     out = tmp_path / "study"
     res = shoreline("study", str(SHORT), "--vary", "link.loss=0,0.5", "--set", "run.duration_s=4", "--out", str(out),
-                    "--engine", "processes")     # (the multi-process study; tests/test_study.py runs in process)
+                    "--engine", "processes")     # (the multi-process study; tests/unit/deploy/test_study.py runs in process)
     assert res.returncode == 0, res.stderr
     rows = list(csv.DictReader((out / "study.csv").open()))
     assert [r["overrides"] for r in rows] == ["link.loss=0", "link.loss=0.5"]

@@ -1,6 +1,6 @@
 """Closed loop in one process: the real firmware (perception, shared filter, law, supervisor, link layer)
 and the real world on the pymunk world's noisy scans, on the in-process engine (deploy/run/engine.py, truth
-byte-identical to the processes': tests/test_engine.py), judged on ground truth. No processes: the
+byte-identical to the processes': tests/system/test_engine.py), judged on ground truth. No processes: the
 multi-process runs of the same kind are in test_integration.py."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from deploy.run.engine import run_inprocess
 from deploy.params import load_scenario_file
 from deploy.analysis.summary import read_truth_csv, summarize_arrays
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
 
 
