@@ -27,9 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.control import LAUNCH_ENTER_M_S, LAUNCH_EXIT_M_S, Gains, Target, control_law
-from agent.estimator import EstimatorConfig, FormationEstimator, Observation
 from agent.formation import predict_state, tangent_axes
 from agent.fusion import FilterConfig, FormationFilter, FrameMeasurement, FusedEstimate
+from agent.perception import BoundaryFix, closest_boundary_point, locate_robots, scan_points
 from protocol.messages import PeerObservation
 from protocol.scenario import segment_index
 
@@ -66,6 +66,35 @@ class CoreConfig:
         idx = segment_index([ts for ts, _, _ in self.plan], t_s)
         _, s0, d0 = self.plan[idx]
         return idx, Target(np.asarray(s0, dtype=float), float(d0), 2.0 * self.radius_m)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One scan's own view (Algorithm 1 steps 1–5), body frame."""
+
+    t_us: int
+    status: str                                  # "ok" | "robots_missing"
+    centres_body: dict[int, np.ndarray]
+    com_body: np.ndarray | None
+    own_fix: BoundaryFix | None
+    points_m: np.ndarray
+    labels: np.ndarray
+
+
+def observe(t_us: int, ranges_m: np.ndarray, labels: np.ndarray, angle_min_rad: float, angle_increment_rad: float,
+            robot_id: int, n_robots: int, radius_m: float, range_noise_m: float = 0.0) -> Observation:
+    """Algorithm 1, steps 1–5: robot ``robot_id``'s own view — the robot centres it sees (its own at the
+    origin), their COM (1) and the boundary point closest to it (``perception.closest_boundary_point``);
+    status "robots_missing" (no COM, no fix) unless all ``n_robots`` are seen."""
+    seen = locate_robots(ranges_m, labels, angle_min_rad, angle_increment_rad, radius_m)
+    centres = {j: np.asarray(p, dtype=float) for j, p in seen.items() if j != robot_id}
+    centres[robot_id] = np.zeros(2)
+    points, _ = scan_points(ranges_m, labels, angle_min_rad, angle_increment_rad)
+    if any(j not in centres for j in range(n_robots)):
+        return Observation(t_us, "robots_missing", centres, None, None, points, labels)
+    com = np.vstack([centres[j] for j in range(n_robots)]).mean(axis=0)
+    fix = closest_boundary_point(points, labels, com, range_noise_m=range_noise_m)
+    return Observation(t_us, "ok", centres, com, fix, points, labels)
 
 
 def frame_measurement(obs: Observation, tick: int, cfg: CoreConfig) -> FrameMeasurement | None:
@@ -137,9 +166,6 @@ class AgentCore:
     def __init__(self, cfg: CoreConfig):
         self.cfg = cfg
         self.me = cfg.robot_id
-        self.perception = FormationEstimator(EstimatorConfig(
-            robot_id=cfg.robot_id, n_robots=cfg.n_robots, radius_m=cfg.radius_m, direction=cfg.direction,
-            range_noise_m=cfg.range_noise_m))
         self.filter = FormationFilter(FilterConfig(
             n_robots=cfg.n_robots, tick_s=cfg.tick_s, actuation_phase=cfg.actuation_phase,
             speed_sigma_m_s=cfg.speed_noise_m_s, accel_sigma_m_s2=cfg.accel_sigma_m_s2,
@@ -158,8 +184,9 @@ class AgentCore:
         """This tick's scan (``ranges_m`` None: no new scan this tick) and speed reading."""
         fm, occluded = None, False
         if ranges_m is not None:
-            obs = self.perception.observe(t_us, np.asarray(ranges_m, dtype=float), np.asarray(labels, dtype=int),
-                                          angle_min_rad, angle_increment_rad)
+            cfg = self.cfg
+            obs = observe(t_us, np.asarray(ranges_m, dtype=float), np.asarray(labels, dtype=int), angle_min_rad,
+                          angle_increment_rad, cfg.robot_id, cfg.n_robots, cfg.radius_m, cfg.range_noise_m)
             self.obs = obs
             fm = frame_measurement(obs, tick, self.cfg)
             if fm is not None:
