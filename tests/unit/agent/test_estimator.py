@@ -1,4 +1,4 @@
-"""agent.estimator (Algorithm 1 with its peer step, Algorithm 2, eq. (7)) against exact oracles.
+"""reference.estimator (Algorithm 1 with its peer step, Algorithm 2, eq. (7)) against exact oracles.
 
 Scans come from the exact ray caster (tests/synthetic_scan.py) round an ellipse 10 × 5 centred at the
 origin (360 rays, robots of radius 0.1 m); the oracle state is tests/closed_loop.exact_state with the
@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
 from closed_loop import Ellipse, exact_state  # noqa: E402
 from synthetic_scan import cast_scan, ellipse  # noqa: E402
 
-from agent.estimator import (  # noqa: E402
+from reference.estimator import (  # noqa: E402
     AlongTrackFilter,
     Estimate,
     EstimatorConfig,
