@@ -82,7 +82,7 @@ def _spd_inverse(L):
 @njit(cache=True)
 def _frame_covariance(q, idx, var_centre, var_angle, var_dist, var_kappa, floor_m2):
     """Covariance (2m + 1, robots x/y interleaved, then κ) of one frame measurement over its seen robots
-    ``idx``: ``agent.fusion.frame_covariance`` and κ's variance."""
+    ``idx``: ``tests/reference/fusion.py``'s ``frame_covariance`` and κ's variance."""
     m = idx.size
     dim = 2 * m + 1
     qcy = 0.0

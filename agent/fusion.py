@@ -26,7 +26,7 @@ Measurements, each with the covariance its sensor figures give (``range_noise_m`
 
 * robot i's *frame measurement*: the positions of the robots it sees in its own estimate of the
   tangent frame, and κ there. Its error is the centres' fit error plus the error of i's boundary fit:
-  a rotation of the whole view about the COM (σ_θ) and a shift along y_o (σ_d); ``frame_covariance``.
+  a rotation of the whole view about the COM (σ_θ) and a shift along y_o (σ_d); ``filter_kernels``.
   Linear in x.
 * robot j's speedometer, |w_j| = γ_j: nonlinear (EKF linearisation w_j/|w_j|). Moving head-on to the
   boundary, it says nothing about the along-track velocity, and the covariance shows it.
@@ -60,7 +60,6 @@ import numpy as np
 from agent import filter_kernels
 from agent.formation import FormationState, formation_state
 
-E = np.array([[0.0, -1.0], [1.0, 0.0]])
 
 WARMING, OK, DIVERGED, NO_DATA = "warming", "ok", "diverged", "no_data"
 
@@ -171,31 +170,6 @@ class FusedEstimate:
         """1σ of the COM's along-track velocity mean w_x (m/s): large when the speeds cannot see it."""
         n = (self.P.shape[0] - 1) // 4 if self.P is not None else 0
         return self._sigma_of_mean(2 * n, 4 * n)
-
-
-def frame_covariance(q: np.ndarray, seen: np.ndarray, var_centre: np.ndarray, var_angle: float,
-                     var_dist: float, floor_m2: float = 1e-10) -> np.ndarray:
-    """Covariance (2m × 2m over the seen robots, in robot order, x/y interleaved) of a frame measurement.
-
-    Centres: independent errors e_j, var_centre[j] each (the observer's own, at its origin, only a
-    floor). The frame's origin is the foot of the COM = mean of the centres, so along x_o every robot
-    moves with the mean error: Δq_j = (e_j,x − ē_x, e_j,y), with ē over the seen robots (a frame
-    measurement sees them all). Boundary fit: a rotation δθ of the view about the COM,
-    Δq_j = δθ·E(q_j − q_c), and a shift δd along y_o common to all robots."""
-    idx = np.flatnonzero(seen)
-    m = idx.size
-    qc = np.array([0.0, float(np.mean(q[seen, 1]))])
-    g = (q[idx] - qc) @ E.T                    # E (q_j − q_c), rows
-    g = g.reshape(-1)
-    h = np.tile([0.0, 1.0], m)
-    R = var_angle * np.outer(g, g) + var_dist * np.outer(h, h)
-    vc = np.asarray(var_centre, dtype=float)[idx]
-    A = np.eye(m) - 1.0 / m                    # x components: e_x − ē_x
-    Rx = (A * vc) @ A.T
-    R[0::2, 0::2] += Rx
-    R[1::2, 1::2] += np.diag(vc)
-    R[np.diag_indices_from(R)] += floor_m2
-    return R
 
 
 def _propagate(X: np.ndarray, F: np.ndarray, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:

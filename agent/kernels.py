@@ -79,7 +79,7 @@ def _ray_normal_eq(r, ux, uy, cx, cy, radius):
 
 @njit(cache=True)
 def fit_disc(r, ux, uy, radius, step_tol, reject_tol):
-    """Centre of a disc of known radius from its hit rays (``agent.perception._fit_one_robot``)."""
+    """Centre of a disc of known radius from its hit rays (``tests/reference/perception.py: fit_one_robot``)."""
     n = r.size
     if n == 1:
         return (r[0] + radius) * ux[0], (r[0] + radius) * uy[0]
@@ -192,7 +192,7 @@ def locate_all(r, lab, bearings, radius, step_tol, reject_tol):
 
 @njit(cache=True)
 def contiguous_run(is_b, pts, m0, max_arc_m, jump_m, wraps):
-    """The boundary run through ray ``m0`` (``agent.perception._contiguous_run``): ray indices in ray order,
+    """The boundary run through ray ``m0`` (``tests/reference/perception.py: contiguous_run``): ray indices in ray order,
     signed arc lengths, and whether each side was cut before reaching ``max_arc_m``."""
     m_total = is_b.size
     idx = np.empty(2 * m_total, dtype=np.int64)
@@ -252,7 +252,7 @@ def _horner(c, u):
 @njit(cache=True)
 def closest_on_poly(coef, scale, qx, qy, lo, hi):
     """x in [lo, hi] minimising (x − qx)² + (y(x) − qy)² for y(x) = Σ coef_k (x/scale)^k: the minimum of a
-    65-point grid, then Newton (``agent.perception._closest_on_poly``)."""
+    65-point grid, then Newton (``tests/reference/perception.py: closest_on_poly``)."""
     nc = coef.size
     c1 = np.empty(max(nc - 1, 1))
     c1[0] = 0.0

@@ -1,6 +1,7 @@
-"""GPS-free state estimation: Algorithm 1 (closest point with its peer step), Algorithm 2 and eq. (7).
+"""The paper's per-robot estimation: Algorithm 1 (closest point with its peer step), Algorithm 2, eq. (7).
 
-Pure core: a robot's scan (body frame), its speedometer reading and its peers' Algorithm-1 messages in,
+A reference that only tests import: the firmware runs Algorithm 1 steps 1–5 (``agent.core.observe``,
+this module's ``observe``) and then the shared filter of ``agent.fusion`` instead of the rest. Pure core: a robot's scan (body frame), its speedometer reading and its peers' Algorithm-1 messages in,
 a :class:`agent.formation.FormationState` (tangent frame) out. No clock reads: time comes in as t_us.
 
 How the pieces map to the paper
@@ -37,7 +38,8 @@ from typing import Mapping
 import numpy as np
 
 from agent.formation import FormationState, formation_state, tangent_axes
-from agent.perception import BoundaryFix, closest_boundary_point, locate_robots, scan_points
+from agent.core import Observation, observe
+from agent.perception import BoundaryFix, closest_boundary_point
 
 
 def _wrap(a: float) -> float:
@@ -137,19 +139,6 @@ def _reproject(point: np.ndarray, normal: np.ndarray, kappa_out: float, query: n
     p = centre + u / abs(kappa_out)
     n = u if dn > 1.0 / abs(kappa_out) else -u
     return p, n
-
-
-@dataclass(frozen=True)
-class Observation:
-    """One scan's own view (Algorithm 1 steps 1–5), body frame."""
-
-    t_us: int
-    status: str                                  # "ok" | "robots_missing"
-    centres_body: dict[int, np.ndarray]
-    com_body: np.ndarray | None
-    own_fix: BoundaryFix | None
-    points_m: np.ndarray
-    labels: np.ndarray
 
 
 class SlidingDifferentiator:
@@ -371,20 +360,13 @@ class FormationEstimator:
 
     # -- one estimator step ----------------------------------------------------------------------
     def observe(self, t_us: int, ranges_m: np.ndarray, labels: np.ndarray, angle_min_rad: float,
-                angle_increment_rad: float) -> "Observation":
-        """Algorithm 1, steps 1–5: this robot's own view — robot centres, COM, its closest-point fix.
-        What it publishes to its peers (``peer_fields``) comes from this alone, so the peer exchange
-        can happen between ``observe`` and ``estimate`` within one tick."""
+                angle_increment_rad: float) -> Observation:
+        """Algorithm 1, steps 1–5: the firmware's own (``agent.core.observe``). What this robot publishes
+        to its peers (``peer_fields``) comes from this alone, so the peer exchange can happen between
+        ``observe`` and ``estimate`` within one tick."""
         cfg = self.cfg
-        seen = locate_robots(ranges_m, labels, angle_min_rad, angle_increment_rad, cfg.radius_m)
-        centres = {j: np.asarray(p, dtype=float) for j, p in seen.items() if j != cfg.robot_id}
-        centres[cfg.robot_id] = np.zeros(2)
-        points, _ = scan_points(ranges_m, labels, angle_min_rad, angle_increment_rad)
-        if any(j not in centres for j in range(cfg.n_robots)):
-            return Observation(t_us, "robots_missing", centres, None, None, points, labels)
-        com = np.vstack([centres[j] for j in range(cfg.n_robots)]).mean(axis=0)
-        fix = closest_boundary_point(points, labels, com, range_noise_m=cfg.range_noise_m)
-        return Observation(t_us, "ok", centres, com, fix, points, labels)
+        return observe(t_us, ranges_m, labels, angle_min_rad, angle_increment_rad, cfg.robot_id, cfg.n_robots,
+                       cfg.radius_m, cfg.range_noise_m)
 
     def update(self, t_us: int, ranges_m: np.ndarray, labels: np.ndarray, angle_min_rad: float,
                angle_increment_rad: float, speed_m_s: float | None,
@@ -393,7 +375,7 @@ class FormationEstimator:
         return self.estimate(self.observe(t_us, ranges_m, labels, angle_min_rad, angle_increment_rad),
                              speed_m_s, peers)
 
-    def estimate(self, obs: "Observation", speed_m_s: float | None,
+    def estimate(self, obs: Observation, speed_m_s: float | None,
                  peers: Mapping[int, PeerCandidate] | None = None) -> Estimate:
         """Algorithm 1 steps 8–10, Algorithm 2 and eq. (7) from an observation and the peers' messages."""
         cfg = self.cfg

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from agent.fusion import (DIVERGED, OK, WARMING, FilterConfig, FormationFilter, FrameMeasurement, _propagate,
-                          chi2_quantile, frame_covariance)
+                          chi2_quantile)
+from reference.fusion import frame_covariance
 
 N = 3
 DT = 0.02

@@ -14,6 +14,9 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
 
 from synthetic_scan import Scan, cast_scan, ellipse, exact_closest, polar, to_body  # noqa: E402
+from reference import perception as reference  # noqa: E402  (the numpy twins of the compiled loops)
+
+from agent import kernels, perception as P  # noqa: E402
 
 from agent.perception import (  # noqa: E402
     BoundaryFix,
@@ -388,7 +391,6 @@ def test_locate_robots_with_range_noise_is_least_squares_accurate():
 # -- the compiled kernels (agent/kernels.py) against the numpy reference they replaced ----------------
 
 def test_compiled_disc_fit_matches_the_numpy_reference():
-    from agent import kernels, perception as P
     rng = np.random.default_rng(3)
     for trial in range(40):
         rho = 0.1
@@ -398,7 +400,7 @@ def test_compiled_disc_fit_matches_the_numpy_reference():
         u = np.column_stack((np.cos(b), np.sin(b)))
         along, perp = u @ c, u[:, 0] * c[1] - u[:, 1] * c[0]
         r = along - np.sqrt(rho**2 - perp**2) + rng.normal(0.0, 0.002 * (trial % 2), b.size)
-        ref = P._fit_one_robot(r, u, rho)
+        ref = reference.fit_one_robot(r, u, rho)
         got = kernels.fit_disc(r, u[:, 0].copy(), u[:, 1].copy(), rho, P.CENTRE_STEP_TOL_M, P.CENTRE_REJECT_TOL_M)
         # the same steps; with noise the stop test compares costs equal to round-off, so the two may stop
         # a step apart at the optimum: within CENTRE_REJECT_TOL_M
@@ -406,7 +408,6 @@ def test_compiled_disc_fit_matches_the_numpy_reference():
 
 
 def test_compiled_boundary_run_and_poly_solve_match_the_numpy_reference():
-    from agent import kernels, perception as P
     rng = np.random.default_rng(4)
     m = 90
     for trial in range(40):
@@ -419,14 +420,14 @@ def test_compiled_boundary_run_and_poly_solve_match_the_numpy_reference():
         is_b[m0] = True
         for wraps in (True, False):
             max_arc = float(rng.uniform(0.2, 5.0))
-            ref = P._contiguous_run(is_b, pts, m0, max_arc, jump, wraps)
+            ref = reference.contiguous_run(is_b, pts, m0, max_arc, jump, wraps)
             got = kernels.contiguous_run(is_b, pts, m0, max_arc, jump, wraps)
             assert np.array_equal(got[0], ref[0]) and np.allclose(got[1], ref[1], atol=1e-12, rtol=0)
             assert (bool(got[2]), bool(got[3])) == (ref[2], ref[3])
         coef = rng.normal(0.0, 1.0, int(rng.integers(3, 5)))
         q = rng.normal(0.0, 1.0, 2)
         scale = float(rng.uniform(0.1, 2.0))
-        ref = P._closest_on_poly(coef, scale, q, -1.5, 1.5)
+        ref = reference.closest_on_poly(coef, scale, q, -1.5, 1.5)
         got = kernels.closest_on_poly(coef, scale, float(q[0]), float(q[1]), -1.5, 1.5)
         assert abs(got - ref) < 1e-12, (trial, got, ref)
 
