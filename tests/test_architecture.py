@@ -147,3 +147,186 @@ def test_the_firmware_uses_only_what_the_hal_declares():
             if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute) and n.value.attr == "hal"}
     assert used and used <= declared, used - declared
     assert declared <= {n for n in dir(EmulatorHAL) if not n.startswith("_")}
+
+
+# -- the house's layout: no import circle, no hidden import, the reference out of the firmware -------------
+
+PACKAGES = ("agent", "world", "protocol", "deploy")
+
+
+def _modules() -> dict[str, Path]:
+    """Every module of the packages by dotted name (a package by its ``__init__``)."""
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = path
+    return out
+
+
+def _import_edges(name: str, path: Path, modules) -> dict[str, int]:
+    """The project modules that ``name`` imports, anywhere in its source (functions too), each with the
+    line of its first import."""
+    pkg = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out: dict[str, int] = {}
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        targets = []
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(pkg.split(".")[:len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
+        for t in targets:
+            while t and t not in modules:   # ``import deploy.run.engine`` names the module, not its packages
+                t = t.rpartition(".")[0]
+            if t and t != name and not name.startswith(t + "."):   # a package's own __init__ is no circle
+                out.setdefault(t, node.lineno)
+    return out
+
+
+def _cycles(graph: dict[str, dict[str, int]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_circle_among_the_modules():
+    """Imports inside functions count: a circle that a function-level import hides is still one."""
+    modules = _modules()
+    graph = {name: _import_edges(name, path, modules) for name, path in modules.items()}
+    cycles = _cycles(graph)
+    detail = [[f"{a} -> {b} (line {graph[a][b]})" for a in c for b in c if b in graph[a]] for c in cycles]
+    assert not cycles, detail
+
+
+def test_the_cycle_finder_finds_a_hidden_circle():
+    assert _cycles({"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 9}, "d": {"a": 1}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b": 1}, "b": {}}) == []
+
+
+# deploy's concerns and what each may import: the folders are the architecture
+DEPLOY_LAYERS = {
+    "deploy.record": {"deploy", "deploy.params", "deploy.record"},
+    "deploy.analysis": {"deploy", "deploy.params", "deploy.record", "deploy.analysis"},
+    "deploy.run": {"deploy", "deploy.params", "deploy.record", "deploy.analysis", "deploy.run"},
+    "deploy.bench": {"deploy", "deploy.params", "deploy.record", "deploy.analysis", "deploy.run", "deploy.bench"},
+}
+
+
+def test_deploy_concerns_import_only_the_ones_below_them():
+    modules = _modules()
+    bad = []
+    for name, path in modules.items():
+        layer = next((lay for lay in DEPLOY_LAYERS if name == lay or name.startswith(lay + ".")), None)
+        if layer is None:
+            continue
+        for target, line in _import_edges(name, path, modules).items():
+            if target.startswith("deploy"):
+                concern = ".".join(target.split(".")[:2])
+                if concern not in DEPLOY_LAYERS[layer] and target not in DEPLOY_LAYERS[layer]:
+                    bad.append(f"{path.relative_to(ROOT)}:{line}: {name} imports {target}")
+    assert not bad, bad
+
+
+def _function_level_imports(path: Path):
+    """(line, text, reason given) of every import inside a function. The reason is a comment on the
+    import's line or on the line above the block of imports it stands in."""
+    lines = path.read_text().splitlines()
+    out = []
+    for fn in ast.walk(ast.parse("\n".join(lines), str(path))):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for node in fn.body if False else ast.walk(fn):
+            if not isinstance(node, (ast.Import, ast.ImportFrom)) or getattr(node, "_seen", False):
+                continue
+            node._seen = True
+            k = node.lineno - 1
+            reason = "#" in lines[k]
+            j = k - 1
+            while not reason and j >= 0:
+                s = lines[j].strip()
+                if s.startswith("#"):
+                    reason = True
+                elif s.startswith(("import ", "from ")):
+                    reason = "#" in s
+                    j -= 1
+                    continue
+                break
+            out.append((node.lineno, lines[k].strip(), reason))
+    return out
+
+
+def test_every_function_level_import_says_why():
+    """An import inside a function hides a dependency (and once hid deploy's import circle): each one
+    says why it is not at the top (an optional or heavy dependency, a process's start-up, ...)."""
+    bad = [f"{path.relative_to(ROOT)}:{line}: {text}" for path in _modules().values()
+           for line, text, reason in _function_level_imports(path) if not reason]
+    assert not bad, f"{len(bad)} function-level imports without a reason: {bad}"
+
+
+def test_the_reference_stays_out_of_the_shipped_packages():
+    """tests/reference/ (the paper's Algorithms 1-2, the numpy twins of the kernels) is for tests only."""
+    bad = []
+    for path in _modules().values():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            bad += [f"{path.relative_to(ROOT)}:{node.lineno}" for n in names
+                    if n.split(".")[0] in ("reference", "tests")]
+    assert not bad, bad
+
+
+def test_the_firmware_process_loads_nothing_from_the_reference():
+    """A fresh interpreter that imports the firmware process's module and runs its core's perception on a
+    scan has no module of tests/reference/ loaded (while tests/ is on its path: nothing keeps it out
+    but the imports)."""
+    import subprocess
+    import sys
+    code = (
+        "import sys, numpy as np\n"
+        "import agent.node\n"
+        "from agent.core import AgentCore, CoreConfig\n"
+        "from agent.control import Gains\n"
+        "cfg = CoreConfig(robot_id=0, n_robots=3, radius_m=0.1, direction=1, tick_s=0.02, actuation_phase=0.5,\n"
+        "                 gains=Gains(), plan=((0.0, (1.0, 1.0, 1.0), 1.3),))\n"
+        "core = AgentCore(cfg)\n"
+        "r = np.full(360, 3.0); lab = np.full(360, -2)\n"
+        "core.perceive(0, 0, r, lab, 0.0, 2 * np.pi / 360, 1.0)\n"
+        "core.estimate(0)\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('reference', 'tests'))\n"
+        "assert 'reference' not in sys.modules and not bad, bad\n"
+        "import reference.estimator\n"   # the check itself can see it: the path is right
+        "print('ok')\n")
+    env = {**__import__("os").environ, "PYTHONPATH": f"{ROOT / 'tests'}:{ROOT}"}
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr

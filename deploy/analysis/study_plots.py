@@ -2,7 +2,7 @@
 
 ``study_<field>.png`` (``.`` → ``_``), four panels: final d_c error (%), worst final pairwise-distance
 error (%), slowest d_c settling time (s) and success rate (no collision, exit 0, every final d_c and
-pairwise distance within 2 %: ``deploy.run.study.PLAN_MET_PCT``), against the field's values. With a second
+pairwise distance within 2 %: ``deploy.analysis.summary.PLAN_MET_PCT``), against the field's values. With a second
 varied field, one line per value of the others. Intervals: Student t for the means (a run that never
 settles is left out of the settle mean and counted in the panel's note), Wilson for the success rate.
 Off-screen (Agg canvas, no pyplot), like ``deploy.analysis.plots``.
@@ -16,7 +16,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from deploy.run.study import PLAN_MET_PCT, succeeded
+from deploy.analysis.summary import PLAN_MET_PCT, succeeded
 
 # two-sided 95 % Student t quantiles by degrees of freedom (1..30); 1.96 beyond
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,

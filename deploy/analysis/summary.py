@@ -195,6 +195,20 @@ def verdict(summary: dict) -> tuple[int, str]:
     return 0, ""
 
 
+PLAN_MET_PCT = 2.0   # a run "succeeds" with no collision, exit 0 and every final d_c and pair distance within this
+
+
+def succeeded(r: dict) -> bool:
+    """A run "succeeds": exit 0 (no collision, formation kept, the plan met: ``shoreline run``'s verdict,
+    against the scenario's ``run.plan_tolerance_pct``). A row written before the verdict existed (no
+    ``plan_met``): exit 0, no collision, every final d_c and pair distance within PLAN_MET_PCT."""
+    if r.get("plan_met") is not None:
+        return bool(r.get("exit_code") == 0 and r["plan_met"] and r.get("collisions") == 0)
+    return bool(r.get("exit_code") == 0 and r.get("collisions") == 0 and r.get("max_dc_err_pct") is not None
+                and r["max_dc_err_pct"] <= PLAN_MET_PCT and r.get("max_pair_err_pct") is not None
+                and r["max_pair_err_pct"] <= PLAN_MET_PCT)
+
+
 def plan_verdict(segments: list[dict], tolerance_pct: float, t_run_end: float,
                  interrupted: bool = False, sim_s: float | None = None) -> tuple[bool, str, list[str]]:
     """(plan met, the verdict line, notes). Every reached segment with figures must end with its d_c

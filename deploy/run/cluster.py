@@ -29,6 +29,8 @@ import uuid
 from functools import lru_cache
 from pathlib import Path
 
+from deploy.run.point import run_point
+
 PACKAGES = ("agent", "world", "protocol", "deploy")
 """The source trees whose ``.py`` files make the fingerprint (those of ``[tool.setuptools] packages``)."""
 
@@ -86,7 +88,6 @@ def run_point_task(sc, name: str, overrides: list[str], clock: str | None, engin
     if mine != fingerprint:
         raise ClusterError(f"worker {socket.gethostname()}: shoreline code or dependencies differ from the "
                            f"client's (fingerprint {mine}, client {fingerprint}); install the same commit on every host")
-    from deploy.run.study import run_point
     with tempfile.TemporaryDirectory(prefix="shoreline-task-") as tmp:
         run_dir = Path(tmp) / name
         if engine == "inprocess":

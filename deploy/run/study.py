@@ -29,7 +29,9 @@ import itertools
 import json
 from pathlib import Path
 
+from deploy.analysis.summary import PLAN_MET_PCT, succeeded  # noqa: F401  (PLAN_MET_PCT re-exported)
 from deploy.run.engine import ENGINES
+from deploy.run.point import DONE_JSON, outcome, run_point  # noqa: F401  (outcome re-exported)
 from protocol.scenario import Scenario
 
 COLUMNS = ("run", "overrides", "exit_code", "plan_met", "verdict", "max_dc_err_pct", "max_s_err_pct", "max_pair_err_pct", "max_dc_settle_s",
@@ -74,55 +76,6 @@ def grid(vary: list[tuple[str, list[str]]]) -> list[list[str]]:
     return [[f"{k}={v}" for k, v in zip(keys, combo)] for combo in itertools.product(*(vs for _, vs in vary))]
 
 
-def outcome(run_dir: Path, exit_code: int, overrides: list[str], name: str) -> dict:
-    row = {"run": name, "overrides": " ".join(overrides), "exit_code": exit_code}
-    path = run_dir / "summary.json"
-    if not path.exists():
-        return row
-    s = json.loads(path.read_text())
-    segs = s["segments"]
-    row["plan_met"], row["verdict"] = s.get("plan_met"), s.get("verdict")
-
-    def worst(f):
-        vals = [f(g) for g in segs if g.get("dc_final") is not None]
-        return max(vals) if vals else None
-
-    row["max_dc_err_pct"] = worst(lambda g: 100 * abs(g["dc_final"] - g["dc_desired"]) / g["dc_desired"])
-    row["max_s_err_pct"] = worst(lambda g: max(100 * abs(a - b) / abs(b) for a, b in zip(g["s_final"], g["s_desired"])))
-    row["max_pair_err_pct"] = worst(lambda g: 100 * g["pair_error_final"])
-    settles = [g["dc_settle_s"] for g in segs]
-    row["max_dc_settle_s"] = None if any(x is None for x in settles) else max(settles)
-    row["min_dc_minus_Z_m"] = s.get("min_dc_minus_Z")
-    row["collisions"] = s.get("collisions")
-    row["lyapunov_monotone"] = s.get("lyapunov_monotone")
-    row["wall_s"] = s.get("wall_s")
-    lost = delivered = 0
-    for agent in (s.get("agents") or {}).values():
-        c = agent.get("counters") or {}
-        lost += c.get("link_lost", 0)
-        delivered += c.get("link_delivered", 0)
-    row["link_lost"], row["link_delivered"] = lost, delivered
-    return row
-
-
-def run_point(sc: Scenario, run_dir: Path, overrides: list[str], clock: str | None, engine: str,
-              stop=None) -> dict | None:
-    """One grid point's run (no run.mcap) and its row, also left in ``run_dir/outcome.json``
-    (the mark of a finished point for a resume). ``stop`` (``deploy.run.lifecycle.StopRequest``):
-    once set, the run is stopped and the point gets no row (a resume runs it again)."""
-    if engine == "inprocess":
-        from deploy.run.engine import run_inprocess as launch
-    else:
-        from deploy.run.launcher import launch
-    res = launch(sc, run_dir, progress=False, clock=clock, record=False, stop=stop)
-    if stop is not None and stop.is_set():
-        print(f"{run_dir.name}  interrupted: not counted, run again on resume", flush=True)
-        return None
-    row = outcome(run_dir, res.exit_code, overrides, run_dir.name)
-    (run_dir / DONE_JSON).write_text(json.dumps(row))
-    return row
-
-
 def _die_with_study(pid: int) -> None:
     """A ``--jobs`` pool worker ends with the study process ``pid``, even a SIGKILLed one, as a launcher's
     children do (``deploy.run.lifecycle.die_with_parent``): no grid point runs on with nobody to collect it."""
@@ -133,7 +86,6 @@ def _die_with_study(pid: int) -> None:
 
 
 STUDY_JSON = "study.json"     # what the study is (scenario, fixed overrides, grid): a resume must match it
-DONE_JSON = "outcome.json"    # in a run directory: the run finished and this is its row
 
 
 class StudyMismatch(ValueError):
@@ -263,20 +215,6 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
 
 SUMMARY_COLUMNS = ("point", "runs", "success", "dc_err_pct_mean", "dc_err_pct_worst", "pair_err_pct_mean",
                    "pair_err_pct_worst", "settle_s_mean", "settle_s_worst", "min_dc_minus_Z_m", "collisions")
-PLAN_MET_PCT = 2.0   # a run "succeeds" with no collision, exit 0 and every final d_c and pair distance within this
-
-
-def succeeded(r: dict) -> bool:
-    """A run "succeeds": exit 0 (no collision, formation kept, the plan met: ``shoreline run``'s verdict,
-    against the scenario's ``run.plan_tolerance_pct``). A row written before the verdict existed (no
-    ``plan_met``): exit 0, no collision, every final d_c and pair distance within PLAN_MET_PCT."""
-    if r.get("plan_met") is not None:
-        return bool(r.get("exit_code") == 0 and r["plan_met"] and r.get("collisions") == 0)
-    return bool(r.get("exit_code") == 0 and r.get("collisions") == 0 and r.get("max_dc_err_pct") is not None
-                and r["max_dc_err_pct"] <= PLAN_MET_PCT and r.get("max_pair_err_pct") is not None
-                and r["max_pair_err_pct"] <= PLAN_MET_PCT)
-
-
 def study_exit_code(rows: list[dict]) -> int:
     """The study's exit status from its runs' (``shoreline run``'s): 3 if any run collided or lost its
     formation, else 4 if any missed its plan, else 1 if any failed otherwise, else 0."""
