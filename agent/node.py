@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent import kernels
 from agent.association import LABEL_UNASSIGNED, Perceiver
 from agent.control import Gains, lyapunov
 from agent.core import AgentCore, CoreConfig
@@ -857,7 +858,6 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
     ``stats_path`` the loop's figures (``Firmware.loop_stats``) are written there as JSON at the end."""
     rt = RtState()
     if p.clock == "realtime":    # before the session opens: its threads inherit the policy
-        from agent import kernels
         kernels.warm()           # the kernels loaded at boot, not in the first tick (≈ 0.4 s: the watchdog's)
         rt = enter_realtime(p.agent.rt_priority, 1 + p.robot_id, 1 + p.n_robots, log)
     bus = Bus(config, f"agent/{p.robot_id}", keyring)

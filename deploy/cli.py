@@ -11,6 +11,8 @@ Invalid scenarios and flags get a one-line error naming the problem and exit sta
 from __future__ import annotations
 
 import argparse
+import importlib
+import json
 import logging
 import signal
 import sys
@@ -18,8 +20,12 @@ import time
 from pathlib import Path
 
 from deploy.params import PAPER_SCENARIO, agent_params, error_line, load_scenario_file  # noqa: F401 (re-exported)
+from deploy.params import bundled_scenarios, describe_scenario
 from deploy.run.engine import ENGINES
-from protocol.scenario import ScenarioError
+from deploy.run.lifecycle import STOP_SIGNALS, StopRequest, die_with_parent, handle_stop_signals
+from protocol.auth import KeyRing, generate_keys
+from protocol.keys import validate_run_id
+from protocol.scenario import PROCESS_FAULTS, ScenarioError
 from protocol.zenoh_config import add_cli_arguments, config_from_args, config_mode, load_config_file, validate_endpoint
 
 
@@ -176,7 +182,6 @@ def check_run_zenoh_config(path: Path) -> None:
     if mode != "peer":
         raise ValueError(f"--zenoh-config {path}: mode {mode!r}: shoreline run starts peers; for clients of a "
                          "router start the world and the agents by hand or use shoreline hosts")
-    import json
     for ep in json.loads(conf.get_json("listen/endpoints") or "[]") or []:
         validate_endpoint(f"--zenoh-config {path}: listen", ep)
         if not ep.partition("/")[2].split("#")[0].split("?")[0].endswith(":0"):
@@ -200,7 +205,6 @@ def _keyring(key_dir: Path | None, me: str):
     if key_dir is None:
         logging.getLogger("shoreline").warning("no --key-dir: messages are not authenticated")
         return None
-    from protocol.auth import KeyRing
     return KeyRing.load(key_dir, me)
 
 
@@ -214,7 +218,6 @@ def main(argv: list[str] | None = None) -> int:
         if raw[:1] and raw[0] in ("world", "agent", "router") and argv is None:
             # a process of a run: it ends with its launcher (SIGKILLed or not), and a stop signal before its
             # own handlers are installed (imports, opening the session) exits quietly, with no traceback
-            from deploy.run.lifecycle import STOP_SIGNALS, die_with_parent
             for sig in STOP_SIGNALS:
                 signal.signal(sig, _exit_on_signal)
             die_with_parent()
@@ -223,18 +226,16 @@ def main(argv: list[str] | None = None) -> int:
             # SIGINT, SIGTERM and SIGHUP stop the run: every process ends, what was recorded is summarised,
             # the exit status is 128 + the signal (deploy.run.lifecycle). Installed first: a signal during the
             # checks below still gives that (no process is started once it has come)
-            from deploy.run.lifecycle import StopRequest, handle_stop_signals
             stop = StopRequest()
             handle_stop_signals(stop)
         if raw[:1] == ["bench"]:
+            # lazy: an agent's or the world's process starts without the other commands' modules
             from deploy.bench.bench import main as bench_main
             return bench_main(raw[1:])
         if raw[:1] and raw[0] in _DELEGATED:   # commands with their own parser (and --help)
-            import importlib
             return importlib.import_module(_DELEGATED[raw[0]]).main(raw[1:])
         args = build_parser().parse_args(argv)
         if args.cmd == "scenarios":
-            from deploy.params import bundled_scenarios, describe_scenario
             rows = [(name, load_scenario_file(path), describe_scenario(path)) for name, path in bundled_scenarios().items()]
             print(f"{'name':10s} {'N':>3s} {'duration [s]':>12s}  description")
             for name, sc, text in rows:
@@ -246,7 +247,6 @@ def main(argv: list[str] | None = None) -> int:
                   f"{sc.run.clock}, {len(sc.faults)} faults, plan tolerance {sc.run.plan_tolerance_pct:g} %)")
             return 0
         if args.cmd == "keygen":
-            from protocol.auth import generate_keys
             if args.robots < 1:
                 raise UsageError(f"--robots: must be >= 1, got {args.robots}")
             print(f"keys in {generate_keys(args.key_dir, args.robots)}")
@@ -257,13 +257,14 @@ def main(argv: list[str] | None = None) -> int:
             args.zenoh_mode = "router"
             zconf = config_from_args(args)
         if args.cmd == "hosts":
+            # lazy: an agent's or the world's process starts without the other commands' modules
             from deploy.run.hosts import check_can_create_namespaces, load_hosts_file, with_network
-            from protocol.keys import validate_run_id
             if args.run_id is not None:
                 validate_run_id(args.run_id)
             if not args.timeout_s > 0:
                 raise UsageError(f"--timeout-s: must be > 0, got {args.timeout_s}")
         if args.cmd == "agent" and args.params is not None:
+            # lazy: an agent's or the world's process starts without the other commands' modules
             from agent.node import AgentParams
             try:
                 params = AgentParams.from_json(args.params.read_text(encoding="utf-8"))
@@ -274,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.cmd == "agent" and args.id is None:
             raise UsageError("shoreline agent: give --id K (with --scenario) or --params FILE")
         if args.cmd == "study":
+            # lazy: an agent's or the world's process starts without the other commands' modules
             from deploy.run.study import parse_vary, grid
             if not args.vary and args.seeds is None:
                 raise UsageError("shoreline study: give --vary SECTION.KEY=V1,V2,... or --seeds N")
@@ -290,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
                 if any(k == "run.seed" for k, _ in vary):
                     raise UsageError("--seeds: run.seed is already varied")
                 vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
+            # lazy: an agent's or the world's process starts without the other commands' modules
             from deploy.run.study import split_point
             for point in grid(vary):   # every grid point validated before anything starts
                 load_scenario_file(*split_point(args.scenario, args.overrides + point), getattr(args, "faults", []))
@@ -312,7 +315,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "hosts":
             plan = with_network(load_hosts_file(args.hosts, sc.n_robots), delay_ms=args.delay_ms,
                                 rate_mbit=args.rate_mbit)
-            from protocol.scenario import PROCESS_FAULTS
             owned = [f.kind for f in sc.faults if f.kind in PROCESS_FAULTS]
             if owned:
                 raise UsageError(f"shoreline hosts: fault {owned[0]!r} is carried out by shoreline run's launcher, which "
@@ -330,8 +332,10 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(str(exc) or type(exc).__name__), file=sys.stderr)
         return 2
     if args.cmd == "study":
+        # lazy: an agent's or the world's process starts without the other commands' modules
         from deploy.run.study import run_study
         out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
+        # lazy: an agent's or the world's process starts without the other commands' modules
         from deploy.run.study import StudyIncomplete, StudyMismatch
         from deploy.run.cluster import ClusterError
         try:
@@ -345,6 +349,7 @@ def main(argv: list[str] | None = None) -> int:
         except StudyIncomplete as exc:
             print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
             return 1
+        # lazy: an agent's or the world's process starts without the other commands' modules
         from deploy.run.study import study_exit_code, verdict_counts
         print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "
               f"table in {out / 'study.csv'}")
@@ -354,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
             return stop.exit_code
         return study_exit_code(rows)
     if args.cmd == "run":
+        # lazy: an agent's or the world's process starts without the other commands' modules
         from deploy.run.launcher import launch
         from deploy.analysis.report import format_report
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
@@ -371,6 +377,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run directory: {res.run_dir}")
         return res.exit_code
     if args.cmd == "hosts":
+        # lazy: an agent's or the world's process starts without the other commands' modules
         from deploy.run.hosts import run_hosts
         from deploy.analysis.report import format_report
         out = args.out or Path("runs") / time.strftime("hosts-%Y%m%d-%H%M%S")
@@ -382,13 +389,16 @@ def main(argv: list[str] | None = None) -> int:
         return res.exit_code
     if args.cmd == "router":
         _logging("router")
+        # lazy: an agent's or the world's process starts without the other commands' modules
         from deploy.run.router import run_router
         return run_router(zconf, args.status_file)
     if args.cmd == "world":
         _logging("world")
+        # lazy: an agent's or the world's process starts without the other commands' modules
         from world.node import run_world
         return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart, keyring=keyring)
     _logging(f"agent{params.robot_id}")
+    # lazy: an agent's or the world's process starts without the other commands' modules
     from agent.node import run_agent
     # an agent started from a parameter file (the launcher's) leaves its loop statistics beside it
     stats = args.params.with_name(f"agent-{params.robot_id}.stats.json") if getattr(args, "params", None) else None

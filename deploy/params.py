@@ -96,6 +96,7 @@ def load_scenario_file(path: Path, overrides: list[str] = (), faults: list[str] 
 
 def agent_params(sc: Scenario, robot_id: int, run_id: str, clock: str):
     """The firmware's parameters: formation-level only — no lab-frame position, heading or obstacle."""
+    # the firmware's module loads in the processes that write or read its parameters, not in the world's
     from agent.node import AgentParams
     if not 0 <= robot_id < sc.n_robots:
         raise ScenarioError(f"--id: must be in 0..{sc.n_robots - 1}, got {robot_id}")

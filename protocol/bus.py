@@ -18,6 +18,7 @@
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from typing import Callable, Iterable
@@ -243,7 +244,6 @@ class Bus:
         try:
             self.session.close()
         except Exception as exc:  # e.g. "close operation timed out" when a peer is frozen (SIGSTOP)
-            import sys
             print(f"{self.src}: zenoh session close: {exc}", file=sys.stderr)
 
     def __enter__(self) -> "Bus":

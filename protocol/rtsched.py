@@ -66,6 +66,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4          # <sys/mman.h>
 CAP_SYS_NICE = 23                                        # <linux/capability.h>
 WORLD_PRIORITY = 60
@@ -316,7 +318,6 @@ class Histogram:
     grow a list per tick). A percentile is its bin's upper edge (overflow: the maximum)."""
 
     def __init__(self, resolution_us: int = 10, range_us: int = 200_000):
-        import numpy as np
         self.res = int(resolution_us)
         self.nbins = int(range_us) // self.res
         self.counts = np.zeros(self.nbins + 1, dtype=np.int64)
@@ -334,6 +335,5 @@ class Histogram:
         """The ``q``-th percentile (0–100), µs; None when empty."""
         if not self.n:
             return None
-        import numpy as np
         k = int(np.searchsorted(np.cumsum(self.counts), max(1, int(np.ceil(q / 100.0 * self.n)))))
         return float(self.max_us) if k >= self.nbins else float(min((k + 1) * self.res, self.max_us))

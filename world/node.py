@@ -33,8 +33,10 @@ world and for each other's previous-tick messages, nothing depends on wall time.
 """
 from __future__ import annotations
 
+import collections
 import json
 import logging
+import signal
 import threading
 import time
 from pathlib import Path
@@ -526,7 +528,6 @@ class BackgroundFile:
     ``close`` writes what is queued, then closes."""
 
     def __init__(self, f):
-        import collections
         self._f = f
         self._q: collections.deque = collections.deque()
         self._wake = threading.Event()
@@ -565,7 +566,6 @@ class BackgroundFile:
 
 def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | None = None,
               autostart: bool = False, keyring=None) -> int:
-    import signal
     rt = RtState()
     if (clock or sc.run.clock) == "realtime":   # before the session opens: its threads inherit the policy
         rt = enter_realtime(sc.physics.rt_priority, 0, 1 + sc.n_robots, log)

@@ -17,12 +17,14 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from agent.association import expand_runs
 from agent.control import Gains, Target, lyapunov
 from agent.formation import FormationState, state_from_frame, tangent_axes
 from agent.shape import n_shape, shape_from_positions, size
 from protocol.scenario import segment_indices as plan_segment_indices
 from world.geometry import Obstacle
 from world.node import obstacle_from_scenario  # noqa: F401  (the world's: one definition of the scene)
+from world.raycast import RayCaster
 
 """Tolerance (s) when assigning a sample time to a plan segment."""
 
@@ -120,7 +122,6 @@ def true_ray_labels(sc, obstacle: Obstacle, positions, t_s: float, robots=None) 
     default) at lab positions (N, 2) and time ``t_s``: the world's own analytic cast (``world.raycast``) with
     the scenario's sensor headings and blind zone, noise-free (range noise does not change what a ray hit).
     Returns (len(robots), M) int."""
-    from world.raycast import RayCaster
     n, s = sc.n_robots, sc.sensor
     inc = 2.0 * np.pi / s.rays
     key = (id(obstacle), s.rays, s.max_range_m, sc.robots.radius_m)
@@ -151,7 +152,6 @@ def judge_association(sc, obstacle: Obstacle, t, P, telemetry) -> dict:
       mostly are (a killed robot's body under its own id is right; under a member's, wrong);
     * ``association_judged[robot]``: scans judged. Telemetry records without a truth row are skipped.
     """
-    from agent.association import expand_runs
     t = np.asarray(t, dtype=float)
     tick_of_row = np.rint(t * sc.physics.tick_hz).astype(np.int64)
     row_of = {int(k): i for i, k in enumerate(tick_of_row)}

@@ -11,14 +11,23 @@ pyplot, so importing this module neither needs a display nor changes the global 
 """
 from __future__ import annotations
 
+import argparse
+import csv
+import json
+import sys
 from pathlib import Path
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from agent.shape import is_angle, n_shape, size
 from deploy.analysis.oracle import TruthSeries, obstacle_from_scenario, truth_series
+from deploy.analysis.study_plots import write_study_figures
+from deploy.analysis.summary import read_truth_csv
+from deploy.params import error_line, load_scenario_file
+from deploy.record.mcap_read import RecordingError, open_recording, scenario_of, truth_arrays
 
 FORMATION_EVERY_S = 2.0
 MAX_SHAPE_PANELS = 6
@@ -38,7 +47,6 @@ def _save(fig: Figure, run_dir, name: str) -> Path:
 
 
 def _colors(n: int):
-    from matplotlib import colormaps
     cmap = colormaps["tab10"]
     return [cmap(k % 10) for k in range(n)]
 
@@ -175,11 +183,8 @@ def write_figures(run_dir, t, P, V, sc, obstacle=None) -> list[Path]:
 def _run_inputs(source: Path):
     """(scenario, t, P, V) of a run directory (truth.csv + scenario.json) or of a run.mcap (its /truth
     channel and scenario attachment). Raises ValueError with a one-line reason."""
-    from deploy.record.mcap_read import RecordingError, open_recording, scenario_of, truth_arrays
     source = Path(source)
     if source.is_dir() and (source / "truth.csv").is_file() and (source / "scenario.json").is_file():
-        from deploy.params import load_scenario_file
-        from deploy.analysis.summary import read_truth_csv
         t, P, V = read_truth_csv(source / "truth.csv")
         return load_scenario_file(source / "scenario.json"), t, P, V
     if source.is_dir() and (source / "run.mcap").is_file():
@@ -203,9 +208,6 @@ def redraw(source, out_dir=None) -> list[Path]:
         runs = sorted(p for p in source.iterdir() if p.is_dir() and ((p / "truth.csv").is_file() or (p / "run.mcap").is_file()))
         if not runs:
             raise ValueError(f"{source}: a study directory with no run in it")
-        import csv
-        import json
-        from deploy.analysis.study_plots import write_study_figures
         rows = list(csv.DictReader(open(source / "study.csv", newline="")))
         for r in rows:   # (csv gives strings: the measures back to numbers)
             for k, v in list(r.items()):
@@ -230,8 +232,6 @@ def redraw(source, out_dir=None) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-    import sys
 
     class _Parser(argparse.ArgumentParser):
         def error(self, message: str):  # one line, exit status 2
@@ -245,7 +245,6 @@ def main(argv: list[str] | None = None) -> int:
         args = ap.parse_args(argv)
         paths = redraw(args.run, args.out)
     except ValueError as exc:
-        from deploy.params import error_line
         msg = str(exc).splitlines()[0]
         print(error_line(msg if msg.startswith("shoreline") else f"shoreline plot: {msg}"), file=sys.stderr)
         return 2

@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from deploy.analysis.oracle import judge_association, obstacle_from_scenario
+from deploy.analysis.summary import format_table, read_truth_csv, truth_rows, write_empty_summary, write_summary
 from protocol.scenario import Scenario
 
 
@@ -14,8 +16,6 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
     counters go under ``extra`` for diagnosis. ``interrupted``: the run was stopped by a signal (recorded
     in the summary). With no ground truth (no ``truth.csv`` or no row in it) an interrupted run still
     gets a summary.json saying so (``sim_s`` 0, no segment reached); another run gets none (None)."""
-    from deploy.analysis.oracle import obstacle_from_scenario
-    from deploy.analysis.summary import read_truth_csv, truth_rows, write_empty_summary, write_summary
     run_dir = Path(run_dir)
     if truth_rows(run_dir / "truth.csv") == 0:
         if not interrupted:
@@ -43,6 +43,7 @@ def write_report(run_dir: Path, sc: Scenario, *, wall_s: float, mode: str, telem
     summary = write_summary(run_dir, sc, collisions=collisions, wall_s=wall_s, mode=mode, extra=extra,
                             obstacle=obstacle, events=events, interrupted=interrupted)
     if figures and truth_rows(run_dir / "truth.csv") >= 2:
+        # matplotlib only for the figures (not with --no-figures, nor for the printed table)
         from deploy.analysis.plots import write_figures
         t, P, V = read_truth_csv(run_dir / "truth.csv")
         write_figures(run_dir, t, P, V, sc, obstacle)
@@ -53,8 +54,6 @@ def _association_oracle(run_dir: Path, sc: Scenario, obstacle) -> dict:
     """``association_errors``, ``segmentation_errors`` and ``association_judged`` per robot
     (``deploy.analysis.oracle.judge_association``) from the agents' telemetry in ``telemetry.jsonl``; empty when
     there is none."""
-    from deploy.analysis.oracle import judge_association
-    from deploy.analysis.summary import read_truth_csv
     tel = run_dir / "telemetry.jsonl"
     if not tel.exists():
         return {}
@@ -69,5 +68,4 @@ def _association_oracle(run_dir: Path, sc: Scenario, obstacle) -> dict:
 
 
 def format_report(summary: dict) -> str:
-    from deploy.analysis.summary import format_table
     return format_table(summary)

@@ -15,7 +15,9 @@ tells the same from the other side.
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 
 import numpy as np
 
@@ -111,8 +113,6 @@ LAWS = {
 def main(argv=None) -> int:
     """``python -m deploy.analysis.spectral [--n 3 6 10 20] [--rate 20 50] [--json]``: the ZOH spectral radius of
     the paper's law and of the default law about 0.5 m-spaced rings, side by side."""
-    import argparse
-    import json
 
     ap = argparse.ArgumentParser(prog="python -m deploy.analysis.spectral", description=main.__doc__)
     ap.add_argument("--n", type=int, nargs="+", default=[3, 6, 10, 20], help="formation sizes (rings)")

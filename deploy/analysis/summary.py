@@ -82,6 +82,7 @@ SEGMENT_KEYS = ("t_start", "t_end", "reached", "dc_desired", "s_desired", "dc_fi
 
 
 # ------------------------------------------------------------------------------------------- truth.csv
+from agent.membership import reduced_plan
 from world.node import truth_header  # noqa: E402  (the world writes truth.csv; one definition of its header)
 
 
@@ -329,7 +330,6 @@ def membership_intervals(events, n_robots: int, t_end: float) -> list[tuple[floa
 def _survivor_entry(entry: dict, t, P, seg, members: tuple[int, ...], since: float, obstacle) -> dict:
     """A segment's figures for the robots ``members`` (the formation at the segment's end, since time
     ``since``): their COM's d_c, their shape in the reduced plan, their pair distances."""
-    from agent.membership import reduced_plan
     (_, s_red, dc), = reduced_plan(((seg.t_start_s, seg.s, seg.dc_m),), members)
     idx = np.flatnonzero((t >= max(since, seg.t_start_s) - 1e-9) & (t <= entry["t_end"] + 1e-9))
     entry = dict(entry, members=list(members), lyapunov_monotone=None, lyapunov_max_increase=None,

@@ -9,11 +9,31 @@ processes on this machine's cores. Figures, not assertions: these machines are n
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from agent.association import Perceiver, Track
+from agent.core import AgentCore
+from agent.fusion import FrameMeasurement
+from agent.perception import LABEL_GATED, locate_robots
+from deploy.bench.floor import measure
+from deploy.params import agent_params, load_scenario_file
+from deploy.run.engine import Engine, run_inprocess
+from deploy.run.launcher import launch
+from protocol.auth import KeyRing
+from protocol.codec import Decoder, encode
+from protocol.link import neighbours, relayed_origins
+from protocol.messages import PeerObservation, RunControl, Scan
+from world.node import CLOCK_EVERY, obstacle_from_scenario, sim_from_scenario
 
 
 def _time(fn, n: int) -> tuple[float, float]:
@@ -28,14 +48,11 @@ def _time(fn, n: int) -> tuple[float, float]:
 
 def core_config(sc, k: int):
     """Robot k's core configuration, through the firmware parameters the product hands its agents."""
-    from deploy.params import agent_params
     return agent_params(sc, k, "bench", "lockstep").core_config()
 
 
 def _record_messages(sc, ticks: int):
     """Run the in-process loop for ``ticks`` ticks; every robot's outgoing message and speed per tick."""
-    from agent.core import AgentCore
-    from world.node import sim_from_scenario
     sim = sim_from_scenario(sc)
     N = sc.n_robots
     cores = [AgentCore(core_config(sc, k)) for k in range(N)]
@@ -61,12 +78,6 @@ def _record_messages(sc, ticks: int):
 
 def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     """(key, label, median µs, p90 µs) per stage; keys are stable (``--json``)."""
-    from agent.core import AgentCore
-    from agent.fusion import FrameMeasurement
-    from deploy.params import load_scenario_file
-    from protocol.auth import KeyRing
-    from protocol.codec import Decoder, encode
-    from protocol.messages import PeerObservation, Scan
 
     sc = load_scenario_file(scenario, ["sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01"])
     N = sc.n_robots
@@ -84,7 +95,6 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     t_us, (r, lab, a0, inc) = scans[0]
     msg = Scan(0, 0, t_us, a0, inc, sc.sensor.max_range_m, r, lab)
     dec = Decoder(expect=Scan)
-    from world.node import obstacle_from_scenario
     obstacle = obstacle_from_scenario(sc)
     pts = np.random.default_rng(4).uniform(-15, 15, size=(1500 * (N + 1), 2))
     rows.append(("oracle_distances_us", f"oracle: distances of {len(pts)} points (30 s of truth)", *_time(lambda: obstacle.distances(pts), 3)))
@@ -103,8 +113,6 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     # the same scan without labels (the default): segmentation and identities first (agent.association),
     # in the steady state: the tracks started from the recorded run's first scan (start-up, by the peers'
     # messages, is timed by nothing here: it happens once) and followed over the warm-up scans
-    from agent.association import Perceiver, Track
-    from agent.perception import LABEL_GATED, locate_robots
     cfg = core_config(sc, 0)
     perceiver = Perceiver(0, N, cfg.radius_m, cfg.direction, cfg.range_noise_m)
     t0, (r0, lab0, a00, inc0) = scans[0]
@@ -176,7 +184,6 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
 
 def _cpu_s() -> float:
     """User + system CPU of this process and of its ended, waited-for children (the run's processes), s."""
-    import resource
     return sum(getattr(resource.getrusage(who), f) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
                for f in ("ru_utime", "ru_stime"))
 
@@ -185,10 +192,6 @@ def ab_runs(scenario: Path, pairs: int, option: str, labels: tuple[str, str]) ->
     """The lockstep run with the launcher option ``option`` on and off, interleaved ABBA (side by side in
     one session: the machine's load drifts): (label, wall s, CPU s of every process of the run) per run,
     ``labels`` = (on, off). The CPU figure is the firmer one on a loaded machine."""
-    import json
-    import tempfile
-    from deploy.params import load_scenario_file
-    from deploy.run.launcher import launch
     sc = load_scenario_file(scenario)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -218,7 +221,6 @@ SCALING = (("paper", 3), ("hexagon6", 6), ("ring10", 10), ("ring20", 20))
 
 
 def _scenario(name: str, overrides: list[str] = ()):
-    from deploy.params import load_scenario_file
     return load_scenario_file(Path(__file__).resolve().parents[1] / "scenarios" / f"{name}.toml", list(overrides))
 
 
@@ -231,8 +233,6 @@ def _short(name: str, sim_s: float) -> list[str]:
 
 def _one_run(name: str, overrides: list[str], tmp: Path, record: bool) -> tuple[object, dict, dict, list[dict]]:
     """One launcher run (no figures): its scenario, summary, world.json and the agents' loop statistics."""
-    import json
-    from deploy.run.launcher import launch
     sc = _scenario(name, overrides)
     res = launch(sc, tmp / name, progress=False, record=record, figures=False)
     world = json.loads((res.run_dir / "world.json").read_text())
@@ -244,7 +244,6 @@ def _one_run(name: str, overrides: list[str], tmp: Path, record: bool) -> tuple[
 def lockstep_runs(short_s: float) -> dict:
     """Lockstep speed: the paper run as the README runs it (30 s, recording run.mcap), then every scenario
     of ``SCALING`` for ``short_s`` simulated seconds without recording, for the cost per tick by N."""
-    import tempfile
     out: dict = {"sim_s_per_wall_s": {}, "wall_ms_per_tick_by_n": {}}
     with tempfile.TemporaryDirectory() as tmp:
         _, _, world, _ = _one_run("paper", [], Path(tmp) / "full", record=True)
@@ -261,9 +260,10 @@ def lockstep_runs(short_s: float) -> dict:
 def plot_scaling(lockstep: dict, path: Path) -> Path:
     """The README's scaling figure: lockstep wall time per tick against N, with the linear and quadratic
     trends through N = 3 for reference."""
+    # matplotlib only for the figure (its import costs a bench run's start a second)
     import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after the backend's choice
     by_n = sorted((int(n), ms) for n, ms in lockstep["wall_ms_per_tick_by_n"].items())
     ns = np.array([n for n, _ in by_n], dtype=float)
     ms = np.array([m for _, m in by_n])
@@ -286,8 +286,6 @@ def plot_scaling(lockstep: dict, path: Path) -> Path:
 def start_load(k: int) -> list:
     """K busy processes at normal priority (a loaded host: one per core for K = cores), each a pure
     Python busy loop; end them with ``stop_load``."""
-    import subprocess
-    import sys
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
             for _ in range(k)]
 
@@ -331,8 +329,6 @@ def realtime_figures(sc, summary: dict, world: dict, stats: list[dict]) -> dict:
 def realtime_runs(names: list[str], duration_s: float, load: int = 0, overrides: list[str] = ()) -> dict:
     """Real time: ``realtime_figures`` per scenario (``duration_s`` simulated seconds, no recording), with
     ``load`` busy processes beside each run (``start_load``) and the load average before it."""
-    import os
-    import tempfile
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
@@ -356,8 +352,6 @@ def realtime_matrix(name: str, load: int, pairs: int = 1, overrides: list[str] =
     with and without the real-time policy (``physics.rt_priority`` / ``agent.rt_priority`` = 0), all in one
     session and interleaved (ABBA over the four cases, ``pairs`` times: the machine's own load drifts);
     one row of ``realtime_figures`` per run, with the case and the load average before it."""
-    import os
-    import tempfile
     cases = [(k, pol) for k in (0, load) for pol in (True, False)]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -392,13 +386,9 @@ ENGINE_CASES = (("paper", 0.0), ("ring20", 4.0))
 
 def _timed_run(engine: str, sc, run_dir: Path) -> dict:
     """One lockstep run (no recording, no figures) on ``engine``: whole-run and loop wall time, CPU."""
-    import json
-    if engine == "inprocess":
-        from deploy.run.engine import run_inprocess as launch
-    else:
-        from deploy.run.launcher import launch
+    run = run_inprocess if engine == "inprocess" else launch
     cpu0, t0 = _cpu_s(), time.monotonic()
-    launch(sc, run_dir, progress=False, record=False, figures=False)
+    run(sc, run_dir, progress=False, record=False, figures=False)
     wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
     world = json.loads((run_dir / "world.json").read_text())
     return {"run_wall_s": round(wall, 2), "loop_wall_s": round(world["wall_s"], 2), "cpu_s": round(cpu, 2),
@@ -410,7 +400,6 @@ def engine_runs(cases=ENGINE_CASES) -> dict:
     per engine its figures (``_timed_run``), then the speed ratios (processes / in process) of the tick
     loop (the world's wall time from start to end: what a study waits for per run, less the start-up)
     and of the whole run (start-up, loop, summary), and whether the two truth.csv are byte-identical."""
-    import tempfile
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, sim_s in cases:
@@ -434,9 +423,6 @@ def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
     sensing (ray casts, noise, faults) and physics; the firmwares' tasks (perception, estimator, control,
     telemetry: their own work) and the rest of their step (formation bookkeeping, peer task, supervisor,
     actuation); the messages (encode, tag, and every receiver's tag check, decode and handler) by kind."""
-    import tempfile
-    from deploy.run.engine import Engine
-    from protocol.messages import RunControl
     sc = _scenario(name)
     n_ticks = min(sc.n_ticks, int(round(sim_s * sc.physics.tick_hz)))
     with tempfile.TemporaryDirectory() as tmp:
@@ -501,8 +487,6 @@ def messages_per_tick(sc) -> dict:
     tick_hz/telemetry_hz ticks (to the launcher). Recording adds one delivery of every message (and of the
     ground truth, published every tick but sent only when someone listens). ``peer``: the peer deliveries
     alone; ``relayed_per_message``: how many relayed envelopes a peer message carries at most (ring:K)."""
-    from protocol.link import neighbours, relayed_origins
-    from world.node import CLOCK_EVERY
     n = sc.n_robots
     tel = sc.physics.tick_hz / sc.agent.telemetry_hz
     world = n + (n + 1) / CLOCK_EVERY
@@ -515,7 +499,6 @@ def messages_per_tick(sc) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import json
     ap = argparse.ArgumentParser(prog="shoreline bench", description=__doc__.splitlines()[0])
     root = Path(__file__).resolve().parents[1] / "scenarios"
     ap.add_argument("scenarios", nargs="*", type=Path, default=[root / "paper.toml", root / "ring10.toml"])
@@ -554,7 +537,6 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--load and --rt-matrix: must be >= 0")
     if args.load and not (args.realtime or args.rt_matrix):
         ap.error("--load: needs --realtime SIM_S or --rt-matrix PAIRS (the runs it loads)")
-    from deploy.params import load_scenario_file
     out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
     for path in ([] if args.no_stages else args.scenarios):
         rows = bench(path, args.n)
@@ -589,7 +571,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {what} cost: {out[key]['cost_pct']:+.1f} % of the lockstep wall time, "
                   f"{out[key]['cpu_cost_pct']:+.1f} % of the run's CPU time")
     if args.floor:
-        from deploy.bench.floor import measure
         out["protocol_floor"] = {str(n): measure(n, 600 if n <= 3 else 300) for n in (3, 10)}
         if not args.json:
             for n, d in out["protocol_floor"].items():

@@ -11,6 +11,7 @@ allows on this machine: the product can never run a lockstep tick faster than th
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -189,7 +190,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.agent is not None:
         return run_agent(args.run_id, args.agent, args.n, args.connect, args.key_dir)
-    import json
     print(json.dumps(measure(args.n, args.ticks, auth=not args.no_auth), indent=2))
     return 0
 

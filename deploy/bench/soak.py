@@ -35,6 +35,14 @@ import threading
 import time
 from pathlib import Path
 
+import matplotlib.pyplot as plt
+import numpy as np
+
+from deploy.params import load_scenario_file
+from deploy.run.launcher import launch
+from deploy.run.lifecycle import StopRequest, handle_stop_signals
+from protocol.scenario import ScenarioError
+
 FIRST_MINUTE_S = 60.0
 
 
@@ -122,7 +130,6 @@ def sample(run_dir: Path, wall_s: float) -> dict:
 def judge(samples: list[dict], summary: dict | None, clock: str, rss_growth_pct: float, mcap_linear_pct: float,
           max_missed_pct: float, tick_hz: float, n_robots: int, settle_s: float = FIRST_MINUTE_S) -> dict:
     """The soak's verdict (module docstring): one entry per judgement, each with ``ok`` and its figures."""
-    import numpy as np
     out: dict = {}
     segs = [s for s in (summary or {}).get("segments", []) if s.get("reached")]
     tol = (summary or {}).get("plan_tolerance_pct", 2.0) / 100.0
@@ -171,9 +178,9 @@ def judge(samples: list[dict], summary: dict | None, clock: str, rss_growth_pct:
 
 def plot(samples: list[dict], path: Path, title: str) -> Path:
     """RSS and open fds of every process against wall time (the docs' soak figure)."""
+    # matplotlib only for the soak's figure
     import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     roles = sorted({r for s in samples for r in s["processes"]})
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.0), dpi=110, sharex=True)
     for role in roles:
@@ -196,7 +203,6 @@ def plot(samples: list[dict], path: Path, title: str) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from deploy.run.lifecycle import StopRequest, handle_stop_signals
     ap = argparse.ArgumentParser(prog="shoreline soak", description=__doc__.splitlines()[0],
                                  epilog="See the module docstring (deploy/bench/soak.py) for the judgements.")
     ap.add_argument("scenario", nargs="?", default="paper", help="scenario TOML file or bundled name (default paper)")
@@ -215,9 +221,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.repeat_plan < 1 or args.sample_s <= 0 or args.settle_s < 0:
         ap.error("--repeat-plan must be >= 1, --sample-s > 0 and --settle-s >= 0")
-    from deploy.run.launcher import launch
-    from deploy.params import load_scenario_file
-    from protocol.scenario import ScenarioError
     try:
         sc = load_scenario_file(args.scenario, [*args.overrides, f"run.repeat={args.repeat_plan}"])
     except (ScenarioError, OSError) as exc:

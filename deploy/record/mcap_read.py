@@ -11,6 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from mcap.reader import make_reader
+
+from protocol.scenario import ScenarioError, parse_scenario
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -44,7 +47,6 @@ class Recording:
 
 
 def _reader(f):
-    from mcap.reader import make_reader
     return make_reader(f)
 
 
@@ -101,7 +103,6 @@ def json_messages(rec: Recording, topic: str) -> list[dict]:
 
 def scenario_of(rec: Recording):
     """The recorded scenario (attachment ``scenario.json``)."""
-    from protocol.scenario import ScenarioError, parse_scenario
     try:
         return parse_scenario(rec.attachment_json("scenario.json"))
     except ScenarioError as exc:

@@ -30,24 +30,31 @@ Metadata ``shoreline`` (run id, clock, robots, format) and attachments (``scenar
 """
 from __future__ import annotations
 
+import argparse
 import json
 import math
+import signal
+import sys
 import threading
 import time
 from collections import deque
 from pathlib import Path
 from typing import Callable
 
+import foxglove.messages as fm
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-import foxglove.messages as fm
 from agent.shape import body_positions, shape_from_positions
-from protocol.auth import split
+from deploy.params import error_line, load_scenario_file
+from protocol.auth import KeyRing, split
+from protocol.bus import Bus
 from protocol.codec import Decoder
 from protocol.keys import Keys
 from protocol.messages import GroundTruth, Scan
 from protocol.scenario import Scenario, formation_size, scenario_to_dict, segment_index
+from protocol.zenoh_config import add_cli_arguments, config_from_args
+from world.node import obstacle_from_scenario
 
 RAW_ENCODING = "shoreline-msgpack"
 RAW_PREFIX = "/raw/"
@@ -104,6 +111,7 @@ def frame_transforms(m: GroundTruth) -> fm.FrameTransforms:
 
 
 def _color(k: int, a: float = 1.0) -> fm.Color:
+    # matplotlib for its palette only, when a scene is drawn: the recorder's import stays light
     from matplotlib import colormaps
     r, g, b, _ = colormaps["tab10"](k % 10)
     return fm.Color(r=r, g=g, b=b, a=a)
@@ -293,7 +301,6 @@ class Recorder:
         self._heard_cond = threading.Condition()
         self._obstacle = None
         if scenario is not None:
-            from world.node import obstacle_from_scenario
             self._obstacle = obstacle_from_scenario(scenario)
             self._file.foxglove("/scene", static_scene(self._obstacle.vertices_m, scenario.n_robots,
                                                        scenario.robots.radius_m), 0)
@@ -468,11 +475,7 @@ WORLD_WAIT_S = 60.0
 def main(argv: list[str] | None = None) -> int:
     """``shoreline record --run-id ID --connect ENDPOINT --out FILE``: records from the moment it has joined
     until the run's world has gone (its liveliness token) or SIGINT/SIGTERM."""
-    import argparse
-    import signal
-    import sys
 
-    from protocol.zenoh_config import add_cli_arguments, config_from_args
 
     class _Parser(argparse.ArgumentParser):
         def error(self, message: str):  # one line, exit status 2
@@ -491,19 +494,15 @@ def main(argv: list[str] | None = None) -> int:
         keys = Keys(args.run_id)
         sc = None
         if args.scenario is not None:
-            from deploy.params import load_scenario_file
             sc = load_scenario_file(args.scenario)
         keyring = None
         if args.key_dir is not None:
-            from protocol.auth import KeyRing
             keyring = KeyRing.load(args.key_dir, "launcher")   # for its peers' keys: the recorder signs nothing
         zconf = config_from_args(args)
     except Exception as exc:  # noqa: BLE001 - ValueError, ScenarioError: bad input
-        from deploy.params import error_line
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(error_line(msg if msg.startswith("shoreline") else f"shoreline record: {msg}"), file=sys.stderr)
         return 2
-    from protocol.bus import Bus
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

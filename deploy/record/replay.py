@@ -34,6 +34,8 @@ from pathlib import Path
 
 import zenoh
 
+from agent.node import AgentParams, Firmware
+from deploy.params import error_line
 from deploy.record.mcap_read import RecordingError, open_recording, raw_messages
 from protocol.auth import KeyRing, split
 from protocol.bus import Bus, Liveliness
@@ -227,7 +229,6 @@ def _wait_command(bus: ReplayBus, key: str, tick: int, timeout_s: float) -> bool
 
 def replay(path, agent: int, key_dir: Path | None = None) -> ReplayResult:
     """Run robot ``agent``'s firmware on the recording at ``path``; raises RecordingError on bad input."""
-    from agent.node import AgentParams, Firmware
     rec = open_recording(path)
     names = sorted(n for n in rec.attachments if n.startswith("agent-") and n.endswith(".params.json"))
     name = f"agent-{agent}.params.json"
@@ -336,7 +337,6 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s %(levelname)s %(message)s")
         res = replay(args.mcap, args.agent, args.key_dir)
     except RecordingError as exc:
-        from deploy.params import error_line
         msg = str(exc).splitlines()[0]
         print(error_line(msg if msg.startswith("shoreline") else f"shoreline replay: {msg}"), file=sys.stderr)
         return 2

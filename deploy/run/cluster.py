@@ -18,11 +18,14 @@ Two checks keep a study honest across hosts:
 """
 from __future__ import annotations
 
+import gc
+import asyncio
 import hashlib
 import importlib.metadata
 import logging
 import re
 import socket
+import sys
 import tempfile
 import threading
 import uuid
@@ -115,7 +118,7 @@ def _check_scheduler(address: str, timeout_s: float) -> None:
     """One clear ``ClusterError`` unless a Dask scheduler answers at ``address`` within ``timeout_s``:
     a malformed address, an unknown host, a closed port, or something else there (a worker, a web
     server: distributed's own client would wait on its handshake for ever)."""
-    import asyncio
+    # distributed is the optional [cluster] extra: imported where a cluster is used
     from distributed.comm import connect as comm_connect, parse_address
     from distributed.comm.addressing import parse_host_port
     from distributed.comm.registry import backends
@@ -136,6 +139,7 @@ def _check_scheduler(address: str, timeout_s: float) -> None:
         except OSError as exc:
             raise ClusterError(f"--dask {address}: no answer within {timeout_s:g} s ({exc.strerror or exc})") from None
 
+    # distributed is the optional [cluster] extra: imported where a cluster is used
     from distributed.security import Security
     connection_args = Security().get_connection_args("client")   # dask's config, as the client's own
 
@@ -160,6 +164,7 @@ def _check_scheduler(address: str, timeout_s: float) -> None:
 def connect(address: str, timeout_s: float = CONNECT_TIMEOUT_S):
     """A ``distributed.Client`` of the scheduler at ``address``, or ``ClusterError`` in one line."""
     try:
+        # distributed is the optional [cluster] extra: imported where a cluster is used
         import distributed
     except ImportError:
         raise ClusterError(f"--dask: the distributed package is not installed ({EXTRA_HINT})") from None
@@ -177,8 +182,6 @@ def connect(address: str, timeout_s: float = CONNECT_TIMEOUT_S):
 def _collect_quietly() -> None:
     """Collect the half-made client of a failed connect now, without the traceback its ``__del__``
     (a close that times out) would otherwise print at exit."""
-    import gc
-    import sys
     hook = sys.unraisablehook
     sys.unraisablehook = lambda _unraisable: None
     try:

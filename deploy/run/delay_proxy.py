@@ -18,6 +18,8 @@ import logging
 import signal
 import sys
 
+from deploy.run.lifecycle import die_with_parent
+
 log = logging.getLogger("shoreline.delay_proxy")
 
 CHUNK_BYTES = 65536
@@ -91,7 +93,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--to", required=True, metavar="HOST:PORT")
     p.add_argument("--delay-ms", type=float, required=True)
     args = p.parse_args(argv)
-    from deploy.run.lifecycle import die_with_parent
     die_with_parent()                  # a proxy of `shoreline hosts` ends with it
     try:
         listen, to = parse_host_port("--listen", args.listen), parse_host_port("--to", args.to)

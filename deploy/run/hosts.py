@@ -50,7 +50,11 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from deploy.analysis.summary import verdict
+from deploy.params import agent_params
 from deploy.run.lifecycle import StopRequest, child_env, signal_point
+from protocol.auth import generate_keys
+from protocol.scenario import scenario_to_dict
 
 ROOT = Path(__file__).resolve().parents[2]
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "zenoh"
@@ -494,9 +498,6 @@ class _Processes:
 
 def _write_run_files(sc, run_dir: Path, run_id: str, mode: str, auth: bool) -> Path | None:
     """What ``shoreline run`` gives the processes: scenario.json (world), agent-K.params.json, keys/."""
-    from deploy.params import agent_params
-    from protocol.auth import generate_keys
-    from protocol.scenario import scenario_to_dict
     (run_dir / "scenario.json").write_text(json.dumps(scenario_to_dict(sc), indent=2))
     for k in range(sc.n_robots):
         (run_dir / f"agent-{k}.params.json").write_text(agent_params(sc, k, run_id, mode).to_json())
@@ -586,6 +587,7 @@ def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int
     """summary.json and the figures from the world's record, and the exit status as ``shoreline run``'s."""
     summary = None
     if interrupted or ((run_dir / "truth.csv").exists() and (run_dir / "world.json").exists()):
+        # matplotlib loads only once the run is over (report draws the figures)
         from deploy.analysis.report import write_report
         summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, interrupted=interrupted,
                                exit_codes={n: c for n, c in record["exit_codes"].items()
@@ -595,7 +597,6 @@ def _report(sc, run_dir: Path, mode: str, wall_s: float, record: dict, code: int
             code = 1
             sys.stderr.write(f"shoreline: error: hosts: no record of the run in {run_dir}\n")
         else:
-            from deploy.analysis.summary import verdict
             code, reason = verdict(summary)
             if code == 3:        # (a missed plan, 4, is the table's last line)
                 sys.stderr.write(f"shoreline: error: {reason}\n")

@@ -18,15 +18,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from deploy.analysis.summary import verdict
+from deploy.params import agent_params
+from deploy.record.foxglove_layout import write_layout
+from deploy.run.lifecycle import StopRequest, child_env, signal_point
 from protocol.auth import KeyRing, Senders, generate_keys
 from protocol.bus import Bus
 from protocol.codec import Decoded
 from protocol.keys import Keys
 from protocol.messages import Clock, FaultRequest, RunControl, Telemetry
+from protocol.rtsched import launcher_realtime, probe, restore_launcher
 from protocol.scenario import Scenario, scenario_to_dict
 from protocol.zenoh_config import free_tcp_port, make_config
-
-from deploy.run.lifecycle import StopRequest, child_env, signal_point
 
 WORLD_UP_TIMEOUT_S = 30.0
 AGENTS_READY_TIMEOUT_S = 60.0
@@ -208,6 +211,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     started and in every wait. Once set, no further process starts; the run is stopped (the world
     writes its record), every started process is ended and waited for, the summary is written with
     ``interrupted: true``, and the exit status is 128 + the signal."""
+    # numba (about a second to load) only once a run starts, not for the launcher's import
     from agent import kernels
     kernels.warm()          # a fresh checkout compiles the firmware's kernels here once, not in every agent
     stop = stop if stop is not None else StopRequest()
@@ -220,7 +224,6 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     mode = clock or sc.run.clock
     rt_launcher = False
     if mode == "realtime" and (sc.physics.rt_priority or sc.agent.rt_priority):
-        from protocol.rtsched import launcher_realtime, probe
         why = probe(max(sc.physics.rt_priority, sc.agent.rt_priority))
         if why is not None:   # once for the run (each process's log says it too)
             sys.stderr.write(f"shoreline: warning: real-time policy refused ({why}); the run keeps time at normal "
@@ -271,7 +274,6 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         started.append(p)
         return p
 
-    from deploy.params import agent_params
     control = None
     try:
         try:
@@ -285,6 +287,7 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
             bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
                                   config_file=zenoh_config), "launcher", keyring)
             if record:
+                # mcap and foxglove-sdk load only for a run that records
                 from deploy.record.record import Recorder
                 recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None,
                                     clock=mode)
@@ -376,15 +379,14 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
         telemetry_log.close()
         recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
         if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
-            from deploy.record.foxglove_layout import write_layout
             recording["layout"] = str(write_layout(run_dir, sc.n_robots))
         if rt_launcher:
-            from protocol.rtsched import restore_launcher
             restore_launcher()  # the summary and the figures: at normal priority
     wall_s = time.monotonic() - wall0
     interrupted = stop.is_set()
     exit_codes = {"world": None if world is None else world.returncode,
                   **{f"agent{k}": procs[k].returncode for k in range(sc.n_robots) if k in procs}}
+    # matplotlib loads only once the run is over (report draws the figures)
     from deploy.analysis.report import write_report
     summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
                            figures=figures, exit_codes=exit_codes, interrupted=interrupted)
@@ -398,7 +400,6 @@ def run_exit_code(code: int, summary: dict | None, stop: StopRequest | None) -> 
     if stop is not None and stop.is_set():
         return stop.exit_code
     if code == 0 and summary is not None:
-        from deploy.analysis.summary import verdict
         code, reason = verdict(summary)
         if code == 3:
             sys.stderr.write(f"shoreline: error: {reason}\n")

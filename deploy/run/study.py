@@ -27,10 +27,17 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from contextlib import ExitStack
 from pathlib import Path
 
 from deploy.analysis.summary import PLAN_MET_PCT, succeeded  # noqa: F401  (PLAN_MET_PCT re-exported)
+from deploy.params import resolve_scenario
+from deploy.run.cluster import CONNECT_TIMEOUT_S, connect, run_on_cluster, write_run_dir
 from deploy.run.engine import ENGINES
+from deploy.run.lifecycle import PARENT_ENV, StopRequest, die_with_parent
 from deploy.run.point import DONE_JSON, outcome, run_point  # noqa: F401  (outcome re-exported)
 from protocol.scenario import Scenario
 
@@ -55,7 +62,6 @@ SCENARIO_KEY = "scenario"
 
 def scenario_path_of(value: str) -> Path:
     """A ``--vary scenario=`` value as a file: a path, or the name of a bundled scenario."""
-    from deploy.params import resolve_scenario
     return resolve_scenario(value)
 
 
@@ -79,8 +85,6 @@ def grid(vary: list[tuple[str, list[str]]]) -> list[list[str]]:
 def _die_with_study(pid: int) -> None:
     """A ``--jobs`` pool worker ends with the study process ``pid``, even a SIGKILLed one, as a launcher's
     children do (``deploy.run.lifecycle.die_with_parent``): no grid point runs on with nobody to collect it."""
-    import os
-    from deploy.run.lifecycle import PARENT_ENV, die_with_parent
     os.environ[PARENT_ENV] = str(pid)
     die_with_parent()
 
@@ -116,13 +120,11 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
     there instead (``jobs`` is then unused), its run directory written here as it arrives; an
     unreachable scheduler is a ``deploy.run.cluster.ClusterError`` before the study directory is touched,
     and points that failed there a ``StudyIncomplete`` after the tables are written."""
-    from contextlib import ExitStack
     if engine not in ENGINES:
         raise ValueError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
     with ExitStack() as stack:
         client = None
         if dask is not None:
-            from deploy.run.cluster import CONNECT_TIMEOUT_S, connect
             client = connect(dask, CONNECT_TIMEOUT_S if dask_timeout_s is None else dask_timeout_s)
             stack.callback(client.close)
         return _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figures, faults, engine,
@@ -131,12 +133,10 @@ def run_study(scenario_path: Path, base_overrides: list[str], vary: list[tuple[s
 
 def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figures, faults, engine, stop,
                client) -> list[dict]:
-    from concurrent.futures import ThreadPoolExecutor
     points = grid(vary)
     scenarios: list[tuple[list[str], Scenario]] = [(p, load(*split_point(scenario_path, base_overrides + p)))
                                                    for p in points]
     out.mkdir(parents=True, exist_ok=True)
-    from deploy.params import resolve_scenario
     spec = {"scenario": str(resolve_scenario(scenario_path).resolve()), "overrides": list(base_overrides),
             "vary": [[k, list(v)] for k, v in vary], "clock": clock, "faults": list(faults)}
     spec_path = out / STUDY_JSON
@@ -155,7 +155,6 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
         else:
             todo.append(i)
 
-    from deploy.run.lifecycle import StopRequest
     stop = stop if stop is not None else StopRequest()
 
     def one(i: int) -> dict | None:
@@ -169,7 +168,6 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
 
     failures: list[str] = []
     if client is not None:
-        from deploy.run.cluster import run_on_cluster, write_run_dir
 
         def arrived(i: int, res: dict) -> None:
             write_run_dir(out / f"run{i:02d}", res["files"], last=DONE_JSON)
@@ -180,9 +178,6 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
                                   clock, engine, stop, arrived)
     elif engine == "inprocess" and jobs > 1 and len(todo) > 1:
         # one process per grid point at a time (the GIL would serialise threads): spawn, never fork
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-        import os
         with ProcessPoolExecutor(max_workers=int(jobs), mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_die_with_study, initargs=(os.getpid(),)) as pool:
             futs = {i: pool.submit(run_point, scenarios[i][1], out / f"run{i:02d}", scenarios[i][0], clock, engine)
@@ -203,6 +198,7 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
     if any(a["runs"] > 1 for a in agg):
         print(format_aggregate(agg), flush=True)
     if figures and not stop.is_set():
+        # matplotlib only for the study's figures
         from deploy.analysis.study_plots import write_study_figures
         for path in write_study_figures(out, rows_done, [k for k, _ in vary if k != "run.seed"]):
             print(f"figure: {path}", flush=True)
