@@ -36,6 +36,10 @@ from protocol.messages import PeerObservation, RunControl, Scan
 from world.node import CLOCK_EVERY, obstacle_from_scenario, sim_from_scenario
 
 
+RESULTS_DIR = Path(__file__).resolve().parents[2] / "docs" / "performance"
+"""Where the measured figures are kept (``--out``'s default): outside the packages, beside the docs."""
+
+
 def _time(fn, n: int) -> tuple[float, float]:
     samples = []
     for _ in range(n):
@@ -512,6 +516,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep", type=float, default=0.0, metavar="SIM_S",
                     help="also time lockstep runs: the paper run in full, and paper/hexagon6/ring10/ring20 for SIM_S "
                          "simulated seconds each (cost per tick by N)")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR, metavar="DIR",
+                    help="where --save and a relative --plot write (default: the source tree's docs/performance/)")
+    ap.add_argument("--save", default=None, metavar="NAME.json",
+                    help="also write the JSON result to DIR/NAME.json (--out)")
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="with --lockstep: draw the cost per tick against N (the README's figure) to PNG")
     ap.add_argument("--floor", action="store_true",
@@ -579,7 +587,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.lockstep:
         out["lockstep"] = lockstep_runs(args.lockstep)
         if args.plot is not None:
-            plot_scaling(out["lockstep"], args.plot)
+            plot_scaling(out["lockstep"], args.out / args.plot)
         if not args.json:
             print(f"  lockstep: {json.dumps(out['lockstep'])}")
     if args.realtime:
@@ -612,6 +620,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {k:42s}" + "  ".join(f"{d[k]:8.0f}" for d in out["engine_profile"].values()))
     if args.json:
         print(json.dumps(out, indent=2))
+    if args.save is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / args.save).write_text(json.dumps(out, indent=2) + "\n")
     return 0
 
 

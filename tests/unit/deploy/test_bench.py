@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from deploy import bench
+from deploy.bench import bench
 from deploy.bench.floor import measure
 
 
+@pytest.mark.system
 def test_floor_runs_the_lockstep_message_pattern_over_real_processes():
     d = measure(3, ticks=60, warmup=10)
     assert d["n"] == 3 and d["ticks"] == 60 and d["messages_per_tick"] == 9

@@ -78,6 +78,7 @@ def test_priority_zero_turns_everything_off():
 
 @pytest.mark.skipif(shutil.which("setpriv") is None, reason="setpriv (util-linux) not installed: cannot drop "
                     "CAP_SYS_NICE to see the refusal")
+@pytest.mark.system
 def test_refused_policy_warns_once_naming_why():
     code = ("import logging, sys; logging.basicConfig(stream=sys.stdout, format='%(levelname)s %(message)s');"
             "from protocol.rtsched import enter_realtime; st = enter_realtime(50, 1, 4, logging.getLogger('a'));"
@@ -218,6 +219,7 @@ def test_a_stalled_world_slips_its_schedule_instead_of_bursting(tmp_path):
 
 
 # -- the firmware's overrun rule -------------------------------------------------------------------------
+@pytest.mark.system
 def test_an_overrun_tick_predicts_its_command_to_the_next_instant(monkeypatch):
     from agent.node import Firmware
     from deploy.run.engine import MemoryBus, MemoryNet
@@ -237,6 +239,7 @@ def test_an_overrun_tick_predicts_its_command_to_the_next_instant(monkeypatch):
     assert seen == [18_000, 38_000, 18_000] and fw.counters["tick_overruns"] == 1
 
 
+@pytest.mark.system
 def test_the_tick_start_is_the_earliest_arrival_so_a_late_wake_does_not_move_the_deadline():
     from agent.node import Firmware
     from deploy.run.engine import MemoryBus, MemoryNet
@@ -251,6 +254,7 @@ def test_the_tick_start_is_the_earliest_arrival_so_a_late_wake_does_not_move_the
 # -- a run on a host that refuses the policy -------------------------------------------------------------
 @pytest.mark.skipif(shutil.which("setpriv") is None, reason="setpriv (util-linux) not installed: cannot drop "
                     "CAP_SYS_NICE to see the refusal")
+@pytest.mark.system
 def test_a_real_time_run_where_the_policy_is_refused_still_runs_and_warns_once(tmp_path):
     out = tmp_path / "run"
     res = subprocess.run(["setpriv", "--bounding-set=-sys_nice", sys.executable, "-m", "deploy.cli", "run", str(SHORT),

@@ -62,6 +62,7 @@ def _schema_of(path: Path) -> dict[str, str]:
     return {ch.topic: (s.schemas[ch.schema_id].name if ch.schema_id else "") for ch in s.channels.values()}
 
 
+@pytest.mark.system
 def test_run_mcap_has_an_indexed_summary_section(run_dir):
     s = _summary(run_dir / "run.mcap")
     assert s is not None and s.statistics is not None
@@ -69,6 +70,7 @@ def test_run_mcap_has_an_indexed_summary_section(run_dir):
     assert len(s.channels) >= 6
 
 
+@pytest.mark.system
 def test_one_laser_scan_per_robot_per_scan_tick_in_its_sensor_frame(run_dir):
     counts, schemas = _topic_counts(run_dir / "run.mcap"), _schema_of(run_dir / "run.mcap")
     for k in range(N_ROBOTS):
@@ -80,6 +82,7 @@ def test_one_laser_scan_per_robot_per_scan_tick_in_its_sensor_frame(run_dir):
             break
 
 
+@pytest.mark.system
 def test_robot_poses_are_frame_transforms_of_every_tick_and_the_truth_matches_truth_csv(run_dir):
     from deploy.record.mcap_read import open_recording, truth_arrays
     from deploy.analysis.summary import read_truth_csv
@@ -96,6 +99,7 @@ def test_robot_poses_are_frame_transforms_of_every_tick_and_the_truth_matches_tr
     assert np.array_equal(P, P_csv) and np.array_equal(V, V_csv) and np.allclose(t, t_csv, atol=1e-9)
 
 
+@pytest.mark.system
 def test_json_channels_events_and_attachments_make_the_file_self_contained(run_dir):
     from deploy.record.mcap_read import json_messages, open_recording
     rec = open_recording(run_dir / "run.mcap")
@@ -114,6 +118,7 @@ def test_json_channels_events_and_attachments_make_the_file_self_contained(run_d
     assert "active" in modes
 
 
+@pytest.mark.system
 def test_raw_channels_hold_the_exact_signed_envelopes(run_dir):
     """Every command the world received is on its raw channel as sent: tag and envelope, verifiable."""
     from deploy.record.mcap_read import open_recording, raw_messages
@@ -137,6 +142,7 @@ def test_the_foxglove_layout_is_valid_json_with_a_3d_panel_and_plots_of_dc_z_and
         assert any(wanted in p and p.startswith("/robot_") for p in paths), wanted
 
 
+@pytest.mark.system
 def test_plot_redraws_figs_3_to_5_from_the_mcap_and_from_the_run_directory(run_dir, tmp_path):
     for source, out in ((run_dir / "run.mcap", tmp_path / "from_mcap"), (run_dir, tmp_path / "from_dir")):
         res = shoreline("plot", str(source), "--out", str(out))
@@ -146,6 +152,7 @@ def test_plot_redraws_figs_3_to_5_from_the_mcap_and_from_the_run_directory(run_d
 
 
 @pytest.mark.parametrize("what", ["missing", "not_mcap", "empty_dir"])
+@pytest.mark.system
 def test_plot_of_bad_input_is_one_line_and_exit_2(tmp_path, what):
     target = {"missing": tmp_path / "nope", "not_mcap": tmp_path / "x.mcap", "empty_dir": tmp_path}[what]
     if what == "not_mcap":
@@ -154,6 +161,7 @@ def test_plot_of_bad_input_is_one_line_and_exit_2(tmp_path, what):
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
+@pytest.mark.system
 def test_replay_gives_identical_commands_for_every_agent_of_a_lockstep_recording(run_dir):
     for k in range(N_ROBOTS):
         res = shoreline("replay", str(run_dir / "run.mcap"), "--agent", str(k))
@@ -197,6 +205,7 @@ def _copy_with_one_command_changed(src: Path, dst: Path, robot: int, tick: int, 
         w.finish()
 
 
+@pytest.mark.system
 def test_replay_reports_a_tampered_recording_as_a_mismatch(run_dir, tmp_path):
     (tmp_path / "keys").symlink_to(run_dir / "keys")
     tampered = tmp_path / "run.mcap"
@@ -207,6 +216,7 @@ def test_replay_reports_a_tampered_recording_as_a_mismatch(run_dir, tmp_path):
 
 
 @pytest.mark.parametrize("what", ["missing", "not_mcap", "agent_out_of_range", "negative_agent"])
+@pytest.mark.system
 def test_replay_of_bad_input_is_one_line_and_exit_2(run_dir, tmp_path, what):
     args = {"missing": [str(tmp_path / "nope.mcap"), "--agent", "0"],
             "not_mcap": [str(run_dir / "truth.csv"), "--agent", "0"],
@@ -217,6 +227,7 @@ def test_replay_of_bad_input_is_one_line_and_exit_2(run_dir, tmp_path, what):
     assert len(res.stderr.strip().splitlines()) == 1 and res.stderr.startswith("shoreline: error: replay:"), res.stderr
 
 
+@pytest.mark.system
 def test_standalone_record_joins_a_run_and_no_mcap_turns_the_launchers_recording_off(tmp_path):
     run_id = f"join-{time.time_ns() % 10**9}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -265,6 +276,7 @@ def test_desired_formation_has_the_plan_shape_at_the_plan_distance():
     assert ob.distances(D.mean(axis=0))[0] == pytest.approx(2.3, abs=1e-9)
 
 
+@pytest.mark.system
 def test_replay_of_a_real_time_recording_reports_agreement_labelled_as_not_bit_identical(tmp_path):
     out = tmp_path / "rt"
     res = shoreline("run", str(SHORT), *DURATION, "--clock", "realtime", "--out", str(out), "--no-progress",
@@ -299,6 +311,7 @@ def _layout_topics(layout: dict) -> set[str]:
     return found
 
 
+@pytest.mark.system
 def test_a_hexagon6_run_writes_a_layout_for_six_robots_whose_every_topic_is_in_its_recording(tmp_path):
     """The bundled six-robot scenario, 2 s: the run directory's foxglove-layout.json names a scan and a
     mode row for robots 0..5, every topic it names is a channel of run.mcap, and no /raw/ channel."""

@@ -20,6 +20,7 @@ def study(out: Path, *args: str) -> subprocess.CompletedProcess:
                            "--out", str(out), *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.system
 def test_seeds_jobs_resume_and_figures_on_a_tiny_grid(tmp_path):
     out = tmp_path / "study"
     grid = ("--vary", "link.delay_s=0,0.05", "--seeds", "2", "--jobs", "2")
@@ -41,6 +42,7 @@ def test_seeds_jobs_resume_and_figures_on_a_tiny_grid(tmp_path):
     assert other.returncode == 2 and "holds a different study" in other.stderr
 
 
+@pytest.mark.system
 def test_jobs_must_be_positive(tmp_path):
     res = study(tmp_path, "--vary", "link.delay_s=0", "--jobs", "0")
     assert res.returncode == 2 and "--jobs" in res.stderr and len(res.stderr.strip().splitlines()) == 1
