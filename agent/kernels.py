@@ -192,8 +192,8 @@ def locate_all(r, lab, bearings, radius, step_tol, reject_tol):
 
 @njit(cache=True)
 def contiguous_run(is_b, pts, m0, max_arc_m, jump_m, wraps):
-    """The boundary run through ray ``m0`` (``tests/reference/perception.py: contiguous_run``): ray indices in ray order,
-    signed arc lengths, and whether each side was cut before reaching ``max_arc_m``."""
+    """The boundary run through ray ``m0`` (``tests/reference/perception.py: contiguous_run``): ray indices
+    in ray order, signed arc lengths, and whether each side was cut before reaching ``max_arc_m``."""
     m_total = is_b.size
     idx = np.empty(2 * m_total, dtype=np.int64)
     arc = np.empty(2 * m_total)

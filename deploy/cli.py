@@ -34,7 +34,8 @@ class UsageError(Exception):
     pass
 
 
-_DELEGATED = {"record": "deploy.record.record", "plot": "deploy.analysis.plots", "replay": "deploy.record.replay", "soak": "deploy.bench.soak"}
+_DELEGATED = {"record": "deploy.record.record", "plot": "deploy.analysis.plots", "replay": "deploy.record.replay",
+              "soak": "deploy.bench.soak"}
 
 
 class _Parser(argparse.ArgumentParser):

@@ -523,7 +523,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="with --lockstep: draw the cost per tick against N (the README's figure) to PNG")
     ap.add_argument("--floor", action="store_true",
-                    help="also measure the lockstep protocol's floor (deploy/bench/floor.py: messages only) for N = 3 and 10")
+                    help="also measure the lockstep protocol's floor (deploy/bench/floor.py: messages only) "
+                         "for N = 3 and 10")
     ap.add_argument("--realtime", type=float, default=0.0, metavar="SIM_S",
                     help="also run paper, ring10 and ring20 in real time for SIM_S seconds each: miss rates, jitter")
     ap.add_argument("--load", type=int, default=0, metavar="K",

@@ -280,7 +280,7 @@ class Engine:
 
     def __init__(self, sc: Scenario, run_dir: Path, run_id: str | None = None, auth: bool = True,
                  record: bool = False, clock: str | None = None):
-        # lazy: deploy.cli imports this module (ENGINES) in every process, an agent's too; the firmware, the world, the recorder and the figures load for an in-process run only
+        # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
         from agent.node import Firmware
         from deploy.params import agent_params
         from world.node import WorldNode
@@ -301,7 +301,7 @@ class Engine:
         self.launcher = MemoryBus(self.net, "launcher", self._keyring("launcher"))
         self.recorder = None
         if record:
-            # lazy: deploy.cli imports this module (ENGINES) in every process, an agent's too; the firmware, the world, the recorder and the figures load for an in-process run only
+            # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
             from deploy.record.record import Recorder
             self.recorder = Recorder(self.run_dir / "run.mcap", self.run_id, sc, clock="lockstep",
                                      verify=self.launcher.keyring.verify if auth else None)
@@ -484,7 +484,7 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     given = [k for k, v in processes_only.items() if v]
     if given:
         raise EngineError(f"--engine inprocess: {given[0]}: the in-process engine has no Zenoh session")
-    # lazy: deploy.cli imports this module (ENGINES) in every process, an agent's too; the firmware, the world, the recorder and the figures load for an in-process run only
+    # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
     from agent import kernels
     from deploy.run.launcher import RunResult, _Progress, run_exit_code
     kernels.warm()
@@ -527,11 +527,11 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     summary = None
     interrupted = stop is not None and stop.is_set()
     if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
-        # lazy: deploy.cli imports this module (ENGINES) in every process, an agent's too; the firmware, the world, the recorder and the figures load for an in-process run only
+        # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
         from deploy.record.foxglove_layout import write_layout
         recording["layout"] = str(write_layout(run_dir, sc.n_robots))
     if (run_dir / "truth.csv").exists() or interrupted:
-        # lazy: deploy.cli imports this module (ENGINES) in every process, an agent's too; the firmware, the world, the recorder and the figures load for an in-process run only
+        # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
         from deploy.analysis.report import write_report
         summary = write_report(run_dir, sc, wall_s=wall_s, mode="lockstep", telemetry=eng.last_tel if eng else None,
                                recording=recording, figures=figures,

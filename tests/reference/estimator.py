@@ -1,7 +1,9 @@
 """The paper's per-robot estimation: Algorithm 1 (closest point with its peer step), Algorithm 2, eq. (7).
 
 A reference that only tests import: the firmware runs Algorithm 1 steps 1–5 (``agent.core.observe``,
-this module's ``observe``) and then the shared filter of ``agent.fusion`` instead of the rest. Pure core: a robot's scan (body frame), its speedometer reading and its peers' Algorithm-1 messages in,
+this module's ``observe``) and then the shared filter of ``agent.fusion`` instead of the rest.
+
+Pure core: a robot's scan (body frame), its speedometer reading and its peers' Algorithm-1 messages in,
 a :class:`agent.formation.FormationState` (tangent frame) out. No clock reads: time comes in as t_us.
 
 How the pieces map to the paper

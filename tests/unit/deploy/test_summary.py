@@ -1,4 +1,4 @@
-"""Run summary, ground-truth oracle and figures (deploy/analysis/summary.py, deploy/analysis/oracle.py, deploy/analysis/plots.py)."""
+"""Run summary, ground-truth oracle and figures (deploy/analysis/: summary.py, oracle.py, plots.py)."""
 import json
 import time
 from pathlib import Path
