@@ -19,7 +19,7 @@ from deploy.run.engine import run_inprocess
 from deploy.params import load_scenario_file
 from judge import assert_meets_table_ii, assert_no_contact, assert_pairs_within, assert_segment_met
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[2]
 SCEN = ROOT / "deploy" / "scenarios"
 PAPER20 = ROOT / "tests" / "scenarios" / "paper20.toml"   # the paper's first three segments (0-20 s)
 NOISE_1CM = ("sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01")

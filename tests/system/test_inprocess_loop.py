@@ -13,7 +13,7 @@ from deploy.run.engine import run_inprocess
 from deploy.params import load_scenario_file
 from deploy.analysis.summary import read_truth_csv, summarize_arrays
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "deploy" / "scenarios" / "paper.toml"
 
 
