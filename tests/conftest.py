@@ -19,7 +19,8 @@ if str(TESTS) not in sys.path:
 
 
 def pytest_collection_modifyitems(config, items):
-    """Every test under tests/system/ is a ``system`` test (the others that start processes say so)."""
+    """Every test under tests/system/ is a ``system`` test (the product whole); the unit files' tests that
+    start processes say so themselves."""
     system = TESTS / "system"
     for item in items:
         if system in Path(item.fspath).resolve().parents:
