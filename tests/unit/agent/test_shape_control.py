@@ -153,6 +153,7 @@ def test_forces_sum_to_the_com_force_and_rotate_with_the_frame():
     assert np.allclose(out.forces_n.sum(axis=0), out.f_c, atol=1e-10)
 
 
+@pytest.mark.system   # the whole 30 s plan in closed loop (about 25 s of CPU): not for the fast loop
 def test_closed_loop_runs_the_paper_plan_settles_and_never_collides():
     """Table I start, Table II plan, exact state into the law, exact double integrators (RK4, 5 ms)."""
     curve = Ellipse(10.0, 5.0)
