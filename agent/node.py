@@ -40,6 +40,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import AfterValidator
 
+from agent import kernels
 from agent.association import LABEL_UNASSIGNED, Perceiver
 from agent.control import Gains, lyapunov
 from agent.core import AgentCore, CoreConfig
@@ -668,7 +669,7 @@ class Firmware:
                     return
                 self._heard_cond.wait(min(left, 0.05))
 
-    # -- one tick as a step function: the drivers (run_loop over Zenoh, deploy.engine in process) --
+    # -- one tick as a step function: the drivers (run_loop over Zenoh, deploy.run.engine in process) --
     def tick_begin(self, sp) -> None:
         """Start the tick that the world's Speed ``sp`` announces: bookkeeping and the formation's members
         (settled before anyone's message of this tick counts)."""
@@ -818,7 +819,6 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
     ``stats_path`` the loop's figures (``Firmware.loop_stats``) are written there as JSON at the end."""
     rt = RtState()
     if p.clock == ClockMode.REALTIME:    # before the session opens: its threads inherit the policy
-        from agent import kernels
         kernels.warm()           # the kernels loaded at boot, not in the first tick (≈ 0.4 s: the watchdog's)
         rt = enter_realtime(p.agent.rt_priority, 1 + p.robot_id, 1 + p.n_robots, log)
     bus = Bus(config, f"agent/{p.robot_id}", keyring)

@@ -18,6 +18,7 @@
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from typing import Callable, Iterable
@@ -170,7 +171,7 @@ class Bus:
                  allow: Allow | None = None) -> Callable[[str, bytes], None]:
         """The check pipeline of one subscription, as ``receive(concrete key, bytes)``: tag, decode, sender
         rule, replay guard, then ``handler``; each rejection counted under ``key``. ``subscribe`` feeds it
-        Zenoh's samples; an in-process bus (``deploy.replay``) feeds it recorded bytes."""
+        Zenoh's samples; an in-process bus (``deploy.record.replay``) feeds it recorded bytes."""
         decoder = Decoder(expect=expect)
         keyring = self.keyring
 
@@ -243,7 +244,6 @@ class Bus:
         try:
             self.session.close()
         except Exception as exc:  # e.g. "close operation timed out" when a peer is frozen (SIGSTOP)
-            import sys
             print(f"{self.src}: zenoh session close: {exc}", file=sys.stderr)
 
     def __enter__(self) -> "Bus":

@@ -33,8 +33,10 @@ world and for each other's previous-tick messages, nothing depends on wall time.
 """
 from __future__ import annotations
 
+import collections
 import json
 import logging
+import signal
 import threading
 import time
 from pathlib import Path
@@ -431,7 +433,7 @@ class WorldNode:
         self.finish()
         return 0
 
-    # -- the run as step functions: ``run`` (over Zenoh) and ``deploy.engine`` (in process) drive them --
+    # -- the run as step functions: ``run`` (over Zenoh) and ``deploy.run.engine`` (in process) drive them --
     def begin(self) -> None:
         """The run starts (after 'start'): the start event, truth.csv opened with its header."""
         self._was_alive = set(self.live_agents())
@@ -527,7 +529,6 @@ class BackgroundFile:
     ``close`` writes what is queued, then closes."""
 
     def __init__(self, f):
-        import collections
         self._f = f
         self._q: collections.deque = collections.deque()
         self._wake = threading.Event()
@@ -566,7 +567,6 @@ class BackgroundFile:
 
 def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | None = None,
               autostart: bool = False, keyring=None) -> int:
-    import signal
     rt = RtState()
     if (clock or sc.run.clock) == ClockMode.REALTIME:   # before the session opens: its threads inherit the policy
         rt = enter_realtime(sc.physics.rt_priority, 0, 1 + sc.n_robots, log)

@@ -1,0 +1,415 @@
+"""``shoreline run``: start the world and one agent process per robot, run the plan, shut down, summarise.
+
+Topology (the embedded default): every process is a Zenoh *peer* on loopback. The world listens on a
+fixed port that the launcher picks; agents and the launcher connect to it and listen themselves on an
+OS-chosen port, and gossip scouting completes the mesh (ZENOH-NOTES). Processes are started with
+``subprocess`` (never fork after ``zenoh.open``), each with its own log file in the run directory.
+"""
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from deploy.analysis.summary import verdict
+from deploy.params import agent_params
+from deploy.record.foxglove_layout import write_layout
+from deploy.run.lifecycle import StopRequest, child_env, signal_point
+from protocol.auth import KeyRing, Senders, generate_keys
+from protocol.bus import Bus
+from protocol.codec import Decoded
+from protocol.keys import Keys
+from protocol.messages import Clock, FaultRequest, RunControl, Telemetry
+from protocol.rtsched import launcher_realtime, probe, restore_launcher
+from protocol.scenario import Scenario, scenario_to_dict
+from protocol.zenoh_config import free_tcp_port, make_config
+
+WORLD_UP_TIMEOUT_S = 30.0
+AGENTS_READY_TIMEOUT_S = 60.0
+SHUTDOWN_TIMEOUT_S = 10.0
+STOPPED_WORLD_S = 3.0           # after a stop signal: how long the world may take to write its record
+STOPPED_AGENTS_S = 1.0          # ... and the agents to exit on the run's stop, before SIGTERM
+RECORDER_ROUTE_TIMEOUT_S = 10.0
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    exit_code: int
+    wall_s: float
+    summary: dict | None
+    recording: dict | None = None     # run.mcap: path, bytes, messages, channels (None with record=False)
+
+
+class _Progress:
+    def __init__(self, total_s: float, enabled: bool):
+        self.total = total_s
+        self.enabled = enabled and total_s > 2.0
+        self.tty = sys.stderr.isatty()
+        self.t_sim = 0.0
+        self._last_print = 0.0
+        self._last_quarter = -1
+        self.wall0 = time.monotonic()
+
+    def on_clock(self, d: Decoded) -> None:
+        self.t_sim = max(self.t_sim, d.msg.t_us / 1e6)
+
+    def draw(self, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        frac = min(1.0, self.t_sim / self.total) if self.total > 0 else 1.0
+        wall = time.monotonic() - self.wall0
+        if self.tty:
+            now = time.monotonic()
+            if not final and now - self._last_print < 0.2:
+                return
+            self._last_print = now
+            bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+            sys.stderr.write(f"\r[{bar}] {self.t_sim:6.1f}/{self.total:.1f} s sim  {wall:6.1f} s wall")
+            if final:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+        else:
+            q = int(frac * 4)
+            if q > self._last_quarter or final:
+                self._last_quarter = q
+                sys.stderr.write(f"progress: {self.t_sim:.1f}/{self.total:.1f} s sim, {wall:.1f} s wall\n")
+                sys.stderr.flush()
+
+
+def _spawn(args: list[str], log_path: Path) -> subprocess.Popen:
+    """A child ``python -m deploy.cli ...`` in its own session (a terminal's Ctrl-C reaches the launcher,
+    which stops the children in order) that ends when the launcher dies (``lifecycle.die_with_parent``)."""
+    with open(log_path, "w", encoding="utf-8") as log:
+        return subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True)
+
+
+def _end(procs: list[subprocess.Popen], timeout_s: float, term_s: float = 3.0) -> None:
+    """Wait up to ``timeout_s`` for the processes to exit by themselves, then SIGTERM what is left, and
+    SIGKILL what has not exited ``term_s`` later; returns when every one has been waited for."""
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(0.01, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            break
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + term_s
+    for p in procs:
+        try:
+            p.wait(max(0.01, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _wait_alive(live, keys: list[str], timeout_s: float, stop: StopRequest) -> bool:
+    """``live.wait_for`` in slices, so that a stop request ends the wait (False) within 0.1 s."""
+    deadline = time.monotonic() + timeout_s
+    while not stop.is_set():
+        if live.wait_for(keys, min(0.1, max(0.0, deadline - time.monotonic()))):
+            return True
+        if time.monotonic() >= deadline:
+            return False
+    return False
+
+
+class _FaultRunner:
+    """Carries out the world's FaultRequests on the processes (the launcher owns them): SIGKILL, SIGSTOP
+    for a while then SIGCONT, a fresh agent process, SIGKILL of the world. Requests arrive in a Zenoh
+    callback and are queued; ``poll`` (the launcher's main loop) executes them. Repeats are ignored.
+    Each action is appended to the run's events.jsonl (source "launcher")."""
+
+    def __init__(self, run_dir: Path, spawn_agent, procs: dict):
+        self.run_dir = run_dir
+        self.spawn_agent = spawn_agent        # robot -> Popen
+        self.procs = procs                    # "world" / robot -> Popen (updated on restart)
+        self.queue: list[FaultRequest] = []
+        self.lock = threading.Lock()
+        self.done: set[tuple] = set()
+        self.timers: list[threading.Timer] = []
+        self.restarts: dict[int, int] = {}
+
+    def on_request(self, d: Decoded) -> None:
+        with self.lock:
+            self.queue.append(d.msg)
+
+    def _event(self, name: str, **kw) -> None:
+        rec = {"wall_monotonic_s": round(time.monotonic(), 6), "source": "launcher", "event": name, **kw}
+        with open(self.run_dir / "events.jsonl", "a", encoding="utf-8") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def poll(self) -> None:
+        with self.lock:
+            todo, self.queue = self.queue, []
+        for req in todo:
+            key = (req.action, req.robot_id, req.tick)
+            if key in self.done:
+                continue
+            self.done.add(key)
+            target = self.procs.get("world" if req.action == "world_kill" else req.robot_id)
+            info = {"action": req.action, "robot": req.robot_id, "tick": req.tick, "t": req.t_us / 1e6}
+            if req.action == "start":
+                self.restarts[req.robot_id] = self.restarts.get(req.robot_id, 0) + 1
+                self.procs[req.robot_id] = self.spawn_agent(req.robot_id, self.restarts[req.robot_id])
+                self._event("fault_action", **info, pid=self.procs[req.robot_id].pid)
+                continue
+            if target is None or target.poll() is not None:
+                self._event("fault_action", **info, note="process not running")
+                continue
+            if req.action in ("kill", "world_kill"):
+                target.kill()
+            elif req.action == "pause":
+                os.kill(target.pid, signal.SIGSTOP)
+                t = threading.Timer(req.duration_s, self._resume, (target, info))
+                t.daemon = True
+                t.start()
+                self.timers.append(t)
+            self._event("fault_action", **info, pid=target.pid)
+
+    def _resume(self, proc: subprocess.Popen, info: dict) -> None:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGCONT)
+            self._event("fault_action", **{**info, "action": "resume"}, pid=proc.pid)
+
+    def resume_all(self) -> None:
+        """SIGCONT every paused process (before shutting down: a stopped process cannot exit)."""
+        for t in self.timers:
+            t.cancel()
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.kill(p.pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+
+
+def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
+           world_listen: str | None = None, auth: bool = True, record: bool = True, connect: tuple[str, ...] = (),
+           zenoh_config: Path | None = None, figures: bool = True, stop: StopRequest | None = None) -> RunResult:
+    """Run the scenario with one world and N agent processes; returns when all have ended.
+
+    ``run_id`` and ``world_listen`` (the world's endpoint) let other processes join the run; ``auth``
+    (default) generates the run's keys in ``run_dir/keys`` (0600) and authenticates every message;
+    ``record`` (default) writes ``run_dir/run.mcap`` (``deploy.record.record``) from this process's session.
+    ``connect``: endpoints every process of the run (world, agents, launcher) also connects to, e.g. a
+    recorder's or a viewer's listener, or this host's router. ``zenoh_config``: a JSON5 file used as
+    every process's base config instead of the embedded default; the world still listens on
+    ``world_listen`` and everyone still connects to it (see ``deploy.cli.check_run_zenoh_config``).
+
+    ``stop`` (``deploy.run.lifecycle``; the CLI's signal handlers set it): checked before every process is
+    started and in every wait. Once set, no further process starts; the run is stopped (the world
+    writes its record), every started process is ended and waited for, the summary is written with
+    ``interrupted: true``, and the exit status is 128 + the signal."""
+    # numba (about a second to load) only once a run starts, not for the launcher's import
+    from agent import kernels
+    kernels.warm()          # a fresh checkout compiles the firmware's kernels here once, not in every agent
+    stop = stop if stop is not None else StopRequest()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scen_path = run_dir / "scenario.json"
+    scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
+    run_id = run_id or f"run-{secrets.token_hex(4)}"
+    keys = Keys(run_id)
+    hub = world_listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+    mode = clock or sc.run.clock
+    rt_launcher = False
+    if mode == "realtime" and (sc.physics.rt_priority or sc.agent.rt_priority):
+        why = probe(max(sc.physics.rt_priority, sc.agent.rt_priority))
+        if why is not None:   # once for the run (each process's log says it too)
+            sys.stderr.write(f"shoreline: warning: real-time policy refused ({why}); the run keeps time at normal "
+                             "priority\n")
+        else:                 # this thread, its session and the recorder: above the load (protocol.rtsched)
+            rt_launcher = launcher_realtime() is None
+    keyring, key_args = None, []
+    if auth:
+        key_dir = generate_keys(run_dir / "keys", sc.n_robots)
+        keyring = KeyRing.load(key_dir, "launcher")
+        key_args = ["--key-dir", str(key_dir)]
+    zenoh_args = [a for ep in connect for a in ("--connect", ep)]
+    if zenoh_config is not None:
+        zenoh_args += ["--zenoh-config", str(zenoh_config)]
+    common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode, *key_args, *zenoh_args]
+    world = None
+    procs: dict = {}                  # "world" / robot -> the Popen (a restarted agent replaces its entry)
+    started: list[subprocess.Popen] = []   # every process ever started, to end and wait for
+    bus = None
+    recorder = None
+    telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
+    tel_lock = threading.Lock()
+    last_tel: dict[int, dict] = {}
+    prog = _Progress(sc.duration_s, progress)
+    wall0 = time.monotonic()
+    code = 0
+    faults = None
+
+    def on_tel(d: Decoded) -> None:
+        m: Telemetry = d.msg
+        rec = {"robot": m.robot_id, "tick": m.tick, "t": m.t_us / 1e6, "mode": m.mode, "estimates": m.estimates,
+               "counters": m.counters, "loops": m.loops}
+        with tel_lock:
+            telemetry_log.write(json.dumps(rec) + "\n")
+            if m.tick >= 0:
+                last_tel[m.robot_id] = rec
+
+    def spawn_agent(k: int, restart: int = 0) -> subprocess.Popen:
+        # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
+        params = run_dir / f"agent-{k}.params.json"
+        if not restart:
+            params.write_text(agent_params(sc, k, run_id, mode).to_json())
+            if recorder is not None:
+                recorder.attach(params.name, params.read_bytes())
+        log_name = f"agent-{k}.log" if not restart else f"agent-{k}.restart{restart}.log"
+        p = _spawn(["agent", "--params", str(params), "--connect", hub, *key_args, *zenoh_args,
+                    *(["--rejoin"] if restart else [])], run_dir / log_name)
+        started.append(p)
+        return p
+
+    control = None
+    try:
+        try:
+            if stop.is_set():
+                raise _Stopped
+            world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
+            started.append(world)
+            procs["world"] = world
+            signal_point("world")
+            # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
+            bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
+                                  config_file=zenoh_config), "launcher", keyring)
+            if record:
+                # mcap and foxglove-sdk load only for a run that records
+                from deploy.record.record import Recorder
+                recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None,
+                                    clock=mode)
+                recorder.listen(bus)
+            live = bus.liveliness(keys.alive_all)
+            bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
+            bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())
+            control = bus.publisher(keys.control)
+            if not _wait_alive(live, [keys.alive_world], WORLD_UP_TIMEOUT_S, stop):
+                if stop.is_set():
+                    raise _Stopped
+                raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
+            faults = _FaultRunner(run_dir, spawn_agent, procs)
+            for k in range(sc.n_robots):
+                if stop.is_set():
+                    raise _Stopped
+                procs[k] = spawn_agent(k)
+                signal_point(f"agent-{k}")
+            bus.subscribe(keys.fault, FaultRequest, faults.on_request, Senders.only("world"))
+            if not _wait_alive(live, [keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S, stop):
+                if stop.is_set():
+                    raise _Stopped
+                dead = [k for k in range(sc.n_robots) if procs[k].poll() is not None]
+                raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
+                                   f" (exited: {dead}; see {run_dir}/agent-*.log)")
+            if recorder is not None:
+                by = time.monotonic() + RECORDER_ROUTE_TIMEOUT_S
+                heard = False
+                while not stop.is_set() and time.monotonic() < by and not heard:
+                    heard = recorder.wait_heard([f"agent/{k}" for k in range(sc.n_robots)], 0.1)
+                if stop.is_set():
+                    raise _Stopped
+                if not heard:
+                    sys.stderr.write("shoreline: warning: the recorder has not heard every agent; run.mcap may miss "
+                                     "their first messages\n")
+            control.put(RunControl("start", 0))
+            while not stop.is_set():
+                try:
+                    world.wait(0.02)
+                    break
+                except subprocess.TimeoutExpired:
+                    faults.poll()
+                    prog.draw()
+            if stop.is_set():
+                raise _Stopped
+            prog.draw(final=True)
+            world_killed = any(a == "world_kill" for a, _, _ in faults.done)
+            if world.returncode != 0 and not world_killed:   # (a scheduled world_kill is not a failure)
+                code = 1
+            if world_killed:
+                # the fault under test: the agents must see for themselves that the world is gone and stop;
+                # a stop from here first would hide whether they do (a loaded host is slow to tell them)
+                deadline = time.monotonic() + SHUTDOWN_TIMEOUT_S
+                for p in _agents_of(procs):
+                    while p.poll() is None and time.monotonic() < deadline and not stop.is_set():
+                        stop.wait(0.02)
+        except KeyboardInterrupt:     # launch() called without the CLI's handlers: Ctrl-C
+            stop.set(signal.SIGINT)
+        except _Stopped:
+            pass
+        except RuntimeError as exc:
+            code = 1
+            sys.stderr.write(f"shoreline: error: run: {exc}\n")
+        if stop.is_set():
+            sys.stderr.write(f"\ninterrupted ({stop.name}): stopping the world and the agents\n")
+        # shut down: world first (it writes its record), then the agents. From here on a signal only
+        # shortens the waits (no exception can cut the shutdown short).
+        if faults is not None:
+            faults.poll()
+            faults.resume_all()
+        if control is not None:
+            control.put(RunControl("stop", 0))
+        if world is not None:
+            _end([world], STOPPED_WORLD_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
+        if control is not None:
+            control.put(RunControl("stop", 0))
+        _end(_agents_of(procs), STOPPED_AGENTS_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
+        if recorder is not None:
+            recorder.wait_quiet()   # every process has ended: let what is in flight arrive
+    except KeyboardInterrupt:   # a second Ctrl-C (no CLI handlers): the finally ends everyone
+        stop.set(signal.SIGINT)
+    finally:
+        for p in started:       # every process ever started (also agents replaced by a restart)
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        if bus is not None:
+            bus.close()
+        telemetry_log.close()
+        recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
+        if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
+            recording["layout"] = str(write_layout(run_dir, sc.n_robots))
+        if rt_launcher:
+            restore_launcher()  # the summary and the figures: at normal priority
+    wall_s = time.monotonic() - wall0
+    interrupted = stop.is_set()
+    exit_codes = {"world": None if world is None else world.returncode,
+                  **{f"agent{k}": procs[k].returncode for k in range(sc.n_robots) if k in procs}}
+    # matplotlib loads only once the run is over (report draws the figures)
+    from deploy.analysis.report import write_report
+    summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
+                           figures=figures, exit_codes=exit_codes, interrupted=interrupted)
+    return RunResult(run_dir, run_exit_code(code, summary, stop), wall_s, summary, recording)
+
+
+def run_exit_code(code: int, summary: dict | None, stop: StopRequest | None) -> int:
+    """A run's exit status, for either engine: 128 + the signal when stopped, else the run's own
+    failure (``code`` ≠ 0), else the verdict's (0 met, 4 missed, 3 collision or formation lost: said on
+    stderr; a missed plan is the table's last line)."""
+    if stop is not None and stop.is_set():
+        return stop.exit_code
+    if code == 0 and summary is not None:
+        code, reason = verdict(summary)
+        if code == 3:
+            sys.stderr.write(f"shoreline: error: {reason}\n")
+    return code
+
+
+class _Stopped(Exception):
+    """A stop request seen during the start-up or the run (not raised by a signal handler)."""
+
+
+def _agents_of(procs: dict) -> list[subprocess.Popen]:
+    """The current agent processes, by robot (a restarted agent's newest process)."""
+    return [p for _, p in sorted((k, p) for k, p in procs.items() if k != "world")]
