@@ -819,7 +819,7 @@ def scenario_reference() -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m protocol.scenario [OUT]``: write the scenario reference to OUT (default: stdout)."""
-    import argparse
+    import argparse  # reason: only the reference generator's command line needs it, not every process
     ap = argparse.ArgumentParser(prog="python -m protocol.scenario",
                                  description="Write the scenario reference (docs/scenario-reference.md).")
     ap.add_argument("out", nargs="?", type=Path, help="file to write (default: stdout)")
