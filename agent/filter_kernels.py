@@ -4,7 +4,7 @@ A tick's frame measurements are fused in one information-form update rather than
 each. Every frame measures the same quantities, y = (the robots' positions, κ), so the tick's
 information is a sum, Λ = Σᵢ Hᵢᵀ Rᵢ⁻¹ Hᵢ over the (2N + 1)-dimensional y, and a single update of the
 4N + 1 state then costs what one frame used to: the dense state-covariance work no longer repeats per
-frame (the filter's cost per agent tick went from O(N⁴) to O(N³), README "Cost per tick"). With every
+frame (the filter's cost per agent tick went from O(N⁴) to O(N³), docs/performance/index.md, "Cost per stage"). With every
 frame accepted this is the sequential Kalman update exactly (linear updates commute; a test holds the two
 to each other); each frame is gated on its own, against the predicted state.
 

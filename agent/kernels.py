@@ -4,7 +4,7 @@ These are the scalar loops of :mod:`agent.perception` that numpy cannot vectoris
 fits (Gauss–Newton, then Levenberg–Marquardt on the ray model), the walk along a boundary run, and the
 Newton solve for the closest point of a fitted polynomial. Each is the same algorithm, step for step, as
 the numpy reference it replaced (``tests/unit/agent/test_perception.py`` holds them to it); compiled, a tick's
-perception costs a fraction of what numpy's per-call overhead on 2-vectors did (README, "Cost per tick").
+perception costs a fraction of what numpy's per-call overhead on 2-vectors did (docs/performance/index.md, "Cost per stage").
 
 Pure functions of arrays and floats: no I/O, no clock. The machine code is cached next to this file
 (``__pycache__``), so only the first process after an edit compiles (about 2 s).

@@ -4,7 +4,7 @@ Pure numpy core: no I/O, no clock. Every vector here is in the robot's own *body
 origin at the robot centre (where the sensor sits), x-axis at an angle the robot does not know.
 Nothing here ever sees a lab-frame position.
 
-Scan convention (DESIGN.md): ray ``m`` of ``M`` has bearing ``angle_min_rad + m * angle_increment_rad``;
+Scan convention (docs/design/processes.md, "Conventions"): ray ``m`` of ``M`` has bearing ``angle_min_rad + m * angle_increment_rad``;
 ``ranges_m[m]`` is ``inf`` for no return; ``labels[m]`` is ``-1`` (no return), ``-2`` (boundary) or
 ``k >= 0`` (robot ``k``). A full scan (``M * angle_increment_rad == 2π``) wraps: ray ``M-1`` is the
 neighbour of ray ``0``; both routines below handle that seam.

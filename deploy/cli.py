@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "--fault speed_bias:1:2:1:0.3 (VALUE: the bias, m/s); ROBOT empty for world_kill "
                         "(world_kill::3); "
                         "kinds: kill pause restart scan_dropout scan_freeze speed_dropout speed_bias link_partition "
-                        "burst_loss world_kill (see [[fault]] in DESIGN.md)")
+                        "burst_loss world_kill (see docs/guide/faults.md)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--run-id", default=None, help="the run's id, first segment of every key (default: random)")
     r.add_argument("--listen", default=None, metavar="ENDPOINT",
@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="grid points run at a time on this host (each with its own run id and ports; default 1)")
     st.add_argument("--dask", default=None, metavar="SCHEDULER_ADDRESS",
                     help="run every grid point as a task on a Dask cluster, e.g. --dask tcp://10.0.0.1:8786 "
-                         "(`dask scheduler` and `dask worker` on each host, the [cluster] extra: README, \"Studies on "
+                         "(`dask scheduler` and `dask worker` on each host, the [cluster] extra: docs/guide/studies.md, \"Studies on "
                          "a Dask cluster\"); the results are written here as with --jobs")
     st.add_argument("--dask-timeout-s", type=float, default=None, metavar="S",
                     help="how long to wait for the scheduler to answer (default 10)")

@@ -1,7 +1,7 @@
 """Message authentication: HMAC-SHA256 with a key per process, sender rules per key expression, replay
 rejection.
 
-Threat model (README, "Security"): a process on the run's network that does not hold the run's keys
+Threat model (docs/design/security.md): a process on the run's network that does not hold the run's keys
 cannot steer, sense for or impersonate anyone: its forgeries, tampered copies and replays are rejected
 and counted. Processes of the run trust each other (a process that reads another's key file can speak
 for it); liveliness tokens and the traffic's confidentiality are not protected here (Zenoh's access
@@ -92,7 +92,7 @@ class KeyRing:
     def verifier(cls, key_dir: Path) -> "KeyRing":
         """Every sender's key of a run, for a process that only listens (a recorder, a viewer that must
         trust what it shows): it checks tags and cannot sign. With symmetric keys the holder could still
-        forge any sender, so whoever gets the key directory is a member of the run (README, "Security")."""
+        forge any sender, so whoever gets the key directory is a member of the run (docs/design/security.md)."""
         key_dir = Path(key_dir)
         if not key_dir.is_dir():
             raise ValueError(f"--key-dir {key_dir}: not a directory")

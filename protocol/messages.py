@@ -7,7 +7,7 @@ Every message class carries ``TYPE`` (its name on the wire, in the envelope buil
 * changing a unit, a frame or the meaning of a field means a new field name (never reuse a name);
 * removing or retyping a field bumps ``VERSION``; decoders reject versions newer than theirs.
 
-Conventions (see DESIGN.md): distances in metres, angles in radians, wire time in integer
+Conventions (see docs/design/processes.md): distances in metres, angles in radians, wire time in integer
 microseconds (``t_us``, the publisher's clock: simulated time in lockstep, wall time in realtime),
 ``tick`` = the world's integer exchange tick. Robots are numbered 0..N-1.
 

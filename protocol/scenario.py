@@ -1,8 +1,8 @@
 """Scenario files (TOML): parse, validate and hold everything a run is a function of.
 
-The format and every default are those of DESIGN.md ("Scenario"). Required: ``robots.positions_m``,
+The format and every default are declared here (docs/scenario-reference.md is generated from it). Required: ``robots.positions_m``,
 ``robots.velocities_m_s`` and at least one ``[[plan]]`` segment; ``obstacle.points_m`` when
-``obstacle.kind`` is ``"curve"`` or ``"polygon"``. Everything else has the DESIGN.md default.
+``obstacle.kind`` is ``"curve"`` or ``"polygon"``. Everything else has its declared default.
 
 Validation errors raise :class:`ScenarioError` with one line that names the field (``section.key``,
 ``plan[i].key``) and the allowed values or range. Unknown keys are errors (typo protection).
@@ -294,7 +294,7 @@ class Segment:
 
 FAULT_KINDS = ("kill", "pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
                "link_partition", "burst_loss", "world_kill")
-"""Scheduled fault kinds (``[[fault]]``, DESIGN.md "Faults")."""
+"""Scheduled fault kinds (``[[fault]]``, docs/guide/faults.md)."""
 _FAULT_NEEDS_ROBOT = ("kill", "pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
                       "burst_loss")
 LASTING_FAULTS = ("pause", "restart", "scan_dropout", "scan_freeze", "speed_dropout", "speed_bias",
@@ -322,7 +322,7 @@ class Fault:
     burst_loss's Gilbert-Elliott per-message probabilities of entering / leaving the lossy state."""
 
     t_s: FaultT
-    kind: Annotated[Literal[FAULT_KINDS], doc("what happens (DESIGN.md \"Faults\")")]
+    kind: Annotated[Literal[FAULT_KINDS], doc("what happens (docs/guide/faults.md)")]
     robot: Annotated[int, integer("", "robot index, 0..N-1 (the kinds that need one; absent: none, -1)",
                                   ge=0)] = -1
     duration_s: FaultDuration = 0.0
@@ -802,7 +802,7 @@ def _fault_dict(f: Fault) -> dict[str, Any]:
 def scenario_reference() -> str:
     """``docs/scenario-reference.md``: every scenario field as declared (type, default, range, unit, meaning),
     a table a section. Generated, never edited: ``python -m protocol.scenario docs/scenario-reference.md``
-    (tests/test_protocol_scenario.py checks that the committed file is current)."""
+    (tests/unit/protocol/test_schema.py checks that the committed file is current)."""
     out = ["# Scenario reference", "",
            "Generated from the declarations in `protocol/scenario.py` by `python -m protocol.scenario "
            "docs/scenario-reference.md`; do not edit (a test checks that this file is current).", "",

@@ -2,7 +2,7 @@
 
 The boundary is a closed polyline sampling an analytic curve finely (≥ 20k vertices, chord sag
 ~1e-7 m for the curves used); other robots are discs. Each ray's first hit wins. Labels follow the
-scan convention of DESIGN.md: −1 no return, −2 boundary, k ≥ 0 robot k.
+scan convention of docs/design/processes.md: −1 no return, −2 boundary, k ≥ 0 robot k.
 
 Also the analytic ground truth: closest point, outward normal and signed curvature of the curves.
 """

@@ -15,7 +15,7 @@ An :class:`Obstacle` carries two descriptions of the same closed boundary curve:
     sampling, then Newton on the spline parameter.
   - polygon: the polyline itself is exact.
 
-Conventions (DESIGN.md): outward normal ``n``; for the counter-clockwise unit tangent ``T``,
+Conventions (docs/design/processes.md): outward normal ``n``; for the counter-clockwise unit tangent ``T``,
 ``n = -E T``. ``signed_curvature`` is relative to the outward normal: NEGATIVE on convex parts
 (``-1/R`` for a circle of radius R), positive on concave parts. Signed distance is positive outside.
 """

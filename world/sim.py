@@ -109,7 +109,7 @@ class WorldSim:
         heading_ss, range_ss, speed_ss = ss.spawn(3)
         self._rng_range = [np.random.default_rng(s) for s in range_ss.spawn(n)]
         self._rng_speed = [np.random.default_rng(s) for s in speed_ss.spawn(n)]
-        if sensor_heading_rad is None:  # DESIGN.md: default random per robot from the seed
+        if sensor_heading_rad is None:  # docs/scenario-reference.md: default random per robot from the seed
             self.heading0_rad = np.random.default_rng(heading_ss).uniform(-math.pi, math.pi, n)
         else:
             self.heading0_rad = np.broadcast_to(np.asarray(sensor_heading_rad, dtype=float), (n,)).copy()

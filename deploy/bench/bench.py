@@ -221,7 +221,7 @@ def mcap_runs(scenario: Path, pairs: int) -> list[tuple[str, float, float]]:
 
 
 SCALING = (("paper", 3), ("hexagon6", 6), ("ring10", 10), ("ring20", 20))
-"""The scenarios of the lockstep and real-time runs, by N (README "Cost per tick")."""
+"""The scenarios of the lockstep and real-time runs, by N (docs/performance/index.md, "Cost per stage")."""
 
 
 def _scenario(name: str, overrides: list[str] = ()):
@@ -246,7 +246,7 @@ def _one_run(name: str, overrides: list[str], tmp: Path, record: bool) -> tuple[
 
 
 def lockstep_runs(short_s: float) -> dict:
-    """Lockstep speed: the paper run as the README runs it (30 s, recording run.mcap), then every scenario
+    """Lockstep speed: the paper run as the README's first command runs it (30 s, recording run.mcap), then every scenario
     of ``SCALING`` for ``short_s`` simulated seconds without recording, for the cost per tick by N."""
     out: dict = {"sim_s_per_wall_s": {}, "wall_ms_per_tick_by_n": {}}
     with tempfile.TemporaryDirectory() as tmp:
@@ -262,7 +262,7 @@ def lockstep_runs(short_s: float) -> dict:
 
 
 def plot_scaling(lockstep: dict, path: Path) -> Path:
-    """The README's scaling figure: lockstep wall time per tick against N, with the linear and quadratic
+    """The performance page's scaling figure: lockstep wall time per tick against N, with the linear and quadratic
     trends through N = 3 for reference."""
     # matplotlib only for the figure (its import costs a bench run's start a second)
     import matplotlib
@@ -521,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save", default=None, metavar="NAME.json",
                     help="also write the JSON result to DIR/NAME.json (--out)")
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
-                    help="with --lockstep: draw the cost per tick against N (the README's figure) to PNG")
+                    help="with --lockstep: draw the cost per tick against N (the performance page's figure) to PNG")
     ap.add_argument("--floor", action="store_true",
                     help="also measure the lockstep protocol's floor (deploy/bench/floor.py: messages only) "
                          "for N = 3 and 10")

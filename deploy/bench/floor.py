@@ -6,7 +6,7 @@ message types: per tick the world puts N scans (360 rays) and N speeds; each age
 and scan, puts its Algorithm-1 message, waits for every peer's, and puts its force command; the world
 waits for all N commands. Nothing is computed in between, so ``ticks_per_s`` is what the protocol alone
 allows on this machine: the product can never run a lockstep tick faster than this (``shoreline bench
---floor``, README "Cost per tick").
+--floor``, docs/performance/index.md, "Cost per stage").
 """
 from __future__ import annotations
 

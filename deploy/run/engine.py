@@ -9,7 +9,7 @@ receiving process's bus; the firmware's link layer (``protocol.link``: delay, lo
 firmware's own. Deliveries are synchronous (inside the ``put``); the handlers only store, as they must
 over Zenoh.
 
-Tick k, in the order the lockstep protocol fixes (README "Clocks"):
+Tick k, in the order the lockstep protocol fixes (docs/design/firmware.md, "Time"):
 
 1. the world: the faults starting at k (process faults carried out here at once, see below), the
    sensors read and published to every robot's HAL, the ground-truth row of k written;
