@@ -17,6 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from deploy.analysis.summary import PLAN_MET_PCT, succeeded
+from deploy.params import load_scenario_file
 
 # two-sided 95 % Student t quantiles by degrees of freedom (1..30); 1.96 beyond
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
@@ -59,6 +60,27 @@ def _value(v: str):
         return v
 
 
+def _robots(scenario: str) -> int | None:
+    """How many robots a swept scenario (a bundled name or a file) has; None if it cannot be read."""
+    try:
+        return len(load_scenario_file(scenario).robots.positions_m)
+    except Exception:  # noqa: BLE001 - a figure's axis label, not a check: any unreadable file is "unknown"
+        return None
+
+
+def _order(key: str, xs: list[str]) -> list[str]:
+    """The x values in axis order: numbers by value; scenarios by their robot count (a scaling axis)."""
+    if key == "scenario":
+        n = {x: _robots(x) for x in xs}
+        return sorted(xs, key=lambda x: (n[x] is None, n[x] or 0, x))
+    return sorted(xs, key=lambda v: (isinstance(_value(v), str), _value(v)))
+
+
+def _tick(key: str, x) -> str:
+    n = _robots(str(x)) if key == "scenario" else None
+    return f"{x}\nN = {n}" if n is not None else str(x)
+
+
 def series(rows: list[dict], key: str, others: list[str]) -> dict[str, dict]:
     """Per line (the other fields' values): x values and per-measure (mean, ci) or (rate, lo, hi)."""
     groups: dict[tuple, dict] = {}
@@ -70,7 +92,7 @@ def series(rows: list[dict], key: str, others: list[str]) -> dict[str, dict]:
         groups.setdefault(line, {}).setdefault(ov[key], []).append(r)
     out = {}
     for line, by_x in groups.items():
-        xs = sorted(by_x, key=lambda v: (isinstance(_value(v), str), _value(v)))
+        xs = _order(key, list(by_x))
         d = {"x": [_value(x) for x in xs], "n": [len(by_x[x]) for x in xs]}
         for m, _ in MEASURES:
             if m == "success":
@@ -107,7 +129,7 @@ def write_study_figures(out: Path, rows: list[dict], keys: list[str]) -> list[Pa
                     ci = np.array([v[1] for v in d[m]])
                     ax.errorbar(xs, mean, yerr=ci, marker="o", capsize=3, label=name)
                 if not numeric:
-                    ax.set_xticks(xs, [str(x) for x in d["x"]])
+                    ax.set_xticks(xs, [_tick(key, x) for x in d["x"]])
             if m == "max_dc_settle_s":
                 never = sum(d["never_settled"] for d in data.values())
                 if never:
