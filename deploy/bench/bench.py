@@ -419,6 +419,59 @@ def engine_runs(cases=ENGINE_CASES) -> dict:
 
 
 PROFILE_CASES = (("paper", 3), ("ring10", 10), ("ring20", 20))
+PER_ROBOT_CASES = ("ring10", "ring20")
+PER_ROBOT_WARM_TICKS = 40       # past the filter's start and the first forces
+PER_ROBOT_BLOCK_TICKS = 10
+
+
+def _cpu_timed(fn, spent: list):
+    def run(*a, **kw):
+        t0 = time.thread_time_ns()
+        try:
+            return fn(*a, **kw)
+        finally:
+            spent[0] += time.thread_time_ns() - t0
+    return run
+
+
+def per_robot_cpu(rounds: int, cases=PER_ROBOT_CASES) -> dict:
+    """Agent tick CPU per robot, side by side: one in-process engine per case, warmed up, then stepped in
+    alternating blocks of PER_ROBOT_BLOCK_TICKS ticks (``rounds`` blocks each), so that the host's load
+    falls on both alike. Per case: the median over blocks of the firmwares' CPU per tick divided by N
+    (the firmwares' tick calls on the thread's CPU clock, with the handling of the messages they send:
+    the world's sensing and physics excluded), and the whole process's CPU per robot-tick beside it;
+    then the ratios of the last case to the first."""
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        engines = {}
+        for name in cases:
+            sc = _scenario(name)
+            eng = Engine(sc, Path(tmp) / name, auth=True)
+            spent = [0]
+            for a in eng.agents.values():      # the firmwares' three tick calls, on the thread's CPU clock
+                for attr in ("tick_begin", "tick_share", "tick_act"):
+                    setattr(a.fw, attr, _cpu_timed(getattr(a.fw, attr), spent))
+            eng._control.put(RunControl("start", 0))
+            eng.world.begin()
+            for k in range(PER_ROBOT_WARM_TICKS):
+                eng.step(k)
+            engines[name] = [eng, PER_ROBOT_WARM_TICKS, len(sc.robots.positions_m), [], [], spent]
+        for _ in range(rounds):
+            for name, e in engines.items():
+                eng, k0, n, blocks, totals, spent = e
+                a0, c0 = spent[0], time.process_time_ns()
+                for k in range(k0, k0 + PER_ROBOT_BLOCK_TICKS):
+                    eng.step(k)
+                e[1] = k0 + PER_ROBOT_BLOCK_TICKS
+                totals.append((time.process_time_ns() - c0) / PER_ROBOT_BLOCK_TICKS / n / 1e3)
+                blocks.append((spent[0] - a0) / PER_ROBOT_BLOCK_TICKS / n / 1e3)
+        for name, (_, _, n, blocks, totals, _) in engines.items():
+            out[name] = {"n": n, "agent_us_per_robot_tick": round(statistics.median(blocks), 1),
+                         "process_cpu_us_per_robot_tick": round(statistics.median(totals), 1), "blocks": rounds}
+    first, last = out[cases[0]], out[cases[-1]]
+    out["ratio_agent"] = round(last["agent_us_per_robot_tick"] / first["agent_us_per_robot_tick"], 2)
+    out["ratio_process_cpu"] = round(last["process_cpu_us_per_robot_tick"] / first["process_cpu_us_per_robot_tick"], 2)
+    return out
 
 
 def engine_profile(name: str, sim_s: float, auth: bool = True) -> dict:
@@ -536,6 +589,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--engines", action="store_true",
                     help="also run the paper (30 s) and ring20 (4 s) in lockstep on both engines, multi-process and "
                          "in process, side by side: wall times and the speed ratio")
+    ap.add_argument("--per-robot", type=int, default=0, metavar="BLOCKS",
+                    help="also measure the agent tick CPU per robot at N = 10 and 20 (ring10, ring20 in process), "
+                         "stepped in alternating blocks of ticks, BLOCKS each: medians and the 20/10 ratio")
     ap.add_argument("--engine-profile", type=float, default=0.0, metavar="SIM_S",
                     help="also profile an in-process tick (paper, ring10, ring20: N = 3, 10, 20; their first SIM_S "
                          "simulated seconds each): µs per tick by stage")
@@ -619,6 +675,16 @@ def main(argv: list[str] | None = None) -> int:
             print("  in-process tick, wall µs per tick by stage:" + "  ".join(f"N={n:>6s}" for n in out["engine_profile"]))
             for k in rows:
                 print(f"  {k:42s}" + "  ".join(f"{d[k]:8.0f}" for d in out["engine_profile"].values()))
+    if args.per_robot:
+        out["per_robot"] = d = per_robot_cpu(args.per_robot)
+        if not args.json:
+            for name in PER_ROBOT_CASES:
+                r = d[name]
+                print(f"  {name:7s} N={r['n']:<3d} agent tick per robot {r['agent_us_per_robot_tick']:8.1f} µs "
+                      f"(process CPU per robot-tick {r['process_cpu_us_per_robot_tick']:8.1f} µs, median of "
+                      f"{r['blocks']} blocks)")
+            print(f"  per-robot growth N=10 -> 20: agent {d['ratio_agent']}x, process CPU {d['ratio_process_cpu']}x "
+                  f"(bar 1.5x)")
     if args.json:
         print(json.dumps(out, indent=2))
     if args.save is not None:

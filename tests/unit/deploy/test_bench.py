@@ -42,3 +42,16 @@ def test_plot_without_lockstep_is_a_one_line_error(capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].endswith("--plot: needs --lockstep SIM_S (the runs it draws)")
+
+
+@pytest.mark.system
+def test_per_robot_cpu_measures_both_cases_side_by_side():
+    """The per-robot figure (``--per-robot``): both engines stepped in alternating blocks, a positive
+    agent CPU per robot-tick each (the firmwares' share of the process's), and the ratio of the two."""
+    d = bench.per_robot_cpu(2, cases=("paper", "square4"))
+    for name, n in (("paper", 3), ("square4", 4)):
+        r = d[name]
+        assert r["n"] == n and r["blocks"] == 2
+        assert 0 < r["agent_us_per_robot_tick"] <= r["process_cpu_us_per_robot_tick"]
+    assert d["ratio_agent"] == pytest.approx(d["square4"]["agent_us_per_robot_tick"]
+                                             / d["paper"]["agent_us_per_robot_tick"], abs=0.01)
