@@ -47,5 +47,6 @@ nav:
       - Security: design/security.md
       - Zenoh notes: design/zenoh.md
   - The paper: paper.md
+  - Scale: scale.md
   - Perception without labels: perception.md
   - Performance: performance/index.md
