@@ -655,7 +655,7 @@ class Firmware:
             return
         deadline = time.monotonic() + timeout_s
         with self._heard_cond:
-            while True:
+            while not self.stop_event.is_set():     # (a stop ends the wait: the run is over)
                 live = [j for j in self.peers_alive() if j in self.members and j in self.nbrs]
                 missing = [j for j in live if self.heard.get(j, -10) < expect]
                 if not missing:
@@ -668,6 +668,19 @@ class Firmware:
                                     missing, timeout_s)
                     return
                 self._heard_cond.wait(min(left, 0.05))
+
+    def _wait_scan(self, tick: int, timeout_s: float) -> bool:
+        """The HAL's wait for the scan of ``tick``, in slices, so that a stop (a signal, the world gone)
+        ends it: a world killed between a tick's speed and its scan left the agents waiting the whole
+        lockstep deadline (5 s) after their launcher's SIGKILL."""
+        end = time.monotonic() + timeout_s
+        while not self.stop_event.is_set():
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            if self.hal.wait_scan(tick, min(left, 0.05)):
+                return True
+        return False
 
     # -- one tick as a step function: the drivers (run_loop over Zenoh, deploy.run.engine in process) --
     def tick_begin(self, sp) -> None:
@@ -738,7 +751,7 @@ class Firmware:
             last = sp.tick
             # the Speed announces the scan of its tick: wait for it (it is already in flight)
             deadline = LOCKSTEP_INPUT_DEADLINE_S if lockstep else REALTIME_SCAN_WAIT_S
-            if sp.scan_tick == sp.tick and not self.hal.wait_scan(sp.tick, deadline):
+            if sp.scan_tick == sp.tick and not self._wait_scan(sp.tick, deadline):
                 self.counters["late_scan"] += 1
             # phase 1: perceive and publish this tick's Algorithm-1 message; then the peers' (lockstep:
             # all of them, so the run is deterministic; real time: a short bounded wait); phase 2: estimate
