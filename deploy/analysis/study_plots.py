@@ -9,6 +9,7 @@ Off-screen (Agg canvas, no pyplot), like ``deploy.analysis.plots``.
 """
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 
@@ -60,6 +61,7 @@ def _value(v: str):
         return v
 
 
+@functools.lru_cache(maxsize=None)     # (asked per axis tick and per sort key: read each file once)
 def _robots(scenario: str) -> int | None:
     """How many robots a swept scenario (a bundled name or a file) has; None if it cannot be read."""
     try:
