@@ -31,7 +31,6 @@ import dataclasses
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -60,6 +59,7 @@ from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread
 from protocol.scenario import (AGENT_RATES, DcM, FaultDuration, FaultT, Groups, LinkFaultKind, Probability, RadiusM,
                                RangeNoiseM, ScanHz, ShapeS, SpeedNoiseMS, StartS, TickHz, AgentConfig, LinkConfig,
                                check_rate_divides)
+from protocol.signals import on_stop_signals
 from protocol.schema import ClockMode, ClockModeField, check, declarations, doc, integer, real
 
 log = logging.getLogger("shoreline.agent")
@@ -839,9 +839,7 @@ def run_agent(p: AgentParams, config, ready_timeout_s: float = 60.0, keyring: Ke
     try:
         fw = Firmware(p, bus)
         fw.rt = rt
-        prev = {}
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            prev[sig] = signal.signal(sig, lambda *_: fw.stop_event.set())
+        on_stop_signals(lambda _sig: fw.stop_event.set())      # (no lock in the handler: protocol.signals)
         return fw.run(ready_timeout_s, rejoin=rejoin)
     finally:
         bus.close()

@@ -36,7 +36,6 @@ from __future__ import annotations
 import collections
 import json
 import logging
-import signal
 import threading
 import time
 from pathlib import Path
@@ -52,6 +51,7 @@ from protocol.messages import (REALTIME_ACTUATION_PHASE, Clock, FaultRequest, Fo
 from protocol.rtsched import GcPacer, Histogram, RtState, enter_realtime, thread_policies, tune_session_threads
 from protocol.scenario import LASTING_FAULTS, SENSOR_FAULTS, Scenario
 from protocol.schema import ClockMode
+from protocol.signals import on_stop_signals
 from world.geometry import Obstacle
 from world.sim import WorldSim
 
@@ -575,8 +575,7 @@ def run_world(sc: Scenario, run_id: str, out_dir: Path, config, clock: str | Non
     try:
         node = WorldNode(sc, run_id, out_dir, bus, clock)
         node.rt = rt
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            signal.signal(sig, lambda *_: (node.stop.set(), node.started.set()))
+        on_stop_signals(lambda _sig: (node.stop.set(), node.started.set()))   # (no lock in the handler)
         return node.run(autostart=autostart)
     finally:
         if node is not None:

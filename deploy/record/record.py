@@ -52,6 +52,7 @@ from protocol.bus import Bus
 from protocol.codec import Decoder
 from protocol.keys import Keys
 from protocol.messages import GroundTruth, Scan
+from protocol.signals import on_stop_signals
 from protocol.scenario import Scenario, formation_size, scenario_to_dict, segment_index
 from protocol.zenoh_config import add_cli_arguments, config_from_args
 from world.node import obstacle_from_scenario
@@ -504,8 +505,7 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(msg if msg.startswith("shoreline") else f"shoreline record: {msg}"), file=sys.stderr)
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signals(lambda _sig: stop.set(), (signal.SIGINT, signal.SIGTERM))   # (no lock in the handler)
     bus = Bus(zconf, "recorder", None)
     rec = None
     code = 0

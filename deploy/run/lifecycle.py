@@ -1,7 +1,8 @@
 """Process life of a run: stop signals, parent death, and test points in the start-up.
 
 **Stop signals** (``StopRequest``, ``handle_stop_signals``). SIGINT, SIGTERM and SIGHUP all mean "stop
-the run": the handler only records the first signal and sets an event; it never raises. The launcher
+the run": the handler only passes the signal to a watcher thread (``protocol.signals``: no lock in a
+handler), which records the first signal and sets an event; nothing raises. The launcher
 (``deploy.run.launcher``), ``shoreline hosts`` and ``shoreline study`` poll the request between steps and
 in every wait, so a signal can land anywhere (inside ``subprocess.Popen``, between starting a process
 and recording it, during the shutdown) without leaving a process unrecorded or half a shutdown done:
@@ -26,7 +27,8 @@ import signal
 import sys
 import threading
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+from protocol.signals import STOP_SIGNALS, on_stop_signals
+
 PARENT_ENV = "SHORELINE_PARENT_PID"
 TEST_SIGNAL_ENV = "SHORELINE_TEST_SIGNAL_AT"
 PR_SET_PDEATHSIG = 1          # <linux/prctl.h>
@@ -45,11 +47,12 @@ class StopRequest:
         self.event.set()
 
     def is_set(self) -> bool:
-        return self.event.is_set()
+        """True from the signal handler on (it sets ``signum`` itself), before the watcher sets the event."""
+        return self.signum is not None or self.event.is_set()
 
     def wait(self, timeout_s: float) -> bool:
         """Sleep up to ``timeout_s``; True at once when a stop is requested."""
-        return self.event.wait(max(0.0, timeout_s))
+        return self.is_set() or self.event.wait(max(0.0, timeout_s))
 
     @property
     def exit_code(self) -> int:
@@ -62,9 +65,9 @@ class StopRequest:
 
 
 def handle_stop_signals(stop: StopRequest) -> None:
-    """SIGINT, SIGTERM and SIGHUP set ``stop`` (main thread only; the handler never raises)."""
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, lambda signum, _frame: stop.set(signum))
+    """SIGINT, SIGTERM and SIGHUP set ``stop`` (main thread only; the handler never raises and takes no
+    lock: ``protocol.signals``)."""
+    on_stop_signals(stop.set, mark=stop)
 
 
 def child_env(env: dict | None = None) -> dict:

@@ -11,11 +11,12 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
 import threading
 from pathlib import Path
 
 import zenoh
+
+from protocol.signals import on_stop_signals
 
 log = logging.getLogger("shoreline.router")
 
@@ -36,8 +37,7 @@ def run_router(config: zenoh.Config, status_file: Path | None = None) -> int:
     changes under a lockstep run can lose a command)."""
     config.insert_json5("mode", json.dumps("router"))
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signals(lambda _sig: stop.set())          # (no lock in the handler: protocol.signals)
     session = zenoh.open(config)
     try:
         zid = str(session.info.zid())
