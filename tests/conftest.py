@@ -4,8 +4,10 @@ The helpers (``judge``, ``processes``, ``realtime_host``, ``synthetic_scan``, ``
 reference package (``reference``: tests only) stand in this folder; the tests import them by name from
 tests/unit/<package>/ and tests/system/.
 """
+import fcntl
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -33,3 +35,29 @@ def _compiled_kernels():
     agent processes that would otherwise each compile them at once and miss their start deadlines."""
     from agent import kernels
     kernels.warm()
+
+
+@pytest.fixture(autouse=True)
+def _host_share(request):
+    """Under pytest-xdist (the suite runs on ``-n auto`` workers: pyproject.toml) the tests share the host,
+    except those marked ``quiet_host``, which run alone: a real-time run judged on its timing needs the
+    cores (with both vCPUs of this machine busy, each tick took ~1.6x longer and 19-74 % of the instants
+    were missed). A readers-writer lock over two files: the turnstile lets a waiting ``quiet_host`` test
+    in before the shared tests that come after it. Without xdist there is nothing to share."""
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if run is None:
+        yield
+        return
+    base = Path(tempfile.gettempdir()) / f"shoreline-suite-{run}"
+    with open(f"{base}.turnstile", "a") as turnstile, open(f"{base}.host", "a") as host:
+        fcntl.flock(turnstile, fcntl.LOCK_EX)
+        if request.node.get_closest_marker("quiet_host") is not None:
+            fcntl.flock(host, fcntl.LOCK_EX)
+            fcntl.flock(turnstile, fcntl.LOCK_UN)
+        else:
+            fcntl.flock(turnstile, fcntl.LOCK_UN)
+            fcntl.flock(host, fcntl.LOCK_SH)
+        try:
+            yield
+        finally:
+            fcntl.flock(host, fcntl.LOCK_UN)

@@ -111,6 +111,7 @@ def test_square_restarted_agent_rejoins_and_the_full_shape_resumes(tmp_path):
     assert any(e.get("source") == "launcher" and e.get("action") == "start" for e in ev)
 
 
+@pytest.mark.quiet_host
 def test_pause_in_real_time_is_ridden_out(tmp_path):
     """SIGSTOP of agent 1 for 1 s at 10 s, real time: its driver brakes it, the others hold (a pair),
     it comes back and the full formation meets the plan by the end."""
@@ -123,6 +124,7 @@ def test_pause_in_real_time_is_ridden_out(tmp_path):
     assert_segment_met(s["segments"][-1])
 
 
+@pytest.mark.quiet_host
 def test_world_kill_in_real_time_agents_fail_safe_and_exit_and_the_record_is_kept(tmp_path):
     s, ev, out = run(tmp_path, SHORT, "--clock", "realtime", "--fault", "world_kill::3")
     kill = [e for e in ev if e.get("source") == "launcher" and e.get("action") == "world_kill"]
@@ -151,6 +153,7 @@ def test_world_kill_in_real_time_agents_fail_safe_and_exit_and_the_record_is_kep
     assert not late, late
 
 
+@pytest.mark.quiet_host
 def test_kill_is_detected_within_a_tick_in_lockstep_and_50ms_in_real_time(tmp_path):
     s, ev, out = run(tmp_path / "ls", SHORT, "--fault", "kill:2:3")
     assert lost_events(ev) == [("agent_lost", 2, 3.0)]      # the tick of the kill

@@ -75,6 +75,7 @@ def test_paper_demo_rerun_with_the_same_seed_gives_byte_identical_truth(paper_lo
 REALTIME_OVERLOAD = 0.10   # without the real-time policy, above this fraction of missed instants the host is not real time
 
 
+@pytest.mark.quiet_host
 def test_paper_demo_in_real_time(tmp_path):
     """The plan met in real time. Under the real-time policy (SCHED_FIFO, issue 19) it is judged whatever
     normal-priority load the host carries. The world's count of commands that missed their actuation
