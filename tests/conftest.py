@@ -37,13 +37,37 @@ def _compiled_kernels():
     kernels.warm()
 
 
+REALTIME_LOCK = Path(tempfile.gettempdir()) / "shoreline-realtime-tests.lock"
+
+
 @pytest.fixture(autouse=True)
 def _host_share(request):
     """Under pytest-xdist (the suite runs on ``-n auto`` workers: pyproject.toml) the tests share the host,
     except those marked ``quiet_host``, which run alone: a real-time run judged on its timing needs the
     cores (with both vCPUs of this machine busy, each tick took ~1.6x longer and 19-74 % of the instants
     were missed). A readers-writer lock over two files: the turnstile lets a waiting ``quiet_host`` test
-    in before the shared tests that come after it. Without xdist there is nothing to share."""
+    in before the shared tests that come after it. Without xdist there is nothing to share.
+
+    A test that runs processes under the real-time policy (``quiet_host``, or ``realtime_policy`` when its
+    timing is not judged) also holds one host-wide lock, whatever suite it belongs to: two copies of the
+    suite at once (issue 19) each keep their own tests apart, but their real-time runs would share the
+    cores at the same real-time priority (two such runs at once missed 33-79 % of their instants). The
+    other copy's normal-priority tests do run beside it: that load is what the real-time policy is for.
+    The host-wide lock is taken first, so a test waiting for it holds nothing of its own suite."""
+    quiet = request.node.get_closest_marker("quiet_host") is not None
+    realtime = quiet or request.node.get_closest_marker("realtime_policy") is not None
+    with open(REALTIME_LOCK, "a") as lock:
+        if realtime:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield from _suite_share(quiet)
+        finally:
+            if realtime:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _suite_share(quiet: bool):
+    """This suite's readers-writer lock (see ``_host_share``): yields once the test may run."""
     run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
     if run is None:
         yield
@@ -51,7 +75,7 @@ def _host_share(request):
     base = Path(tempfile.gettempdir()) / f"shoreline-suite-{run}"
     with open(f"{base}.turnstile", "a") as turnstile, open(f"{base}.host", "a") as host:
         fcntl.flock(turnstile, fcntl.LOCK_EX)
-        if request.node.get_closest_marker("quiet_host") is not None:
+        if quiet:
             fcntl.flock(host, fcntl.LOCK_EX)
             fcntl.flock(turnstile, fcntl.LOCK_UN)
         else:

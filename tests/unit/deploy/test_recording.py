@@ -277,6 +277,7 @@ def test_desired_formation_has_the_plan_shape_at_the_plan_distance():
 
 
 @pytest.mark.system
+@pytest.mark.realtime_policy
 def test_replay_of_a_real_time_recording_reports_agreement_labelled_as_not_bit_identical(tmp_path):
     out = tmp_path / "rt"
     res = shoreline("run", str(SHORT), *DURATION, "--clock", "realtime", "--out", str(out), "--no-progress",
