@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import kernels
+from agent.blink import MATCH_M, Blinker
 from agent.formation import tangent_axes
 from agent.perception import (CENTRE_REJECT_TOL_M, CENTRE_STEP_TOL_M, LABEL_GATED, SEG_RES_FLOOR_M, SEG_RES_SIGMA,
                               Segmentation, closest_boundary_point, scan_points, segment_scan)
@@ -70,9 +71,13 @@ TRACK_ALPHA = 0.6          # α-β filter of a track's centre and relative veloc
 TRACK_BETA = 0.3
 ESTIMATE_GATE_M = 0.25     # a member predicted from the shared estimate: gate (+ 3σ)
 PATTERN_GATE_M = 0.3       # the distance pattern: a vector matches a disc within this (+ 3σ) ...
-PATTERN_ACCEPT_M = 0.05    # ... and is accepted only with a median residual within this (+ 3σ)
+PATTERN_ACCEPT_M = 0.05    # ... and is accepted only with a median residual within this (+ 3σ) ...
+PAIR_ACCEPT_M = 0.12       # ... and each of its pairs only within this (+ 3σ)
 AMBIGUITY_M = 0.04         # a second candidate within this (+ 2σ) of the best: ambiguous
 SELF_REPORT_MAX_US = 500_000   # peers' positions older than this are not matched
+PLACE_MIN_PEERS = 3        # this robot's place from the peers' reports needs this many of them on named discs
+REGISTER_MIN_VOTES = 3     # the registration anchor (no place of its own): at least this many reporters agree ...
+REGISTER_MARGIN = 2        # ... and this many more than on any other place (a ring's one-place-round shift)
 XCHECK_US = 200_000        # the tracked ids are checked against the shared estimate this often ...
 XCHECK_M = 0.15            # ... and found inconsistent above this rms (+ 3σ) ...
 XCHECK_STRIKES = 2         # ... this many checks running: then every member's track is dropped, re-acquired
@@ -172,25 +177,35 @@ class Perceiver:
         self.me, self.n, self.radius_m = int(me), int(n_robots), float(radius_m)
         self.direction, self.sigma = int(direction), float(range_noise_m)
         self.tracks: dict[int, Track] = {}
-        self.reports: dict[int, tuple[int, np.ndarray]] = {}     # peer -> (t_us, its position, tangent frame)
+        self.reports: dict[int, tuple[int, np.ndarray, bool]] = {}   # peer -> (t_us, its place, from an occluded fix)
         self._hint_in = None                                     # what hint_tangent_m is computed from, if asked
         self._hint: np.ndarray | None = None
+        self._hint_occluded = False                              # that hint's axes come from an occluded fix
+        self._place: np.ndarray | None = None                    # this robot's place from its named peers' reports
+        self._axes: tuple | None = None                          # (COM, axes, occluded) of the last scan's own fix
+        self._place_fit: tuple | None = None                     # (place, turn body -> tangent axes) of _place
         self._trig_key: tuple | None = None
         self._trig_val: tuple = ()
         self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
-                         "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0, "inconsistent": 0}
+                         "track_switches": 0, "gated_returns": 0, "patterns": 0, "carved": 0, "inconsistent": 0,
+                         "blinked": 0, "blink_corrected": 0, "eliminated": 0}
+        self.blinker: Blinker | None = None                      # identity by motion at start-up (set by the firmware)
+        self.last_discs_m = np.zeros((0, 2))                     # the last scan's discs (body frame)
+        self.view_com_m: np.ndarray | None = None                # COM of a complete view (one disc per other member)
         self._xcheck_us = -XCHECK_US
         self._xcheck_bad = 0
         self.last_labels = np.zeros(0, dtype=np.int64)           # the last scan's labels (run ids)
         self.last_tick = -1
 
     # -- inputs ---------------------------------------------------------------------------------------
-    def peer_position(self, src: int, t_us: int, positions_tangent_m, valid: bool) -> None:
+    def peer_position(self, src: int, t_us: int, positions_tangent_m, valid: bool, com_tangent_m=(),
+                      occluded: bool = False) -> None:
         """A peer's message (the run's ids, 2N positions, NaN for robots it does not place). With a frame
         measurement (``valid``) its rows are the formation in the sender's tangent frame; without, row
         ``src`` alone may be there: the sender's position relative to the COM of what it sees, on the
         axes of its own estimate of the frame (:attr:`hint_tangent_m`). Either way what is kept is the
-        sender's position relative to the formation's COM: that does not depend on where the sender put
+        sender's position relative to the formation's COM (a partial frame says where the COM is:
+        ``com_tangent_m``; a complete one's is the mean of its rows): that does not depend on where the sender put
         the frame's origin (the closest point, which a robot whose view of it is occluded gets wrong by
         decimetres), only on the axes (a few degrees at worst)."""
         if not 0 <= src < self.n or src == self.me or len(positions_tangent_m) != 2 * self.n:
@@ -199,10 +214,12 @@ class Perceiver:
         q = rows[src]
         if not np.all(np.isfinite(q)):
             return
-        if valid:
-            seen = np.all(np.isfinite(rows), axis=1)
+        if valid and len(com_tangent_m) == 2:       # a partial frame: the COM of the sender's complete view
+            q = q - np.asarray(com_tangent_m, dtype=float)
+        elif valid:
+            seen = np.all(np.isfinite(rows), axis=1)    # (NaN rows: robots out of the formation)
             q = q - rows[seen].mean(axis=0)
-        self.reports[src] = (int(t_us), q)
+        self.reports[src] = (int(t_us), q, bool(occluded) and not valid)
 
     def note_labels(self, tick: int, run_labels) -> None:
         """A labelled scan's labels (run ids, the world's): kept for the telemetry as :meth:`label`'s are, so
@@ -218,13 +235,17 @@ class Perceiver:
     # -- one scan ---------------------------------------------------------------------------------------
     def label(self, tick: int, t_us: int, ranges_m, angle_min_rad: float, angle_increment_rad: float,
               members: tuple[int, ...], fused_tangent_m: dict[int, np.ndarray] | None = None,
-              axes_body: np.ndarray | None = None, accel_body: dict[int, np.ndarray] | None = None) -> np.ndarray:
+              axes_body: np.ndarray | None = None, accel_body: dict[int, np.ndarray] | None = None,
+              identifying: bool = False) -> np.ndarray:
         """Per-ray labels (run ids) of one scan. ``members``: the formation (run ids, ``me`` among them);
         ``fused_tangent_m``: the shared estimate's positions (run id → tangent frame, m), or None;
         ``axes_body``: the tangent axes in this robot's body frame (columns x_o, y_o), or None;
         ``accel_body``: each member's acceleration relative to this robot's since the last scan (run id →
         body frame, m/s²: law (19)'s forces, which every robot computes for all), or None (taken as 0).
-        A plan switch's force step moves robots by centimetres a tick more than their last velocity says."""
+        A plan switch's force step moves robots by centimetres a tick more than their last velocity says.
+        ``identifying``: this robot is at rest in the start-up's identification by motion
+        (:attr:`blinker`, ``agent.blink``): the scan's discs are watched, and the ids decoded at a cycle's
+        end name the discs they belong to."""
         acc = accel_body or {}
         r = np.asarray(ranges_m, dtype=float)
         seg = segment_scan(r, angle_min_rad, angle_increment_rad, self.radius_m, self.sigma)
@@ -288,6 +309,27 @@ class Perceiver:
         owned = set(owner.tolist())
         want = [j for j in members if j != self.me and j not in owned and j not in amb_ids]
         free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
+        self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
+        if self.blinker is not None:
+            self.blinker.watch(tick, D, identifying)
+            if self.blinker.decoded:
+                # a robot's moves name it beyond doubt: over any name its disc had from the ranges
+                for j, d in self._take_decoded(members, D).items():
+                    prev = int(owner[d])
+                    if prev == j:
+                        continue
+                    if prev >= 0:
+                        self.tracks.pop(prev, None)
+                        c["blink_corrected"] += 1
+                    owner[owner == j] = -1
+                    self.tracks.pop(j, None)
+                    owner[d] = j
+                    restart.add(j)
+                    c["blinked"] += 1
+                owned = set(owner.tolist())
+                want = [j for j in members if j != self.me and j not in owned and j not in amb_ids]
+                free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
+            self.blinker.decoded = []
         if want and free:
             got = self._reacquire(want, free, D, fused_tangent_m, axes_body, seg, r, angle_min_rad,
                                   angle_increment_rad, members, t_us)
@@ -299,7 +341,8 @@ class Perceiver:
                     del self.tracks[j]            # restarted at the new disc below
                 owner[d] = j
                 c["reacquired"] += 1
-        self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
+        self._eliminate(owner, members, ambiguous)
+        self._update_place(owner, D, t_us)
         # tracks follow what was assigned: the α-β update of the ones that were tracked, the others (re)started
         owner_l = owner.tolist()
         disc_of = {j: d for d, j in reversed(list(enumerate(owner_l))) if j >= 0}     # (the first disc of each id)
@@ -350,9 +393,38 @@ class Perceiver:
                 c["gated_returns"] += int(near.size)
         self.last_tick = int(tick)
         self.last_labels = lab
+        self.last_discs_m = D
         return lab
 
     # -- helpers ------------------------------------------------------------------------------------------
+    def _eliminate(self, owner: np.ndarray, members, ambiguous: set) -> None:
+        """A complete view (one disc per other member) with every member named but one, and one disc
+        without a name: that disc is that member."""
+        if owner.size != len(members) - 1:
+            return
+        named = set(owner.tolist())
+        left = [j for j in members if j != self.me and j not in named]
+        free = [d for d in range(owner.size) if owner[d] < 0 and d not in ambiguous]
+        if len(left) == 1 and len(free) == 1:
+            owner[free[0]] = left[0]
+            self.counters["eliminated"] += 1
+
+    def _take_decoded(self, members, D: np.ndarray) -> dict[int, int]:
+        """The ids the identification by motion decoded (``agent.blink``), on the discs found again where
+        the cycle saw them at rest (each id and disc once)."""
+        gate = MATCH_M + 3.0 * self.sigma
+        out: dict[int, int] = {}
+        taken: set = set()
+        for pos, j in self.blinker.decoded:
+            if j not in members or j == self.me or j in out or D.shape[0] == 0:
+                continue
+            gap = np.hypot(D[:, 0] - pos[0], D[:, 1] - pos[1])
+            i = int(np.argmin(gap))
+            if gap[i] <= gate and i not in taken:
+                out[j] = i
+                taken.add(i)
+        return out
+
     def _inconsistent(self, owner: np.ndarray, D: np.ndarray, members, fused) -> bool:
         """The discs under member ids do not fit the shared estimate: rms over them of the best rotation of
         the fused q_j − q_me onto the discs above XCHECK_M (+ 3σ). Needs three such discs."""
@@ -416,8 +488,23 @@ class Perceiver:
                 self.counters["ambiguous"] += len(amb_r)
                 return {want[i]: free[d] for i, d in pairs}
             ref = np.array([fused[j] - q_me for j in want])
+        elif self._place_fit is not None:
+            # this robot's place and turn from the peers it has named (:meth:`_update_place`): each wanted
+            # peer's report predicts its disc; a single report is never matched on its own (a wrong one
+            # lands on a neighbour's disc in a ring)
+            a, R = self._place_fit
+            rep = [j for j in want if self._fresh(j, t_us) and not self.reports[j][2]]
+            if not rep:
+                return {}
+            pred = np.array([(self.reports[j][1] - a) @ R for j in rep])
+            dist = np.hypot(pred[:, None, 0] - Df[None, :, 0], pred[:, None, 1] - Df[None, :, 1])
+            pairs, amb_r, _ = greedy_pairs(dist, np.full(len(rep), PAIR_ACCEPT_M + sig3), margin)
+            self.counters["ambiguous"] += len(amb_r)
+            return {rep[i]: free[d] for i, d in pairs}
         else:
-            fresh = [j for j in want if j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US]
+            # (a place from an occluded fix is turned by tens of degrees: in a ring it lands on a neighbour's
+            # disc, so it names no one; it still counts in the minus-the-sum anchor below)
+            fresh = [j for j in want if self._fresh(j, t_us) and not self.reports[j][2]]
             if not fresh:
                 return {}
             # from this robot to each peer, relative positions to the COM on the tangent axes (each robot's
@@ -426,18 +513,29 @@ class Perceiver:
             # different pairing. A wrong anchor shifts every vector alike (no rotation absorbs it), a peer's
             # bad report (its own fix occluded) one vector: the test is on the median residual
             got = []
-            for a in self.own_places_tangent_m(members, t_us):
+            anchors = self.own_places_tangent_m(members, t_us)
+            if not anchors:
+                reg = self._register(Df, fresh, t_us)
+                if reg is not None:
+                    anchors.append(reg)
+            for a in anchors:
                 ref = np.array([self.reports[j][1] - a for j in fresh])
                 m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
                 if m is not None:
                     med = _median_residual(ref, Df, m[0])
                     if med <= PATTERN_ACCEPT_M + sig3:
-                        got.append((m[0], med))
+                        got.append((m[0], med, a))
             if not got or any(g[0] != got[0][0] for g in got[1:]):
                 self.counters["ambiguous"] += 1
                 return {}
             self.counters["patterns"] += 1
-            return {fresh[i]: free[d] for i, d in min(got, key=lambda g: g[1])[0].items()}
+            pairs, a = min(got, key=lambda g: g[1])[0], got[0][2]
+            # each pair on its own residual too: a peer whose own fix was occluded reports a place turned by
+            # tens of degrees, which lands on a neighbour's disc in a ring; its id waits (it is named later
+            # from the shared estimate, or by its moves: agent.blink)
+            ref = np.array([self.reports[j][1] - a for j in fresh])
+            res = _residuals(ref, Df, pairs)
+            return {fresh[i]: free[d] for (i, d), e in zip(pairs.items(), res) if e <= PAIR_ACCEPT_M + sig3}
         m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
         if m is None:
             self.counters["ambiguous"] += 1
@@ -447,35 +545,92 @@ class Perceiver:
 
     def own_places_tangent_m(self, members, t_us: int) -> list[np.ndarray]:
         """Estimates of this robot's position relative to the formation's COM on the shared tangent axes,
-        the anchors of the pattern match: its own :attr:`hint_tangent_m` (its boundary fix's axes, which an
-        occluded view turns by tens of degrees) and, when every other member has reported, minus the sum
-        of their positions (positions relative to the COM sum to zero; one peer's bad report shifts it)."""
+        the anchors of the pattern match:
+
+        - its place from the reports of the peers it has named (:meth:`_update_place`, the last scan);
+        - its own :attr:`hint_tangent_m` from a complete view, unless the fix it took the axes from was
+          occluded (an occluded view turns the axes by tens of degrees, and a ring matched about a turned
+          anchor is one place round);
+        - when every other member has reported, minus the sum of their positions (positions relative to
+          the COM sum to zero; one peer's bad report shifts it)."""
         out = []
-        hint = self.hint_tangent_m
-        if hint is not None:
+        if self._place is not None:
+            out.append(self._place)
+        hint = self._view_hint()
+        if hint is not None and not self._hint_occluded:
             out.append(hint)
         others = [j for j in members if j != self.me]
         if others and all(j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US for j in others):
             out.append(-np.sum([self.reports[j][1] for j in others], axis=0))
         return out
 
-    def _update_hint(self, members, D, seg: Segmentation, r, amin, inc) -> None:
-        self._hint_in = None
-        self._hint = None
-        if D.shape[0] == len(members) - 1:
-            self._hint_in = (D, seg.cls, r, amin, inc)     # (this scan's own arrays: not changed later)
+    def _fresh(self, j: int, t_us: int) -> bool:
+        return j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US
 
-    @property
-    def hint_tangent_m(self) -> np.ndarray | None:
-        """This robot's position relative to the formation's COM, on the axes of its own estimate of the
-        shared tangent frame, from the last unlabelled scan: the COM of itself and the discs (only when it
-        saw exactly one per other member and nothing else), the boundary point closest to it and the
-        tangent axes there; None when it cannot tell. Computed when asked (the firmware asks only when it
-        has no frame measurement to send, and sends this in its own row)."""
+    def _update_place(self, owner: np.ndarray, D: np.ndarray, t_us: int) -> None:
+        """This robot's place relative to the COM on the shared axes, from the peers it named this scan that
+        reported theirs: q_j = a + R d_j over those pairs (2-D Kabsch; R, the body frame's turn, is not
+        needed after). It depends on no view of its own of the boundary, so an occluded robot has it too,
+        and no complete view: a robot that sees an extra disc, or not every peer, reports it
+        (:attr:`hint_tangent_m`). Kept only when the median residual passes the pattern's acceptance."""
+        self._place = None
+        self._place_fit = None
+        pairs = [(j, d) for d, j in enumerate(owner.tolist())
+                 if j >= 0 and j != self.me and self._fresh(j, t_us) and not self.reports[j][2]]
+        if len(pairs) < PLACE_MIN_PEERS:
+            return
+        q = np.array([self.reports[j][1] for j, _ in pairs])
+        e = D[[d for _, d in pairs]]
+        qm, em = q.mean(axis=0), e.mean(axis=0)
+        qc, ec = q - qm, e - em
+        th = math.atan2(float(np.sum(ec[:, 0] * qc[:, 1] - ec[:, 1] * qc[:, 0])), float(np.sum(ec * qc)))
+        R = _rot(th)
+        a = qm - em @ R.T
+        if float(np.median(np.hypot(*(q - a - e @ R.T).T))) <= PATTERN_ACCEPT_M + 3.0 * self.sigma:
+            self._place = a
+            self._place_fit = (a, R)
+
+    def _register(self, Df: np.ndarray, fresh: list[int], t_us: int) -> np.ndarray | None:
+        """An anchor for a robot with no place of its own yet (it sees an extra disc, or not every peer, and
+        has named none): the peers' reported places turned into its body frame by the axes of its own
+        boundary fix (unoccluded only), slid over its discs. Each (reporter, disc) pairing proposes a place;
+        the place that the most reporters agree with (a disc within the pattern's gate) is kept when at
+        least ``REGISTER_MIN_VOTES`` do and ``REGISTER_MARGIN`` more than at any place further than two
+        gates off. The rotation is fixed by the axes, so a symmetric formation's shifted copies (a ring one
+        place round) score low; the anchored match and its median test follow as for any anchor."""
+        axes = self._view_axes()
+        if axes is None or len(fresh) < REGISTER_MIN_VOTES:
+            return None
+        q = np.array([self.reports[j][1] for j in fresh])            # tangent axes, relative to the COM
+        e = Df @ axes                                                 # tangent axes, relative to this robot
+        cand = (q[:, None, :] - e[None, :, :]).reshape(-1, 2)        # this robot's place, per pairing
+        want = q[None, :, :] - cand[:, None, :]                      # where each reporter's disc should be
+        gap = np.hypot(want[:, :, None, 0] - e[None, None, :, 0], want[:, :, None, 1] - e[None, None, :, 1])
+        gate = PATTERN_GATE_M + 3.0 * self.sigma
+        votes = np.count_nonzero(gap.min(axis=2) < gate, axis=1)
+        best = int(np.argmax(votes))
+        far = np.hypot(*(cand - cand[best]).T) > 2.0 * gate
+        second = int(votes[far].max()) if np.any(far) else 0
+        if votes[best] < REGISTER_MIN_VOTES or votes[best] - second < REGISTER_MARGIN:
+            return None
+        k = gap[best].argmin(axis=1)
+        ok = gap[best, np.arange(len(fresh)), k] < gate
+        return np.mean(q[ok] - e[k[ok]], axis=0)
+
+    def _update_hint(self, members, D, seg: Segmentation, r, amin, inc) -> None:
+        complete = D.shape[0] == len(members) - 1
+        self._hint_in = (D, seg.cls, r, amin, inc, complete) if D.shape[0] else None
+        self._hint = None
+        self._axes = None
+        self.view_com_m = np.vstack([np.zeros((1, 2)), D]).mean(axis=0) if complete and D.shape[0] else None
+
+    def _view_fix(self):
+        """The COM of this robot and the discs of the last scan, and the boundary fix closest to it (None
+        without one); computed when asked."""
         if self._hint_in is None:
             return None
-        if self._hint is None:
-            D, cls, r, amin, inc = self._hint_in
+        if self._axes is None:
+            D, cls, r, amin, inc, _ = self._hint_in
             com = np.vstack([np.zeros((1, 2)), D]).mean(axis=0)
             lab = np.where(cls == -2, LABEL_BOUNDARY, LABEL_GATED)
             pts, _ = scan_points(r, lab, amin, inc)
@@ -485,16 +640,55 @@ class Perceiver:
                 self._hint_in = None
                 return None
             axes, _ = tangent_axes(fix.normal, fix.curvature_1_m, self.direction)
+            self._axes = (com, axes, bool(fix.occluded))
+        return self._axes
+
+    def _view_axes(self) -> np.ndarray | None:
+        """The tangent axes of this robot's own boundary fix (body frame), None if occluded or none."""
+        v = self._view_fix()
+        return None if v is None or v[2] else v[1]
+
+    def _view_hint(self) -> np.ndarray | None:
+        """This robot's place relative to the COM from a complete view (one disc per other member and
+        nothing else): minus the COM of itself and the discs, on its own fix's axes."""
+        v = self._view_fix()
+        if v is None or not self._hint_in[5]:
+            return None
+        if self._hint is None:
+            com, axes, occluded = v
             self._hint = (np.zeros(2) - com) @ axes
+            self._hint_occluded = occluded
         return self._hint
 
+    @property
+    def hint_occluded(self) -> bool:
+        """The :attr:`hint_tangent_m` on offer comes from this robot's own fix and that fix was occluded
+        (its message says so: the peers then name no disc after it)."""
+        return self._place is None and self._hint is not None and self._hint_occluded
 
-def _median_residual(ref: np.ndarray, discs: np.ndarray, pairs: dict[int, int]) -> float:
-    """Median distance from each paired disc to its reference vector under the best rotation (2-D Kabsch)."""
+    @property
+    def hint_tangent_m(self) -> np.ndarray | None:
+        """This robot's position relative to the formation's COM on the shared tangent axes, for its message
+        when it has no frame measurement to send (the firmware then sends this in its own row): its place
+        from the reports of the peers it named (:meth:`_update_place`), else from a complete view of the
+        last unlabelled scan (:meth:`_view_hint`: on its own fix's axes); None when it cannot tell."""
+        if self._place is not None:
+            return self._place
+        return self._view_hint()
+
+
+def _residuals(ref: np.ndarray, discs: np.ndarray, pairs: dict[int, int]) -> np.ndarray:
+    """Distance from each paired disc to its reference vector under the best rotation (2-D Kabsch), in the
+    order of ``pairs``."""
     a = ref[list(pairs)]
     b = discs[list(pairs.values())]
     th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
-    return float(np.median(np.hypot(*(a @ _rot(th).T - b).T)))
+    return np.hypot(*(a @ _rot(th).T - b).T)
+
+
+def _median_residual(ref: np.ndarray, discs: np.ndarray, pairs: dict[int, int]) -> float:
+    """Median of :func:`_residuals`."""
+    return float(np.median(_residuals(ref, discs, pairs)))
 
 
 def _contiguous(rays: np.ndarray, n_rays: int) -> bool:

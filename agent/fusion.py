@@ -39,7 +39,7 @@ become known), then takes the forward root of the speed equations for that one u
 much the speeds say about it; from then on the known forces carry it through the head-on singularity.
 
 Gating and divergence: every update is NIS-gated (χ² at ``gate_prob``); a tick whose frame
-measurements are all rejected counts towards ``diverge_ticks``, after which (or when the position
+measurements (or speed readings) are all rejected counts towards ``diverge_ticks``, after which (or when the position
 covariance exceeds ``max_position_sigma_m``) the filter restarts from the measurements and reports
 ``diverged`` until it is warm again: the supervisor then zeroes the force instead of steering on a
 wrong state.
@@ -94,7 +94,7 @@ class FilterConfig:
     guess_sigma_frac: float = 0.5      # a guessed (not yet heard) force: acceleration σ = frac·|f| ...
     guess_sigma_n: float = 1.0         # ... + this (N, unit mass), until the robot's own report replaces it
     gate_prob: float = 0.9999
-    diverge_ticks: int = 10            # consecutive ticks with every frame measurement rejected
+    diverge_ticks: int = 10            # consecutive ticks with every frame measurement (or speed) rejected
     max_position_sigma_m: float = 0.5
     history_ticks: int = 25            # how late a message may be and still be fused (ticks)
     root_switch_llr: float = 15.0      # take the other along-track root when its speeds' LLR exceeds this
@@ -107,7 +107,8 @@ class FrameMeasurement:
 
     q_m (N, 2): positions of the robots seen (NaN rows for robots not seen), m. Variances: var_centre_m2
     (N,) of each fitted centre (m²), var_angle of the boundary normal (rad²), var_dist of the COM's
-    boundary distance (m²), var_kappa of κ (1/m²)."""
+    boundary distance (m²), var_kappa of κ (1/m²). com_m (2,): the COM in that frame when some rows are
+    missing (a partial frame: the COM of a complete view not all named), else None."""
 
     robot_id: int
     tick: int
@@ -117,6 +118,7 @@ class FrameMeasurement:
     var_angle_rad2: float
     var_dist_m2: float
     var_kappa: float
+    com_m: np.ndarray | None = None
 
 
 @dataclass
@@ -136,7 +138,7 @@ class _Post:
     held_f: np.ndarray            # forces acting at the end of the tick, in this tick's axes
     status: str
     age: int                      # ticks since (re)initialisation
-    rejected_run: int             # consecutive ticks with every frame measurement rejected
+    rejected_run: int             # consecutive ticks with every frame measurement (or speed) rejected
     alt: tuple[np.ndarray, np.ndarray] | None = None   # the other along-track root's (x, P)
     llr: float = 0.0              # log-likelihood ratio of the speeds, alt against the main hypothesis
     turn_rad: float = 0.0         # how far the tangent axes turned since the previous tick
@@ -233,6 +235,7 @@ class FormationFilter:
         self.slots: dict[int, _Slot] = {}
         self.head: int | None = None          # newest tick with a posterior
         self._dirty: int | None = None        # oldest tick whose inputs changed since processed
+        self._speeds_all_rejected = False     # the last filter tick gated out every speed it was offered
         self.counters = {"frames": 0, "frames_rejected": 0, "speeds": 0, "speeds_rejected": 0,
                          "too_late": 0, "resets": 0, "replayed_ticks": 0, "root_switches": 0}
         self._gate = {d: chi2_quantile(d, cfg.gate_prob) for d in range(1, 2 * self.n + 2)}
@@ -520,6 +523,7 @@ class FormationFilter:
             ll += lls
             self.counters["speeds"] += ok + bad
             self.counters["speeds_rejected"] += bad
+            self._speeds_all_rejected = bad > 0 and ok == 0
         return x, P, held, offered, accepted, ll
 
     def _process(self, k: int, prev: _Post | None) -> _Post | None:
@@ -531,7 +535,9 @@ class FormationFilter:
                 return init
             return _Post(None, None, np.zeros((n, 2)), prev.status if prev is not None else NO_DATA, 0, 0)
         F = self._forces(k - 1)
+        self._speeds_all_rejected = False
         x, P, held, offered, accepted, ll = self._filter_tick(prev.x, prev.P, prev.held_f, F, slot, prev.status == OK)
+        speeds_rejected = self._speeds_all_rejected
         age = prev.age + 1
         alt, llr = prev.alt, prev.llr
         if alt is not None:
@@ -555,7 +561,10 @@ class FormationFilter:
             x, P, alt = self._choose_along_track(x, P, slot.speeds)
             llr = 0.0
             status = OK
-        run = prev.rejected_run + 1 if (offered and not accepted) else 0
+        # (every speed rejected too: a state whose along-track velocity went wrong, and whose covariance
+        # shrank round it, gates out the very readings that would correct it; a robot frozen for a second
+        # came back so, and steered the formation to an offset equilibrium)
+        run = prev.rejected_run + 1 if ((offered and not accepted) or speeds_rejected) else 0
         pos_sigma = math.sqrt(max(float(np.max(np.diag(P)[:2 * n])), 0.0))
         if run >= cfg.diverge_ticks or pos_sigma > cfg.max_position_sigma_m or not np.all(np.isfinite(x)):
             self.counters["resets"] += 1

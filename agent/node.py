@@ -41,13 +41,14 @@ from pydantic import AfterValidator
 
 from agent import kernels
 from agent.association import LABEL_UNASSIGNED, Perceiver
+from agent.blink import AT_REST_M_S, STARTUP_BRAKE_S, Blinker
 from agent.control import Gains, lyapunov
 from agent.core import AgentCore, CoreConfig
 from agent.fusion import FusedEstimate
 from agent.hal import EmulatorHAL
 from agent.membership import from_wire, label_lookup, outsiders_seen, reduced_plan, to_wire
 from agent.perception import LABEL_GATED
-from agent.supervisor import ACTIVE, STOPPED, Inputs, Supervisor
+from agent.supervisor import ACTIVE, STOPPED, WARMUP, Inputs, Supervisor
 from agent.tasks import Scheduler, task_table
 from protocol.auth import KeyRing, Senders, split
 from protocol.bus import Bus
@@ -186,6 +187,12 @@ def link_faults(p: AgentParams) -> tuple[LinkFault, ...]:
 _TABLES = {"gains": Gains, "agent": AgentConfig, "link": LinkConfig}
 
 
+def _under_control(m: PeerObservation) -> bool:
+    """The sender is under law (19): it applied a force, and not zero (warming up, braked or making its
+    identification moves, a robot's message carries a zero force)."""
+    return bool(m.force_valid) and any(f != 0.0 for f in m.force_tangent_n)
+
+
 class Firmware:
     def __init__(self, p: AgentParams, bus: Bus):
         self.p = p
@@ -195,6 +202,16 @@ class Firmware:
         self.hal = EmulatorHAL(bus, self.keys, self.me)
         # a scan without labels (a real scanner's): robots found and told apart here, in the run's ids
         self.perceiver = Perceiver(self.me, p.n_robots, p.radius_m, p.direction, p.range_noise_m)
+        # start-up without identities (a symmetric formation that the ranges cannot name): brake, then say
+        # who this robot is by moving (agent.blink)
+        self.blinker = Blinker(self.me, p.n_robots, p.tick_hz, max(1, round(p.tick_hz / p.sensor_hz)),
+                               p.range_noise_m)
+        self.perceiver.blinker = self.blinker
+        self._unlabelled = False       # the scans come without labels
+        self._ever_active = False      # this robot has been under law (19)
+        self._peer_active = False      # a peer is under law (19) (a non-zero applied force): not a start-up
+        self._identifying = False      # last control tick: start-up identification (brake, moves)
+        self._brake = False            # this tick's command asks the driver to brake
         self._hint_tick = -1
         self._accel_body: dict[int, np.ndarray] = {}   # members' accelerations relative to this robot (law (19))
         self.members: tuple[int, ...] = tuple(range(p.n_robots))
@@ -378,13 +395,15 @@ class Firmware:
             core.acknowledge(sp.tick, sp.applied_cmd_tick)
         if sc is not None and sc.tick != self._scan_tick_done:
             self._scan_tick_done = sc.tick
+            com = None
             if sc.labels is None:
                 labels = self._core_labels(self._perceive_unlabelled(sc))
+                com = self.perceiver.view_com_m      # a complete view not all named yet: a partial frame
             else:
                 self.perceiver.note_labels(sc.tick, sc.labels)
                 labels = self._lut[np.asarray(sc.labels, dtype=np.int64) + 2]
             self.out = core.perceive(self.tick, sc.t_us, sc.ranges_m, labels, sc.angle_min_rad,
-                                     sc.angle_increment_rad, speed)
+                                     sc.angle_increment_rad, speed, com, measure=not self.blinker.taking_part(sc.tick))
         elif sp is not None and sp.tick != self._speed_tick_done:
             self.out = core.perceive(self.tick, sp.t_us, None, None, 0.0, 0.0, speed)
         if sp is not None:
@@ -401,8 +420,13 @@ class Firmware:
             q = core.fused.x[:2 * n].reshape(n, 2)
             fused = {j: q[i] for i, j in enumerate(self.members)}
             axes = core.axes_body
+        self._unlabelled = True
+        sp = self.speed
+        at_rest = sp is not None and math.isfinite(sp.speed_m_s) and sp.speed_m_s < AT_REST_M_S
+        start_up = self._identifying and not self._peer_active
         lab = self.perceiver.label(sc.tick, self._tick_us(sc.tick), sc.ranges_m, sc.angle_min_rad,
-                                   sc.angle_increment_rad, self.members, fused, axes, self._accel_body)
+                                   sc.angle_increment_rad, self.members, fused, axes, self._accel_body,
+                                   identifying=start_up and (at_rest or self.blinker.taking_part(sc.tick)))
         self._hint_tick = self.tick
         return lab
 
@@ -421,7 +445,9 @@ class Firmware:
         with self._link_lock:
             due = self.link.pop_due(now)
         for src, _, m in due:
-            self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid)
+            self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid,
+                                        m.com_tangent_m, m.occluded)
+            self._peer_active = self._peer_active or _under_control(m)
         if self.core is None:
             return
         for src, _, m in due:
@@ -470,7 +496,9 @@ class Firmware:
         if m.tick < 0:
             return
         # (a relayed frame-free message names its sender's disc as a direct one does: ring:K without labels)
-        self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid)
+        self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid,
+                                        m.com_tangent_m, m.occluded)
+        self._peer_active = self._peer_active or _under_control(m)
         if self.core is None:
             return
         local = from_wire(m, self.members, self.p.n_robots)
@@ -505,7 +533,8 @@ class Firmware:
                 # which of their discs it is
                 pos = list(out.positions_tangent_m)
                 pos[2 * self.me:2 * self.me + 2] = [float(hint[0]), float(hint[1])]
-                out = dataclasses.replace(out, positions_tangent_m=tuple(pos))
+                out = dataclasses.replace(out, positions_tangent_m=tuple(pos),
+                                          occluded=out.occluded or self.perceiver.hint_occluded)
         if self._relayed_by_nbrs:
             # ring:K: this robot's message as itself signed it, without relays, first (for the neighbours
             # that pass it on: a relayed message never carries relays of its own), then the newest of the
@@ -548,6 +577,7 @@ class Firmware:
         was_launching = self.core.launching
         res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE, avoid_body=avoid)
         self.force_body = res.force_body_n
+        self._startup_identification(mode, now_us)
         axes, f = self.core.axes_body, res.forces_o
         me_i = self.members.index(self.me)
         self._accel_body = ({} if f is None or axes is None else
@@ -557,6 +587,28 @@ class Firmware:
                      "boundary before law (19) takes over" if self.core.launching else
                      "start-up done: law (19) in control")
         self._monitor = res.forces_o is not None and not self.core.launching
+
+    def _startup_identification(self, mode: str, now_us: int) -> None:
+        """Start-up without identities (``agent.blink``): a robot that is still warming up
+        ``STARTUP_BRAKE_S`` (+ twice the link's delay: the peers' first messages) into a run whose robots are none of them under control yet, on scans without
+        labels, asks its driver to brake (it does not know which way it moves, the driver does), and once
+        at rest moves in its slots of the identification cycles. Under control (or a peer under control)
+        it stops: nobody decodes a cycle in which a robot moved by law (19)."""
+        self._brake = False
+        if mode == ACTIVE:
+            self._ever_active = True
+        start_up = (self._unlabelled and mode == WARMUP and not self._ever_active and not self._peer_active
+                    and now_us >= (STARTUP_BRAKE_S + 2.0 * self.p.link.delay_s) * 1e6)
+        self._identifying = start_up
+        if not start_up:
+            return
+        f = self.blinker.own_force(self.tick, self.perceiver.last_discs_m)
+        if f is None:
+            self.force_body = (0.0, 0.0)
+            self._brake = True
+        else:
+            self.force_body = f
+        self.counters["identifying_ticks"] = self.counters.get("identifying_ticks", 0) + 1
 
     def _monitor_lyapunov(self, now_us: int) -> None:
         """Diagnostics of the tick's control (after its command has gone): V_A along the estimate, and a
@@ -715,6 +767,8 @@ class Firmware:
             mode = self.sup.mode
             if self.core is None and mode != STOPPED:
                 mode = "brake"      # too few robots left for a formation: the driver brakes to rest
+            elif self._brake and mode != STOPPED:
+                mode = "brake"      # start-up without identities: at rest before the moves (agent.blink)
             cmd = self.hal.actuate(self.tick, self.now_us, self.force_body, mode)
             self.counters["ticks"] += 1
             if self._deadline_ns is not None and time.monotonic_ns() > self._deadline_ns:
