@@ -236,7 +236,7 @@ class Perceiver:
     def label(self, tick: int, t_us: int, ranges_m, angle_min_rad: float, angle_increment_rad: float,
               members: tuple[int, ...], fused_tangent_m: dict[int, np.ndarray] | None = None,
               axes_body: np.ndarray | None = None, accel_body: dict[int, np.ndarray] | None = None,
-              identifying: bool = False) -> np.ndarray:
+              identifying: bool = False, decode: bool = True) -> np.ndarray:
         """Per-ray labels (run ids) of one scan. ``members``: the formation (run ids, ``me`` among them);
         ``fused_tangent_m``: the shared estimate's positions (run id → tangent frame, m), or None;
         ``axes_body``: the tangent axes in this robot's body frame (columns x_o, y_o), or None;
@@ -245,7 +245,8 @@ class Perceiver:
         A plan switch's force step moves robots by centimetres a tick more than their last velocity says.
         ``identifying``: this robot is at rest in the start-up's identification by motion
         (:attr:`blinker`, ``agent.blink``): the scan's discs are watched, and the ids decoded at a cycle's
-        end name the discs they belong to."""
+        end name the discs they belong to; ``decode`` False: a robot came under control, this cycle is
+        not decoded."""
         acc = accel_body or {}
         r = np.asarray(ranges_m, dtype=float)
         seg = segment_scan(r, angle_min_rad, angle_increment_rad, self.radius_m, self.sigma)
@@ -311,7 +312,7 @@ class Perceiver:
         free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
         self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
         if self.blinker is not None:
-            self.blinker.watch(tick, D, identifying)
+            self.blinker.watch(tick, D, identifying, decode)
             if self.blinker.decoded:
                 # a robot's moves name it beyond doubt: over any name its disc had from the ranges
                 for j, d in self._take_decoded(members, D).items():

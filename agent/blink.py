@@ -19,8 +19,8 @@ robot's body, anything else round) has code 0 and is no one; two discs with one 
 
 The schedule is global (cycles start at ``epoch`` + multiples of the cycle, in ticks of the world's
 clock, which every robot shares), so no message is needed. A robot takes part in a whole cycle or in
-none (it decides at the cycle's start); a cycle in which any robot came under control (law (19) moves
-it) is not decoded, so no half code names anyone.
+none (it decides at the cycle's start, and law (19) waits for the cycle's end); a cycle in which any
+robot came under control (law (19) moves it) is not decoded, so no half code names anyone.
 """
 from __future__ import annotations
 
@@ -137,11 +137,12 @@ class Blinker:
         return self._dir * (x / (t * t)) * PEAK_M
 
     # -- watching the others -------------------------------------------------------------------------
-    def watch(self, tick: int, discs_body: np.ndarray, eligible: bool) -> None:
-        """One scan's discs (body frame). ``eligible``: start-up (no robot under control yet), no formation
-        estimate, at rest, or making its own moves. At a cycle's first scan it decides whether this robot
-        takes part in that cycle (moves in its slots and watches the others); not ``eligible`` later
-        ends its part, and the cycle is not decoded (a robot moved by law (19) beside it, or this one)."""
+    def watch(self, tick: int, discs_body: np.ndarray, eligible: bool, decode: bool = True) -> None:
+        """One scan's discs (body frame). ``eligible`` (start-up, no formation estimate, at rest) is asked
+        at a cycle's first scan: it decides whether this robot takes part in that cycle, and then it makes
+        all its moves (the firmware holds law (19) back until the cycle ends: half a code would name it as
+        another robot). ``decode`` False (a robot came under control: a motion that is not a code) drops
+        this cycle's watch: nothing is decoded from it."""
         w = self.where(tick)
         if w is None:
             return
@@ -149,8 +150,7 @@ class Blinker:
         D = np.asarray(discs_body, dtype=float).reshape(-1, 2)
         if b == 0 and p == 0:
             self._taking_part = c if eligible else None
-        if self._taking_part != c or not eligible:
-            self._taking_part = None
+        if self._taking_part != c or not decode:
             self._watch = None
             return
         if b == 0 and p == 0:

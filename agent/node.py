@@ -426,7 +426,7 @@ class Firmware:
         start_up = self._identifying and not self._peer_active
         lab = self.perceiver.label(sc.tick, self._tick_us(sc.tick), sc.ranges_m, sc.angle_min_rad,
                                    sc.angle_increment_rad, self.members, fused, axes, self._accel_body,
-                                   identifying=start_up and (at_rest or self.blinker.taking_part(sc.tick)))
+                                   identifying=start_up and at_rest, decode=not self._peer_active)
         self._hint_tick = self.tick
         return lab
 
@@ -575,9 +575,12 @@ class Firmware:
         obs = self.core.obs
         avoid = [c for _, c in outsiders_seen(obs.centres_body)] if obs is not None else []
         was_launching = self.core.launching
-        res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE, avoid_body=avoid)
+        # a robot taking part in an identification cycle finishes it before law (19) moves it: half a code
+        # would name it as another robot (agent.blink)
+        hold = self.blinker.taking_part(self.tick)
+        res = self.core.control(self.tick, now_us, t_world, active=mode == ACTIVE and not hold, avoid_body=avoid)
         self.force_body = res.force_body_n
-        self._startup_identification(mode, now_us)
+        self._startup_identification(mode, now_us, hold)
         axes, f = self.core.axes_body, res.forces_o
         me_i = self.members.index(self.me)
         self._accel_body = ({} if f is None or axes is None else
@@ -588,19 +591,20 @@ class Firmware:
                      "start-up done: law (19) in control")
         self._monitor = res.forces_o is not None and not self.core.launching
 
-    def _startup_identification(self, mode: str, now_us: int) -> None:
+    def _startup_identification(self, mode: str, now_us: int, hold: bool) -> None:
         """Start-up without identities (``agent.blink``): a robot that is still warming up
-        ``STARTUP_BRAKE_S`` (+ twice the link's delay: the peers' first messages) into a run whose robots are none of them under control yet, on scans without
-        labels, asks its driver to brake (it does not know which way it moves, the driver does), and once
-        at rest moves in its slots of the identification cycles. Under control (or a peer under control)
-        it stops: nobody decodes a cycle in which a robot moved by law (19)."""
+        ``STARTUP_BRAKE_S`` (+ twice the link's delay: the peers' first messages) into a run whose robots
+        are none of them under control yet, on scans without labels, asks its driver to brake (it does not
+        know which way it moves, the driver does), and once at rest moves in its slots of the
+        identification cycles. A cycle it takes part in it finishes (``hold``: law (19) waits); after that,
+        with an estimate or a peer under control, it takes no part in another."""
         self._brake = False
-        if mode == ACTIVE:
+        if mode == ACTIVE and not hold:
             self._ever_active = True
         start_up = (self._unlabelled and mode == WARMUP and not self._ever_active and not self._peer_active
                     and now_us >= (STARTUP_BRAKE_S + 2.0 * self.p.link.delay_s) * 1e6)
-        self._identifying = start_up
-        if not start_up:
+        self._identifying = start_up or hold
+        if not self._identifying:
             return
         f = self.blinker.own_force(self.tick, self.perceiver.last_discs_m)
         if f is None:
