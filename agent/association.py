@@ -192,6 +192,7 @@ class Perceiver:
         self.blinker: Blinker | None = None                      # identity by motion at start-up (set by the firmware)
         self.last_discs_m = np.zeros((0, 2))                     # the last scan's discs (body frame)
         self.view_com_m: np.ndarray | None = None                # COM of a complete view (one disc per other member)
+        self.last_named: set = set()                             # the ids the last scan's discs were given
         self._xcheck_us = -XCHECK_US
         self._xcheck_bad = 0
         self.last_labels = np.zeros(0, dtype=np.int64)           # the last scan's labels (run ids)
@@ -395,6 +396,7 @@ class Perceiver:
         self.last_tick = int(tick)
         self.last_labels = lab
         self.last_discs_m = D
+        self.last_named = set(owner_l) - {-1}
         return lab
 
     # -- helpers ------------------------------------------------------------------------------------------

@@ -7,8 +7,9 @@ axes). Where half the ring sees the boundary only through the other half (ring20
 view fixes which disc is which: every rotation of the ring about its centre explains the ranges as well.
 No geometry breaks that; motion does.
 
-At start-up, a robot still without a formation estimate after ``STARTUP_BRAKE_S`` asks its motor driver
-to brake to rest (``agent.node``). Once at rest it takes part in the next **identification cycle**: ``B``
+At start-up, a robot that has not named every peer after ``STARTUP_BRAKE_S`` (or has, but still has no
+formation estimate ``STARTUP_WAIT_S`` later) asks its motor driver to stop it (``agent.node``: a command
+in mode "stop"; the driver knows which way the robot moves, the robot does not). Once at rest it takes part in the next **identification cycle**: ``B``
 slots (``B`` = bits of N), and in slot ``b`` robot ``k`` makes one short out-and-back move if bit ``b``
 of ``k + 1`` is set — force +F for τ, −F for 2τ, +F for τ (unit mass: it ends at rest where it started,
 F τ² = ``PEAK_M`` away at mid-move), in its body frame away from its nearest disc. Every robot at rest
@@ -29,9 +30,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-STARTUP_BRAKE_S = 0.1      # start-up without a formation estimate for this long (+ twice the link's delay): brake
+STARTUP_BRAKE_S = 0.1      # start-up, not every peer named after this long (+ twice the link's delay): brake
+STARTUP_WAIT_S = 0.5       # ... or every peer named but still no formation estimate this much later
 AT_REST_M_S = 0.05         # the speedometer below this: at rest (noise: 1 cm/s)
-EPOCH_S = 1.0              # the first cycle starts here (a robot at 1 m/s brakes to rest at 2 m/s² in 0.5 s)
+EPOCH_S = 1.0              # the first cycle starts here (a robot at 1 m/s stops in 0.05 s at physics.stop_decel_m_s2)
 TAU_S = 0.05               # the move's quarter (rounded up to whole scans)
 PEAK_M = 0.10              # the move's reach (F τ²): a third of the gap between a 0.5 m-spaced ring's discs
 SETTLE_SCANS = 1           # still scans after each move (the next slot's reference)

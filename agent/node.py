@@ -41,7 +41,7 @@ from pydantic import AfterValidator
 
 from agent import kernels
 from agent.association import LABEL_UNASSIGNED, Perceiver
-from agent.blink import AT_REST_M_S, STARTUP_BRAKE_S, Blinker
+from agent.blink import AT_REST_M_S, STARTUP_BRAKE_S, STARTUP_WAIT_S, Blinker
 from agent.control import Gains, lyapunov
 from agent.core import AgentCore, CoreConfig
 from agent.fusion import FusedEstimate
@@ -592,17 +592,20 @@ class Firmware:
         self._monitor = res.forces_o is not None and not self.core.launching
 
     def _startup_identification(self, mode: str, now_us: int, hold: bool) -> None:
-        """Start-up without identities (``agent.blink``): a robot that is still warming up
-        ``STARTUP_BRAKE_S`` (+ twice the link's delay: the peers' first messages) into a run whose robots
-        are none of them under control yet, on scans without labels, asks its driver to brake (it does not
+        """Start-up without identities (``agent.blink``): a robot that is still warming up and has not named
+        every peer ``STARTUP_BRAKE_S`` (+ twice the link's delay: the peers' first messages) into a run
+        whose robots are none of them under control yet (or has, but has no estimate ``STARTUP_WAIT_S``
+        later), on scans without labels, asks its driver to brake (it does not
         know which way it moves, the driver does), and once at rest moves in its slots of the
         identification cycles. A cycle it takes part in it finishes (``hold``: law (19) waits); after that,
         with an estimate or a peer under control, it takes no part in another."""
         self._brake = False
         if mode == ACTIVE and not hold:
             self._ever_active = True
+        t0_us = (STARTUP_BRAKE_S + 2.0 * self.p.link.delay_s) * 1e6
+        named = set(self.members) - {self.me} <= self.perceiver.last_named
         start_up = (self._unlabelled and mode == WARMUP and not self._ever_active and not self._peer_active
-                    and now_us >= (STARTUP_BRAKE_S + 2.0 * self.p.link.delay_s) * 1e6)
+                    and now_us >= t0_us and (not named or now_us >= t0_us + STARTUP_WAIT_S * 1e6))
         self._identifying = start_up or hold
         if not self._identifying:
             return
@@ -772,7 +775,7 @@ class Firmware:
             if self.core is None and mode != STOPPED:
                 mode = "brake"      # too few robots left for a formation: the driver brakes to rest
             elif self._brake and mode != STOPPED:
-                mode = "brake"      # start-up without identities: at rest before the moves (agent.blink)
+                mode = "stop"       # start-up without identities: at rest before the moves (agent.blink)
             cmd = self.hal.actuate(self.tick, self.now_us, self.force_body, mode)
             self.counters["ticks"] += 1
             if self._deadline_ns is not None and time.monotonic_ns() > self._deadline_ns:

@@ -206,7 +206,8 @@ class PhysicsConfig:
     the motor driver's failsafe takes a silent agent's robot over. ``failsafe``: "brake" (default:
     the driver brakes the robot to rest at ``brake_decel_m_s2``) or "coast" (zero force: the paper's
     frictionless point mass). The failsafe also takes over a robot whose agent is gone, and a robot
-    whose agent asks for it (a command in mode "brake")."""
+    whose agent asks for it (a command in mode "brake"); a command in mode "stop" brakes at
+    ``stop_decel_m_s2`` (the agent's start-up stop: ``agent.blink``)."""
 
     step_s: Annotated[float, real("s", "pymunk step; 1/tick_hz must be an integer multiple of it", gt=0.0)] = 0.002
     tick_hz: TickHz = 50.0
@@ -214,6 +215,8 @@ class PhysicsConfig:
                                                   "agent's robot over", gt=0.0)] = 0.2
     failsafe: Annotated[Literal["brake", "coast"], doc("the motor driver's failsafe")] = "brake"
     brake_decel_m_s2: Annotated[float, real("m/s²", "the failsafe's braking", gt=0.0)] = 2.0
+    stop_decel_m_s2: Annotated[float, real("m/s²", "the driver's stop when its agent asks for one (mode "
+                                               "\"stop\": at start-up, before the robots have names)", gt=0.0)] = 20.0
     rt_priority: Priority = 60
 
 

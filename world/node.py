@@ -382,6 +382,9 @@ class WorldNode:
                 if c.mode == "brake":                          # the agent asks its driver to brake
                     if not self.sim.braking(r):
                         self.sim.brake(r, self.sc.physics.brake_decel_m_s2)
+                elif c.mode == "stop":                         # ... or to stop (start-up, no names yet)
+                    if not self.sim.braking(r):
+                        self.sim.brake(r, self.sc.physics.stop_decel_m_s2)
                 else:
                     self.sim.set_force_body(r, *c.force_body_n)   # body frame at the moment it is applied
                 self._applied[r] = key

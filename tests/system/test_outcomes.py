@@ -117,6 +117,22 @@ def test_ten_robot_ring_names_every_disc_right_from_start_up_without_labels(tmp_
     assert r5[-1]["counters"]["assoc_patterns"] >= 1 and r5[-1]["counters"]["assoc_inconsistent"] == 0
 
 
+def test_twenty_robot_ring_without_labels_names_itself_by_motion_and_meets_its_first_segment(tmp_path):
+    """ring20 on ranges only (σ = 1 cm, 1 cm/s), head-on at 1 m/s: half the ring sees the boundary only
+    through the other half, so no view orients the symmetric ring and the ranges cannot name it (without
+    the moves, no robot ever sent a frame and the ring coasted into its barrier). The robots brake, name each
+    other by their moves (agent.blink), and then meet the first segment: no wrong id at any judged scan,
+    no contact, d_c and the pair distances within 2 %."""
+    s = run(tmp_path, SCEN / "ring20.toml", "run.duration_s=6", *NOISE_1CM)
+    assert all(v == 0 for v in s["association_errors"].values()), s["association_errors"]
+    assert_no_contact(s)
+    seg = s["segments"][0]
+    assert_segment_met(seg)
+    tel = telemetry(tmp_path)
+    assert max(r["counters"].get("assoc_blinked", 0) for r in tel) > 0      # (named by motion, not by ranges)
+    assert min(r["counters"].get("identifying_ticks", 0) for r in tel if r["t"] >= 5.0) > 0
+
+
 def test_equilateral_triangle_heading_straight_at_the_boundary_without_labels(tmp_path):
     """A symmetric start on ranges only: an equilateral triangle (side 1 m) 4 m off the ellipse, every robot
     at 1 m/s straight at it (σ = 1 cm, 1 cm/s). The three look alike from everywhere but are told apart
