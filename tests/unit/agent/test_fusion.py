@@ -329,3 +329,36 @@ def test_a_guessed_force_widens_the_prediction_until_the_robot_reports_it():
     guessed.set_force(k, 1, f1, actual=True)
     c = guessed.advance(k + 1)
     assert np.array_equal(c.x, a.x) and np.array_equal(c.P, a.P)
+
+
+def test_a_state_that_gates_out_every_speed_reading_is_restarted():
+    """A robot frozen for a second came back with a wrong along-track speed and a covariance shrunk round
+    it: every speed reading was then gated out (1600 of 3600 in 8 s), the frames kept being accepted (the
+    along-track motion is invisible in them), and its forces steered the formation to an offset
+    equilibrium. Every speed rejected for ``diverge_ticks`` ticks running now restarts the filter, as every
+    frame rejected does; a single wild reading does not."""
+    cfg = _cfg()
+    rng = np.random.default_rng(3)
+
+    def run(bias_from: int, ticks: int, one_off: bool = False):
+        f = FormationFilter(cfg)
+        x = _initial_state([0.8, 0.3])
+        statuses = []
+        for k in range(ticks):
+            if k > 0:
+                x = _propagate(x[None], _forces(k - 1)[None], DT, N)[0][0]
+                x[:2 * N:2] -= x[:2 * N:2].mean()
+            for j in range(N):
+                f.add_frame(_measure(x, j, k, rng))
+                speed = float(np.hypot(*x[2 * N + 2 * j:2 * N + 2 * j + 2]))
+                wrong = k >= bias_from and (not one_off or k == bias_from)
+                f.add_speed(k, j, speed + (1.5 if wrong else 0.0))
+                f.set_force(k, j, _forces(k)[j], actual=True)
+            statuses.append(f.advance(k).status)
+        return f, statuses
+
+    f, st = run(bias_from=60, ticks=60 + cfg.diverge_ticks + 5)
+    assert st[59] == OK and DIVERGED in st[60:] and f.counters["resets"] == 1
+    assert f.counters["speeds_rejected"] >= N * cfg.diverge_ticks
+    f, st = run(bias_from=60, ticks=80, one_off=True)
+    assert DIVERGED not in st and f.counters["resets"] == 0

@@ -801,15 +801,16 @@ def test_oracle_judges_telemetered_labels_against_the_worlds_rays():
 
 
 class _TurnedFixPerceiver(Perceiver):
-    """A Perceiver whose own boundary fix is occluded: its own estimate of its place relative to the COM
-    (``hint_tangent_m``) comes out turned by ``turn_rad`` (ring10's robot 5 at start-up: 23°)."""
+    """A Perceiver whose own boundary fix is occluded and not flagged so (the occlusion test missed it): its
+    own estimate of its place relative to the COM from its view comes out turned by ``turn_rad`` (ring10's
+    robot 5 at start-up: 23°). (A flagged one is never an anchor.)"""
 
     def __init__(self, *a, form=None, turn_rad=0.0, **kw):
         super().__init__(*a, **kw)
         self._form, self._turn = form, turn_rad
 
-    @property
-    def hint_tangent_m(self):
+    def _view_hint(self):
+        self._hint_occluded = False
         return _rot(self._turn) @ self._form.tangent(self.me)
 
 
@@ -863,3 +864,30 @@ def test_wrong_tracked_ids_are_reacquired_from_the_shared_estimate(shift):
     else:
         assert p.counters["inconsistent"] == 1, p.counters
         assert 0 < last_wrong <= 2 * XCHECK_US // 20_000 + 1, last_wrong
+
+
+def test_a_partial_frame_reports_the_senders_place_from_its_com_and_a_flagged_hint_names_no_one():
+    """A partial frame (the sender named some of a complete view) carries the COM in its frame: the report
+    is the sender's row less that COM, not less the mean of the rows it has. A hint from an occluded fix
+    (flagged) is kept for the minus-the-sum anchor but names no disc."""
+    form, me, n = _Formation(6, 1.0), 0, 6
+    p = Perceiver(me, n, RADIUS_M, 1, 0.0)
+    q = np.array([form.tangent(k) for k in range(n)]) + np.array([0.0, 2.0])   # the frame: COM at (0, 2)
+    rows = np.full((n, 2), np.nan)
+    rows[[1, 2, 3]] = q[[1, 2, 3]]
+    p.peer_position(1, 0, rows.reshape(-1), True, com_tangent_m=(0.0, 2.0))
+    assert np.allclose(p.reports[1][1], form.tangent(1)) and not p.reports[1][2]
+    hint = np.full(2 * n, np.nan)
+    hint[4:6] = form.tangent(2)
+    p.peer_position(2, 0, hint, False, occluded=True)
+    assert p.reports[2][2]
+    for k in (3, 4, 5):
+        hint = np.full(2 * n, np.nan)
+        hint[2 * k:2 * k + 2] = form.tangent(k)
+        p.peer_position(k, 0, hint, False)
+    scan = form.scan(me)
+    lab = p.label(1, 20_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, tuple(range(n)))
+    on = (lab >= 0) & (scan.labels >= 0)
+    assert np.all(lab[on] == scan.labels[on])      # never a wrong id
+    # robot 2 (flagged) is named only by elimination: one disc left in a complete view
+    assert p.counters["eliminated"] == 1 and 2 in set(lab[on].tolist())
