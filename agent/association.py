@@ -191,7 +191,6 @@ class Perceiver:
                          "blinked": 0, "blink_corrected": 0, "eliminated": 0}
         self.blinker: Blinker | None = None                      # identity by motion at start-up (set by the firmware)
         self.last_discs_m = np.zeros((0, 2))                     # the last scan's discs (body frame)
-        self.view_com_m: np.ndarray | None = None                # COM of a complete view (one disc per other member)
         self.last_named: set = set()                             # the ids the last scan's discs were given
         self._xcheck_us = -XCHECK_US
         self._xcheck_bad = 0
@@ -199,14 +198,12 @@ class Perceiver:
         self.last_tick = -1
 
     # -- inputs ---------------------------------------------------------------------------------------
-    def peer_position(self, src: int, t_us: int, positions_tangent_m, valid: bool, com_tangent_m=(),
-                      occluded: bool = False) -> None:
+    def peer_position(self, src: int, t_us: int, positions_tangent_m, valid: bool, occluded: bool = False) -> None:
         """A peer's message (the run's ids, 2N positions, NaN for robots it does not place). With a frame
         measurement (``valid``) its rows are the formation in the sender's tangent frame; without, row
         ``src`` alone may be there: the sender's position relative to the COM of what it sees, on the
         axes of its own estimate of the frame (:attr:`hint_tangent_m`). Either way what is kept is the
-        sender's position relative to the formation's COM (a partial frame says where the COM is:
-        ``com_tangent_m``; a complete one's is the mean of its rows): that does not depend on where the sender put
+        sender's position relative to the formation's COM: that does not depend on where the sender put
         the frame's origin (the closest point, which a robot whose view of it is occluded gets wrong by
         decimetres), only on the axes (a few degrees at worst)."""
         if not 0 <= src < self.n or src == self.me or len(positions_tangent_m) != 2 * self.n:
@@ -215,10 +212,8 @@ class Perceiver:
         q = rows[src]
         if not np.all(np.isfinite(q)):
             return
-        if valid and len(com_tangent_m) == 2:       # a partial frame: the COM of the sender's complete view
-            q = q - np.asarray(com_tangent_m, dtype=float)
-        elif valid:
-            seen = np.all(np.isfinite(rows), axis=1)    # (NaN rows: robots out of the formation)
+        if valid:
+            seen = np.all(np.isfinite(rows), axis=1)
             q = q - rows[seen].mean(axis=0)
         self.reports[src] = (int(t_us), q, bool(occluded) and not valid)
 
@@ -496,7 +491,7 @@ class Perceiver:
             # peer's report predicts its disc; a single report is never matched on its own (a wrong one
             # lands on a neighbour's disc in a ring)
             a, R = self._place_fit
-            rep = [j for j in want if self._fresh(j, t_us) and not self.reports[j][2]]
+            rep = [j for j in want if self._fresh(j, t_us)]
             if not rep:
                 return {}
             pred = np.array([(self.reports[j][1] - a) @ R for j in rep])
@@ -505,9 +500,10 @@ class Perceiver:
             self.counters["ambiguous"] += len(amb_r)
             return {rep[i]: free[d] for i, d in pairs}
         else:
-            # (a place from an occluded fix is turned by tens of degrees: in a ring it lands on a neighbour's
-            # disc, so it names no one; it still counts in the minus-the-sum anchor below)
-            fresh = [j for j in want if self._fresh(j, t_us) and not self.reports[j][2]]
+            # (a place from an occluded fix may be turned by tens of degrees; ring10's are off by less than the
+            # ring's spacing and the median test takes them, but ring20's top robot's lands two places round:
+            # such a wrong name stands until the robots' moves correct it, agent.blink)
+            fresh = [j for j in want if self._fresh(j, t_us)]
             if not fresh:
                 return {}
             # from this robot to each peer, relative positions to the COM on the tangent axes (each robot's
@@ -625,7 +621,6 @@ class Perceiver:
         self._hint_in = (D, seg.cls, r, amin, inc, complete) if D.shape[0] else None
         self._hint = None
         self._axes = None
-        self.view_com_m = np.vstack([np.zeros((1, 2)), D]).mean(axis=0) if complete and D.shape[0] else None
 
     def _view_fix(self):
         """The COM of this robot and the discs of the last scan, and the boundary fix closest to it (None

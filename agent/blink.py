@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-STARTUP_BRAKE_S = 0.1      # start-up, not every peer named after this long (+ twice the link's delay): brake
+STARTUP_BRAKE_S = 0.1      # start-up, not every peer named after this long (+ twice the link's delay): stop
 STARTUP_WAIT_S = 0.5       # ... or every peer named but still no formation estimate this much later
 AT_REST_M_S = 0.05         # the speedometer below this: at rest (noise: 1 cm/s)
 EPOCH_S = 1.0              # the first cycle starts here (a robot at 1 m/s stops in 0.05 s at physics.stop_decel_m_s2)

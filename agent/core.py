@@ -73,7 +73,7 @@ class Observation:
     """One scan's own view (Algorithm 1 steps 1–5), body frame."""
 
     t_us: int
-    status: str                                  # "ok" | "partial" | "robots_missing"
+    status: str                                  # "ok" | "robots_missing"
     centres_body: dict[int, np.ndarray]
     com_body: np.ndarray | None
     own_fix: BoundaryFix | None
@@ -82,34 +82,26 @@ class Observation:
 
 
 def observe(t_us: int, ranges_m: np.ndarray, labels: np.ndarray, angle_min_rad: float, angle_increment_rad: float,
-            robot_id: int, n_robots: int, radius_m: float, range_noise_m: float = 0.0,
-            com_body: np.ndarray | None = None) -> Observation:
+            robot_id: int, n_robots: int, radius_m: float, range_noise_m: float = 0.0) -> Observation:
     """Algorithm 1, steps 1–5: robot ``robot_id``'s own view — the robot centres it sees (its own at the
     origin), their COM (1) and the boundary point closest to it (``perception.closest_boundary_point``);
-    status "robots_missing" (no COM, no fix) unless all ``n_robots`` are seen. ``com_body``: the COM of
-    a complete view whose discs are not all named yet (a scan without labels: one disc per other member,
-    ``agent.association``): status "partial", the fix at that COM, and the frame has the named rows only."""
+    status "robots_missing" (no COM, no fix) unless all ``n_robots`` are seen."""
     seen = locate_robots(ranges_m, labels, angle_min_rad, angle_increment_rad, radius_m)
     centres = {j: np.asarray(p, dtype=float) for j, p in seen.items() if j != robot_id}
     centres[robot_id] = np.zeros(2)
     points, _ = scan_points(ranges_m, labels, angle_min_rad, angle_increment_rad)
     if any(j not in centres for j in range(n_robots)):
-        if com_body is None:
-            return Observation(t_us, "robots_missing", centres, None, None, points, labels)
-        com = np.asarray(com_body, dtype=float)
-        fix = closest_boundary_point(points, labels, com, range_noise_m=range_noise_m)
-        return Observation(t_us, "partial", centres, com, fix, points, labels)
+        return Observation(t_us, "robots_missing", centres, None, None, points, labels)
     com = np.vstack([centres[j] for j in range(n_robots)]).mean(axis=0)
     fix = closest_boundary_point(points, labels, com, range_noise_m=range_noise_m)
     return Observation(t_us, "ok", centres, com, fix, points, labels)
 
 
 def frame_measurement(obs: Observation, tick: int, cfg: CoreConfig) -> FrameMeasurement | None:
-    """Robot i's view in its own estimate of the tangent frame (the rows of the robots it named: all, or
-    some of a complete view: status "partial"); None without an unoccluded fix of the boundary point
-    closest to the COM of all N robots."""
+    """Robot i's view in its own estimate of the tangent frame; None without an unoccluded fix of the
+    boundary point closest to the COM of all N robots."""
     fix = obs.own_fix
-    if obs.status not in ("ok", "partial") or fix is None or fix.occluded:
+    if obs.status != "ok" or fix is None or fix.occluded:
         return None
     n = cfg.n_robots
     axes, kappa = tangent_axes(fix.normal, fix.curvature_1_m, cfg.direction)
@@ -122,9 +114,8 @@ def frame_measurement(obs: Observation, tick: int, cfg: CoreConfig) -> FrameMeas
             if j != cfg.robot_id:
                 hits = max(int(np.count_nonzero(obs.labels == j)), 1)
                 var_c[j] += 2.0 * var_r / hits
-    com = (obs.com_body - fix.point_m) @ axes if obs.status == "partial" else None
     return FrameMeasurement(cfg.robot_id, tick, q, kappa, var_c, fix.var_normal_rad2, fix.var_distance_m2,
-                            fix.var_curvature_1_m2, com)
+                            fix.var_curvature_1_m2)
 
 
 def body_axes(centres_body: dict[int, np.ndarray], q_o: np.ndarray, me: int) -> np.ndarray | None:
@@ -189,15 +180,15 @@ class AgentCore:
 
     # -- 1. perceive ------------------------------------------------------------------------------
     def perceive(self, tick: int, t_us: int, ranges_m, labels, angle_min_rad: float, angle_increment_rad: float,
-                 speed_m_s: float | None, com_body: np.ndarray | None = None, measure: bool = True) -> PeerObservation:
-        """This tick's scan (``ranges_m`` None: no new scan this tick) and speed reading; ``com_body``:
-        see :func:`observe`. ``measure`` False: no frame measurement from it (the robots are making their
-        identification moves, ``agent.blink``, which the shared filter does not model)."""
+                 speed_m_s: float | None, measure: bool = True) -> PeerObservation:
+        """This tick's scan (``ranges_m`` None: no new scan this tick) and speed reading. ``measure`` False:
+        no frame measurement from it (the robots are making their identification moves, ``agent.blink``,
+        which the shared filter does not model)."""
         fm, occluded = None, False
         if ranges_m is not None:
             cfg = self.cfg
             obs = observe(t_us, np.asarray(ranges_m, dtype=float), np.asarray(labels, dtype=int), angle_min_rad,
-                          angle_increment_rad, cfg.robot_id, cfg.n_robots, cfg.radius_m, cfg.range_noise_m, com_body)
+                          angle_increment_rad, cfg.robot_id, cfg.n_robots, cfg.radius_m, cfg.range_noise_m)
             self.obs = obs
             fm = frame_measurement(obs, tick, self.cfg) if measure else None
             if fm is not None:
@@ -221,9 +212,8 @@ class AgentCore:
             pos = tuple(float(v) for v in fm.q_m.reshape(-1))
             var_c = tuple(float(v) for v in fm.var_centre_m2)
             vn, vd, k, vk = fm.var_angle_rad2, fm.var_dist_m2, fm.kappa_1_m, fm.var_kappa
-        com = () if fm is None or fm.com_m is None else (float(fm.com_m[0]), float(fm.com_m[1]))
         return PeerObservation(self.me, tick, t_us, fm is not None, occluded, pos, var_c, vn, vd, k, vk, speed_m_s,
-                               ft, (float(f[0]), float(f[1])), self._applied is not None, com_tangent_m=com)
+                               ft, (float(f[0]), float(f[1])), self._applied is not None)
 
     # -- 2. receive -------------------------------------------------------------------------------
     def receive(self, src: int, tick: int, m) -> None:

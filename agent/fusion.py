@@ -107,8 +107,7 @@ class FrameMeasurement:
 
     q_m (N, 2): positions of the robots seen (NaN rows for robots not seen), m. Variances: var_centre_m2
     (N,) of each fitted centre (m²), var_angle of the boundary normal (rad²), var_dist of the COM's
-    boundary distance (m²), var_kappa of κ (1/m²). com_m (2,): the COM in that frame when some rows are
-    missing (a partial frame: the COM of a complete view not all named), else None."""
+    boundary distance (m²), var_kappa of κ (1/m²)."""
 
     robot_id: int
     tick: int
@@ -118,7 +117,6 @@ class FrameMeasurement:
     var_angle_rad2: float
     var_dist_m2: float
     var_kappa: float
-    com_m: np.ndarray | None = None
 
 
 @dataclass
@@ -523,7 +521,7 @@ class FormationFilter:
             ll += lls
             self.counters["speeds"] += ok + bad
             self.counters["speeds_rejected"] += bad
-            self._speeds_all_rejected = bad > 0 and ok == 0
+            self._speeds_all_rejected = bad >= 2 and ok == 0     # (one reading alone may be wild)
         return x, P, held, offered, accepted, ll
 
     def _process(self, k: int, prev: _Post | None) -> _Post | None:

@@ -395,15 +395,13 @@ class Firmware:
             core.acknowledge(sp.tick, sp.applied_cmd_tick)
         if sc is not None and sc.tick != self._scan_tick_done:
             self._scan_tick_done = sc.tick
-            com = None
             if sc.labels is None:
                 labels = self._core_labels(self._perceive_unlabelled(sc))
-                com = self.perceiver.view_com_m      # a complete view not all named yet: a partial frame
             else:
                 self.perceiver.note_labels(sc.tick, sc.labels)
                 labels = self._lut[np.asarray(sc.labels, dtype=np.int64) + 2]
             self.out = core.perceive(self.tick, sc.t_us, sc.ranges_m, labels, sc.angle_min_rad,
-                                     sc.angle_increment_rad, speed, com, measure=not self.blinker.taking_part(sc.tick))
+                                     sc.angle_increment_rad, speed, measure=not self.blinker.taking_part(sc.tick))
         elif sp is not None and sp.tick != self._speed_tick_done:
             self.out = core.perceive(self.tick, sp.t_us, None, None, 0.0, 0.0, speed)
         if sp is not None:
@@ -446,7 +444,7 @@ class Firmware:
             due = self.link.pop_due(now)
         for src, _, m in due:
             self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid,
-                                        m.com_tangent_m, m.occluded)
+                                        m.occluded)
             self._peer_active = self._peer_active or _under_control(m)
         if self.core is None:
             return
@@ -497,7 +495,7 @@ class Firmware:
             return
         # (a relayed frame-free message names its sender's disc as a direct one does: ring:K without labels)
         self.perceiver.peer_position(m.robot_id, self._tick_us(m.tick), m.positions_tangent_m, m.valid,
-                                        m.com_tangent_m, m.occluded)
+                                        m.occluded)
         self._peer_active = self._peer_active or _under_control(m)
         if self.core is None:
             return

@@ -430,20 +430,16 @@ class PeerObservation(Message):
     * ``force_tick``, ``force_tangent_n``: the force k applied from tick ``force_tick`` on, in the
       tangent axes of its estimate of that tick (N); ``force_valid`` False when there is none.
 
-    * ``com_tangent_m``: the formation's COM in k's frame (2 floats, m) when the frame measurement is
-      partial (k saw one disc per robot but has not named them all: the rows it named only); empty
-      otherwise (a complete frame's COM is the mean of its rows).
     * ``relayed``: under a ``ring:K`` topology (:func:`protocol.link.relayed_origins`), the newest
       messages of robots that k relays, each its sender's envelope byte for byte (its own tag: a relay
       cannot alter what it forwards, only drop it); at most ``MAX_RELAYED`` of them. Empty under ``"all"``.
 
     Version 2 replaced version 1's Algorithm-1 candidate (d_min and angles to each recipient); version 3
-    added ``relayed`` (a version-2 message has none); version 4 added ``com_tangent_m`` (an older message
-    has none).
+    added ``relayed`` (a version-2 message has none).
     """
 
     TYPE: ClassVar[str] = "peer_observation"
-    VERSION: ClassVar[int] = 4
+    VERSION: ClassVar[int] = 3
     MAX_RELAYED: ClassVar[int] = 64
 
     robot_id: int
@@ -462,7 +458,6 @@ class PeerObservation(Message):
     force_tangent_n: tuple[float, ...]
     force_valid: bool
     relayed: tuple[bytes, ...] = ()
-    com_tangent_m: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         n = "PeerObservation"
@@ -489,22 +484,18 @@ class PeerObservation(Message):
         if len(r) > self.MAX_RELAYED:
             raise ValueError(f"{n}.relayed: at most {self.MAX_RELAYED} envelopes, got {len(r)}")
         s(self, "relayed", tuple(bytes(_bytes(n, "relayed[]", e)) for e in r))
-        com = _float_list(n, "com_tangent_m", self.com_tangent_m)
-        if len(com) not in (0, 2):
-            raise ValueError(f"{n}.com_tangent_m: must hold 0 or 2 floats, got {len(com)}")
-        s(self, "com_tangent_m", com)
 
     __eq__ = _fields_eq
 
     @classmethod
-    def from_body(cls, body: Mapping[str, Any], version: int = 4) -> "PeerObservation":
+    def from_body(cls, body: Mapping[str, Any], version: int = 3) -> "PeerObservation":
         if version < 2:
             raise ValueError(f"PeerObservation: version {version} (Algorithm-1 candidate) is no longer understood")
         return super(PeerObservation, cls).from_body(body, version)
 
     def to_body(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
-        for f in ("positions_tangent_m", "var_centre_m2", "force_tangent_n", "relayed", "com_tangent_m"):
+        for f in ("positions_tangent_m", "var_centre_m2", "force_tangent_n", "relayed"):
             d[f] = list(d[f])
         return d
 

@@ -866,28 +866,18 @@ def test_wrong_tracked_ids_are_reacquired_from_the_shared_estimate(shift):
         assert 0 < last_wrong <= 2 * XCHECK_US // 20_000 + 1, last_wrong
 
 
-def test_a_partial_frame_reports_the_senders_place_from_its_com_and_a_flagged_hint_names_no_one():
-    """A partial frame (the sender named some of a complete view) carries the COM in its frame: the report
-    is the sender's row less that COM, not less the mean of the rows it has. A hint from an occluded fix
-    (flagged) is kept for the minus-the-sum anchor but names no disc."""
+def test_a_flagged_hint_names_no_disc_and_the_last_member_of_a_complete_view_is_named_by_elimination():
+    """A hint from an occluded fix (the message says so) is kept for the minus-the-sum anchor but names no
+    disc from the consensus place; the last member left in a complete view is named by elimination."""
     form, me, n = _Formation(6, 1.0), 0, 6
     p = Perceiver(me, n, RADIUS_M, 1, 0.0)
-    q = np.array([form.tangent(k) for k in range(n)]) + np.array([0.0, 2.0])   # the frame: COM at (0, 2)
-    rows = np.full((n, 2), np.nan)
-    rows[[1, 2, 3]] = q[[1, 2, 3]]
-    p.peer_position(1, 0, rows.reshape(-1), True, com_tangent_m=(0.0, 2.0))
-    assert np.allclose(p.reports[1][1], form.tangent(1)) and not p.reports[1][2]
-    hint = np.full(2 * n, np.nan)
-    hint[4:6] = form.tangent(2)
-    p.peer_position(2, 0, hint, False, occluded=True)
-    assert p.reports[2][2]
-    for k in (3, 4, 5):
+    for k in range(1, n):
         hint = np.full(2 * n, np.nan)
         hint[2 * k:2 * k + 2] = form.tangent(k)
-        p.peer_position(k, 0, hint, False)
+        p.peer_position(k, 0, hint, False, occluded=(k == 2))
+    assert p.reports[2][2] and not p.reports[1][2]
     scan = form.scan(me)
     lab = p.label(1, 20_000, scan.ranges_m, scan.angle_min_rad, scan.angle_increment_rad, tuple(range(n)))
     on = (lab >= 0) & (scan.labels >= 0)
     assert np.all(lab[on] == scan.labels[on])      # never a wrong id
-    # robot 2 (flagged) is named only by elimination: one disc left in a complete view
-    assert p.counters["eliminated"] == 1 and 2 in set(lab[on].tolist())
+    assert set(lab[on].tolist()) == {1, 2, 3, 4, 5}

@@ -66,7 +66,7 @@ def test_every_message_round_trips_exactly(msg):
 def test_every_message_class_is_registered_with_its_version():
     assert set(MESSAGE_TYPES) == {"scan", "speed", "force_command", "peer_observation", "telemetry", "clock",
                                   "ground_truth", "run_control", "fault_request"}
-    assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 4, "scan": 3}
+    assert {t: c.VERSION for t, c in MESSAGE_TYPES.items() if c.VERSION != 1} == {"peer_observation": 3, "scan": 3}
 
 
 def test_scan_arrays_are_float32_int8_read_only_and_inf_survives():
@@ -98,7 +98,7 @@ def test_peer_observation_relays_envelopes_byte_for_byte_and_a_version_2_message
     inner = encode(dataclasses.replace(p, robot_id=2), "agent/2", 7)
     outer = dataclasses.replace(p, relayed=(inner,))
     out = Decoder().decode(encode(outer, "agent/1", 0))
-    assert out.version == 4 and out.msg.relayed == (inner,)
+    assert out.version == 3 and out.msg.relayed == (inner,)
     assert Decoder().decode(out.msg.relayed[0]).msg.robot_id == 2
     env = msgpack.unpackb(encode(p, "agent/1", 1))
     env["v"] = 2
@@ -110,21 +110,6 @@ def test_peer_observation_relays_envelopes_byte_for_byte_and_a_version_2_message
     assert d.decode(msgpack.packb(env, use_bin_type=True)) is None and "relayed" in d.last_error
     env["body"]["relayed"] = [b"x"] * (PeerObservation.MAX_RELAYED + 1)
     assert d.decode(msgpack.packb(env, use_bin_type=True)) is None and "at most" in d.last_error
-
-
-def test_a_partial_frame_carries_its_com_and_a_version_3_message_has_none():
-    p = dataclasses.replace(samples()[4], com_tangent_m=(0.25, 2.5))
-    out = Decoder().decode(encode(p, "agent/1", 0))
-    assert out.version == 4 and out.msg.com_tangent_m == (0.25, 2.5)
-    env = msgpack.unpackb(encode(samples()[4], "agent/1", 1))
-    env["v"] = 3
-    env["body"].pop("com_tangent_m", None)
-    old = Decoder().decode(msgpack.packb(env, use_bin_type=True))
-    assert old is not None and old.version == 3 and old.msg.com_tangent_m == ()
-    d = Decoder()
-    env["v"] = 4
-    env["body"]["com_tangent_m"] = [1.0]
-    assert d.decode(msgpack.packb(env, use_bin_type=True)) is None and "com_tangent_m" in d.last_error
 
 
 def test_numpy_scalars_are_normalised_so_messages_pack():
