@@ -271,6 +271,11 @@ def test_a_gross_frame_is_gated_out_and_the_rest_fused_as_without_it():
 def _warm_up(cfg, ticks, speed_due, rng):
     """Frames of every robot on time; robot 0's speed on time, the peers' speeds of tick k at
     ``speed_due(k)`` (None: never). The statuses after each tick's advance."""
+    return _run_filter(cfg, ticks, speed_due, rng)[1]
+
+
+def _run_filter(cfg, ticks, speed_due, rng, speed_bias=lambda k: 0.0):
+    """:func:`_warm_up`'s run, every speed reading of tick k off by ``speed_bias(k)``: (filter, statuses)."""
     f = FormationFilter(cfg)
     x = _initial_state([0.8, 0.3])
     late, statuses = [], []
@@ -280,7 +285,7 @@ def _warm_up(cfg, ticks, speed_due, rng):
             x[:2 * N:2] -= x[:2 * N:2].mean()
         for j in range(N):
             f.add_frame(_measure(x, j, k, rng))
-            speed = float(np.hypot(*x[2 * N + 2 * j:2 * N + 2 * j + 2]))
+            speed = float(np.hypot(*x[2 * N + 2 * j:2 * N + 2 * j + 2])) + speed_bias(k)
             due = k if j == 0 else speed_due(k)
             if due == k:
                 f.add_speed(k, j, speed)
@@ -291,7 +296,7 @@ def _warm_up(cfg, ticks, speed_due, rng):
         for j in range(N):
             f.set_force(k, j, _forces(k)[j], actual=True)
         statuses.append(f.advance(k).status)
-    return statuses
+    return f, statuses
 
 
 def test_along_track_root_waits_for_the_speeds_of_every_robot_heard_in_the_warm_up():
@@ -341,21 +346,8 @@ def test_a_state_that_gates_out_every_speed_reading_is_restarted():
     rng = np.random.default_rng(3)
 
     def run(bias_from: int, ticks: int, one_off: bool = False):
-        f = FormationFilter(cfg)
-        x = _initial_state([0.8, 0.3])
-        statuses = []
-        for k in range(ticks):
-            if k > 0:
-                x = _propagate(x[None], _forces(k - 1)[None], DT, N)[0][0]
-                x[:2 * N:2] -= x[:2 * N:2].mean()
-            for j in range(N):
-                f.add_frame(_measure(x, j, k, rng))
-                speed = float(np.hypot(*x[2 * N + 2 * j:2 * N + 2 * j + 2]))
-                wrong = k >= bias_from and (not one_off or k == bias_from)
-                f.add_speed(k, j, speed + (1.5 if wrong else 0.0))
-                f.set_force(k, j, _forces(k)[j], actual=True)
-            statuses.append(f.advance(k).status)
-        return f, statuses
+        wrong = (lambda k: k == bias_from) if one_off else (lambda k: k >= bias_from)
+        return _run_filter(cfg, ticks, lambda k: k, rng, speed_bias=lambda k: 1.5 if wrong(k) else 0.0)
 
     f, st = run(bias_from=60, ticks=60 + cfg.diverge_ticks + 5)
     assert st[59] == OK and DIVERGED in st[60:] and f.counters["resets"] == 1
