@@ -85,7 +85,7 @@ EDGE_GATE_M = 0.01         # boundary returns within this (+ 3σ) of an assigned
 
 
 _ZERO = np.zeros(2)
-_CLS_LABELS = np.array([LABEL_GATED, LABEL_BOUNDARY, LABEL_NONE], dtype=np.int64)   # segment_scan's −3, −2, −1
+assert (LABEL_GATED, LABEL_BOUNDARY, LABEL_NONE) == (-3, -2, -1)   # segment_scan's classes below 0 are these labels
 
 
 @dataclass
@@ -110,7 +110,7 @@ def greedy_pairs(dist: np.ndarray, gate: np.ndarray, margin: float) -> tuple[lis
         return [], set(), set()
     pairs, amb_r, amb_c = kernels.greedy_pairs(np.ascontiguousarray(dist, dtype=float),
                                                np.ascontiguousarray(gate, dtype=float), float(margin))
-    return ([(int(a), int(b)) for a, b in pairs], set(np.flatnonzero(amb_r).tolist()),
+    return ([tuple(ab) for ab in pairs.tolist()], set(np.flatnonzero(amb_r).tolist()),
             set(np.flatnonzero(amb_c).tolist()))
 
 
@@ -181,9 +181,9 @@ class Perceiver:
         self._hint_in = None                                     # what hint_tangent_m is computed from, if asked
         self._hint: np.ndarray | None = None
         self._hint_occluded = False                              # that hint's axes come from an occluded fix
-        self._place: np.ndarray | None = None                    # this robot's place from its named peers' reports
+        self._place_in: tuple | None = None                      # what _place is fitted from (the last scan), when asked
+        self._place_memo: tuple | None = None                    # (the fit,) once asked, until the next scan
         self._axes: tuple | None = None                          # (COM, axes, occluded) of the last scan's own fix
-        self._place_fit: tuple | None = None                     # (place, turn body -> tangent axes) of _place
         self._trig_key: tuple | None = None
         self._trig_val: tuple = ()
         self.counters = {"discs": 0, "associated": 0, "rejected": 0, "ambiguous": 0, "reacquired": 0,
@@ -263,8 +263,8 @@ class Perceiver:
         if ids:
             trs = [self.tracks[j] for j in ids]
             dt = (t_us - np.array([tr.t_us for tr in trs], dtype=float)) * 1e-6
-            pred = (np.array([tr.centre_m for tr in trs]) + np.array([tr.vel_m_s for tr in trs]) * dt[:, None]
-                    + 0.5 * np.array([acc.get(j, _ZERO) for j in ids]) * (dt * dt)[:, None])
+            cva = np.array([(tr.centre_m, tr.vel_m_s, acc.get(j, _ZERO)) for j, tr in zip(ids, trs)])
+            pred = cva[:, 0] + cva[:, 1] * dt[:, None] + 0.5 * cva[:, 2] * (dt * dt)[:, None]
             gate = np.minimum(TRACK_GATE_M + sig3 + TRACK_GATE_GROWTH_M_S2 * dt * dt, TRACK_GATE_MAX_M)
             dist = np.hypot(pred[:, None, 0] - D[None, :, 0], pred[:, None, 1] - D[None, :, 1])
             pairs, amb_r, amb_c = greedy_pairs(dist, gate, margin)
@@ -351,8 +351,8 @@ class Perceiver:
             res = D[dd] - pred[ii]
             cen = pred[ii] + TRACK_ALPHA * res
             moved = h > 0
-            vel = np.array([trs[i].vel_m_s for i, _ in upd])
-            a = np.array([acc.get(ids[i], _ZERO) for i, _ in upd])
+            vel = cva[ii, 1]
+            a = cva[ii, 2]
             hs = np.where(moved, h, 1.0)[:, None]
             vel = np.where(moved[:, None], vel + a * hs + (TRACK_BETA / hs) * res, vel)
             for k, (i, _) in enumerate(upd):
@@ -368,7 +368,7 @@ class Perceiver:
             v = np.zeros(2) if tr is None else tr.vel_m_s + acc.get(j, _ZERO) * (t_us - tr.t_us) * 1e-6
             self.tracks[j] = Track(D[d].copy(), v, int(t_us))
         # labels
-        lab = _CLS_LABELS[np.clip(seg.cls, -3, -1) + 3]
+        lab = np.minimum(seg.cls, -1)                  # segment_scan's −3, −2, −1 are the labels themselves
         on = seg.cls >= 0
         lab[on] = np.where(owner >= 0, owner, LABEL_UNASSIGNED)[seg.cls[on]]
         member_set = set(members)
@@ -380,14 +380,10 @@ class Perceiver:
         # boundary returns at an assigned disc's surface: gated out
         assigned = D[owner >= 0]
         if assigned.size:
-            b = np.flatnonzero(lab == LABEL_BOUNDARY)
-            if b.size:
-                cs, sn = self._trig(r.size, angle_min_rad, angle_increment_rad)
-                px, py = r[b] * cs[b], r[b] * sn[b]
-                gap = np.hypot(px[:, None] - assigned[None, :, 0], py[:, None] - assigned[None, :, 1]).min(axis=1)
-                near = b[gap < self.radius_m + EDGE_GATE_M + sig3]
-                lab[near] = LABEL_GATED
-                c["gated_returns"] += int(near.size)
+            cs, sn = self._trig(r.size, angle_min_rad, angle_increment_rad)
+            c["gated_returns"] += int(kernels.gate_near_discs(lab, r, cs, sn, np.ascontiguousarray(assigned),
+                                                              self.radius_m + EDGE_GATE_M + sig3,
+                                                              LABEL_BOUNDARY, LABEL_GATED))
         self.last_tick = int(tick)
         self.last_labels = lab
         self.last_discs_m = D
@@ -398,7 +394,7 @@ class Perceiver:
     def _eliminate(self, owner: np.ndarray, members, ambiguous: set) -> None:
         """A complete view (one disc per other member) with every member named but one, and one disc
         without a name: that disc is that member."""
-        if owner.size != len(members) - 1:
+        if owner.size != len(members) - 1 or not np.any(owner < 0):
             return
         named = set(owner.tolist())
         left = [j for j in members if j != self.me and j not in named]
@@ -567,18 +563,40 @@ class Perceiver:
         return j in self.reports and t_us - self.reports[j][0] <= SELF_REPORT_MAX_US
 
     def _update_place(self, owner: np.ndarray, D: np.ndarray, t_us: int) -> None:
-        """This robot's place relative to the COM on the shared axes, from the peers it named this scan that
-        reported theirs: q_j = a + R d_j over those pairs (2-D Kabsch; R, the body frame's turn, is not
-        needed after). It depends on no view of its own of the boundary, so an occluded robot has it too,
-        and no complete view: a robot that sees an extra disc, or not every peer, reports it
+        """Keep what this robot's place is fitted from: the last scan's names and discs and the reports on hand
+        then (the fit, :meth:`_fit_place`, runs only when asked: at start-up, for a hint, on re-acquisition;
+        a robot with a frame measurement never asks)."""
+        self._place_in = (owner.tolist(), D, int(t_us), dict(self.reports))
+        self._place_memo = None
+
+    @property
+    def _place_fit(self) -> tuple | None:
+        """(place, turn body → tangent axes) from the last scan (:meth:`_fit_place`), or None."""
+        if self._place_memo is None:
+            self._place_memo = (self._fit_place(),)
+        return self._place_memo[0]
+
+    @property
+    def _place(self) -> np.ndarray | None:
+        """This robot's place from its named peers' reports (the last scan), or None."""
+        fit = self._place_fit
+        return None if fit is None else fit[0]
+
+    def _fit_place(self) -> tuple | None:
+        """This robot's place relative to the COM on the shared axes, from the peers it named in the last scan
+        that reported theirs: q_j = a + R d_j over those pairs (2-D Kabsch; R, the body frame's turn, is kept
+        for the re-acquisition's prediction). It depends on no view of its own of the boundary, so an occluded
+        robot has it too, and no complete view: a robot that sees an extra disc, or not every peer, reports it
         (:attr:`hint_tangent_m`). Kept only when the median residual passes the pattern's acceptance."""
-        self._place = None
-        self._place_fit = None
-        pairs = [(j, d) for d, j in enumerate(owner.tolist())
-                 if j >= 0 and j != self.me and self._fresh(j, t_us) and not self.reports[j][2]]
+        if self._place_in is None:
+            return None
+        owner_l, D, t_us, reports = self._place_in
+        pairs = [(j, d) for d, j in enumerate(owner_l)
+                 if j >= 0 and j != self.me and j in reports and t_us - reports[j][0] <= SELF_REPORT_MAX_US
+                 and not reports[j][2]]
         if len(pairs) < PLACE_MIN_PEERS:
-            return
-        q = np.array([self.reports[j][1] for j, _ in pairs])
+            return None
+        q = np.array([reports[j][1] for j, _ in pairs])
         e = D[[d for _, d in pairs]]
         qm, em = q.mean(axis=0), e.mean(axis=0)
         qc, ec = q - qm, e - em
@@ -586,8 +604,8 @@ class Perceiver:
         R = _rot(th)
         a = qm - em @ R.T
         if float(np.median(np.hypot(*(q - a - e @ R.T).T))) <= PATTERN_ACCEPT_M + 3.0 * self.sigma:
-            self._place = a
-            self._place_fit = (a, R)
+            return a, R
+        return None
 
     def _register(self, Df: np.ndarray, fresh: list[int], t_us: int) -> np.ndarray | None:
         """An anchor for a robot with no place of its own yet (it sees an extra disc, or not every peer, and

@@ -563,3 +563,24 @@ def greedy_pairs(dist, gate, margin):
         for i in range(R):
             d[i, bj] = np.inf
     return pairs[:n].copy(), amb_r, amb_c
+
+
+@njit(cache=True)
+def gate_near_discs(lab, r, cos_b, sin_b, centres, limit, boundary, gated):
+    """``agent.association``: every ray labelled ``boundary`` whose return lies within ``limit`` of one of
+    ``centres`` (body frame) is relabelled ``gated``, in place; returns how many were."""
+    n = 0
+    for i in range(lab.size):
+        if lab[i] != boundary:
+            continue
+        px = r[i] * cos_b[i]
+        py = r[i] * sin_b[i]
+        g = np.inf
+        for k in range(centres.shape[0]):
+            h = math.hypot(px - centres[k, 0], py - centres[k, 1])
+            if h < g:
+                g = h
+        if g < limit:
+            lab[i] = gated
+            n += 1
+    return n

@@ -50,6 +50,22 @@ def _time(fn, n: int) -> tuple[float, float]:
     return statistics.median(samples), samples[int(0.9 * (len(samples) - 1))]
 
 
+def _time_pair(fa, fb, n: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``_time`` of two calls at once, alternating call by call (a ratio of the two is then measured under
+    the same load)."""
+    sa, sb = [], []
+    for _ in range(n):
+        for fn, samples in ((fa, sa), (fb, sb)):
+            t0 = time.perf_counter_ns()
+            fn()
+            samples.append((time.perf_counter_ns() - t0) / 1000.0)
+    out = []
+    for samples in (sa, sb):
+        samples.sort()
+        out.append((statistics.median(samples), samples[int(0.9 * (len(samples) - 1))]))
+    return out[0], out[1]
+
+
 def core_config(sc, k: int):
     """Robot k's core configuration, through the firmware parameters the product hands its agents."""
     return agent_params(sc, k, "bench", "lockstep").core_config()
@@ -116,25 +132,37 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
                  *_time(lambda: core.perceive(0, t_us, r, lab, a0, inc, 1.0), n)))
     # the same scan without labels (the default): segmentation and identities first (agent.association),
     # in the steady state: the tracks started from the recorded run's first scan (start-up, by the peers'
-    # messages, is timed by nothing here: it happens once) and followed over the warm-up scans
+    # messages, is timed by nothing here: it happens once) and followed over the warm-up scans, with the
+    # peers' messages heard as the firmware hears them (their reported places)
     cfg = core_config(sc, 0)
     perceiver = Perceiver(0, N, cfg.radius_m, cfg.direction, cfg.range_noise_m)
     t0, (r0, lab0, a00, inc0) = scans[0]
     for j, c in locate_robots(r0, lab0, a00, inc0, cfg.radius_m).items():
         perceiver.tracks[j] = Track(np.asarray(c, dtype=float), np.zeros(2), t0)
+
+    def hear(k: int) -> None:
+        for j in range(1, N):
+            m = msgs[k][j]
+            perceiver.peer_position(j, scans[k][0], m.positions_tangent_m, m.valid, m.occluded)
+
     for k in range(1, warm):
         rk = scans[k][1]
+        hear(k - 1)
         perceiver.label(k, scans[k][0], rk[0], rk[2], rk[3], tuple(range(N)))
+    hear(warm - 1)
     t_w, (r_w, lab_w, a0_w, inc_w) = scans[warm]
 
     def unlabelled():
         run = perceiver.label(warm, t_w, r_w, a0_w, inc_w, tuple(range(N)))
         core.perceive(0, t_w, r_w, np.where(run >= -2, run, LABEL_GATED), a0_w, inc_w, 1.0)
 
+    # side by side: the two alternate call by call, so that a change of load lands on both alike
+    (u_med, u_p90), (l_med, l_p90) = _time_pair(unlabelled, lambda: core.perceive(0, t_w, r_w, lab_w, a0_w, inc_w, 1.0), n)
     rows.append(("agent_perceive_unlabelled_us", "agent: perception without labels (segment + identify + perceive)",
-                 *_time(unlabelled, n)))
-    rows.append(("agent_perceive_labelled_same_scan_us", "agent: perception with labels, the same scan",
-                 *_time(lambda: core.perceive(0, t_w, r_w, lab_w, a0_w, inc_w, 1.0), n)))
+                 u_med, u_p90))
+    rows.append(("agent_perceive_labelled_same_scan_us", "agent: perception with labels, the same scan", l_med, l_p90))
+    rows.append(("agent_perceive_unlabelled_ratio", "agent: perception without labels / with (medians, interleaved)",
+                 round(u_med / l_med, 3), round(u_med / l_med, 3)))
     got = perceiver.label(warm, t_w, r_w, a0_w, inc_w, tuple(range(N)))
     wrong = float(np.count_nonzero((got >= 0) & (lab_w >= 0) & (got != lab_w)))
     rows.append(("agent_unlabelled_wrong_ids", "agent: returns given a wrong robot id on that scan (count)", wrong, wrong))

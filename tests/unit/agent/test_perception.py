@@ -881,3 +881,29 @@ def test_a_flagged_hint_names_no_disc_and_the_last_member_of_a_complete_view_is_
     on = (lab >= 0) & (scan.labels >= 0)
     assert np.all(lab[on] == scan.labels[on])      # never a wrong id
     assert set(lab[on].tolist()) == {1, 2, 3, 4, 5}
+
+
+def test_boundary_returns_at_an_assigned_disc_are_gated_as_the_numpy_formula_says():
+    """``kernels.gate_near_discs`` (the gate of boundary returns at a named disc's surface) against the
+    formula it compiles: min over discs of hypot(return − centre) below the limit, boundary rays only."""
+    rng = np.random.default_rng(7)
+    n = 360
+    b = np.linspace(-math.pi, math.pi, n, endpoint=False)
+    cs, sn = np.cos(b), np.sin(b)
+    gated = 0
+    for _ in range(20):
+        r = rng.uniform(0.5, 6.0, n)
+        lab = rng.choice(np.array([-1, -2, -2, -2, 0, 1]), n).astype(np.int64)
+        at = rng.choice(n, rng.integers(1, 6))          # discs near some of the returns, within the limit or not
+        centres = np.column_stack([r[at] * cs[at], r[at] * sn[at]]) + rng.uniform(-0.3, 0.3, (at.size, 2))
+        limit = 0.1 + 0.01 + 0.03
+        want = lab.copy()
+        idx = np.flatnonzero(lab == -2)
+        gap = np.hypot(r[idx, None] * cs[idx, None] - centres[None, :, 0],
+                       r[idx, None] * sn[idx, None] - centres[None, :, 1]).min(axis=1)
+        want[idx[gap < limit]] = LABEL_GATED
+        got = lab.copy()
+        count = kernels.gate_near_discs(got, r, cs, sn, centres, limit, -2, LABEL_GATED)
+        assert np.array_equal(got, want) and count == int(np.count_nonzero(gap < limit))
+        gated += count
+    assert gated >= 5          # (the cases gate returns, not only leave them)
