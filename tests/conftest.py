@@ -5,6 +5,7 @@ reference package (``reference``: tests only) stand in this folder; the tests im
 tests/unit/<package>/ and tests/system/.
 """
 import fcntl
+import functools
 import os
 import sys
 import tempfile
@@ -18,6 +19,8 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 if str(TESTS) not in sys.path:
     sys.path.insert(0, str(TESTS))
+
+from once import once_per_suite, shoreline_cli  # noqa: E402  (tests/once.py, beside this file)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -37,16 +40,40 @@ def _compiled_kernels():
     kernels.warm()
 
 
+@pytest.fixture(scope="session")
+def paper_lockstep_run(tmp_path_factory) -> Path:
+    """One default `shoreline run` (the paper demo, lockstep: the README's command 1 but for ``--out``), made
+    once for the suite (:func:`once_per_suite`) and shared by the tests that read it; its standard output
+    is kept as ``cli-stdout.txt``."""
+
+    def make(folder: Path) -> None:
+        res = shoreline_cli("run", "--out", str(folder / "run"), "--no-progress")
+        assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+        (folder / "run" / "cli-stdout.txt").write_text(res.stdout)
+
+    return once_per_suite(tmp_path_factory, "paper-lockstep", make) / "run"
+
+
 REALTIME_LOCK = Path(tempfile.gettempdir()) / "shoreline-realtime-tests.lock"
+
+
+@functools.cache
+def _policy_refused() -> bool:
+    """This host refuses the real-time policy (SCHED_FIFO: not root, no CAP_SYS_NICE)."""
+    from protocol import rtsched
+    return rtsched.probe(rtsched.AGENT_PRIORITY) is not None
 
 
 @pytest.fixture(autouse=True)
 def _host_share(request):
-    """Under pytest-xdist (the suite runs on ``-n auto`` workers: pyproject.toml) the tests share the host,
-    except those marked ``quiet_host``, which run alone: a real-time run judged on its timing needs the
-    cores (with both vCPUs of this machine busy, each tick took ~1.6x longer and 19-74 % of the instants
-    were missed). A readers-writer lock over two files: the turnstile lets a waiting ``quiet_host`` test
-    in before the shared tests that come after it. Without xdist there is nothing to share.
+    """Under pytest-xdist (the suite runs on ``-n auto`` workers: pyproject.toml) the tests share the host.
+    A test marked ``quiet_host`` (a real-time run judged on its timing) runs alone where the host refuses
+    the real-time policy: at normal priority, with both vCPUs of this machine busy, each tick took ~1.6x
+    longer and 19-74 % of the instants were missed. Where the policy is granted it runs beside the other
+    worker's tests, as it does beside a second copy of the suite: that load is what the policy is for
+    (measured beside a second suite copy: the paper in real time missed 0.47 % of its instants, bar 1 %).
+    A readers-writer lock over two files: the turnstile lets a waiting ``quiet_host`` test in before the
+    shared tests that come after it. Without xdist there is nothing to share.
 
     A test that runs processes under the real-time policy (``quiet_host``, or ``realtime_policy`` when its
     timing is not judged) also holds one host-wide lock, whatever suite it belongs to: two copies of the
@@ -60,7 +87,7 @@ def _host_share(request):
         if realtime:
             fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            yield from _suite_share(quiet)
+            yield from _suite_share(quiet and _policy_refused())
         finally:
             if realtime:
                 fcntl.flock(lock, fcntl.LOCK_UN)

@@ -6,7 +6,8 @@ What "run" means for the set-up lines: CI (`.ci/run`) has just executed their sh
 `python3 -m venv .venv && .venv/bin/pip install -e '.[test]'` in order to run this very test, so the
 test checks that the prefix is exactly CI's and runs what follows it: the paper demo
 `.venv/bin/shoreline run` as written (the full 30 s plan, in a scratch folder so its run directory
-lands there). The test command `.venv/bin/python -m pytest -q` is the one line not run: it is the suite
+lands there; its truth.csv must be byte-identical to the suite's own run of the paper demo, a rerun with the
+same seed). The test command `.venv/bin/python -m pytest -q` is the one line not run: it is the suite
 this test is part of; it is checked to be CI's line to the letter instead."""
 from __future__ import annotations
 
@@ -88,7 +89,7 @@ def test_the_setup_commands_are_the_demo_and_cis_test_line():
 
 
 @pytest.mark.parametrize("cmd", readme_commands())
-def test_every_command_the_readme_shows_runs(cmd, tmp_path):
+def test_every_command_the_readme_shows_runs(cmd, tmp_path, request):
     if cmd == f"{INSTALL} && {TEST_COMMAND}":
         assert cmd == ci_line()      # this suite itself: not re-run from inside it (see the docstring)
         return
@@ -100,6 +101,12 @@ def test_every_command_the_readme_shows_runs(cmd, tmp_path):
     assert done.returncode == 0, f"`{cmd}` exited {done.returncode}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
     if cmd.split()[0].endswith("shoreline") and cmd.split()[1:2] == ["run"]:
         assert "PLAN MET" in done.stdout, done.stdout[-3000:]
+    if cmd == ".venv/bin/shoreline run":
+        # the demo run again with the same seed: byte-identical truth to the suite's own paper run (asked for
+        # only now, so that a worker making it meanwhile is not waited for)
+        (run,) = (tmp_path / "runs").iterdir()
+        again = request.getfixturevalue("paper_lockstep_run")
+        assert (run / "truth.csv").read_bytes() == (again / "truth.csv").read_bytes()
 
 
 def test_every_performance_table_is_dated_and_says_how_to_regenerate_it():

@@ -97,7 +97,7 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_a_two_seed_study_on_two_workers_equals_jobs_2_and_resumes(scheduler_address, tmp_path):
+def test_a_two_seed_study_on_two_workers_equals_jobs_2_resumes_and_refuses_a_worker_address(scheduler_address, tmp_path):
     t0 = time.monotonic()
     on_cluster = study(tmp_path / "dask", "--dask", scheduler_address)
     t_dask = time.monotonic() - t0
@@ -132,6 +132,14 @@ def test_a_two_seed_study_on_two_workers_equals_jobs_2_and_resumes(scheduler_add
     assert (a / "run01" / "truth.csv").read_bytes() == (b / "run01" / "truth.csv").read_bytes()
     assert (a / "study_summary.csv").read_bytes() == (b / "study_summary.csv").read_bytes()
 
+    # a worker's address is not a scheduler's: one line (on this cluster: one cluster for the module's
+    # tests, which pytest-xdist could otherwise start once per worker)
+    with distributed.Client(scheduler_address, timeout=30, set_as_default=False) as client:
+        worker = next(iter(client.nthreads()))
+    res = study(tmp_path / "s", "--dask", worker)
+    assert res.returncode == 2 and "that is a Worker, not a scheduler" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -161,14 +169,6 @@ def test_a_port_that_never_answers_is_one_line_not_a_hang(tmp_path):
         res = study(tmp_path / "s", "--dask", f"tcp://127.0.0.1:{silent.getsockname()[1]}", "--dask-timeout-s", "2")
     assert res.returncode == 2 and "no Dask scheduler answered within 2 s" in res.stderr, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "s").exists()
-
-
-def test_a_worker_address_is_not_a_scheduler(scheduler_address, tmp_path):
-    with distributed.Client(scheduler_address, timeout=30, set_as_default=False) as client:
-        worker = next(iter(client.nthreads()))
-    res = study(tmp_path / "s", "--dask", worker)
-    assert res.returncode == 2 and "that is a Worker, not a scheduler" in res.stderr, res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1
 
 
 def test_jobs_with_dask_is_refused_in_one_line(tmp_path):

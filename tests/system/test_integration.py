@@ -39,16 +39,6 @@ def shoreline(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.Complete
                           timeout=timeout)
 
 
-@pytest.fixture(scope="module")
-def paper_lockstep_run(tmp_path_factory) -> Path:
-    """One default `shoreline run` (the paper demo, lockstep), shared by the tests that read it."""
-    out = tmp_path_factory.mktemp("paper") / "run"
-    res = shoreline("run", "--out", str(out), "--no-progress")
-    assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
-    (out / "cli-stdout.txt").write_text(res.stdout)
-    return out
-
-
 def test_paper_demo_lockstep_meets_table_ii(paper_lockstep_run):
     s = json.loads((paper_lockstep_run / "summary.json").read_text())
     assert s["mode"] == "lockstep" and s["sim_s"] == pytest.approx(30.0)
@@ -63,13 +53,6 @@ def test_paper_demo_lockstep_meets_table_ii(paper_lockstep_run):
         assert st["robot_id"] == k and st["clock"] == "lockstep" and st["ticks"] == 1501
         assert 0 < st["tick_busy_ms"]["p50"] <= st["tick_busy_ms"]["p99"] <= st["tick_busy_ms"]["max"]
         assert st["period_jitter_ms_p99"] is not None and st["counters"]["late_scan"] == 0
-
-
-def test_paper_demo_rerun_with_the_same_seed_gives_byte_identical_truth(paper_lockstep_run, tmp_path):
-    again = tmp_path / "again"
-    res = shoreline("run", "--out", str(again), "--no-progress")
-    assert res.returncode == 0, res.stderr
-    assert (again / "truth.csv").read_bytes() == (paper_lockstep_run / "truth.csv").read_bytes()
 
 
 REALTIME_OVERLOAD = 0.10   # without the real-time policy, above this fraction of missed instants the host is not real time

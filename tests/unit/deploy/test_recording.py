@@ -21,6 +21,7 @@ from mcap.writer import Writer
 from protocol.auth import KeyRing, split
 from protocol.codec import Decoder, encode
 from protocol.zenoh_config import free_tcp_port
+from once import once_per_suite
 
 ROOT = Path(__file__).resolve().parents[3]
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"
@@ -37,14 +38,17 @@ def shoreline(*args: str, timeout: float = TIMEOUT_S) -> subprocess.CompletedPro
                           timeout=timeout)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def run_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("rec") / "run"
-    res = shoreline("run", str(SHORT), *DURATION, *LINK, "--out", str(out), "--no-progress",
-                    "--run-id", f"rec-{time.time_ns() % 10**9}", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}")
-    assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
-    assert "run.mcap:" in res.stdout and " MB" in res.stdout, res.stdout
-    return out
+    """One recorded run, made once for the suite (``conftest.once_per_suite``); the tests only read it."""
+
+    def make(folder: Path) -> None:
+        res = shoreline("run", str(SHORT), *DURATION, *LINK, "--out", str(folder / "run"), "--no-progress",
+                        "--run-id", f"rec-{time.time_ns() % 10**9}", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}")
+        assert res.returncode == 0, f"shoreline run failed ({res.returncode}):\n{res.stdout}\n{res.stderr}"
+        assert "run.mcap:" in res.stdout and " MB" in res.stdout, res.stdout
+
+    return once_per_suite(tmp_path_factory, "recording", make) / "run"
 
 
 def _summary(path: Path):
