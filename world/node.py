@@ -427,7 +427,13 @@ class WorldNode:
         try:
             self.begin()
             for k in range(self.sc.n_ticks + 1):
-                if not self.tick_out(k) or k == self.sc.n_ticks:
+                if not self.tick_out(k):
+                    break
+                if k == self.sc.n_ticks:
+                    if self.mode == ClockMode.LOCKSTEP:
+                        # the last tick is answered too, as in process (no physics after it): an agent stopped
+                        # before its last command would end its run one tick short
+                        self.wait_commands(k)
                     break
                 self.tick_in(k)
         finally:
