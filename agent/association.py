@@ -263,11 +263,13 @@ class Perceiver:
         if ids:
             trs = [self.tracks[j] for j in ids]
             dt = (t_us - np.array([tr.t_us for tr in trs], dtype=float)) * 1e-6
-            cva = np.array([(tr.centre_m, tr.vel_m_s, acc.get(j, _ZERO)) for j, tr in zip(ids, trs)])
-            pred = cva[:, 0] + cva[:, 1] * dt[:, None] + 0.5 * cva[:, 2] * (dt * dt)[:, None]
-            gate = np.minimum(TRACK_GATE_M + sig3 + TRACK_GATE_GROWTH_M_S2 * dt * dt, TRACK_GATE_MAX_M)
-            dist = np.hypot(pred[:, None, 0] - D[None, :, 0], pred[:, None, 1] - D[None, :, 1])
-            pairs, amb_r, amb_c = greedy_pairs(dist, gate, margin)
+            cva = np.array([(tr.centre_m, tr.vel_m_s, acc.get(j, _ZERO)) for j, tr in zip(ids, trs)], dtype=float)
+            pred, gate, pairs, amb_r, amb_c = kernels.track_match(cva, dt, np.ascontiguousarray(D, dtype=float),
+                                                                  TRACK_GATE_M + sig3, TRACK_GATE_GROWTH_M_S2,
+                                                                  TRACK_GATE_MAX_M, float(margin))
+            pairs = [tuple(ab) for ab in pairs.tolist()]
+            amb_r = set(np.flatnonzero(amb_r).tolist())
+            amb_c = set(np.flatnonzero(amb_c).tolist())
             for i, d in pairs:
                 owner[d] = ids[i]
             ambiguous |= amb_c
@@ -345,16 +347,9 @@ class Perceiver:
         disc_of = {j: d for d, j in reversed(list(enumerate(owner_l))) if j >= 0}     # (the first disc of each id)
         upd = [(i, disc_of[j]) for i, j in enumerate(ids) if j in owned and j not in restart]
         if upd:
-            ii = np.array([i for i, _ in upd])
-            dd = np.array([d for _, d in upd])
-            h = dt[ii]
-            res = D[dd] - pred[ii]
-            cen = pred[ii] + TRACK_ALPHA * res
-            moved = h > 0
-            vel = cva[ii, 1]
-            a = cva[ii, 2]
-            hs = np.where(moved, h, 1.0)[:, None]
-            vel = np.where(moved[:, None], vel + a * hs + (TRACK_BETA / hs) * res, vel)
+            cen, vel = kernels.track_update(pred, np.ascontiguousarray(D, dtype=float), dt, cva,
+                                            np.array([i for i, _ in upd], dtype=np.int64),
+                                            np.array([d for _, d in upd], dtype=np.int64), TRACK_ALPHA, TRACK_BETA)
             for k, (i, _) in enumerate(upd):
                 tr = trs[i]
                 tr.centre_m = cen[k]

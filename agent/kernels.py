@@ -584,3 +584,47 @@ def gate_near_discs(lab, r, cos_b, sin_b, centres, limit, boundary, gated):
             lab[i] = gated
             n += 1
     return n
+
+
+@njit(cache=True)
+def track_match(cva, dt, discs, gate0, growth, gate_max, margin):
+    """``agent.association``'s track step: each track's disc predicted (centre + velocity·dt + ½·a·dt², from
+    ``cva`` (T, 3, 2) = centre, velocity, acceleration), its gate (``gate0`` + ``growth``·dt², at most
+    ``gate_max``) and the predictions paired with ``discs`` (:func:`greedy_pairs`). Returns (pred, gate,
+    pairs, ambiguous rows, ambiguous columns)."""
+    T = cva.shape[0]
+    K = discs.shape[0]
+    pred = np.empty((T, 2))
+    gate = np.empty(T)
+    dist = np.empty((T, K))
+    for i in range(T):
+        h = dt[i]
+        hh = h * h
+        for c in range(2):
+            pred[i, c] = cva[i, 0, c] + cva[i, 1, c] * h + 0.5 * cva[i, 2, c] * hh
+        gate[i] = min(gate0 + growth * h * h, gate_max)
+        for d in range(K):
+            dist[i, d] = math.hypot(pred[i, 0] - discs[d, 0], pred[i, 1] - discs[d, 1])
+    pairs, amb_r, amb_c = greedy_pairs(dist, gate, margin)
+    return pred, gate, pairs, amb_r, amb_c
+
+
+@njit(cache=True)
+def track_update(pred, discs, dt, cva, rows, cols, alpha, beta):
+    """``agent.association``'s α-β update of the tracks ``rows`` on their discs ``cols``: the centre moves
+    ``alpha`` of the residual; the velocity, when time has passed, takes the acceleration and ``beta`` of
+    the residual over the time. Returns (centres, velocities), one row per pair."""
+    m = rows.size
+    cen = np.empty((m, 2))
+    vel = np.empty((m, 2))
+    for k in range(m):
+        i = rows[k]
+        h = dt[i]
+        for c in range(2):
+            res = discs[cols[k], c] - pred[i, c]
+            cen[k, c] = pred[i, c] + alpha * res
+            v = cva[i, 1, c]
+            if h > 0:
+                v = v + cva[i, 2, c] * h + (beta / h) * res
+            vel[k, c] = v
+    return cen, vel

@@ -907,3 +907,32 @@ def test_boundary_returns_at_an_assigned_disc_are_gated_as_the_numpy_formula_say
         assert np.array_equal(got, want) and count == int(np.count_nonzero(gap < limit))
         gated += count
     assert gated >= 5          # (the cases gate returns, not only leave them)
+
+
+def test_the_compiled_track_step_is_the_numpy_formula():
+    """``kernels.track_match`` and ``kernels.track_update`` (the tracks' prediction, gate and α-β update)
+    against the formulas they compile, bit for bit; the pairing is ``greedy_pairs`` on those distances."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        T, K = int(rng.integers(1, 8)), int(rng.integers(0, 9))
+        cva = rng.normal(0.0, 1.0, (T, 3, 2))
+        dt = rng.choice(np.array([0.0, 0.02, 0.04, 0.1]), T)
+        D = rng.normal(0.0, 2.0, (K, 2))
+        pred, gate, pairs, amb_r, amb_c = kernels.track_match(cva, dt, D, 0.13, 2.0, 0.5, 0.03)
+        want = cva[:, 0] + cva[:, 1] * dt[:, None] + 0.5 * cva[:, 2] * (dt * dt)[:, None]
+        assert np.array_equal(pred, want)
+        assert np.array_equal(gate, np.minimum(0.13 + 2.0 * dt * dt, 0.5))
+        dist = np.hypot(pred[:, None, 0] - D[None, :, 0], pred[:, None, 1] - D[None, :, 1])
+        p2, r2, c2 = kernels.greedy_pairs(dist, gate, 0.03)
+        assert np.array_equal(pairs, p2) and np.array_equal(amb_r, r2) and np.array_equal(amb_c, c2)
+        if K == 0:
+            continue
+        rows = rng.choice(T, min(T, K), replace=False).astype(np.int64)
+        cols = rng.choice(K, rows.size, replace=False).astype(np.int64)
+        cen, vel = kernels.track_update(pred, D, dt, cva, rows, cols, 0.7, 0.3)
+        res = D[cols] - pred[rows]
+        h = dt[rows]
+        hs = np.where(h > 0, h, 1.0)[:, None]
+        assert np.array_equal(cen, pred[rows] + 0.7 * res)
+        assert np.array_equal(vel, np.where((h > 0)[:, None], cva[rows, 1] + cva[rows, 2] * hs + (0.3 / hs) * res,
+                                            cva[rows, 1]))
