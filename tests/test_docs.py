@@ -88,6 +88,7 @@ def test_the_setup_commands_are_the_demo_and_cis_test_line():
     assert cmds[1] == ci_line(), "the README's test command is not .ci/run's"
 
 
+@pytest.mark.system       # (the README's commands run the product: the paper demo, a run, a study)
 @pytest.mark.parametrize("cmd", readme_commands())
 def test_every_command_the_readme_shows_runs(cmd, tmp_path, request):
     if cmd == f"{INSTALL} && {TEST_COMMAND}":
