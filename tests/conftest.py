@@ -87,19 +87,19 @@ def _host_share(request):
         if realtime:
             fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            yield from _suite_share(quiet and _policy_refused())
+            yield from _suite_share(quiet and _policy_refused(), request)
         finally:
             if realtime:
                 fcntl.flock(lock, fcntl.LOCK_UN)
 
 
-def _suite_share(quiet: bool):
-    """This suite's readers-writer lock (see ``_host_share``): yields once the test may run."""
-    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
-    if run is None:
+def _suite_share(quiet: bool, request):
+    """This suite's readers-writer lock (see ``_host_share``): yields once the test may run. Its files are
+    in the folder the run's xdist workers share (pytest's own temporary folder, which it prunes)."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
         yield
         return
-    base = Path(tempfile.gettempdir()) / f"shoreline-suite-{run}"
+    base = request.getfixturevalue("tmp_path_factory").getbasetemp().parent / "suite-share"
     with open(f"{base}.turnstile", "a") as turnstile, open(f"{base}.host", "a") as host:
         fcntl.flock(turnstile, fcntl.LOCK_EX)
         if quiet:
