@@ -367,8 +367,8 @@ class WorldNode:
                     log.warning("watchdog: robot %d command stale (last tick %d); failsafe %s", r, c.tick,
                                 self.sc.physics.failsafe)
                     self._zeroed.add(r)
-                if c is not None:
-                    self.failsafe(r)
+                if c is not None or r in self._lost:
+                    self.failsafe(r)          # (a lost agent's robot stays in its driver's failsafe)
                 else:
                     self.sim.clear_force(r)
                 self._applied.pop(r, None)

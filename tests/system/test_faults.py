@@ -64,21 +64,20 @@ def lost_events(events: list[dict]) -> list[tuple[str, int, float]]:
 def test_hexagon_survives_losing_robot_5_and_re_forms(tmp_path):
     """N − 1 = 5: the survivors target their places in the hexagon without robot 5 (lost within the tick
     it was killed); its braked body stays in the world and nobody touches it."""
-    s, ev, _ = run(tmp_path, "hexagon6.toml", "--fault", "kill:5:6", expect=4)
-    assert s["verdict"].startswith("PLAN MISSED: segment 0 ")   # (the kill's segment: 4 s left to re-form)
+    s, ev, _ = run(tmp_path, "hexagon6.toml", "--fault", "kill:5:6")
+    assert s["verdict"] == "PLAN MET"      # (the kill's segment too: its 4 s left are enough to re-form)
     assert lost_events(ev) == [("agent_lost", 5, 6.0)]
     assert s["degraded"]["members_final"] == [0, 1, 2, 3, 4]
     assert_no_contact(s)
-    later = [g for g in s["segments"] if g["t_start"] > 6.0]
-    assert later
-    for g in later:
+    assert len(s["segments"]) >= 2
+    for g in s["segments"]:                # every segment ends after the kill: scored for the survivors
         assert g["members"] == [0, 1, 2, 3, 4]
         assert_segment_met(g)
 
 
 def test_square_survives_losing_robot_0_with_the_fan_re_rooted(tmp_path):
-    s, ev, _ = run(tmp_path, "square4.toml", "--fault", "kill:0:6", "--set", "run.duration_s=16", expect=4)
-    assert s["verdict"].startswith("PLAN MISSED: segment 0 ")   # (the kill's segment: 4 s left to re-form)
+    s, ev, _ = run(tmp_path, "square4.toml", "--fault", "kill:0:6", "--set", "run.duration_s=16")
+    assert s["verdict"] == "PLAN MET"      # (the kill's segment too: its 4 s left are enough to re-form)
     assert lost_events(ev) == [("agent_lost", 0, 6.0)]
     assert_no_contact(s)
     g = s["segments"][-1]
@@ -96,6 +95,7 @@ def test_paper_pair_left_after_a_kill_holds_safely_off_the_boundary(tmp_path):
     assert 0.3 <= deg["survivors_min_boundary_m"] and deg["survivors_max_boundary_m"] <= 10.0
     t, P, V = read_truth_csv(out / "truth.csv")
     assert np.hypot(*V[-1, :2].T).max() < 1e-6          # at rest by the end
+    assert np.hypot(*V[-1, 2]) < 1e-6                   # the killed robot too: its driver's failsafe brakes it
     assert np.hypot(*(P[t >= 10.0, 0] - P[t >= 10.0, 1]).T).min() > 0.3
 
 

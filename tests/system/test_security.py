@@ -33,6 +33,9 @@ def _run(out: Path, *extra: str) -> subprocess.Popen:
                             text=True)
 
 
+ATTACK_BATCH = 8      # the rogue answers at most this many of the newest messages at a time
+
+
 class Rogue:
     """Hears everything under ``run_id/**`` and answers each message with a replay, a tampered copy, an
     untagged forgery and random bytes (published from a thread: no Zenoh call inside a callback)."""
@@ -56,25 +59,42 @@ class Rogue:
             pass
 
     def _attack(self) -> None:
+        """Answers the newest messages heard: on a loaded host (one core for the run and this process) a
+        rogue that worked through every message in turn fell seconds behind, and its attack reached the run
+        only after it had ended (the world counted no rejection); the newest are what the run still hears."""
         rng = self._rng
         while not self._stop.is_set():
             try:
-                key, data = self._q.get(timeout=0.1)
+                batch = [self._q.get(timeout=0.1)]
             except queue.Empty:
                 continue
-            copies = [data]                                   # replay
-            if len(data) > HEADER_BYTES + 8:
-                b = bytearray(data)
-                i = rng.randrange(HEADER_BYTES + 4, len(b))
-                b[i] ^= 0x5A                                  # tampered body, tag kept
-                copies.append(bytes(b))
-            env = split(data)
-            if env is not None:
-                copies.append(env)                            # the envelope without its tag
-            copies.append(bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 64))))   # flood
-            for c in copies:
-                self.session.put(key, c)
-                self.sent += 1
+            while len(batch) < ATTACK_BATCH:
+                try:
+                    batch.append(self._q.get_nowait())
+                except queue.Empty:
+                    break
+            while True:                                       # a backlog: only its newest messages
+                try:
+                    batch = batch[1:] + [self._q.get_nowait()]
+                except queue.Empty:
+                    break
+            for key, data in batch:
+                self._answer(rng, key, data)
+
+    def _answer(self, rng, key: str, data: bytes) -> None:
+        copies = [data]                                   # replay
+        if len(data) > HEADER_BYTES + 8:
+            b = bytearray(data)
+            i = rng.randrange(HEADER_BYTES + 4, len(b))
+            b[i] ^= 0x5A                                  # tampered body, tag kept
+            copies.append(bytes(b))
+        env = split(data)
+        if env is not None:
+            copies.append(env)                            # the envelope without its tag
+        copies.append(bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 64))))   # flood
+        for c in copies:
+            self.session.put(key, c)
+            self.sent += 1
 
     def close(self) -> None:
         self._stop.set()
@@ -99,7 +119,7 @@ def test_a_rogue_peer_that_replays_tampers_and_floods_changes_nothing(tmp_path):
     a, c = tmp_path / "attacked", tmp_path / "clean"
     summary = json.loads((a / "summary.json").read_text())
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
-    assert rogue.heard > 500 and rogue.sent > 4 * 500
+    assert rogue.heard > 500 and rogue.sent > 500      # (it answers the newest messages, not every one)
     world = json.loads((a / "world.json").read_text())
     reasons = world["rejected_by_reason"]
     assert world["authenticated"] and reasons.get("replay", 0) > 0 and reasons.get("bad_mac", 0) > 0
