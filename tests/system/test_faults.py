@@ -48,12 +48,20 @@ def _skip_if_overloaded(summary: dict, faulted: tuple[int, ...] = (), run_dir: P
     another real-time load on the cores) measures the host, not the firmware: skipped, naming the figure
     and why (``tests/realtime_host.py``). The
     robots a fault hit are not counted (a paused agent's commands are late by design)."""
-    w = summary["world"]
+    w = summary.get("world") or {}
     ticks = max(1, round(summary["sim_s"] * 50))
+    robots = [int(k.removeprefix("agent")) for k in summary["exit_codes"] if k.startswith("agent")]
+    if "stale_by_robot" not in w and run_dir is not None:
+        # no world record (a world_kill): the agents' own count of the ticks they could not keep measures it
+        loops = [json.loads((run_dir / f"agent-{k}.stats.json").read_text())["loops"]["sensor"]
+                 for k in robots if k not in faulted and (run_dir / f"agent-{k}.stats.json").exists()]
+        frac = max((b["skipped"] / max(1, b["runs"] + b["skipped"]) for b in loops), default=0.0)
+        skip_unless_kept_time(w, frac, REALTIME_OVERLOAD,
+                              "the fault's real-time outcome (ticks the agents could not keep)", run_dir)
+        return
     by = w.get("stale_by_robot", {})
     stale = sum(n for r, n in by.items() if int(r) not in faulted)
-    robots = len([k for k in summary["exit_codes"] if k.startswith("agent")]) - len(faulted)
-    skip_unless_kept_time(w, stale / (ticks * max(1, robots)), REALTIME_OVERLOAD,
+    skip_unless_kept_time(w, stale / (ticks * max(1, len(robots) - len(faulted))), REALTIME_OVERLOAD,
                           "the fault's real-time outcome (stale commands of the robots no fault hit)", run_dir)
 
 

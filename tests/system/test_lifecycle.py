@@ -24,6 +24,7 @@ from processes import kill_mentioning, processes_mentioning, wait_gone
 ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "scenarios" / "short.toml"       # 3 robots, 6 s (segments at 0 and 3 s)
 GONE_WITHIN_S = 5.0
+PDEATH_GONE_WITHIN_S = 15.0   # the children of a SIGKILLed launcher: 2 s did not hold on one loaded core
 
 
 def start_run(tmp_path: Path, run_id: str, *extra: str, signal_at: str | None = None) -> tuple[subprocess.Popen, Path]:
@@ -140,7 +141,8 @@ def test_a_stop_signal_mid_run_ends_every_process_and_summarises_what_was_record
 
 
 def test_a_sigkilled_launcher_takes_every_process_of_the_run_with_it(tmp_path):
-    """SIGKILL cannot be handled: the world and the agents end by their parent-death signal, within 2 s."""
+    """SIGKILL cannot be handled: the world and the agents end by their parent-death signal (each ends
+    cleanly on it, its Zenoh session closed: on one loaded core that took over 2 s, hence the deadline)."""
     run_id = f"lck{os.getpid()}"
     proc, out = start_run(tmp_path, run_id)
     try:
@@ -149,8 +151,8 @@ def test_a_sigkilled_launcher_takes_every_process_of_the_run_with_it(tmp_path):
         assert len(children) == 4, children            # the world and three agents
         proc.kill()
         proc.wait(10)
-        left = wait_gone(run_id, 2.0)
-        assert not left, f"still running 2 s after the launcher's SIGKILL: {left}"
+        left = wait_gone(run_id, PDEATH_GONE_WITHIN_S)
+        assert not left, f"still running {PDEATH_GONE_WITHIN_S:g} s after the launcher's SIGKILL: {left}"
     finally:
         finish(proc, run_id)
 
