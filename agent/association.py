@@ -108,8 +108,12 @@ def greedy_pairs(dist: np.ndarray, gate: np.ndarray, margin: float) -> tuple[lis
     ambiguous columns). Compiled: :func:`agent.kernels.greedy_pairs`."""
     if dist.size == 0:
         return [], set(), set()
-    pairs, amb_r, amb_c = kernels.greedy_pairs(np.ascontiguousarray(dist, dtype=float),
-                                               np.ascontiguousarray(gate, dtype=float), float(margin))
+    return _as_sets(*kernels.greedy_pairs(np.ascontiguousarray(dist, dtype=float),
+                                          np.ascontiguousarray(gate, dtype=float), float(margin)))
+
+
+def _as_sets(pairs: np.ndarray, amb_r: np.ndarray, amb_c: np.ndarray) -> tuple[list[tuple[int, int]], set, set]:
+    """A compiled pairing's (pairs (P, 2), ambiguous rows, ambiguous columns) as (list of pairs, set, set)."""
     return ([tuple(ab) for ab in pairs.tolist()], set(np.flatnonzero(amb_r).tolist()),
             set(np.flatnonzero(amb_c).tolist()))
 
@@ -264,12 +268,10 @@ class Perceiver:
             trs = [self.tracks[j] for j in ids]
             dt = (t_us - np.array([tr.t_us for tr in trs], dtype=float)) * 1e-6
             cva = np.array([(tr.centre_m, tr.vel_m_s, acc.get(j, _ZERO)) for j, tr in zip(ids, trs)], dtype=float)
-            pred, gate, pairs, amb_r, amb_c = kernels.track_match(cva, dt, np.ascontiguousarray(D, dtype=float),
-                                                                  TRACK_GATE_M + sig3, TRACK_GATE_GROWTH_M_S2,
-                                                                  TRACK_GATE_MAX_M, float(margin))
-            pairs = [tuple(ab) for ab in pairs.tolist()]
-            amb_r = set(np.flatnonzero(amb_r).tolist())
-            amb_c = set(np.flatnonzero(amb_c).tolist())
+            pred, gate, *matched = kernels.track_match(cva, dt, np.ascontiguousarray(D, dtype=float),
+                                                       TRACK_GATE_M + sig3, TRACK_GATE_GROWTH_M_S2,
+                                                       TRACK_GATE_MAX_M, float(margin))
+            pairs, amb_r, amb_c = _as_sets(*matched)
             for i, d in pairs:
                 owner[d] = ids[i]
             ambiguous |= amb_c
