@@ -13,9 +13,12 @@ microseconds (``t_us``, the publisher's clock: simulated time in lockstep, wall 
 
 Each class converts itself to a msgpack-ready *body* (``to_body``) and back (``from_body``).
 ``from_body`` raises ``ValueError`` naming the field on a missing or ill-typed field and ignores
-fields it does not know (forward compatibility). ``__post_init__`` validates types and shapes
-cheaply and normalises numeric types (numpy scalars -> Python ``int``/``float``) so that every
-message can be packed as is.
+fields it does not know (forward compatibility). Each field is declared once, in its class: its
+annotation names its check (``int``, ``float``, ``bool``, ``str``, ``tuple[float, ...]``, ...) and
+``_at_least``/``_one_of``/``_holding`` the check's bound; ``Message.__post_init__`` runs the checks,
+cheaply, and normalises numeric types (numpy scalars -> Python ``int``/``float``) so that every message
+can be packed as is. Arrays, maps and relations between fields are checked by the class's
+``_check_more`` (the fields it names in ``CHECKED_BY_CLASS``).
 
 Arrays held by messages are read-only numpy arrays (a read-only view of the caller's array when no
 conversion was needed: copy the source first if you will keep mutating it).
@@ -25,7 +28,7 @@ from __future__ import annotations
 
 import math
 
-from dataclasses import MISSING, dataclass, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, ClassVar, Mapping
 
 import numpy as np
@@ -75,7 +78,7 @@ def _int(cls_name: str, name: str, value: Any, minimum: int | None = None) -> in
     return value
 
 
-def _float(cls_name: str, name: str, value: Any) -> float:
+def _float(cls_name: str, name: str, value: Any, _: None = None) -> float:
     if type(value) is float:
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
@@ -83,7 +86,7 @@ def _float(cls_name: str, name: str, value: Any) -> float:
     return float(value)
 
 
-def _bool(cls_name: str, name: str, value: Any) -> bool:
+def _bool(cls_name: str, name: str, value: Any, _: None = None) -> bool:
     if type(value) is bool:
         return value
     if not isinstance(value, (bool, np.bool_)):
@@ -97,6 +100,10 @@ def _str(cls_name: str, name: str, value: Any, allowed: tuple[str, ...] | None =
     if allowed is not None and value not in allowed:
         raise ValueError(f"{cls_name}.{name}: {value!r} is not one of {', '.join(map(repr, allowed))}")
     return value
+
+
+def _optional_float(cls_name: str, name: str, value: Any, _: None = None) -> float | None:
+    return None if value is None else _float(cls_name, name, value)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -144,6 +151,57 @@ def _bytes(cls_name: str, name: str, value: Any) -> bytes:
 
 _FIELD_SPECS: dict[type, tuple] = {}   # message class -> ((field name, required, default), ...)
 
+# --------------------------------------------------------------------------------------------
+# Field declarations. A field's annotation names its check, and its ``field`` metadata the check's
+# argument: each scalar or float-list field is declared once, in its class, and checked from there.
+
+_CHECK_OF_TYPE = {          # annotation (a string: ``from __future__ import annotations``) -> check
+    "int": _int,
+    "float": _float,
+    "float | None": _optional_float,
+    "bool": _bool,
+    "str": _str,
+    "tuple[float, ...]": _float_list,
+    "tuple[float, float]": _float_list,
+}
+
+
+def _at_least(minimum: int, **kw: Any) -> Any:
+    """An int field with a lower bound (``robot_id`` >= 0, tick markers >= -1 or -2)."""
+    return field(metadata={"arg": minimum}, **kw)
+
+
+def _one_of(allowed: tuple[str, ...]) -> Any:
+    """A str field with a fixed set of values."""
+    return field(metadata={"arg": allowed})
+
+
+def _holding(size: int) -> Any:
+    """A float-list field of a fixed length."""
+    return field(metadata={"arg": size})
+
+
+_CHECKS: dict[type, tuple] = {}   # message class -> ((field name, check, argument), ...)
+
+
+def _declared_checks(cls: type) -> tuple:
+    """The checks of ``cls``'s declared fields, in field order. A field whose annotation has no check
+    (arrays, maps, envelopes) must be named in the class's ``CHECKED_BY_CLASS``, whose ``_check_more``
+    then checks it: a new field cannot go unchecked by accident."""
+    checks = []
+    for f in fields(cls):
+        kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        check = _CHECK_OF_TYPE.get(kind)
+        if check is None:
+            if f.name not in cls.CHECKED_BY_CLASS:
+                raise TypeError(f"{cls.__name__}.{f.name}: annotation {kind!r} has no check; "
+                                "name it in CHECKED_BY_CLASS and check it in _check_more")
+            continue
+        arg = f.metadata.get("arg", 2 if kind == "tuple[float, float]" else None)
+        checks.append((f.name, check, arg))
+    _CHECKS[cls] = tuple(checks)
+    return _CHECKS[cls]
+
 
 class Message:
     """Mixin shared by all message dataclasses: body conversion driven by the field list.
@@ -155,6 +213,21 @@ class Message:
     __slots__ = ()
     TYPE: ClassVar[str]
     VERSION: ClassVar[int] = 1
+    CHECKED_BY_CLASS: ClassVar[tuple[str, ...]] = ()   # fields that ``_check_more`` checks
+
+    def __post_init__(self) -> None:
+        """Check and normalise every declared field (numpy scalars -> ``int``/``float``, lists ->
+        tuples), in field order, then the class's own checks; raise ValueError naming the field."""
+        cls = type(self)
+        checks = _CHECKS.get(cls) or _declared_checks(cls)
+        n = cls.__name__
+        s = object.__setattr__
+        for name, check, arg in checks:
+            s(self, name, check(n, name, getattr(self, name), arg))
+        self._check_more(n)
+
+    def _check_more(self, n: str) -> None:
+        """Checks beyond the declared fields' own: arrays, maps, and relations between fields."""
 
     def to_body(self) -> dict[str, Any]:
         """Return the msgpack-ready body map (field name -> plain value)."""
@@ -227,7 +300,9 @@ class Scan(Message):
     TYPE: ClassVar[str] = "scan"
     VERSION: ClassVar[int] = 3
 
-    robot_id: int
+    CHECKED_BY_CLASS: ClassVar[tuple[str, ...]] = ("ranges_m", "labels")
+
+    robot_id: int = _at_least(0)
     tick: int
     t_us: int
     angle_min_rad: float
@@ -236,20 +311,10 @@ class Scan(Message):
     ranges_m: np.ndarray
     labels: np.ndarray | None
     speed_m_s: float | None = None
-    applied_cmd_tick: int = -2
+    applied_cmd_tick: int = _at_least(-2, default=-2)
 
-    def __post_init__(self) -> None:
-        n = "Scan"
+    def _check_more(self, n: str) -> None:
         s = object.__setattr__
-        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
-        s(self, "tick", _int(n, "tick", self.tick))
-        s(self, "t_us", _int(n, "t_us", self.t_us))
-        s(self, "angle_min_rad", _float(n, "angle_min_rad", self.angle_min_rad))
-        s(self, "angle_increment_rad", _float(n, "angle_increment_rad", self.angle_increment_rad))
-        s(self, "max_range_m", _float(n, "max_range_m", self.max_range_m))
-        if self.speed_m_s is not None:
-            s(self, "speed_m_s", _float(n, "speed_m_s", self.speed_m_s))
-        s(self, "applied_cmd_tick", _int(n, "applied_cmd_tick", self.applied_cmd_tick, -2))
         try:
             r = np.asarray(self.ranges_m, dtype=_F32)
         except (TypeError, ValueError):
@@ -346,22 +411,12 @@ class Speed(Message):
     TYPE: ClassVar[str] = "speed"
     VERSION: ClassVar[int] = 1
 
-    robot_id: int
+    robot_id: int = _at_least(0)
     tick: int
     t_us: int
     speed_m_s: float
-    scan_tick: int
-    applied_cmd_tick: int = -2
-
-    def __post_init__(self) -> None:
-        n = "Speed"
-        s = object.__setattr__
-        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
-        s(self, "tick", _int(n, "tick", self.tick))
-        s(self, "t_us", _int(n, "t_us", self.t_us))
-        s(self, "speed_m_s", _float(n, "speed_m_s", self.speed_m_s))
-        s(self, "scan_tick", _int(n, "scan_tick", self.scan_tick, -1))
-        s(self, "applied_cmd_tick", _int(n, "applied_cmd_tick", self.applied_cmd_tick, -2))
+    scan_tick: int = _at_least(-1)
+    applied_cmd_tick: int = _at_least(-2, default=-2)
 
 
 REALTIME_ACTUATION_PHASE = 0.9
@@ -384,23 +439,11 @@ class ForceCommand(Message):
     TYPE: ClassVar[str] = "force_command"
     VERSION: ClassVar[int] = 1
 
-    robot_id: int
+    robot_id: int = _at_least(0)
     tick: int
     t_us: int
     force_body_n: tuple[float, float]
     mode: str
-
-    def __post_init__(self) -> None:
-        n = "ForceCommand"
-        s = object.__setattr__
-        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
-        s(self, "tick", _int(n, "tick", self.tick))
-        s(self, "t_us", _int(n, "t_us", self.t_us))
-        f = self.force_body_n
-        if isinstance(f, (str, bytes)) or not hasattr(f, "__len__") or len(f) != 2:
-            raise ValueError(f"{n}.force_body_n: must be a pair of floats")
-        s(self, "force_body_n", (_float(n, "force_body_n[0]", f[0]), _float(n, "force_body_n[1]", f[1])))
-        s(self, "mode", _str(n, "mode", self.mode))
 
     def to_body(self) -> dict[str, Any]:
         return {
@@ -442,7 +485,9 @@ class PeerObservation(Message):
     VERSION: ClassVar[int] = 3
     MAX_RELAYED: ClassVar[int] = 64
 
-    robot_id: int
+    CHECKED_BY_CLASS: ClassVar[tuple[str, ...]] = ("relayed",)
+
+    robot_id: int = _at_least(0)
     tick: int
     t_us: int
     valid: bool
@@ -455,35 +500,20 @@ class PeerObservation(Message):
     var_curvature_1_m2: float
     speed_m_s: float
     force_tick: int
-    force_tangent_n: tuple[float, ...]
+    force_tangent_n: tuple[float, ...] = _holding(2)
     force_valid: bool
     relayed: tuple[bytes, ...] = ()
 
-    def __post_init__(self) -> None:
-        n = "PeerObservation"
-        s = object.__setattr__
-        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
-        s(self, "tick", _int(n, "tick", self.tick))
-        s(self, "t_us", _int(n, "t_us", self.t_us))
-        s(self, "valid", _bool(n, "valid", self.valid))
-        s(self, "occluded", _bool(n, "occluded", self.occluded))
-        s(self, "positions_tangent_m", _float_list(n, "positions_tangent_m", self.positions_tangent_m))
-        s(self, "var_centre_m2", _float_list(n, "var_centre_m2", self.var_centre_m2))
+    def _check_more(self, n: str) -> None:
         if 2 * len(self.var_centre_m2) != len(self.positions_tangent_m):
             raise ValueError(f"{n}.positions_tangent_m: must hold 2 floats per var_centre_m2 entry, got "
                              f"{len(self.positions_tangent_m)} for {len(self.var_centre_m2)}")
-        for f in ("var_normal_rad2", "var_distance_m2", "curvature_tangent_1_m", "var_curvature_1_m2",
-                  "speed_m_s"):
-            s(self, f, _float(n, f, getattr(self, f)))
-        s(self, "force_tick", _int(n, "force_tick", self.force_tick))
-        s(self, "force_tangent_n", _float_list(n, "force_tangent_n", self.force_tangent_n, size=2))
-        s(self, "force_valid", _bool(n, "force_valid", self.force_valid))
         r = self.relayed
         if _not_a_list(r):
             raise ValueError(f"{n}.relayed: must be a list of envelopes (bytes), got {type(r).__name__}")
         if len(r) > self.MAX_RELAYED:
             raise ValueError(f"{n}.relayed: at most {self.MAX_RELAYED} envelopes, got {len(r)}")
-        s(self, "relayed", tuple(bytes(_bytes(n, "relayed[]", e)) for e in r))
+        object.__setattr__(self, "relayed", tuple(bytes(_bytes(n, "relayed[]", e)) for e in r))
 
     __eq__ = _fields_eq
 
@@ -539,7 +569,9 @@ class Telemetry(Message):
     TYPE: ClassVar[str] = "telemetry"
     VERSION: ClassVar[int] = 1
 
-    robot_id: int
+    CHECKED_BY_CLASS: ClassVar[tuple[str, ...]] = ("estimates", "loops", "counters")
+
+    robot_id: int = _at_least(0)
     tick: int
     t_us: int
     mode: str
@@ -547,13 +579,8 @@ class Telemetry(Message):
     loops: dict[str, dict[str, int]]
     counters: dict[str, int]
 
-    def __post_init__(self) -> None:
-        n = "Telemetry"
+    def _check_more(self, n: str) -> None:
         s = object.__setattr__
-        s(self, "robot_id", _int(n, "robot_id", self.robot_id, 0))
-        s(self, "tick", _int(n, "tick", self.tick))
-        s(self, "t_us", _int(n, "t_us", self.t_us))
-        s(self, "mode", _str(n, "mode", self.mode))
         est, lp, ct = _check_telemetry_maps(n, self.estimates, self.loops, self.counters)
         s(self, "estimates", est)
         s(self, "loops", lp)
@@ -574,13 +601,7 @@ class Clock(Message):
 
     tick: int
     t_us: int
-    mode: str
-
-    def __post_init__(self) -> None:
-        n = "Clock"
-        object.__setattr__(self, "tick", _int(n, "tick", self.tick))
-        object.__setattr__(self, "t_us", _int(n, "t_us", self.t_us))
-        object.__setattr__(self, "mode", _str(n, "mode", self.mode, CLOCK_MODES))
+    mode: str = _one_of(CLOCK_MODES)
 
 
 @dataclass(frozen=True, eq=False, slots=True)
@@ -597,17 +618,16 @@ class GroundTruth(Message):
     TYPE: ClassVar[str] = "ground_truth"
     VERSION: ClassVar[int] = 1
 
+    CHECKED_BY_CLASS: ClassVar[tuple[str, ...]] = ("positions_lab_m", "velocities_lab_m_s")
+
     tick: int
     t_us: int
     positions_lab_m: np.ndarray
     velocities_lab_m_s: np.ndarray
     sensor_headings_lab_rad: tuple[float, ...] = ()
 
-    def __post_init__(self) -> None:
-        n = "GroundTruth"
+    def _check_more(self, n: str) -> None:
         s = object.__setattr__
-        s(self, "tick", _int(n, "tick", self.tick))
-        s(self, "t_us", _int(n, "t_us", self.t_us))
         arrs = []
         for name in ("positions_lab_m", "velocities_lab_m_s"):
             try:
@@ -621,10 +641,9 @@ class GroundTruth(Message):
             raise ValueError(f"{n}.velocities_lab_m_s: shape {arrs[1].shape} does not match positions_lab_m {arrs[0].shape}")
         s(self, "positions_lab_m", arrs[0])
         s(self, "velocities_lab_m_s", arrs[1])
-        h = _float_list(n, "sensor_headings_lab_rad", self.sensor_headings_lab_rad)
+        h = self.sensor_headings_lab_rad
         if h and len(h) != arrs[0].shape[0]:
             raise ValueError(f"{n}.sensor_headings_lab_rad: must hold one float per robot ({arrs[0].shape[0]}), got {len(h)}")
-        s(self, "sensor_headings_lab_rad", h)
 
     __eq__ = _fields_eq
 
@@ -666,13 +685,8 @@ class RunControl(Message):
     TYPE: ClassVar[str] = "run_control"
     VERSION: ClassVar[int] = 1
 
-    command: str
+    command: str = _one_of(RUN_COMMANDS)
     t_us: int
-
-    def __post_init__(self) -> None:
-        n = "RunControl"
-        object.__setattr__(self, "command", _str(n, "command", self.command, RUN_COMMANDS))
-        object.__setattr__(self, "t_us", _int(n, "t_us", self.t_us))
 
 
 FAULT_ACTIONS = ("kill", "pause", "start", "world_kill")
@@ -689,23 +703,16 @@ class FaultRequest(Message):
     TYPE: ClassVar[str] = "fault_request"
     VERSION: ClassVar[int] = 1
 
-    action: str
-    robot_id: int
+    action: str = _one_of(FAULT_ACTIONS)
+    robot_id: int = _at_least(-1)
     tick: int
     t_us: int
     duration_s: float
 
-    def __post_init__(self) -> None:
-        n = "FaultRequest"
-        s = object.__setattr__
-        s(self, "action", _str(n, "action", self.action, FAULT_ACTIONS))
-        s(self, "robot_id", _int(n, "robot_id", self.robot_id, -1))
-        s(self, "tick", _int(n, "tick", self.tick))
-        s(self, "t_us", _int(n, "t_us", self.t_us))
-        d = _float(n, "duration_s", self.duration_s)
+    def _check_more(self, n: str) -> None:
+        d = self.duration_s
         if not (d >= 0.0 and math.isfinite(d)):
             raise ValueError(f"{n}.duration_s: must be a finite number >= 0, got {d!r}")
-        s(self, "duration_s", d)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

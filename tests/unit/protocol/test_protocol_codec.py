@@ -11,6 +11,8 @@ from protocol.codec import COUNTER_NAMES, Decoder, encode
 from protocol.messages import (
     MESSAGE_TYPES,
     Clock,
+    FaultRequest,
+    Message,
     ForceCommand,
     GroundTruth,
     PeerObservation,
@@ -49,6 +51,7 @@ def samples():
         GroundTruth(tick=7, t_us=140_000, positions_lab_m=np.array([[-14.0, 1.0], [-14.0, -1.0], [-13.0, 0.1]]),
                     velocities_lab_m_s=np.array([[1.0, 0.0], [1.0, 0.0], [1.0, 1e-17]])),
         RunControl(command="start", t_us=123),
+        FaultRequest(action="pause", robot_id=1, tick=9, t_us=180_000, duration_s=0.5),
     ]
 
 
@@ -150,6 +153,26 @@ def test_numpy_scalars_are_normalised_so_messages_pack():
 def test_invalid_field_raises_value_error_naming_it(build, field):
     with pytest.raises(ValueError, match=field):
         build()
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: m.TYPE)
+def test_every_declared_field_is_checked(msg):
+    """Each field of each message, set to a value of no type it takes, is refused by name: every field is
+    checked from its declaration (or by its class, if it says so), none is forgotten."""
+    for f in dataclasses.fields(msg):
+        with pytest.raises(ValueError, match=rf"{type(msg).__name__}\.{f.name}"):
+            dataclasses.replace(msg, **{f.name: object()})
+
+
+def test_a_message_field_without_a_check_is_refused_at_its_first_use():
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Odd(Message):
+        TYPE = "odd"
+        tick: int
+        shape: complex
+
+    with pytest.raises(TypeError, match="Odd.shape"):
+        Odd(1, 1j)
 
 
 def envelope(**over):
