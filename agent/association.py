@@ -49,7 +49,7 @@ cross-check dropped the tracks).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -93,6 +93,20 @@ class Track:
     centre_m: np.ndarray      # body frame, m
     vel_m_s: np.ndarray       # body-frame rate of the centre, m/s
     t_us: int                 # last associated scan
+
+
+@dataclass
+class _TrackStep:
+    """What :meth:`Perceiver.label`'s scan-to-scan step (1) leaves for the rest of the scan. Rows of ``dt``,
+    ``cva`` and ``pred`` are the tracks of ``ids``, in that order (None without tracks)."""
+    ids: list[int]                   # the ids tracked at the scan
+    owner: np.ndarray                # run id per disc, −1 none (the discs carved out of the boundary included)
+    ambiguous: set = field(default_factory=set)    # discs that another track could take almost as well
+    amb_ids: set = field(default_factory=set)      # tracked ids that another disc fits almost as well
+    trs: list[Track] | None = None
+    dt: np.ndarray | None = None     # (T,) s since each track was last associated
+    cva: np.ndarray | None = None    # (T, 3, 2) each track's centre (m), velocity (m/s), relative acceleration (m/s²)
+    pred: np.ndarray | None = None   # (T, 2) each track's predicted centre at this scan, body frame (m)
 
 
 def _rot(th: float) -> np.ndarray:
@@ -250,141 +264,167 @@ class Perceiver:
         acc = accel_body or {}
         r = np.asarray(ranges_m, dtype=float)
         seg = segment_scan(r, angle_min_rad, angle_increment_rad, self.radius_m, self.sigma)
-        D = seg.centres_m
-        K = D.shape[0]
-        c = self.counters
-        c["discs"] += K
-        sig3 = 3.0 * self.sigma
-        margin = AMBIGUITY_M + 2.0 * self.sigma
-        owner = np.full(K, -1, dtype=np.int64)         # run id per disc
-        ambiguous: set = set()
-        amb_ids: set = set()
+        self.counters["discs"] += seg.centres_m.shape[0]
+        st = self._follow_tracks(t_us, seg, r, angle_min_rad, angle_increment_rad, acc)     # 1. tracks
+        owner, D = st.owner, seg.centres_m             # (D with the discs carved out of the boundary)
+        if self._cross_check_fails(t_us, owner, D, members, fused_tangent_m):
+            axes_body = None
         restart: set = set()                           # ids re-acquired this scan: their tracks start afresh
-        # 1. tracks
-        for j in [j for j, tr in self.tracks.items() if t_us - tr.t_us > TRACK_LOST_US]:
-            del self.tracks[j]
-        ids = list(self.tracks)
-        if ids:
-            trs = [self.tracks[j] for j in ids]
-            dt = (t_us - np.array([tr.t_us for tr in trs], dtype=float)) * 1e-6
-            cva = np.array([(tr.centre_m, tr.vel_m_s, acc.get(j, _ZERO)) for j, tr in zip(ids, trs)], dtype=float)
-            pred, gate, *matched = kernels.track_match(cva, dt, np.ascontiguousarray(D, dtype=float),
-                                                       TRACK_GATE_M + sig3, TRACK_GATE_GROWTH_M_S2,
-                                                       TRACK_GATE_MAX_M, float(margin))
-            pairs, amb_r, amb_c = _as_sets(*matched)
-            for i, d in pairs:
-                owner[d] = ids[i]
-            ambiguous |= amb_c
-            amb_ids |= {ids[i] for i in amb_r}
-            c["ambiguous"] += len(amb_r)
-            # a tracked robot with no disc of its own where it should be: its returns may have been merged
-            # into a boundary segment (a disc close to the boundary along the line of sight); carve them out
-            done = {i for i, _ in pairs} | amb_r
-            for i in range(len(ids)):
-                if i not in done:
-                    d = self._carve(seg, r, angle_min_rad, angle_increment_rad, pred[i], gate[i])
-                    if d is not None:
-                        D = seg.centres_m
-                        K = D.shape[0]
-                        owner = np.append(owner, ids[i])
-                        c["discs"] += 1
-                        c["carved"] += 1
-        # cross-check (every XCHECK_US): do the tracked ids fit the shared estimate's shape? A wrong start-up
-        # match is tracked as faithfully as a right one; the body axes are then fitted to the wrong ids too,
-        # so the check is rotation-free and the re-acquisition that follows matches the estimate's pattern
-        if fused_tangent_m is not None and t_us - self._xcheck_us >= XCHECK_US:
-            self._xcheck_us = int(t_us)
-            if self._inconsistent(owner, D, members, fused_tangent_m):
-                self._xcheck_bad += 1
-            else:
-                self._xcheck_bad = 0
-            if self._xcheck_bad >= XCHECK_STRIKES:
-                self._xcheck_bad = 0
-                c["inconsistent"] += 1
-                for j in members:
-                    self.tracks.pop(j, None)
-                owner[np.isin(owner, np.asarray(members, dtype=np.int64))] = -1
-                axes_body = None
-        # 2. the shared estimate, 3. the distance pattern: members without an id this scan
-        # (a coasting track is re-acquired too: after a lost scan or a force step it may be off its disc)
-        owned = set(owner.tolist())
-        want = [j for j in members if j != self.me and j not in owned and j not in amb_ids]
-        free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
         self._update_hint(members, D, seg, r, angle_min_rad, angle_increment_rad)
         if self.blinker is not None:
             self.blinker.watch(tick, D, identifying, decode)
             if self.blinker.decoded:
-                # a robot's moves name it beyond doubt: over any name its disc had from the ranges
-                for j, d in self._take_decoded(members, D).items():
-                    prev = int(owner[d])
-                    if prev == j:
-                        continue
-                    if prev >= 0:
-                        self.tracks.pop(prev, None)
-                        c["blink_corrected"] += 1
-                    owner[owner == j] = -1
-                    self.tracks.pop(j, None)
-                    owner[d] = j
-                    restart.add(j)
-                    c["blinked"] += 1
-                owned = set(owner.tolist())
-                want = [j for j in members if j != self.me and j not in owned and j not in amb_ids]
-                free = [d for d in range(K) if owner[d] < 0 and d not in ambiguous]
+                self._name_decoded(owner, members, D, restart)
             self.blinker.decoded = []
+        # 2. the shared estimate, 3. the distance pattern: members without an id this scan
+        # (a coasting track is re-acquired too: after a lost scan or a force step it may be off its disc)
+        owned = set(owner.tolist())
+        want = [j for j in members if j != self.me and j not in owned and j not in st.amb_ids]
+        free = [d for d in range(D.shape[0]) if owner[d] < 0 and d not in st.ambiguous]
         if want and free:
-            got = self._reacquire(want, free, D, fused_tangent_m, axes_body, seg, r, angle_min_rad,
-                                  angle_increment_rad, members, t_us)
-            for j, d in got.items():
-                restart.add(j)
-                tr = self.tracks.get(j)
-                if tr is not None and np.hypot(*(tr.centre_m - D[d])) > 2.0 * TRACK_GATE_MAX_M:
-                    c["track_switches"] += 1
-                    del self.tracks[j]            # restarted at the new disc below
-                owner[d] = j
-                c["reacquired"] += 1
-        self._eliminate(owner, members, ambiguous)
+            got = self._reacquire(want, free, D, fused_tangent_m, axes_body, members, t_us)
+            self._name_reacquired(got, owner, D, restart)
+        self._eliminate(owner, members, st.ambiguous)
         self._update_place(owner, D, t_us)
-        # tracks follow what was assigned: the α-β update of the ones that were tracked, the others (re)started
+        self._update_tracks(st, owner, owned, restart, D, acc, t_us)
+        lab = self._ray_labels(seg, owner, members, st.ambiguous, r, angle_min_rad, angle_increment_rad)
+        self.last_tick = int(tick)
+        self.last_labels = lab
+        self.last_discs_m = D
+        self.last_named = set(owner.tolist()) - {-1}
+        return lab
+
+    # -- the steps of one scan ----------------------------------------------------------------------------
+    def _follow_tracks(self, t_us: int, seg: Segmentation, r, amin, inc, acc) -> _TrackStep:
+        """Step 1, scan to scan: tracks not associated for ``TRACK_LOST_US`` dropped, the discs gated by the
+        others' predictions (the gate grows while a track coasts) and paired greedily, a pairing that another
+        disc or track could take almost as well left ambiguous. A tracked robot with no disc of its own where
+        it should be may have had its returns merged into a boundary segment (a disc close to the boundary
+        along the line of sight): they are carved out (:meth:`_carve`; ``seg`` gains the disc)."""
+        for j in [j for j, tr in self.tracks.items() if t_us - tr.t_us > TRACK_LOST_US]:
+            del self.tracks[j]
+        ids = list(self.tracks)
+        owner = np.full(seg.centres_m.shape[0], -1, dtype=np.int64)
+        if not ids:
+            return _TrackStep(ids, owner)
+        trs = [self.tracks[j] for j in ids]
+        dt = (t_us - np.array([tr.t_us for tr in trs], dtype=float)) * 1e-6
+        cva = np.array([(tr.centre_m, tr.vel_m_s, acc.get(j, _ZERO)) for j, tr in zip(ids, trs)], dtype=float)
+        pred, gate, *matched = kernels.track_match(cva, dt, np.ascontiguousarray(seg.centres_m, dtype=float),
+                                                   TRACK_GATE_M + 3.0 * self.sigma, TRACK_GATE_GROWTH_M_S2,
+                                                   TRACK_GATE_MAX_M, float(AMBIGUITY_M + 2.0 * self.sigma))
+        pairs, amb_r, amb_c = _as_sets(*matched)
+        for i, d in pairs:
+            owner[d] = ids[i]
+        self.counters["ambiguous"] += len(amb_r)
+        done = {i for i, _ in pairs} | amb_r
+        for i in range(len(ids)):
+            if i not in done and self._carve(seg, r, amin, inc, pred[i], gate[i]) is not None:
+                owner = np.append(owner, ids[i])
+                self.counters["discs"] += 1
+                self.counters["carved"] += 1
+        return _TrackStep(ids, owner, amb_c, {ids[i] for i in amb_r}, trs, dt, cva, pred)
+
+    def _cross_check_fails(self, t_us: int, owner: np.ndarray, D: np.ndarray, members, fused) -> bool:
+        """Every ``XCHECK_US``: do the tracked ids fit the shared estimate's shape (:meth:`_inconsistent`)? A
+        wrong start-up match is tracked as faithfully as a right one; the body axes are then fitted to the
+        wrong ids too, so the check is rotation-free. After ``XCHECK_STRIKES`` failed checks running, every
+        member's track and name (``owner``, in place) is dropped and True returned: this scan's body axes are
+        not to be used, and the re-acquisition that follows matches the estimate's pattern."""
+        if fused is None or t_us - self._xcheck_us < XCHECK_US:
+            return False
+        self._xcheck_us = int(t_us)
+        if self._inconsistent(owner, D, members, fused):
+            self._xcheck_bad += 1
+        else:
+            self._xcheck_bad = 0
+        if self._xcheck_bad < XCHECK_STRIKES:
+            return False
+        self._xcheck_bad = 0
+        self.counters["inconsistent"] += 1
+        for j in members:
+            self.tracks.pop(j, None)
+        owner[np.isin(owner, np.asarray(members, dtype=np.int64))] = -1
+        return True
+
+    def _name_decoded(self, owner: np.ndarray, members, D: np.ndarray, restart: set) -> None:
+        """The ids the identification by motion decoded on their discs (``owner``, in place): a robot's moves
+        name it beyond doubt, over any name its disc had from the ranges; the tracks of both start afresh."""
+        c = self.counters
+        for j, d in self._take_decoded(members, D).items():
+            prev = int(owner[d])
+            if prev == j:
+                continue
+            if prev >= 0:
+                self.tracks.pop(prev, None)
+                c["blink_corrected"] += 1
+            owner[owner == j] = -1
+            self.tracks.pop(j, None)
+            owner[d] = j
+            restart.add(j)
+            c["blinked"] += 1
+
+    def _name_reacquired(self, got: dict[int, int], owner: np.ndarray, D: np.ndarray, restart: set) -> None:
+        """The re-acquired ids (run id → disc) on their discs (``owner``, in place); a track that had its
+        robot more than two maximal gates from the new disc is a switch: dropped, restarted there."""
+        c = self.counters
+        for j, d in got.items():
+            restart.add(j)
+            tr = self.tracks.get(j)
+            if tr is not None and np.hypot(*(tr.centre_m - D[d])) > 2.0 * TRACK_GATE_MAX_M:
+                c["track_switches"] += 1
+                del self.tracks[j]            # restarted at the new disc below
+            owner[d] = j
+            c["reacquired"] += 1
+
+    def _update_tracks(self, st: _TrackStep, owner: np.ndarray, owned: set, restart: set, D: np.ndarray,
+                       acc, t_us: int) -> None:
+        """Tracks follow what was assigned: the α-β update (``TRACK_ALPHA``, ``TRACK_BETA``, with the known
+        relative acceleration) of the tracks that kept their id from step 1 on, the others (re)started at
+        their disc, with the old track's velocity carried on by the acceleration when there was one."""
         owner_l = owner.tolist()
         disc_of = {j: d for d, j in reversed(list(enumerate(owner_l))) if j >= 0}     # (the first disc of each id)
-        upd = [(i, disc_of[j]) for i, j in enumerate(ids) if j in owned and j not in restart]
+        upd = [(i, disc_of[j]) for i, j in enumerate(st.ids) if j in owned and j not in restart]
         if upd:
-            cen, vel = kernels.track_update(pred, np.ascontiguousarray(D, dtype=float), dt, cva,
+            cen, vel = kernels.track_update(st.pred, np.ascontiguousarray(D, dtype=float), st.dt, st.cva,
                                             np.array([i for i, _ in upd], dtype=np.int64),
                                             np.array([d for _, d in upd], dtype=np.int64), TRACK_ALPHA, TRACK_BETA)
             for k, (i, _) in enumerate(upd):
-                tr = trs[i]
+                tr = st.trs[i]
                 tr.centre_m = cen[k]
                 tr.vel_m_s = vel[k]
                 tr.t_us = int(t_us)
-        done_ids = {ids[i] for i, _ in upd}
+        done_ids = {st.ids[i] for i, _ in upd}
         for d, j in enumerate(owner_l):
             if j < 0 or j in done_ids:
                 continue
             tr = self.tracks.get(j)
             v = np.zeros(2) if tr is None else tr.vel_m_s + acc.get(j, _ZERO) * (t_us - tr.t_us) * 1e-6
             self.tracks[j] = Track(D[d].copy(), v, int(t_us))
-        # labels
+
+    def _ray_labels(self, seg: Segmentation, owner: np.ndarray, members, ambiguous: set, r, amin, inc
+                    ) -> np.ndarray:
+        """The per-ray labels (run ids) from the discs' names, and the scan's association counters. Boundary
+        returns within ``EDGE_GATE_M`` (+ 3σ) of an assigned disc's surface are gated out: a wrong split never
+        feeds the boundary fit with robot returns silently."""
+        c = self.counters
+        D = seg.centres_m
+        K = D.shape[0]
         lab = np.minimum(seg.cls, -1)                  # segment_scan's −3, −2, −1 are the labels themselves
         on = seg.cls >= 0
         lab[on] = np.where(owner >= 0, owner, LABEL_UNASSIGNED)[seg.cls[on]]
         member_set = set(members)
-        n_assoc = sum(1 for j in owner_l if j in member_set)
+        n_assoc = sum(1 for j in owner.tolist() if j in member_set)
         n_amb = sum(1 for d in ambiguous if d < K and owner[d] < 0)
         c["associated"] += n_assoc
         c["ambiguous"] += n_amb
         c["rejected"] += K - n_assoc - n_amb
-        # boundary returns at an assigned disc's surface: gated out
         assigned = D[owner >= 0]
         if assigned.size:
-            cs, sn = self._trig(r.size, angle_min_rad, angle_increment_rad)
+            cs, sn = self._trig(r.size, amin, inc)
             c["gated_returns"] += int(kernels.gate_near_discs(lab, r, cs, sn, np.ascontiguousarray(assigned),
-                                                              self.radius_m + EDGE_GATE_M + sig3,
+                                                              self.radius_m + EDGE_GATE_M + 3.0 * self.sigma,
                                                               LABEL_BOUNDARY, LABEL_GATED))
-        self.last_tick = int(tick)
-        self.last_labels = lab
-        self.last_discs_m = D
-        self.last_named = set(owner_l) - {-1}
         return lab
 
     # -- helpers ------------------------------------------------------------------------------------------
@@ -466,20 +506,19 @@ class Perceiver:
         seg.cls[on] = d
         return d
 
-    def _reacquire(self, want, free, D, fused, axes_body, seg, r, amin, inc, members, t_us) -> dict[int, int]:
-        sig3 = 3.0 * self.sigma
-        margin = AMBIGUITY_M + 2.0 * self.sigma
+    def _reacquire(self, want, free, D, fused, axes_body, members, t_us) -> dict[int, int]:
+        """Ids for the members ``want`` among the discs ``free`` (indices into ``D``, body frame), {run id:
+        disc}: from the shared estimate when it places them all (step 2: through the body axes; without them
+        by its pattern), else from this robot's place fitted to the peers it has named, else from the peers'
+        reports matched about this robot's own place (step 3)."""
         Df = D[free]
         if fused is not None and self.me in fused and all(j in fused for j in want):
             q_me = fused[self.me]
             if axes_body is not None:
                 pred = np.array([axes_body @ (fused[j] - q_me) for j in want])
-                dist = np.hypot(pred[:, None, 0] - Df[None, :, 0], pred[:, None, 1] - Df[None, :, 1])
-                pairs, amb_r, _ = greedy_pairs(dist, np.full(len(want), ESTIMATE_GATE_M + sig3), margin)
-                self.counters["ambiguous"] += len(amb_r)
-                return {want[i]: free[d] for i, d in pairs}
-            ref = np.array([fused[j] - q_me for j in want])
-        elif self._place_fit is not None:
+                return self._pair_predicted(pred, want, free, Df, ESTIMATE_GATE_M + 3.0 * self.sigma)
+            return self._match_fused(np.array([fused[j] - q_me for j in want]), want, free, Df)
+        if self._place_fit is not None:
             # this robot's place and turn from the peers it has named (:meth:`_update_place`): each wanted
             # peer's report predicts its disc; a single report is never matched on its own (a wrong one
             # lands on a neighbour's disc in a ring)
@@ -488,52 +527,75 @@ class Perceiver:
             if not rep:
                 return {}
             pred = np.array([(self.reports[j][1] - a) @ R for j in rep])
-            dist = np.hypot(pred[:, None, 0] - Df[None, :, 0], pred[:, None, 1] - Df[None, :, 1])
-            pairs, amb_r, _ = greedy_pairs(dist, np.full(len(rep), PAIR_ACCEPT_M + sig3), margin)
-            self.counters["ambiguous"] += len(amb_r)
-            return {rep[i]: free[d] for i, d in pairs}
-        else:
-            # (a place from an occluded fix may be turned by tens of degrees; ring10's are off by less than the
-            # ring's spacing and the median test takes them, but ring20's top robot's lands two places round:
-            # such a wrong name stands until the robots' moves correct it, agent.blink)
-            fresh = [j for j in want if self._fresh(j, t_us)]
-            if not fresh:
-                return {}
-            # from this robot to each peer, relative positions to the COM on the tangent axes (each robot's
-            # own estimate of them), turned about this robot onto the discs; anchored at each estimate of
-            # this robot's own place, accepted only when the best fits tightly and no other anchor fits a
-            # different pairing. A wrong anchor shifts every vector alike (no rotation absorbs it), a peer's
-            # bad report (its own fix occluded) one vector: the test is on the median residual
-            got = []
-            anchors = self.own_places_tangent_m(members, t_us)
-            if not anchors:
-                reg = self._register(Df, fresh, t_us)
-                if reg is not None:
-                    anchors.append(reg)
-            for a in anchors:
-                ref = np.array([self.reports[j][1] - a for j in fresh])
-                m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
-                if m is not None:
-                    med = _median_residual(ref, Df, m[0])
-                    if med <= PATTERN_ACCEPT_M + sig3:
-                        got.append((m[0], med, a))
-            if not got or any(g[0] != got[0][0] for g in got[1:]):
-                self.counters["ambiguous"] += 1
-                return {}
-            self.counters["patterns"] += 1
-            pairs, a = min(got, key=lambda g: g[1])[0], got[0][2]
-            # each pair on its own residual too: a peer whose own fix was occluded reports a place turned by
-            # tens of degrees, which lands on a neighbour's disc in a ring; its id waits (it is named later
-            # from the shared estimate, or by its moves: agent.blink)
-            ref = np.array([self.reports[j][1] - a for j in fresh])
-            res = _residuals(ref, Df, pairs)
-            return {fresh[i]: free[d] for (i, d), e in zip(pairs.items(), res) if e <= PAIR_ACCEPT_M + sig3}
-        m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, margin)
+            return self._pair_predicted(pred, rep, free, Df, PAIR_ACCEPT_M + 3.0 * self.sigma)
+        return self._match_reports(want, free, Df, members, t_us)
+
+    def _pair_predicted(self, pred: np.ndarray, ids: list[int], free: list[int], Df: np.ndarray, gate: float
+                        ) -> dict[int, int]:
+        """The predicted discs ``pred`` (one per id, body frame) paired with the free discs ``Df`` within
+        ``gate`` (greedy; an ambiguous pairing is left out and counted)."""
+        dist = np.hypot(pred[:, None, 0] - Df[None, :, 0], pred[:, None, 1] - Df[None, :, 1])
+        pairs, amb_r, _ = greedy_pairs(dist, np.full(len(ids), gate), AMBIGUITY_M + 2.0 * self.sigma)
+        self.counters["ambiguous"] += len(amb_r)
+        return {ids[i]: free[d] for i, d in pairs}
+
+    def _match_fused(self, ref: np.ndarray, want: list[int], free: list[int], Df: np.ndarray) -> dict[int, int]:
+        """With a shared estimate but no body axes yet: the fused q_j − q_me (``ref``, one row per id of
+        ``want``) matched onto the free discs by a turn about this robot (:func:`match_pattern`)."""
+        m = match_pattern(Df, ref, PATTERN_GATE_M + 3.0 * self.sigma, AMBIGUITY_M + 2.0 * self.sigma)
         if m is None:
             self.counters["ambiguous"] += 1
             return {}
         self.counters["patterns"] += 1
         return {want[i]: free[d] for i, d in m[0].items()}
+
+    def _match_reports(self, want: list[int], free: list[int], Df: np.ndarray, members, t_us: int
+                       ) -> dict[int, int]:
+        """Step 3, the distance pattern: the fresh reports of ``want`` about each anchor of this robot's own
+        place (:meth:`_anchored_matches`), accepted only when every anchor that passes gives one pairing.
+
+        (a place from an occluded fix may be turned by tens of degrees; ring10's are off by less than the
+        ring's spacing and the median test takes them, but ring20's top robot's lands two places round:
+        such a wrong name stands until the robots' moves correct it, agent.blink)"""
+        fresh = [j for j in want if self._fresh(j, t_us)]
+        if not fresh:
+            return {}
+        got = self._anchored_matches(Df, fresh, members, t_us)
+        if not got or any(g[0] != got[0][0] for g in got[1:]):
+            self.counters["ambiguous"] += 1
+            return {}
+        self.counters["patterns"] += 1
+        pairs, a = min(got, key=lambda g: g[1])[0], got[0][2]
+        # each pair on its own residual too: a peer whose own fix was occluded reports a place turned by
+        # tens of degrees, which lands on a neighbour's disc in a ring; its id waits (it is named later
+        # from the shared estimate, or by its moves: agent.blink)
+        ref = np.array([self.reports[j][1] - a for j in fresh])
+        res = _residuals(ref, Df, pairs)
+        return {fresh[i]: free[d] for (i, d), e in zip(pairs.items(), res) if e <= PAIR_ACCEPT_M + 3.0 * self.sigma}
+
+    def _anchored_matches(self, Df: np.ndarray, fresh: list[int], members, t_us: int) -> list[tuple]:
+        """(pairing {row of ``fresh``: free disc}, median residual, anchor) of each anchor whose match passes.
+
+        From this robot to each peer, relative positions to the COM on the tangent axes (each robot's own
+        estimate of them), turned about this robot onto the discs; anchored at each estimate of this robot's
+        own place (:meth:`own_places_tangent_m`, else :meth:`_register`), kept only when the match fits
+        tightly. A wrong anchor shifts every vector alike (no rotation absorbs it), a peer's bad report (its
+        own fix occluded) one vector: the test is on the median residual."""
+        sig3 = 3.0 * self.sigma
+        got = []
+        anchors = self.own_places_tangent_m(members, t_us)
+        if not anchors:
+            reg = self._register(Df, fresh, t_us)
+            if reg is not None:
+                anchors.append(reg)
+        for a in anchors:
+            ref = np.array([self.reports[j][1] - a for j in fresh])
+            m = match_pattern(Df, ref, PATTERN_GATE_M + sig3, AMBIGUITY_M + 2.0 * self.sigma)
+            if m is not None:
+                med = _median_residual(ref, Df, m[0])
+                if med <= PATTERN_ACCEPT_M + sig3:
+                    got.append((m[0], med, a))
+        return got
 
     def own_places_tangent_m(self, members, t_us: int) -> list[np.ndarray]:
         """Estimates of this robot's position relative to the formation's COM on the shared tangent axes,

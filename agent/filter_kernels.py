@@ -124,7 +124,9 @@ def frames_information(y, Pyy, Q, var_centre, var_angle, var_dist, kappa, var_ka
     Returns (Λ, b, quad, logdet_R, status, ll_rejected): Λ = Σ Hᵀ R⁻¹ H and b = Σ Hᵀ R⁻¹ ν over the
     accepted frames (ν = z − H y), quad = Σ νᵀ R⁻¹ ν and logdet_R = Σ log det R over them; status per
     frame 1 accepted, 0 gated out, −1 not positive definite; ll_rejected the rejected frames'
-    log-likelihood against the prior (−½ NIS − ½ log det S; −1e9 when S is not positive definite)."""
+    log-likelihood against the prior (−½ NIS − ½ log det S; −1e9 when S is not positive definite).
+    It stays one function: one compiled kernel, whose per-frame loop would pay a call per frame if split
+    (numba's inlining of the pieces is not guaranteed)."""
     F = Q.shape[0]
     N = Q.shape[1]
     d = 2 * N + 1

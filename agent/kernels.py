@@ -79,7 +79,10 @@ def _ray_normal_eq(r, ux, uy, cx, cy, radius):
 
 @njit(cache=True)
 def fit_disc(r, ux, uy, radius, step_tol, reject_tol):
-    """Centre of a disc of known radius from its hit rays (``tests/reference/perception.py: fit_one_robot``)."""
+    """Centre of a disc of known radius from its hit rays (``tests/reference/perception.py: fit_one_robot``).
+
+    It stays one function: one compiled kernel, called for every disc candidate and every located robot;
+    split, it would add calls in those hot loops (numba's inlining of them is not guaranteed)."""
     n = r.size
     if n == 1:
         return (r[0] + radius) * ux[0], (r[0] + radius) * uy[0]
@@ -370,6 +373,9 @@ def segment_scan(r, bearings, wraps, radius, sigma, jump_factor, jump_sigma_k, r
 
     Returns ``(cls (M,), centres (D, 2), info (D, 4))``: cls −1 no return, −2 boundary, −3 gated out, d ≥ 0
     disc d; info rows (rays, rms residual m, complete (neither end hidden by a nearer return), first ray).
+
+    It stays one function: one compiled kernel runs every scan, and splitting its segment loop would cost
+    calls in that hot loop (numba's inlining of them is not guaranteed).
     """
     M = r.size
     valid = np.zeros(M, dtype=np.bool_)

@@ -195,11 +195,23 @@ def _under_control(m: PeerObservation) -> bool:
 
 class Firmware:
     def __init__(self, p: AgentParams, bus: Bus):
+        """Robot ``p.robot_id``'s firmware on ``bus``. The parts are set up in this order, which is also the order
+        of its bus declarations (the HAL's, the relay receiver, the publishers, the subscriptions)."""
         self.p = p
         self.bus = bus
         self.keys = Keys(p.run_id)
         self.me = p.robot_id
         self.hal = EmulatorHAL(bus, self.keys, self.me)
+        self._init_perception(p)
+        self._init_tasks(p)
+        self._init_link(p, bus)
+        self._init_counters(p)
+        self._init_state(p)
+        self._init_io(p, bus)
+
+    def _init_perception(self, p: AgentParams) -> None:
+        """The unlabelled scan's perception (``agent.association``) and identification by motion (``agent.blink``),
+        the start-up flags, and the formation of all ``p.n_robots`` with its core."""
         # a scan without labels (a real scanner's): robots found and told apart here, in the run's ids
         self.perceiver = Perceiver(self.me, p.n_robots, p.radius_m, p.direction, p.range_noise_m)
         # start-up without identities (a symmetric formation that the ranges cannot name): brake, then say
@@ -219,6 +231,10 @@ class Firmware:
         self._lut = None
         self._set_members(self.members, tick=-1)
         self.member_log: list[tuple[int, tuple[int, ...]]] = []
+
+    def _init_tasks(self, p: AgentParams) -> None:
+        """The peers' arrival times (monotonic s), the supervisor (every input's timeout ``agent.scan_timeout_s``)
+        and the task table at its rates."""
         self._rx_wall: dict[int, float] = {}      # peer → monotonic s of its newest message
         self._t_first_tick = 0.0
         self._talk_since: dict[int, float] = {}    # peer → monotonic s since it has talked without a gap
@@ -227,6 +243,10 @@ class Firmware:
         self.sched = Scheduler(task_table(p.sensor_hz, p.agent.estimator_hz, p.agent.peer_hz, p.agent.control_hz, p.agent.telemetry_hz), {
             "sensor": self._task_sensor, "estimator": self._task_estimator, "peer": self._task_peer,
             "control": self._task_control, "telemetry": self._task_telemetry})
+
+    def _init_link(self, p: AgentParams, bus: Bus) -> None:
+        """The link model applied to the peers' messages (``protocol.link``: delay, jitter, loss, faults, one
+        seed) and the ``[link]`` topology's neighbours and relays, with the receiver of relayed envelopes."""
         self.link = LinkReceiver(LinkModel(p.link.delay_s, p.link.jitter_s, p.link.loss, p.link_seed), self.me,
                                  clock=p.clock, tick_hz=p.tick_hz, faults=link_faults(p))
         self._link_lock = threading.Lock()
@@ -242,6 +262,11 @@ class Firmware:
                                       lambda src, m: 0 <= m.robot_id < p.n_robots and src == f"agent/{m.robot_id}")
         self._relay_dec = Decoder(expect=PeerObservation)
         self._heard_cond = threading.Condition()
+
+    def _init_counters(self, p: AgentParams) -> None:
+        """The run's stop event and counters (real time adds the skipped ticks, overruns and late commands),
+        the real-time state (what the host granted, the GC pacer, the arrival anchor of the actuation
+        deadline, ns) and the estimator's status counts."""
         self.stop_event = threading.Event()
         self.world_seen = False
         self.counters = {"late_scan": 0, "late_peer": 0, "est_fail": 0, "lyapunov_increase": 0, "ticks": 0}
@@ -253,6 +278,9 @@ class Firmware:
         self._anchor = [None, None]            # (window minimum, previous window's) of arrival − world time, ns
         self._anchor_n = 0
         self.est_status: dict[str, int] = {}
+
+    def _init_state(self, p: AgentParams) -> None:
+        """The latest inputs and outputs, the tick's time (µs) and the loop's timing histograms (µs)."""
         # latest inputs/outputs
         self.scan = None
         self.speed = None
@@ -274,6 +302,10 @@ class Firmware:
         self._ran: list[str] = []                # the tick's tasks run so far (phase 1)
         self._sent_peer: PeerObservation | None = None
         self._sent_tel: Telemetry | None = None
+
+    def _init_io(self, p: AgentParams, bus: Bus) -> None:
+        """This robot's publishers and liveliness, and its subscriptions: the peers it hears (ring:K: only the
+        neighbours' keys) and the launcher's run control."""
         self._peer_pub = bus.publisher(self.keys.peer(self.me))
         self._tel_pub = bus.publisher(self.keys.telemetry(self.me))
         self.live = bus.liveliness(self.keys.alive_all)

@@ -291,25 +291,18 @@ def closest_boundary_point(
     ``R_ic`` for d_c, or the origin for the robot's own closest point d_i (:func:`own_closest_point`).
 
     1. Steps 4–5 / eq. (2): among boundary-labelled hits (robot hits never count) the discrete minimum
-       ``α_min`` of ``|R_I(α) − query|``.
+       ``α_min`` of ``|R_I(α) − query|`` (:func:`_nearest_boundary_ray`).
     2. The boundary run through α_min: boundary hits contiguous in ray order with it (across the 0/2π
        seam for a full scan), cut at non-boundary rays and at depth jumps (consecutive hits more than
        ``JUMP_FACTOR`` × range × increment apart: another part of a non-convex curve).
-    3. Step 10: in a local frame (x along the provisional tangent, y along the provisional normal
-       toward the query) least squares y = a + b x + c x² (+ d x³ with ≥ 7 points) over the run
-       points with |x| ≤ h (≈ arc length for a window this short; an arc-length guard stops a run
-       that curls back from re-entering). h = ``window_m / 2`` if given, else ``HALF_WINDOW_RAYS``
-       ray spacings Δ = range(α_min) × increment, shrunk (not below ``MIN_HALF_WINDOW_RAYS`` Δ)
-       so the tangent turns ≤ ``MAX_TURN_RAD`` over a half-window. The closest point of the fitted
-       curve to the query (Newton on x) gives the point, the normal (−y′, 1)/√(1+y′²) and
-       κ = y″/(1+y′²)^{3/2}; the fit is then repeated once in the frame of that point so that the
-       window is centred on the true closest point, not on the nearest ray.
+    3. Step 10: a local polynomial fit of the run in a window of half-width h about the closest point
+       (:func:`_half_window`, :func:`_fit_run`) gives the point, the normal and κ; the fix is occluded
+       when the run is cut near it (:func:`_occluded`).
 
-    ``range_noise_m`` (σ of the range noise, m; 0 = noise-free): when > 0 the default window is
-    widened until the slope std of the fit is ~``NOISE_SLOPE_STD`` and the fit is quadratic (the
-    cubic term mostly adds variance). ``angle_increment_rad`` defaults to 2π/M and ``full_circle``
-    (does ray M−1 neighbour ray 0?) to True when M × increment = 2π. Returns None when fewer than
-    ``min_points`` boundary points are usable.
+    ``range_noise_m`` (σ of the range noise, m; 0 = noise-free): when > 0 the default window is widened
+    and the fit is quadratic. ``angle_increment_rad`` defaults to 2π/M and ``full_circle`` (does ray M−1
+    neighbour ray 0?) to True when M × increment = 2π. Returns None when fewer than ``min_points``
+    boundary points are usable.
     """
     pts = np.asarray(points_m, dtype=float)
     lab = np.asarray(labels)
@@ -318,36 +311,98 @@ def closest_boundary_point(
     inc = TWO_PI / m_total if angle_increment_rad is None else abs(float(angle_increment_rad))
     wraps = _is_full_circle(m_total, inc) if full_circle is None else bool(full_circle)
 
-    is_b = (lab == LABEL_BOUNDARY) & np.all(np.isfinite(pts), axis=1)
-    if np.count_nonzero(is_b) < min_points:
+    nearest = _nearest_boundary_ray(pts, lab, q, min_points)
+    if nearest is None:
         return None
-    dist = np.full(m_total, np.inf)
-    dist[is_b] = np.hypot(pts[is_b, 0] - q[0], pts[is_b, 1] - q[1])
-    m0 = int(np.argmin(dist))
-
+    is_b, m0 = nearest
     ranges = np.hypot(pts[:, 0], pts[:, 1])
     spacing = np.where(is_b, ranges * inc, np.inf)       # ray spacing at each hit's range (m)
-    jump_m = JUMP_FACTOR * spacing
-    if window_m is not None:
-        half = 0.5 * float(window_m)
-    else:
-        half = HALF_WINDOW_RAYS * spacing[m0]
-        if range_noise_m > 0.0:
-            # slope std of a quadratic fit ≈ σ √(1.5 Δ / h³): widen until it is ≤ NOISE_SLOPE_STD
-            half = max(half, (1.5 * spacing[m0] * range_noise_m**2 / NOISE_SLOPE_STD**2) ** (1.0 / 3.0))
-    max_degree = 2 if range_noise_m > 0.0 else 3
-
+    half = _half_window(window_m, spacing[m0], range_noise_m)
     run, arc, blocked_lo, blocked_hi = kernels.contiguous_run(is_b, pts, m0, 2.0 * half + 4.0 * spacing[m0],
-                                                              jump_m, wraps)
+                                                              JUMP_FACTOR * spacing, wraps)
     if run.size < min_points:
         return None
     run_pts = pts[run]
+    point, normal, kappa, used, gains, half = _fit_run(run_pts, arc, pts[m0], ranges[m0], q, half, spacing[m0],
+                                                       min_points, range_noise_m,
+                                                       window_m is not None or range_noise_m > 0.0)
+    occluded = _occluded(run_pts, point, normal, blocked_lo, blocked_hi, half, spacing[m0])
+    return _boundary_fix(q, point, normal, kappa, occluded, used, m0, gains, range_noise_m)
 
-    # Provisional frame at the discrete minimum.
-    origin = pts[m0]
+
+def _nearest_boundary_ray(pts: NDArray[np.float64], lab: NDArray[np.integer], q: NDArray[np.float64],
+                          min_points: int) -> tuple[NDArray[np.bool_], int] | None:
+    """Steps 4–5 / eq. (2): the boundary-labelled hits (robot hits never count) and the ray α_min of the
+    discrete minimum of ``|R_I(α) − q|`` among them; None with fewer than ``min_points`` such hits."""
+    is_b = (lab == LABEL_BOUNDARY) & np.all(np.isfinite(pts), axis=1)
+    if np.count_nonzero(is_b) < min_points:
+        return None
+    dist = np.full(pts.shape[0], np.inf)
+    dist[is_b] = np.hypot(pts[is_b, 0] - q[0], pts[is_b, 1] - q[1])
+    return is_b, int(np.argmin(dist))
+
+
+def _boundary_fix(q: NDArray[np.float64], point: NDArray[np.float64], normal: NDArray[np.float64], kappa: float,
+                  occluded: bool, used: int, m0: int, gains: tuple[float, float, float],
+                  range_noise_m: float) -> BoundaryFix:
+    """The fix, with the fit's variances: σ² × the least-squares gains of :func:`_fit_local` plus the
+    model-error floors ``FIT_FLOOR_*`` (σ = ``range_noise_m``)."""
+    var_r = range_noise_m**2
+    return BoundaryFix(
+        point_m=point,
+        distance_m=float(np.hypot(*(q - point))),
+        normal=normal,
+        curvature_1_m=kappa,
+        occluded=occluded,
+        n_points=used,
+        ray_index=m0,
+        var_distance_m2=var_r * gains[0] + FIT_FLOOR_DISTANCE_M**2,
+        var_normal_rad2=var_r * gains[1] + FIT_FLOOR_NORMAL_RAD**2,
+        var_curvature_1_m2=var_r * gains[2] + FIT_FLOOR_CURVATURE_1_M**2,
+    )
+
+
+def _half_window(window_m: float | None, spacing_m: float, range_noise_m: float) -> float:
+    """Half-width h (m) of the fit window: ``window_m / 2`` if given, else ``HALF_WINDOW_RAYS`` ray spacings
+    Δ = range(α_min) × increment (``spacing_m``), widened with range noise σ > 0 until the slope std of a
+    quadratic fit, ≈ σ √(1.5 Δ / h³), is ≤ ``NOISE_SLOPE_STD``."""
+    if window_m is not None:
+        return 0.5 * float(window_m)
+    half = HALF_WINDOW_RAYS * spacing_m
+    if range_noise_m > 0.0:
+        half = max(half, (1.5 * spacing_m * range_noise_m**2 / NOISE_SLOPE_STD**2) ** (1.0 / 3.0))
+    return half
+
+
+def _fit_run(
+    run_pts: NDArray[np.float64],
+    arc: NDArray[np.float64],
+    origin: NDArray[np.float64],
+    range_m: float,
+    q: NDArray[np.float64],
+    half: float,
+    spacing_m: float,
+    min_points: int,
+    range_noise_m: float,
+    fixed_window: bool,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float, int, tuple[float, float, float], float]:
+    """Step 10 on the boundary run ``run_pts`` (body frame; ``arc`` its arc length, m) through the discrete
+    minimum ``origin`` (at range ``range_m``, ray spacing ``spacing_m``).
+
+    In a local frame (x along the provisional tangent, y along the provisional normal toward the query
+    ``q``) least squares y = a + b x + c x² (+ d x³ with ≥ 7 points, noise-free only: with range noise
+    the cubic term mostly adds variance) over the run points with |x| ≤ h (≈ arc length for a window
+    this short; an arc-length guard stops a run that curls back from re-entering), :func:`_fit_local`.
+    Unless ``fixed_window`` (a given window, or range noise), h is shrunk (not below
+    ``MIN_HALF_WINDOW_RAYS`` Δ) so the tangent turns ≤ ``MAX_TURN_RAD`` over a half-window. The closest
+    point of the fitted curve to the query (Newton on x) gives the point, the normal (−y′, 1)/√(1+y′²) and
+    κ = y″/(1+y′²)^{3/2}; the fit is then repeated once in the frame of that point, so that the window is
+    centred on the true closest point, not on the nearest ray. Returns (point, normal, κ, points used,
+    gains, h)."""
+    max_degree = 2 if range_noise_m > 0.0 else 3
     to_q = q - origin
     d0 = float(np.hypot(*to_q))
-    ey = to_q / d0 if d0 > 1e-9 * (1.0 + ranges[m0]) else -origin / ranges[m0]
+    ey = to_q / d0 if d0 > 1e-9 * (1.0 + range_m) else -origin / range_m
 
     point, normal, kappa, used, gains = origin, ey, 0.0, 0, (np.inf, np.inf, np.inf)
     arc_c = 0.0
@@ -358,46 +413,36 @@ def closest_boundary_point(
         along_all = (run_pts - origin) @ tangent             # tangent coordinate (m)
         for _shrink in range(3):
             # arc-length guard: a run that curls back cannot re-enter the window
-            along = np.where(np.abs(arc - arc_c) <= 2.0 * half + spacing[m0], along_all, np.inf)
+            along = np.where(np.abs(arc - arc_c) <= 2.0 * half + spacing_m, along_all, np.inf)
             sel = np.abs(along) <= half
             if np.count_nonzero(sel) < min_points:
                 # oblique or sparse hits: take the min_points run points nearest the centre
-                sel = np.zeros(run.size, dtype=bool)
+                sel = np.zeros(run_pts.shape[0], dtype=bool)
                 sel[np.argsort(np.abs(along))[:min_points]] = True
-            point, normal, kappa, gains = _fit_local(run_pts[sel], origin, ey, q, half, spacing[m0],
-                                                     max_degree)
+            point, normal, kappa, gains = _fit_local(run_pts[sel], origin, ey, q, half, spacing_m, max_degree)
             used = int(np.count_nonzero(sel))
-            if window_m is not None or range_noise_m > 0.0 or abs(kappa) * half <= MAX_TURN_RAD:
+            if fixed_window or abs(kappa) * half <= MAX_TURN_RAD:
                 break
-            new_half = max(MAX_TURN_RAD / abs(kappa), MIN_HALF_WINDOW_RAYS * spacing[m0])
+            new_half = max(MAX_TURN_RAD / abs(kappa), MIN_HALF_WINDOW_RAYS * spacing_m)
             if new_half >= half:
                 break
             half = new_half
         origin, ey = point, normal
         arc_c = float(arc[np.argmin(np.hypot(*(run_pts - point).T))])
+    return point, normal, kappa, used, gains, half
 
-    # Occlusion: the run was cut (robot, no return, depth jump) within a half-window of the fix.
+
+def _occluded(run_pts: NDArray[np.float64], point: NDArray[np.float64], normal: NDArray[np.float64],
+              blocked_lo: bool, blocked_hi: bool, half: float, spacing_m: float) -> bool:
+    """The run was cut (robot, no return, depth jump) within a half-window of the fix: within
+    ``OCCLUSION_GUARD_FRACTION`` × h or ``OCCLUSION_GUARD_RAYS`` ray spacings, whichever is wider. A cut
+    far out in a noise-widened window only thins one side of the fit; near the fix it may hide the true
+    closest point."""
     ex = np.array([normal[1], -normal[0]])
     x_run = (run_pts - point) @ ex
     x_lo_end, x_hi_end = x_run[0], x_run[-1]
-    # a cut far out in a noise-widened window only thins one side of the fit; near the fix it may hide
-    # the true closest point
-    guard = max(OCCLUSION_GUARD_FRACTION * half, OCCLUSION_GUARD_RAYS * spacing[m0])
-    occluded = (blocked_lo and abs(x_lo_end) < guard) or (blocked_hi and abs(x_hi_end) < guard)
-    distance = float(np.hypot(*(q - point)))
-    var_r = range_noise_m**2
-    return BoundaryFix(
-        point_m=point,
-        distance_m=distance,
-        normal=normal,
-        curvature_1_m=kappa,
-        occluded=bool(occluded),
-        n_points=used,
-        ray_index=m0,
-        var_distance_m2=var_r * gains[0] + FIT_FLOOR_DISTANCE_M**2,
-        var_normal_rad2=var_r * gains[1] + FIT_FLOOR_NORMAL_RAD**2,
-        var_curvature_1_m2=var_r * gains[2] + FIT_FLOOR_CURVATURE_1_M**2,
-    )
+    guard = max(OCCLUSION_GUARD_FRACTION * half, OCCLUSION_GUARD_RAYS * spacing_m)
+    return bool((blocked_lo and abs(x_lo_end) < guard) or (blocked_hi and abs(x_hi_end) < guard))
 
 
 def own_closest_point(

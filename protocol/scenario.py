@@ -578,16 +578,35 @@ SECTIONS = {"run": RunConfig, "obstacle": ObstacleConfig, "robots": RobotsConfig
 
 def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     """Validate a scenario mapping (as loaded from TOML) and return the :class:`Scenario`.
-    Raises :class:`ScenarioError` (one line naming the field) on the first problem found."""
+    Raises :class:`ScenarioError` (one line naming the field) on the first problem found, the sections
+    checked in this order: run, obstacle, robots, physics (before the rates that must divide its tick_hz),
+    sensor, agent, gains, link, plan, fault."""
     if not isinstance(data, Mapping):
         raise ScenarioError(f"scenario: must be a table, got {type(data).__name__}")
     for k in data:
         if k not in _SECTIONS:
             raise ScenarioError(f"{_key_text(k)}: unknown section (allowed: {', '.join(_SECTIONS)})")
     run = _section(RunConfig, "run", _table("run", data.get("run")))
+    obstacle = _parse_obstacle(_table("obstacle", data.get("obstacle")))
+    robots = _parse_robots(_table("robots", data.get("robots")))
+    n = len(robots.positions_m)
+    physics = _parse_physics(_table("physics", data.get("physics")))
+    sensor = _parse_sensor(_table("sensor", data.get("sensor")), physics)
+    agent = _parse_agent(_table("agent", data.get("agent")), physics)
+    gains = _section(GainsConfig, "gains", _table("gains", data.get("gains")))
+    link = _section(LinkConfig, "link", _table("link", data.get("link")))
+    plan = _parse_plan(data.get("plan"), n)
+    if run.repeat > 1:
+        plan = _repeat_plan(plan, run.duration_s, run.repeat)
+    end_s = (run.duration_s if run.duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S) * \
+        (run.repeat if run.duration_s is not None else 1)
+    faults = _parse_faults(data.get("fault"), n, end_s)
+    return Scenario(run, obstacle, robots, sensor, physics, agent, gains, link, tuple(plan), faults)
 
-    # [obstacle]: the ellipse's parameters or the points, by kind
-    t = _table("obstacle", data.get("obstacle"))
+
+def _parse_obstacle(t: Mapping[str, Any]) -> ObstacleConfig:
+    """``[obstacle]``: the ellipse's centre and semi-axes, or the points (kind 'curve' or 'polygon'), by kind;
+    a key of the other kind is an error."""
     obstacle = _section(ObstacleConfig, "obstacle", t, by_hand=("center_m", "semi_axes_m", "points_m"))
     if obstacle.kind == "ellipse":
         if "points_m" in t:
@@ -597,17 +616,18 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
         if "semi_axes_m" in t:
             ax = _check_list("obstacle.semi_axes_m", t["semi_axes_m"], n=2, what="a list [a, b]")
             axes = tuple(_check_float(f"obstacle.semi_axes_m[{i}]", a, gt=0.0, range_text="> 0") for i, a in enumerate(ax))
-        obstacle = dataclasses.replace(obstacle, center_m=center, semi_axes_m=axes)
-    else:
-        for k in ("center_m", "semi_axes_m", "rotation_rad"):
-            if k in t:
-                raise ScenarioError(f"obstacle.{k}: only for kind 'ellipse' (kind is {obstacle.kind!r}; give points_m)")
-        pts = _check_points("obstacle.points_m", _required("obstacle", t, "points_m", f"list of [x, y] in metres for "
-                                                          f"kind {obstacle.kind!r}"), min_len=3)
-        obstacle = dataclasses.replace(obstacle, points_m=pts)
+        return dataclasses.replace(obstacle, center_m=center, semi_axes_m=axes)
+    for k in ("center_m", "semi_axes_m", "rotation_rad"):
+        if k in t:
+            raise ScenarioError(f"obstacle.{k}: only for kind 'ellipse' (kind is {obstacle.kind!r}; give points_m)")
+    pts = _check_points("obstacle.points_m", _required("obstacle", t, "points_m", f"list of [x, y] in metres for "
+                                                      f"kind {obstacle.kind!r}"), min_len=3)
+    return dataclasses.replace(obstacle, points_m=pts)
 
-    # [robots]: N from positions_m
-    t = _table("robots", data.get("robots"))
+
+def _parse_robots(t: Mapping[str, Any]) -> RobotsConfig:
+    """``[robots]``: N (3 to ``MAX_ROBOTS``) from positions_m, the velocities and sensor headings one per
+    robot, no two robots closer than 2 radii (m)."""
     radius = _section(RobotsConfig, "robots", {**t, "positions_m": (), "velocities_m_s": (), "sensor_heading_rad": None,
                                                "sensor_spin_rad_s": ()}).radius_m
     pos = _check_points("robots.positions_m", _required("robots", t, "positions_m", "list of [x, y] in metres, one per robot"))
@@ -627,39 +647,40 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     heading = _per_robot("robots.sensor_heading_rad", t["sensor_heading_rad"], n, False) \
         if "sensor_heading_rad" in t else None
     spin = _per_robot("robots.sensor_spin_rad_s", t.get("sensor_spin_rad_s", 0.0), n, True)
-    robots = RobotsConfig(pos, vel, radius, heading, spin)
+    return RobotsConfig(pos, vel, radius, heading, spin)
 
-    # [physics] (before the rates that must divide tick_hz)
-    physics = _section(PhysicsConfig, "physics", _table("physics", data.get("physics")))
+
+def _parse_physics(t: Mapping[str, Any]) -> PhysicsConfig:
+    """``[physics]``: the tick period 1/tick_hz (s) a whole number of integration steps step_s."""
+    physics = _section(PhysicsConfig, "physics", t)
     period = physics.tick_hz * physics.step_s      # 5e-324 Hz × 0.002 s underflows to 0: not a whole number of steps
     q = 1.0 / period if period > 0.0 and math.isfinite(1.0 / period) else 0.0
     if round(q) < 1 or abs(q - round(q)) > 1e-6 * max(1.0, q):
         raise ScenarioError(f"physics.step_s: the tick period 1/physics.tick_hz = {1.0 / physics.tick_hz:g} s must be "
                             f"an integer multiple of step_s, got {physics.step_s:g}")
+    return physics
 
-    # [sensor]
-    sensor = _section(SensorConfig, "sensor", _table("sensor", data.get("sensor")))
+
+def _parse_sensor(t: Mapping[str, Any], physics: PhysicsConfig) -> SensorConfig:
+    """``[sensor]``: the scan rate divides ``physics.tick_hz``; min_range_m < max_range_m."""
+    sensor = _section(SensorConfig, "sensor", t)
     check_rate_divides("sensor.scan_hz", sensor.scan_hz, physics.tick_hz)
     if sensor.min_range_m >= sensor.max_range_m:
         raise ScenarioError(f"sensor.min_range_m: must be < sensor.max_range_m = {sensor.max_range_m:g}, "
                             f"got {sensor.min_range_m:g}")
+    return sensor
 
-    # [agent]
-    agent = _section(AgentConfig, "agent", _table("agent", data.get("agent")), retired=RETIRED_AGENT_KEYS)
+
+def _parse_agent(t: Mapping[str, Any], physics: PhysicsConfig) -> AgentConfig:
+    """``[agent]`` (its retired keys ignored): every loop rate divides ``physics.tick_hz``, and with real-time
+    priorities the world's is above the agents'."""
+    agent = _section(AgentConfig, "agent", t, retired=RETIRED_AGENT_KEYS)
     for k in AGENT_RATES:
         check_rate_divides(f"agent.{k}", getattr(agent, k), physics.tick_hz)
     if agent.rt_priority and physics.rt_priority and not physics.rt_priority > agent.rt_priority:
         raise ScenarioError(f"physics.rt_priority: the world runs above the agents: must exceed agent.rt_priority = "
                             f"{agent.rt_priority}, got {physics.rt_priority}")
-    gains = _section(GainsConfig, "gains", _table("gains", data.get("gains")))
-    link = _section(LinkConfig, "link", _table("link", data.get("link")))
-    plan = _parse_plan(data.get("plan"), n)
-    if run.repeat > 1:
-        plan = _repeat_plan(plan, run.duration_s, run.repeat)
-    end_s = (run.duration_s if run.duration_s is not None else plan[-1].t_start_s + DEFAULT_LAST_SEGMENT_S) * \
-        (run.repeat if run.duration_s is not None else 1)
-    faults = _parse_faults(data.get("fault"), n, end_s)
-    return Scenario(run, obstacle, robots, sensor, physics, agent, gains, link, tuple(plan), faults)
+    return agent
 
 
 def _parse_plan(raw: Any, n: int) -> list[Segment]:
