@@ -183,35 +183,27 @@ class RayCaster:
         off, unit, shift, oth = self._batch(ks, hs, N)
         pcs = [complex(Cc[k]) for k in ks]                         # scan origins
         alpha = self._inf_rows(B)
-        # ---- polyline: each robot bins a run of vertices (doubled index a .. a + n - 1)
+        self._cast_polyline(alpha, ks, hs, pcs, off, shift)
+        alpha *= self.max_range_m                                  # alpha -> metres (inf stays inf)
+        labels = np.subtract(-1, np.isfinite(alpha).view(np.int8))  # -2 boundary, -1 nothing
+        if N > 1:
+            self._robots(alpha, labels, Cc, pcs, oth, unit, hs)
+        return alpha.reshape(B, M), labels.reshape(B, M)
+
+    # ------------------------------------------------------------------ polyline
+    def _cast_polyline(self, alpha, ks, hs, pcs, off, shift) -> None:
+        """The polyline hits of robots ``ks`` (origins ``pcs``, headings ``hs``) as the fraction of the ray
+        before the hit, into ``alpha`` (B*M,): each robot bins a run of vertices (``_run``); a segment holds
+        the rays between its vertices' directions; a robot with a vertex direction on a ray gets Chipmunk's
+        arithmetic (``_exact_segments``), the others the closed form (``_lean_segments``)."""
+        B = len(ks)
+        M = self.rays
         runs = [self._run(k, p) for k, p in zip(ks, pcs)]
-        if B == 1:
-            (a, n), p = runs[0], pcs[0]
-            W = np.arctan2(self._vy2[a:a + n] - p.imag, self._vx2[a:a + n] - p.real)
-            W *= self._inv_inc
-            W -= shift[0]
-            ends = [n]
-        else:
-            ns = [n for _, n in runs]
-            starts = [0] * B
-            for b in range(1, B):
-                starts[b] = starts[b - 1] + ns[b - 1]
-            ends = starts[1:] + [starts[-1] + ns[-1]]
-            rx = np.empty(ends[-1])
-            ry = np.empty(ends[-1])
-            for (a, n), q0, q1, p in zip(runs, starts, ends, pcs):
-                np.subtract(self._vx2[a:a + n], p.real, out=rx[q0:q1])
-                np.subtract(self._vy2[a:a + n], p.imag, out=ry[q0:q1])
-            W = np.arctan2(ry, rx)
-            W *= self._inv_inc
-            for q0, q1, sh in zip(starts, ends, shift):
-                W[q0:q1] -= sh
+        W, starts, ends = self._vertex_directions(runs, pcs, shift)
         lo = np.floor(W)                          # the first ray at or above each vertex direction
         D = lo[1:] - lo[:-1]                      # the segment from flat vertex q to q+1 holds |D_q| rays
         chg = D != 0.0
-        if B == 1:
-            starts = [0]
-        else:
+        if B > 1:
             chg[np.array(ends[:-1]) - 1] = False  # no segment across robots
         # a vertex within 2 * _EPS_IDX below an integer is within _EPS_IDX of that ray's direction:
         # that robot's pairs get pymunk's end-point test, in exact arithmetic
@@ -227,76 +219,114 @@ class RayCaster:
         f = chg.nonzero()[0]
         if f.size:
             self._lean_segments(alpha, W, lo, D, f, pcs, runs, starts, off, B)
-        alpha *= self.max_range_m                                  # alpha -> metres (inf stays inf)
-        labels = np.subtract(-1, np.isfinite(alpha).view(np.int8))  # -2 boundary, -1 nothing
-        if N > 1:
-            self._robots(alpha, labels, Cc, pcs, oth, unit, hs)
-        return alpha.reshape(B, M), labels.reshape(B, M)
 
-    # ------------------------------------------------------------------ polyline
+    def _vertex_directions(self, runs, pcs, shift):
+        """W: the directions of the binned vertices seen from each robot's origin, as fractional ray indices
+        less the robot's ``shift`` (one ``arctan2``), the robots' runs one after another; with each robot's
+        slice of W as ``(starts, ends)`` (B,) each."""
+        B = len(runs)
+        if B == 1:
+            (a, n), p = runs[0], pcs[0]
+            W = np.arctan2(self._vy2[a:a + n] - p.imag, self._vx2[a:a + n] - p.real)
+            W *= self._inv_inc
+            W -= shift[0]
+            return W, [0], [n]
+        ns = [n for _, n in runs]
+        starts = [0] * B
+        for b in range(1, B):
+            starts[b] = starts[b - 1] + ns[b - 1]
+        ends = starts[1:] + [starts[-1] + ns[-1]]
+        rx = np.empty(ends[-1])
+        ry = np.empty(ends[-1])
+        for (a, n), q0, q1, p in zip(runs, starts, ends, pcs):
+            np.subtract(self._vx2[a:a + n], p.real, out=rx[q0:q1])
+            np.subtract(self._vy2[a:a + n], p.imag, out=ry[q0:q1])
+        W = np.arctan2(ry, rx)
+        W *= self._inv_inc
+        for q0, q1, sh in zip(starts, ends, shift):
+            W[q0:q1] -= sh
+        return W, starts, ends
+
     def _run(self, k: int, p: complex) -> tuple[int, int]:
         """The vertices robot k bins, as (first doubled index, count): the whole closed polyline, or for a
         convex one seen from outside its front chain -- segments with d = (v_i - p).n_i < 0 (Chipmunk's
         d), contiguous -- widened by _CHAIN_MARGIN. The chain's ends are walked from robot k's last
-        chain and re-verified (d < 0 inside, d >= 0 just outside); a full search when that fails."""
+        chain and re-verified (``_walk_chain``); a full search (``_find_chain``) when that fails."""
         K = self.n_segments
         full = (0, K + 1)
         if not self.convex:
             return full
-        vx, vy, nx, ny = self._pyv
         px, py = p.real, p.imag
         chain = self._chains.get(k)
-        if chain is not None:                        # walk the ends from the last scan's chain
-            s, e = chain
-            i = s % K
-            ds = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
-            i = (s - 1) % K
-            dp = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]        # d(s - 1)
-            steps = 0
-            while not (ds < 0.0 <= dp) and steps < _CHAIN_WALK:
-                if ds < 0.0:                         # s - 1 is front too: the chain starts earlier
-                    s -= 1
-                    ds = dp
-                    i = (s - 1) % K
-                    dp = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
-                else:                                # s is not front: the chain starts later
-                    s += 1
-                    dp = ds
-                    i = s % K
-                    ds = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
-                steps += 1
-            i = e % K
-            de = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
-            i = (e + 1) % K
-            dn = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]        # d(e + 1)
-            while not (de < 0.0 <= dn) and steps < 2 * _CHAIN_WALK:
-                if de < 0.0:                         # e + 1 is front too: the chain ends later
-                    e += 1
-                    de = dn
-                    i = (e + 1) % K
-                    dn = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
-                else:                                # e is not front: the chain ends earlier
-                    e -= 1
-                    dn = de
-                    i = e % K
-                    de = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
-                steps += 1
-            if not (ds < 0.0 <= dp and de < 0.0 <= dn and s <= e < s + K - 1):
-                chain = None
+        if chain is not None:
+            chain = self._walk_chain(chain, px, py)
         if chain is None:
-            dd = (self._vx2[:K] - px) * self._nx + (self._vy2[:K] - py) * self._ny
-            front = dd < 0.0
-            first = (front & ~np.roll(front, 1)).nonzero()[0]
-            if len(first) != 1:                      # inside (no front chain), or not one chain
+            chain = self._find_chain(px, py)
+            if chain is None:                        # inside (no front chain), or not one chain
                 self._chains.pop(k, None)
                 return full
-            s = int(first[0])
-            e = s + int(np.count_nonzero(front)) - 1
+        s, e = chain
         self._chains[k] = (s % K, s % K + (e - s))
         n_seg = e - s + 1 + 2 * _CHAIN_MARGIN
         if n_seg >= K:
             return full
         return (s - _CHAIN_MARGIN) % K, n_seg + 1
+
+    def _walk_chain(self, chain: tuple[int, int], px: float, py: float) -> tuple[int, int] | None:
+        """The front chain (s, e) seen from (px, py), walked from the last scan's ``chain``, each end at
+        most _CHAIN_WALK segments in all (2 * _CHAIN_WALK for both); None unless both ends verify
+        (d < 0 inside, d >= 0 just outside) and the chain is shorter than the polyline less one."""
+        K = self.n_segments
+        vx, vy, nx, ny = self._pyv
+        s, e = chain
+        i = s % K
+        ds = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+        i = (s - 1) % K
+        dp = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]        # d(s - 1)
+        steps = 0
+        while not (ds < 0.0 <= dp) and steps < _CHAIN_WALK:
+            if ds < 0.0:                         # s - 1 is front too: the chain starts earlier
+                s -= 1
+                ds = dp
+                i = (s - 1) % K
+                dp = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+            else:                                # s is not front: the chain starts later
+                s += 1
+                dp = ds
+                i = s % K
+                ds = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+            steps += 1
+        i = e % K
+        de = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+        i = (e + 1) % K
+        dn = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]        # d(e + 1)
+        while not (de < 0.0 <= dn) and steps < 2 * _CHAIN_WALK:
+            if de < 0.0:                         # e + 1 is front too: the chain ends later
+                e += 1
+                de = dn
+                i = (e + 1) % K
+                dn = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+            else:                                # e is not front: the chain ends earlier
+                e -= 1
+                dn = de
+                i = e % K
+                de = (vx[i] - px) * nx[i] + (vy[i] - py) * ny[i]
+            steps += 1
+        if not (ds < 0.0 <= dp and de < 0.0 <= dn and s <= e < s + K - 1):
+            return None
+        return s, e
+
+    def _find_chain(self, px: float, py: float) -> tuple[int, int] | None:
+        """The front chain (s, e) seen from (px, py) by a full search (0 <= s < K, e >= s); None if there
+        are no front segments (the point is inside) or they are not one contiguous chain."""
+        K = self.n_segments
+        dd = (self._vx2[:K] - px) * self._nx + (self._vy2[:K] - py) * self._ny
+        front = dd < 0.0
+        first = (front & ~np.roll(front, 1)).nonzero()[0]
+        if len(first) != 1:
+            return None
+        s = int(first[0])
+        return s, s + int(np.count_nonzero(front)) - 1
 
     def _lean_segments(self, alpha, W, lo, D, f, pcs, runs, starts, off, B):
         """Pairs away from every vertex direction (``f``: flat vertex indices of the segments that hold
@@ -396,21 +426,47 @@ class RayCaster:
     # ------------------------------------------------------------------ robots
     def _robots(self, ranges, labels, Cc, pcs, oth, unit, hs):
         """Closed-form ray-disc hits for every (scanning robot b, other robot j) on the rays of j's angular
-        window from p_b, strictly (by _TANGENT_RAD) inside the tangents phi_j -+ asin(r / |c_j - p_b|):
+        window from p_b (``_disc_hits``). A disc hit replaces the boundary hit only if strictly nearer and
+        before max_range_m (pymunk queries the static shapes first and keeps a dynamic one only if
+        alpha < the best so far); of several discs on one ray the nearest wins. A scanning robot inside
+        another's disc sees that disc at range 0 on every ray. ``ranges`` (B*M,) [m] and ``labels`` (B*M,)
+        are updated in place."""
+        M = self.rays
+        R = self.max_range_m
+        pair_b, pair_j, _ = oth
+        if not pair_j.size:
+            return
+        tgt, rng, ja, far, inside = self._disc_hits(Cc, pcs, oth, unit, hs)
+        if tgt is not None and tgt.size:
+            cur = ranges[tgt]
+            if far:
+                np.minimum(cur, R, out=cur)
+            better = (rng < cur).nonzero()[0]
+            if better.size:
+                tb = tgt[better]
+                rb = rng[better]
+                np.minimum.at(ranges, tb, rb)                       # several discs on one ray: the nearer
+                won = (rb == ranges[tb]).nonzero()[0]
+                labels[tb[won]] = ja[better[won]]
+        for q in inside.nonzero()[0]:        # Munk2D: a shape containing the origin is hit at alpha = 0
+            b = int(pair_b[q])
+            ranges[b * M:(b + 1) * M] = 0.0
+            labels[b * M:(b + 1) * M] = pair_j[q]
+
+    def _disc_hits(self, Cc, pcs, oth, unit, hs):
+        """The disc hits of all (b, j) pairs at once (vectorised over pairs, then over window rays), on the
+        rays strictly (by _TANGENT_RAD) inside the tangents phi_j -+ asin(r / |c_j - p_b|):
         s = (c_j - p_b).u_m > 0, disc = s^2 - (|c_j - p_b|^2 - r^2) > 0, range = s - sqrt(disc). The ray
-        nearest a tangent, if that close, gets Chipmunk's arithmetic (``_tangent_rays``). A disc hit
-        replaces the boundary hit only if strictly nearer and before max_range_m (pymunk queries the
-        static shapes first and keeps a dynamic one only if alpha < the best so far); of several discs on
-        one ray the nearest wins. All pairs at once (vectorised over pairs, then over window rays).
-        ``ranges`` (B*M,) [m] and ``labels`` (B*M,) are updated in place."""
+        nearest a tangent, if that close, gets Chipmunk's arithmetic (``_tangent_rays``).
+
+        Returns ``(flat rays, ranges [m], labels int8)`` (None, None, None without any), whether a disc
+        reaches max_range_m (``far``), and the pairs whose scanning robot is inside the disc (``inside``)."""
         M = self.rays
         R = self.max_range_m
         r = self.radius_m
         inv = self._inv_inc
         tol = _TANGENT_RAD * inv                    # [ray spacings]
         pair_b, pair_j, base = oth
-        if not pair_j.size:
-            return
         f = Cc[pair_j] - np.asarray(pcs)[pair_b]                   # c_j - p_b
         fx, fy = f.real, f.imag
         dd = fx * fx + fy * fy
@@ -450,22 +506,8 @@ class RayCaster:
         elif extra is not None:
             tgt, rng, ja = extra
         else:
-            tgt = None
-        if tgt is not None and tgt.size:
-            cur = ranges[tgt]
-            if far:
-                np.minimum(cur, R, out=cur)
-            better = (rng < cur).nonzero()[0]
-            if better.size:
-                tb = tgt[better]
-                rb = rng[better]
-                np.minimum.at(ranges, tb, rb)                       # several discs on one ray: the nearer
-                won = (rb == ranges[tb]).nonzero()[0]
-                labels[tb[won]] = ja[better[won]]
-        for q in inside.nonzero()[0]:        # Munk2D: a shape containing the origin is hit at alpha = 0
-            b = int(pair_b[q])
-            ranges[b * M:(b + 1) * M] = 0.0
-            labels[b * M:(b + 1) * M] = pair_j[q]
+            tgt = rng = ja = None
+        return tgt, rng, ja, far, inside
 
     def _tangent_rays(self, pairs, u0, u1, tol, pair_b, pair_j, Cc, pcs, hs):
         """Rays within tol of a disc tangent (of the pairs ``pairs``), in Chipmunk's CircleSegmentQuery

@@ -85,9 +85,28 @@ class WorldSim:
                  contact_release_m: float | None = None):
         pos = np.asarray(positions_m, dtype=float).reshape(-1, 2)
         vel = np.asarray(velocities_m_s, dtype=float).reshape(-1, 2)
-        n = len(pos)
         if vel.shape != pos.shape:
             raise ValueError("velocities_m_s must have the shape of positions_m (N,2)")
+        self._set_parameters(obstacle, len(pos), radius_m, rays, max_range_m, min_range_m, range_noise_m,
+                             speed_noise_m_s, step_s, seed)
+        self._seed_generators(sensor_heading_rad, sensor_spin_rad_s)
+        self._build_caster()
+        self._build_space()
+        self._add_boundary()
+        self._add_robots(pos, vel)
+        self._watch_contacts(contact_release_m)
+        n = self.n_robots
+        self._force_lab = np.zeros((n, 2))
+        self._braking: dict[int, float] = {}   # robot -> deceleration of the driver's brake [m/s²]
+        self._substeps = 0
+        self.min_robot_robot_m = math.inf
+        self._pair_rows = np.triu_indices(n, 1)
+        self.min_robot_boundary_m = math.inf
+        self._track_min_distances(initial=True)
+
+    def _set_parameters(self, obstacle: Obstacle, n: int, radius_m, rays, max_range_m, min_range_m,
+                        range_noise_m, speed_noise_m_s, step_s, seed) -> None:
+        """Check the scalar parameters and keep them (``step_us``: the substep in whole microseconds)."""
         if radius_m <= 0.0 or rays < 1 or max_range_m <= 0.0 or step_s <= 0.0:
             raise ValueError("radius_m, rays, max_range_m and step_s must be positive")
         step_us = step_s * 1e6
@@ -105,6 +124,10 @@ class WorldSim:
         self.step_us = int(round(step_us))
         self.seed = int(seed)
 
+    def _seed_generators(self, sensor_heading_rad, sensor_spin_rad_s) -> None:
+        """The per-robot noise generators and the sensor headings, all from ``seed``: the SeedSequence
+        spawns (headings, range noise, speed noise) in that order, then one child per robot."""
+        n = self.n_robots
         ss = np.random.SeedSequence(self.seed)
         heading_ss, range_ss, speed_ss = ss.spawn(3)
         self._rng_range = [np.random.default_rng(s) for s in range_ss.spawn(n)]
@@ -115,10 +138,12 @@ class WorldSim:
             self.heading0_rad = np.broadcast_to(np.asarray(sensor_heading_rad, dtype=float), (n,)).copy()
         self.spin_rad_s = np.broadcast_to(np.asarray(sensor_spin_rad_s, dtype=float), (n,)).copy()
 
+    def _build_caster(self) -> None:
+        """The ray bearings and the analytic caster, with its once-per-substep batch cache."""
         self.angle_min_rad = 0.0
         self.angle_increment_rad = 2.0 * math.pi / self.rays
         self._bearings_rad = self.angle_min_rad + self.angle_increment_rad * np.arange(self.rays)
-        self._caster = RayCaster(obstacle.vertices_m, self._bearings_rad, self.angle_min_rad,
+        self._caster = RayCaster(self.obstacle.vertices_m, self._bearings_rad, self.angle_min_rad,
                                  self.angle_increment_rad, self.max_range_m, self.radius_m)
         # the analytic cast of every robot at one physics state (substep), each robot's row handed out
         # once: the world scans all robots at the same instant, one vectorised call serves them all
@@ -127,7 +152,8 @@ class WorldSim:
         self._cast_centres: np.ndarray | None = None
         self._cast_unused: set[int] = set()
 
-        # ---- pymunk space
+    def _build_space(self) -> None:
+        """The empty pymunk space: no gravity, no damping, a contact slop in metres."""
         space = pymunk.Space()
         space.gravity = (0.0, 0.0)
         space.damping = 1.0
@@ -135,24 +161,35 @@ class WorldSim:
         self.space = space
         self._label_of: dict[pymunk.Shape, int] = {}
 
+    def _add_boundary(self) -> None:
+        """One static Segment (radius 0) from vertex i to vertex i+1 (mod K) of the obstacle polyline, its
+        end points the vertices' floats as [x, y] lists (cffi makes the cpVect).
+
+        Two setters are left out because Chipmunk's defaults are what they would set (Munk2D src/cpShape.c):
+        - ``elasticity = friction = 0``: cpShapeInit already sets ``e = u = 0`` (the setters' cpBodyActivate
+          does nothing on the static body);
+        - ``set_neighbors(segs[i - 1].b, segs[i + 1].a)``: those are the segment's OWN end points, and
+          cpSegmentShapeSetNeighbors stores ``a_tangent = prev - a``, ``b_tangent = next - b``: (0, 0), the
+          cpvzero of cpSegmentShapeInit. With zero tangents cpCollision.c's endcap test
+          ``dot(n, tangent) >= 0`` always passes: no contact at a joint is rejected, as before.
+        """
         seg_filter = pymunk.ShapeFilter(categories=_CAT_BOUNDARY)
-        V = obstacle.vertices_m
-        segs = []
-        for a, b in zip(V, np.roll(V, -1, axis=0)):
-            s = pymunk.Segment(space.static_body, (float(a[0]), float(a[1])), (float(b[0]), float(b[1])), 0.0)
+        V = self.obstacle.vertices_m
+        body = self.space.static_body
+        segs = [pymunk.Segment(body, a, b, 0.0) for a, b in zip(V.tolist(), np.roll(V, -1, axis=0).tolist())]
+        for s in segs:
             s.collision_type = _CT_BOUNDARY
             s.filter = seg_filter
-            s.elasticity = 0.0
-            s.friction = 0.0
-            segs.append(s)
-            self._label_of[s] = LABEL_BOUNDARY
-        for i, s in enumerate(segs):  # smooth sliding across segment joints
-            s.set_neighbors(segs[i - 1].b, segs[(i + 1) % len(segs)].a)
-        space.add(*segs)
+        self._label_of.update(dict.fromkeys(segs, LABEL_BOUNDARY))
+        self.space.add(*segs)
 
+    def _add_robots(self, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Robot k: a dynamic body (1 kg, infinite moment, exact position update) with a circle of
+        ``radius_m``, in its own filter group so that its rays (``_ray_filters[k]``) never see its disc."""
+        space = self.space
         self._bodies: list[pymunk.Body] = []
         self._ray_filters: list[pymunk.ShapeFilter] = []
-        for k in range(n):
+        for k in range(self.n_robots):
             body = pymunk.Body(1.0, math.inf)
             body.position_func = _exact_position
             body.position = (float(pos[k, 0]), float(pos[k, 1]))
@@ -169,24 +206,17 @@ class WorldSim:
             self._ray_filters.append(pymunk.ShapeFilter(group=k + 1))
         self._boundary_query = pymunk.ShapeFilter(mask=_CAT_BOUNDARY)
 
-        # ---- contacts: an event when pymunk starts a contact and no episode is open for that
-        # robot/pair; the episode closes when the centre gap exceeds contact + contact_release_m
-        # (hysteresis: a robot sliding along the polyline lifts off at each convex vertex by
-        # ~1e-4 m and pymunk would report a new contact for every segment).
+    def _watch_contacts(self, contact_release_m: float | None) -> None:
+        """Contact episodes: an event when pymunk starts a contact and no episode is open for that
+        robot/pair; the episode closes when the centre gap exceeds contact + contact_release_m
+        (hysteresis: a robot sliding along the polyline lifts off at each convex vertex by ~1e-4 m and
+        pymunk would report a new contact for every segment)."""
         self.contact_release_m = 0.05 * self.radius_m if contact_release_m is None else float(contact_release_m)
         self.collisions: list[CollisionEvent] = []
-        self._in_boundary_contact = [False] * n
+        self._in_boundary_contact = [False] * self.n_robots
         self._in_pair_contact: set[tuple[int, int]] = set()
-        space.on_collision(_CT_ROBOT, _CT_ROBOT, begin=self._rr_begin)
-        space.on_collision(_CT_ROBOT, _CT_BOUNDARY, begin=self._rb_begin)
-
-        self._force_lab = np.zeros((n, 2))
-        self._braking: dict[int, float] = {}   # robot -> deceleration of the driver's brake [m/s²]
-        self._substeps = 0
-        self.min_robot_robot_m = math.inf
-        self._pair_rows = np.triu_indices(n, 1)
-        self.min_robot_boundary_m = math.inf
-        self._track_min_distances(initial=True)
+        self.space.on_collision(_CT_ROBOT, _CT_ROBOT, begin=self._rr_begin)
+        self.space.on_collision(_CT_ROBOT, _CT_BOUNDARY, begin=self._rb_begin)
 
     # ------------------------------------------------------------------ time
     @property
