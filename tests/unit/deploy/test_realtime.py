@@ -260,9 +260,11 @@ def test_a_real_time_run_where_the_policy_is_refused_still_runs_and_warns_once(t
     res = subprocess.run(["setpriv", "--bounding-set=-sys_nice", sys.executable, "-m", "deploy.cli", "run", str(SHORT),
                           "--clock", "realtime", "--set", "run.duration_s=2", "--out", str(out), "--no-progress",
                           "--no-mcap", "--no-figures"], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    # the run completes and judges itself (0: plan met); at normal priority on a loaded host (a second copy
-    # of the suite beside it) the short plan can be missed (4): that is the load, not the refusal
-    assert res.returncode in (0, 4), res.stdout[-2000:] + res.stderr[-2000:]
+    # the run completes and judges itself: any verdict (0 met, 4 missed, 3 a collision). At normal priority
+    # on a loaded host the short plan can be missed (a second copy of the suite beside it), and on one core
+    # shared with the other worker's tests the formation collided (93 % of the instants missed): that is the
+    # load, not the refusal, which this test is about
+    assert res.returncode in (0, 3, 4), res.stdout[-2000:] + res.stderr[-2000:]
     assert (out / "summary.json").is_file()
     warn = [x for x in res.stderr.splitlines() if "real-time policy refused" in x]
     assert len(warn) == 1 and "CAP_SYS_NICE" in warn[0], res.stderr
