@@ -11,6 +11,7 @@ Invalid scenarios and flags get a one-line error naming the problem and exit sta
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import json
 import logging
@@ -18,6 +19,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 from deploy.params import PAPER_SCENARIO, agent_params, error_line, load_scenario_file  # noqa: F401 (re-exported)
 from deploy.params import bundled_scenarios, describe_scenario
@@ -52,9 +54,19 @@ def _logging(name: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Every command's parser, in the order ``shoreline --help`` lists them."""
     p = _Parser(prog="shoreline", description="GPS-free boundary following by robot formations "
                 "(Zhang & Haq): a pymunk world process and one agent process per robot over Zenoh.")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    _add_run_parser(sub)
+    _add_study_parser(sub)
+    _add_process_parsers(sub)
+    _add_hosts_parser(sub)
+    _add_tool_parsers(sub)
+    return p
+
+
+def _add_run_parser(sub) -> None:
     r = sub.add_parser("run", help="run a scenario end to end (default: the paper's Section V experiment)")
     r.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
                    help="scenario TOML file or bundled name (`shoreline scenarios`; default: paper)")
@@ -89,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes (default): the world and one agent process per robot over Zenoh; inprocess: the "
                         "same world and firmware objects in one process on an in-memory bus (lockstep only; "
                         "truth.csv byte-identical to the processes' run)")
+
+
+def _add_study_parser(sub) -> None:
     st = sub.add_parser("study", help="run a scenario over a grid of overrides; writes study.csv")
     st.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
                     help="scenario TOML file or bundled name (default: paper)")
@@ -114,6 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--engine", choices=ENGINES, default="inprocess",
                     help="inprocess (default, lockstep only): each grid point in one process (see shoreline run "
                          "--engine); processes: full multi-process runs")
+
+
+def _add_process_parsers(sub) -> None:
+    """``world`` and ``agent``: one process of a run, started by hand (or by ``run`` and ``hosts``)."""
     for name, helptext in (("world", "start the world emulator by hand"), ("agent", "start one agent by hand")):
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--scenario", type=Path, default=PAPER_SCENARIO,
@@ -136,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--rejoin", action="store_true",
                            help="join a run in progress (a restarted agent): ready once the world and the live "
                                 "peers' tokens are seen, instead of waiting for every peer's hello")
+
+
+def _add_hosts_parser(sub) -> None:
     ho = sub.add_parser("hosts", help="a run over several hosts, each a network namespace with its own router (root)")
     ho.add_argument("scenario", nargs="?", type=Path, default=PAPER_SCENARIO,
                     help="scenario TOML file or bundled name (default: paper)")
@@ -151,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--no-auth", action="store_true", help="send messages without authentication tags")
     ho.add_argument("--timeout-s", type=float, default=600.0, help="give up when the world has not finished by then")
     ho.add_argument("--no-progress", action="store_true", help="no phase messages on stderr")
+
+
+def _add_tool_parsers(sub) -> None:
+    """The commands around runs: scenarios, check, router, keygen, and those with their own parsers."""
     sub.add_parser("scenarios", help="list the bundled scenarios (names usable wherever a scenario file is)")
     ck = sub.add_parser("check", help="validate a scenario (file or bundled name) without running it")
     ck.add_argument("scenario", type=Path, help="scenario TOML file or bundled name")
@@ -172,7 +198,6 @@ def build_parser() -> argparse.ArgumentParser:
     kg = sub.add_parser("keygen", help="write fresh per-process keys for a by-hand run (0600 files)")
     kg.add_argument("key_dir", type=Path, help="directory for the key files")
     kg.add_argument("--robots", type=int, required=True, help="number of agents N")
-    return p
 
 
 def check_run_zenoh_config(path: Path) -> None:
@@ -214,22 +239,253 @@ def _exit_on_signal(signum, _frame) -> None:
     raise SystemExit(128 + signum)
 
 
+def _handle_signals(raw: list[str], own_process: bool) -> StopRequest | None:
+    """What a signal does in this process (only when it is the program's, ``own_process``): a process of a
+    run exits quietly and dies with its launcher; ``run``, ``study`` and ``hosts`` get the stop request
+    their signal handlers set (returned; else None)."""
+    if raw[:1] and raw[0] in ("world", "agent", "router") and own_process:
+        # a process of a run: it ends with its launcher (SIGKILLed or not), and a stop signal before its
+        # own handlers are installed (imports, opening the session) exits quietly, with no traceback
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, _exit_on_signal)
+        die_with_parent()
+    stop = None
+    if raw[:1] and raw[0] in ("run", "study", "hosts") and own_process:
+        # SIGINT, SIGTERM and SIGHUP stop the run: every process ends, what was recorded is summarised,
+        # the exit status is 128 + the signal (deploy.run.lifecycle). Installed first: a signal during the
+        # checks below still gives that (no process is started once it has come)
+        stop = StopRequest()
+        handle_stop_signals(stop)
+    return stop
+
+
+def _done() -> int:
+    return 0
+
+
+def _load(args) -> tuple:
+    """(the scenario with the command's overrides and faults, the run's clock mode)."""
+    sc = load_scenario_file(args.scenario, args.overrides, getattr(args, "faults", []))
+    return sc, args.clock or sc.run.clock
+
+
+# Every command in two steps: its checks (inside main's ``try``: a bad flag or scenario is one line and exit
+# status 2, and nothing has started), which return the command itself, run by main outside that ``try``.
+
+def _list_scenarios(args, stop) -> Callable[[], int]:
+    rows = [(name, load_scenario_file(path), describe_scenario(path)) for name, path in bundled_scenarios().items()]
+    print(f"{'name':10s} {'N':>3s} {'duration [s]':>12s}  description")
+    for name, sc, text in rows:
+        print(f"{name:10s} {sc.n_robots:3d} {sc.duration_s:12g}  {text}")
+    return _done
+
+
+def _check_scenario(args, stop) -> Callable[[], int]:
+    sc = load_scenario_file(args.scenario, args.overrides, args.faults)
+    print(f"{args.scenario}: valid ({sc.n_robots} robots, {len(sc.plan)} plan segments, {sc.duration_s:g} s, "
+          f"{sc.run.clock}, {len(sc.faults)} faults, plan tolerance {sc.run.plan_tolerance_pct:g} %)")
+    return _done
+
+
+def _keygen(args, stop) -> Callable[[], int]:
+    if args.robots < 1:
+        raise UsageError(f"--robots: must be >= 1, got {args.robots}")
+    print(f"keys in {generate_keys(args.key_dir, args.robots)}")
+    return _done
+
+
+def _prepare_router(args, stop) -> Callable[[], int]:
+    if args.zenoh_mode not in (None, "router"):
+        raise UsageError(f"shoreline router: --zenoh-mode {args.zenoh_mode}: a router is in router mode")
+    args.zenoh_mode = "router"
+    return functools.partial(_start_router, args, config_from_args(args))
+
+
+def _start_router(args, zconf) -> int:
+    _logging("router")
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.router import run_router
+    return run_router(zconf, args.status_file)
+
+
+def _prepare_world(args, stop) -> Callable[[], int]:
+    sc, clock = _load(args)
+    zconf = config_from_args(args)
+    return functools.partial(_start_world, args, sc, clock, zconf, _keyring(args.key_dir, "world"))
+
+
+def _start_world(args, sc, clock: str, zconf, keyring) -> int:
+    _logging("world")
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from world.node import run_world
+    return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart, keyring=keyring)
+
+
+def _prepare_agent(args, stop) -> Callable[[], int]:
+    """The firmware's parameters from ``--params`` (the launcher's file), else from ``--scenario`` and ``--id``."""
+    if args.params is not None:
+        # lazy: an agent's or the world's process starts without the other commands' modules
+        from agent.node import AgentParams
+        try:
+            params = AgentParams.from_json(args.params.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise UsageError(f"--params {args.params}: cannot read ({exc.strerror})") from None
+        zconf = config_from_args(args)
+    elif args.id is None:
+        raise UsageError("shoreline agent: give --id K (with --scenario) or --params FILE")
+    else:
+        sc, clock = _load(args)
+        params = agent_params(sc, args.id, args.run_id, clock)
+        zconf = config_from_args(args)
+    return functools.partial(_start_agent, args, params, zconf, _keyring(args.key_dir, f"agent/{params.robot_id}"))
+
+
+def _start_agent(args, params, zconf, keyring) -> int:
+    _logging(f"agent{params.robot_id}")
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from agent.node import run_agent
+    # an agent started from a parameter file (the launcher's) leaves its loop statistics beside it
+    stats = args.params.with_name(f"agent-{params.robot_id}.stats.json") if getattr(args, "params", None) else None
+    return run_agent(params, zconf, keyring=keyring, rejoin=getattr(args, "rejoin", False), stats_path=stats)
+
+
+def _prepare_hosts(args, stop) -> Callable[[], int]:
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.hosts import check_can_create_namespaces, load_hosts_file, with_network
+    if args.run_id is not None:
+        validate_run_id(args.run_id)
+    if not args.timeout_s > 0:
+        raise UsageError(f"--timeout-s: must be > 0, got {args.timeout_s}")
+    sc, clock = _load(args)
+    plan = with_network(load_hosts_file(args.hosts, sc.n_robots), delay_ms=args.delay_ms,
+                        rate_mbit=args.rate_mbit)
+    owned = [f.kind for f in sc.faults if f.kind in PROCESS_FAULTS]
+    if owned:
+        raise UsageError(f"shoreline hosts: fault {owned[0]!r} is carried out by shoreline run's launcher, which "
+                         "a namespace run does not have (sensor and link faults work)")
+    why = check_can_create_namespaces()
+    if why is not None:
+        raise UsageError(f"shoreline hosts: {why}")
+    return functools.partial(_start_hosts, args, sc, plan, clock, stop)
+
+
+def _start_hosts(args, sc, plan, clock: str, stop) -> int:
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.hosts import run_hosts
+    from deploy.analysis.report import format_report
+    out = args.out or Path("runs") / time.strftime("hosts-%Y%m%d-%H%M%S")
+    res = run_hosts(sc, plan, out, run_id=args.run_id, clock=clock, auth=not args.no_auth,
+                    timeout_s=args.timeout_s, progress=not args.no_progress, stop=stop)
+    if res.summary is not None:
+        print(format_report(res.summary))
+    print(f"run directory: {res.run_dir} ({res.wall_s:.1f} s wall)")
+    return res.exit_code
+
+
+def _prepare_study(args, stop) -> Callable[[], int]:
+    """The grid (``--vary`` and ``--seeds``), every point of it validated before anything starts."""
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.study import parse_vary, grid
+    if not args.vary and args.seeds is None:
+        raise UsageError("shoreline study: give --vary SECTION.KEY=V1,V2,... or --seeds N")
+    vary = parse_vary(args.vary)
+    if args.jobs < 1:
+        raise UsageError(f"--jobs: must be >= 1, got {args.jobs}")
+    if args.dask is not None and args.jobs != 1:
+        raise UsageError("--jobs: runs grid points on this host; with --dask the cluster's workers run them")
+    if args.dask_timeout_s is not None and (args.dask is None or not args.dask_timeout_s > 0):
+        raise UsageError(f"--dask-timeout-s: must be > 0 and given with --dask, got {args.dask_timeout_s}")
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise UsageError(f"--seeds: must be >= 1, got {args.seeds}")
+        if any(k == "run.seed" for k, _ in vary):
+            raise UsageError("--seeds: run.seed is already varied")
+        vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.study import split_point
+    for point in grid(vary):   # every grid point validated before anything starts
+        load_scenario_file(*split_point(args.scenario, args.overrides + point), getattr(args, "faults", []))
+    _, clock = _load(args)   # (the study's own scenario, validated with its fixed overrides)
+    if args.engine == "inprocess":
+        check_inprocess(args, clock)
+    return functools.partial(_start_study, args, vary, stop)
+
+
+def _start_study(args, vary, stop) -> int:
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.study import run_study
+    out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.study import StudyIncomplete, StudyMismatch
+    from deploy.run.cluster import ClusterError
+    try:
+        rows = run_study(args.scenario, args.overrides, vary, out,
+                         lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
+                         jobs=args.jobs, faults=args.faults, engine=args.engine, stop=stop, dask=args.dask,
+                         dask_timeout_s=args.dask_timeout_s)
+    except (StudyMismatch, ClusterError) as exc:
+        print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
+        return 2
+    except StudyIncomplete as exc:
+        print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
+        return 1
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.study import study_exit_code, verdict_counts
+    print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "
+          f"table in {out / 'study.csv'}")
+    if stop is not None and stop.is_set():
+        print(f"shoreline: interrupted ({stop.name}); run the study again with --out {out} to resume",
+              file=sys.stderr)
+        return stop.exit_code
+    return study_exit_code(rows)
+
+
+def _prepare_run(args, stop) -> Callable[[], int]:
+    for ep in [args.listen] if args.listen else []:
+        validate_endpoint("--listen", ep)
+    for ep in args.connect:
+        validate_endpoint("--connect", ep)
+    if args.zenoh_config is not None:
+        check_run_zenoh_config(args.zenoh_config)
+    if args.repeat_plan is not None:
+        if args.repeat_plan < 1:
+            raise UsageError(f"shoreline run: --repeat-plan: must be >= 1, got {args.repeat_plan}")
+        args.overrides.append(f"run.repeat={args.repeat_plan}")
+    sc, clock = _load(args)
+    if args.engine == "inprocess":
+        check_inprocess(args, clock)
+    return functools.partial(_start_run, args, sc, clock, stop)
+
+
+def _start_run(args, sc, clock: str, stop) -> int:
+    # lazy: an agent's or the world's process starts without the other commands' modules
+    from deploy.run.launcher import launch
+    from deploy.analysis.report import format_report
+    out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    if args.engine == "inprocess":
+        from deploy.run.engine import run_inprocess as launch   # noqa: F811 (the same call, one process)
+    res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
+                 world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
+                 zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures,
+                 stop=stop)
+    if res.summary is not None:
+        print(format_report(res.summary))
+    if res.recording is not None:
+        print(f"run.mcap: {res.recording['bytes'] / 1e6:.2f} MB, {res.recording['messages']} messages on "
+              f"{res.recording['channels']} channels; Foxglove layout {res.recording['layout']}")
+    print(f"run directory: {res.run_dir}")
+    return res.exit_code
+
+
+_COMMANDS = {"scenarios": _list_scenarios, "check": _check_scenario, "keygen": _keygen, "router": _prepare_router,
+             "world": _prepare_world, "agent": _prepare_agent, "hosts": _prepare_hosts, "study": _prepare_study,
+             "run": _prepare_run}
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         raw = sys.argv[1:] if argv is None else list(argv)
-        if raw[:1] and raw[0] in ("world", "agent", "router") and argv is None:
-            # a process of a run: it ends with its launcher (SIGKILLed or not), and a stop signal before its
-            # own handlers are installed (imports, opening the session) exits quietly, with no traceback
-            for sig in STOP_SIGNALS:
-                signal.signal(sig, _exit_on_signal)
-            die_with_parent()
-        stop = None
-        if raw[:1] and raw[0] in ("run", "study", "hosts") and argv is None:
-            # SIGINT, SIGTERM and SIGHUP stop the run: every process ends, what was recorded is summarised,
-            # the exit status is 128 + the signal (deploy.run.lifecycle). Installed first: a signal during the
-            # checks below still gives that (no process is started once it has come)
-            stop = StopRequest()
-            handle_stop_signals(stop)
+        stop = _handle_signals(raw, argv is None)
         if raw[:1] == ["bench"]:
             # lazy: an agent's or the world's process starts without the other commands' modules
             from deploy.bench.bench import main as bench_main
@@ -237,174 +493,11 @@ def main(argv: list[str] | None = None) -> int:
         if raw[:1] and raw[0] in _DELEGATED:   # commands with their own parser (and --help)
             return importlib.import_module(_DELEGATED[raw[0]]).main(raw[1:])
         args = build_parser().parse_args(argv)
-        if args.cmd == "scenarios":
-            rows = [(name, load_scenario_file(path), describe_scenario(path)) for name, path in bundled_scenarios().items()]
-            print(f"{'name':10s} {'N':>3s} {'duration [s]':>12s}  description")
-            for name, sc, text in rows:
-                print(f"{name:10s} {sc.n_robots:3d} {sc.duration_s:12g}  {text}")
-            return 0
-        if args.cmd == "check":
-            sc = load_scenario_file(args.scenario, args.overrides, args.faults)
-            print(f"{args.scenario}: valid ({sc.n_robots} robots, {len(sc.plan)} plan segments, {sc.duration_s:g} s, "
-                  f"{sc.run.clock}, {len(sc.faults)} faults, plan tolerance {sc.run.plan_tolerance_pct:g} %)")
-            return 0
-        if args.cmd == "keygen":
-            if args.robots < 1:
-                raise UsageError(f"--robots: must be >= 1, got {args.robots}")
-            print(f"keys in {generate_keys(args.key_dir, args.robots)}")
-            return 0
-        if args.cmd == "router":
-            if args.zenoh_mode not in (None, "router"):
-                raise UsageError(f"shoreline router: --zenoh-mode {args.zenoh_mode}: a router is in router mode")
-            args.zenoh_mode = "router"
-            zconf = config_from_args(args)
-        if args.cmd == "hosts":
-            # lazy: an agent's or the world's process starts without the other commands' modules
-            from deploy.run.hosts import check_can_create_namespaces, load_hosts_file, with_network
-            if args.run_id is not None:
-                validate_run_id(args.run_id)
-            if not args.timeout_s > 0:
-                raise UsageError(f"--timeout-s: must be > 0, got {args.timeout_s}")
-        if args.cmd == "agent" and args.params is not None:
-            # lazy: an agent's or the world's process starts without the other commands' modules
-            from agent.node import AgentParams
-            try:
-                params = AgentParams.from_json(args.params.read_text(encoding="utf-8"))
-            except OSError as exc:
-                raise UsageError(f"--params {args.params}: cannot read ({exc.strerror})") from None
-            zconf = config_from_args(args)
-            args.cmd = "agent-params"
-        elif args.cmd == "agent" and args.id is None:
-            raise UsageError("shoreline agent: give --id K (with --scenario) or --params FILE")
-        if args.cmd == "study":
-            # lazy: an agent's or the world's process starts without the other commands' modules
-            from deploy.run.study import parse_vary, grid
-            if not args.vary and args.seeds is None:
-                raise UsageError("shoreline study: give --vary SECTION.KEY=V1,V2,... or --seeds N")
-            vary = parse_vary(args.vary)
-            if args.jobs < 1:
-                raise UsageError(f"--jobs: must be >= 1, got {args.jobs}")
-            if args.dask is not None and args.jobs != 1:
-                raise UsageError("--jobs: runs grid points on this host; with --dask the cluster's workers run them")
-            if args.dask_timeout_s is not None and (args.dask is None or not args.dask_timeout_s > 0):
-                raise UsageError(f"--dask-timeout-s: must be > 0 and given with --dask, got {args.dask_timeout_s}")
-            if args.seeds is not None:
-                if args.seeds < 1:
-                    raise UsageError(f"--seeds: must be >= 1, got {args.seeds}")
-                if any(k == "run.seed" for k, _ in vary):
-                    raise UsageError("--seeds: run.seed is already varied")
-                vary.append(("run.seed", [str(i) for i in range(1, args.seeds + 1)]))
-            # lazy: an agent's or the world's process starts without the other commands' modules
-            from deploy.run.study import split_point
-            for point in grid(vary):   # every grid point validated before anything starts
-                load_scenario_file(*split_point(args.scenario, args.overrides + point), getattr(args, "faults", []))
-        if args.cmd == "run":
-            for ep in [args.listen] if args.listen else []:
-                validate_endpoint("--listen", ep)
-            for ep in args.connect:
-                validate_endpoint("--connect", ep)
-            if args.zenoh_config is not None:
-                check_run_zenoh_config(args.zenoh_config)
-        if getattr(args, "repeat_plan", None) is not None:
-            if args.repeat_plan < 1:
-                raise UsageError(f"shoreline run: --repeat-plan: must be >= 1, got {args.repeat_plan}")
-            args.overrides.append(f"run.repeat={args.repeat_plan}")
-        if args.cmd not in ("agent-params", "router"):
-            sc = load_scenario_file(args.scenario, args.overrides, getattr(args, "faults", []))
-            clock = args.clock or sc.run.clock
-        if args.cmd == "agent":
-            params = agent_params(sc, args.id, args.run_id, clock)
-        if args.cmd == "hosts":
-            plan = with_network(load_hosts_file(args.hosts, sc.n_robots), delay_ms=args.delay_ms,
-                                rate_mbit=args.rate_mbit)
-            owned = [f.kind for f in sc.faults if f.kind in PROCESS_FAULTS]
-            if owned:
-                raise UsageError(f"shoreline hosts: fault {owned[0]!r} is carried out by shoreline run's launcher, which "
-                                 "a namespace run does not have (sensor and link faults work)")
-            why = check_can_create_namespaces()
-            if why is not None:
-                raise UsageError(f"shoreline hosts: {why}")
-        if getattr(args, "engine", None) == "inprocess":
-            check_inprocess(args, clock)
-        if args.cmd in ("world", "agent"):
-            zconf = config_from_args(args)
-        if args.cmd in ("world", "agent", "agent-params"):
-            keyring = _keyring(args.key_dir, "world" if args.cmd == "world" else f"agent/{params.robot_id}")
+        command = _COMMANDS[args.cmd](args, stop)
     except (UsageError, ScenarioError, ValueError) as exc:
         print(error_line(str(exc) or type(exc).__name__), file=sys.stderr)
         return 2
-    if args.cmd == "study":
-        # lazy: an agent's or the world's process starts without the other commands' modules
-        from deploy.run.study import run_study
-        out = args.out or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-        # lazy: an agent's or the world's process starts without the other commands' modules
-        from deploy.run.study import StudyIncomplete, StudyMismatch
-        from deploy.run.cluster import ClusterError
-        try:
-            rows = run_study(args.scenario, args.overrides, vary, out,
-                             lambda path, ov: load_scenario_file(path, ov, args.faults), clock=args.clock,
-                             jobs=args.jobs, faults=args.faults, engine=args.engine, stop=stop, dask=args.dask,
-                             dask_timeout_s=args.dask_timeout_s)
-        except (StudyMismatch, ClusterError) as exc:
-            print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
-            return 2
-        except StudyIncomplete as exc:
-            print(error_line(f"shoreline study: {exc}"), file=sys.stderr)
-            return 1
-        # lazy: an agent's or the world's process starts without the other commands' modules
-        from deploy.run.study import study_exit_code, verdict_counts
-        print(f"study: {len(rows)} run{'s' if len(rows) != 1 else ''} ({verdict_counts(rows)}), "
-              f"table in {out / 'study.csv'}")
-        if stop is not None and stop.is_set():
-            print(f"shoreline: interrupted ({stop.name}); run the study again with --out {out} to resume",
-                  file=sys.stderr)
-            return stop.exit_code
-        return study_exit_code(rows)
-    if args.cmd == "run":
-        # lazy: an agent's or the world's process starts without the other commands' modules
-        from deploy.run.launcher import launch
-        from deploy.analysis.report import format_report
-        out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-        if args.engine == "inprocess":
-            from deploy.run.engine import run_inprocess as launch   # noqa: F811 (the same call, one process)
-        res = launch(sc, out, progress=not args.no_progress, clock=clock, run_id=args.run_id,
-                     world_listen=args.listen, auth=not args.no_auth, connect=tuple(args.connect),
-                     zenoh_config=args.zenoh_config, record=not args.no_mcap, figures=not args.no_figures,
-                     stop=stop)
-        if res.summary is not None:
-            print(format_report(res.summary))
-        if res.recording is not None:
-            print(f"run.mcap: {res.recording['bytes'] / 1e6:.2f} MB, {res.recording['messages']} messages on "
-                  f"{res.recording['channels']} channels; Foxglove layout {res.recording['layout']}")
-        print(f"run directory: {res.run_dir}")
-        return res.exit_code
-    if args.cmd == "hosts":
-        # lazy: an agent's or the world's process starts without the other commands' modules
-        from deploy.run.hosts import run_hosts
-        from deploy.analysis.report import format_report
-        out = args.out or Path("runs") / time.strftime("hosts-%Y%m%d-%H%M%S")
-        res = run_hosts(sc, plan, out, run_id=args.run_id, clock=clock, auth=not args.no_auth,
-                        timeout_s=args.timeout_s, progress=not args.no_progress, stop=stop)
-        if res.summary is not None:
-            print(format_report(res.summary))
-        print(f"run directory: {res.run_dir} ({res.wall_s:.1f} s wall)")
-        return res.exit_code
-    if args.cmd == "router":
-        _logging("router")
-        # lazy: an agent's or the world's process starts without the other commands' modules
-        from deploy.run.router import run_router
-        return run_router(zconf, args.status_file)
-    if args.cmd == "world":
-        _logging("world")
-        # lazy: an agent's or the world's process starts without the other commands' modules
-        from world.node import run_world
-        return run_world(sc, args.run_id, args.out, zconf, clock=clock, autostart=args.autostart, keyring=keyring)
-    _logging(f"agent{params.robot_id}")
-    # lazy: an agent's or the world's process starts without the other commands' modules
-    from agent.node import run_agent
-    # an agent started from a parameter file (the launcher's) leaves its loop statistics beside it
-    stats = args.params.with_name(f"agent-{params.robot_id}.stats.json") if getattr(args, "params", None) else None
-    return run_agent(params, zconf, keyring=keyring, rejoin=getattr(args, "rejoin", False), stats_path=stats)
+    return command()
 
 
 if __name__ == "__main__":

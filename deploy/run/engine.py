@@ -38,6 +38,7 @@ import logging
 import os
 import secrets
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -471,6 +472,72 @@ class Engine:
         return codes
 
 
+@contextmanager
+def _engine_log(run_dir: Path):
+    """The ``shoreline`` loggers into ``run_dir/engine.log`` at INFO while the run lasts, each line headed by
+    the part that logged it (``_WHO``); their level and handlers as before afterwards."""
+    handler = logging.FileHandler(run_dir / "engine.log", mode="w", encoding="utf-8")
+    handler.addFilter(_WHO)
+    handler.setFormatter(logging.Formatter("%(who)s %(levelname)s %(message)s"))
+    root = logging.getLogger("shoreline")
+    old_level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+        handler.close()
+
+
+def _drive(eng: Engine, prog, stop) -> int:
+    """``eng.run`` with the progress bar (``prog``, a ``deploy.run.launcher._Progress``) redrawn every 25
+    ticks and ``stop`` polled every tick; 130 after a Ctrl-C, else 0."""
+    code = 0
+
+    def tick(k: int) -> bool:
+        if prog.enabled and k % 25 == 0:
+            prog.t_sim = eng.t_sim
+            prog.draw()
+        return stop is None or not stop.is_set()
+
+    try:
+        eng.run(tick)
+    except KeyboardInterrupt:
+        code = 130
+    prog.t_sim = eng.t_sim
+    prog.draw(final=True)
+    return code
+
+
+def _summarise(run_dir: Path, sc: Scenario, eng: Engine | None, recording: dict | None, figures: bool,
+               wall_s: float, interrupted: bool) -> dict | None:
+    """The Foxglove layout beside run.mcap (into ``recording``), and summary.json as the launcher's plus
+    ``engine`` and the in-memory network's deliveries per tick; the summary (None without a record)."""
+    summary = None
+    if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
+        # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
+        from deploy.record.foxglove_layout import write_layout
+        recording["layout"] = str(write_layout(run_dir, sc.n_robots))
+    if (run_dir / "truth.csv").exists() or interrupted:
+        # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
+        from deploy.analysis.report import write_report
+        summary = write_report(run_dir, sc, wall_s=wall_s, mode="lockstep", telemetry=eng.last_tel if eng else None,
+                               recording=recording, figures=figures,
+                               exit_codes=eng.exit_codes() if eng else {}, interrupted=interrupted)
+    if summary is not None:
+        summary_path = run_dir / "summary.json"
+        data = json.loads(summary_path.read_text())
+        data["engine"] = summary["engine"] = "inprocess"
+        if eng is not None and eng.t_sim > 0:     # what the in-memory network carried, per tick by kind
+            ticks = eng.t_sim * sc.physics.tick_hz
+            data["deliveries_per_tick"] = summary["deliveries_per_tick"] = {
+                k: round(v / ticks, 3) for k, v in sorted(eng.net.delivered_by_kind.items())}
+        summary_path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return summary
+
+
 def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None,
                   run_id: str | None = None, auth: bool = True, record: bool = True, figures: bool = True,
                   stop=None, **processes_only):
@@ -491,58 +558,17 @@ def run_inprocess(sc: Scenario, run_dir: Path, progress: bool = True, clock: str
     wall0 = time.monotonic()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(run_dir / "engine.log", mode="w", encoding="utf-8")
-    handler.addFilter(_WHO)
-    handler.setFormatter(logging.Formatter("%(who)s %(levelname)s %(message)s"))
-    root = logging.getLogger("shoreline")
-    old_level = root.level
-    root.addHandler(handler)
-    root.setLevel(logging.INFO)
     eng = None
     code = 0
     recording = None
-    try:
-        eng = Engine(sc, run_dir, run_id=run_id, auth=auth, record=record, clock=clock)
-        prog = _Progress(sc.duration_s, progress)
-
-        def tick(k: int) -> bool:
-            if prog.enabled and k % 25 == 0:
-                prog.t_sim = eng.t_sim
-                prog.draw()
-            return stop is None or not stop.is_set()
-
+    with _engine_log(run_dir):
         try:
-            eng.run(tick)
-        except KeyboardInterrupt:
-            code = 130
-        prog.t_sim = eng.t_sim
-        prog.draw(final=True)
-    finally:
-        if eng is not None:
-            recording = eng.close()
-        root.removeHandler(handler)
-        root.setLevel(old_level)
-        handler.close()
+            eng = Engine(sc, run_dir, run_id=run_id, auth=auth, record=record, clock=clock)
+            code = _drive(eng, _Progress(sc.duration_s, progress), stop)
+        finally:
+            if eng is not None:
+                recording = eng.close()
     wall_s = time.monotonic() - wall0
-    summary = None
     interrupted = stop is not None and stop.is_set()
-    if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
-        # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
-        from deploy.record.foxglove_layout import write_layout
-        recording["layout"] = str(write_layout(run_dir, sc.n_robots))
-    if (run_dir / "truth.csv").exists() or interrupted:
-        # lazy: deploy.cli imports this module (ENGINES) in every process; these load for an in-process run only
-        from deploy.analysis.report import write_report
-        summary = write_report(run_dir, sc, wall_s=wall_s, mode="lockstep", telemetry=eng.last_tel if eng else None,
-                               recording=recording, figures=figures,
-                               exit_codes=eng.exit_codes() if eng else {}, interrupted=interrupted)
-    if summary is not None:
-        summary_path = run_dir / "summary.json"
-        data = json.loads(summary_path.read_text())
-        data["engine"] = summary["engine"] = "inprocess"
-        if eng is not None and eng.t_sim > 0:     # what the in-memory network carried, per tick by kind
-            ticks = eng.t_sim * sc.physics.tick_hz
-            data["deliveries_per_tick"] = summary["deliveries_per_tick"] = {
-                k: round(v / ticks, 3) for k, v in sorted(eng.net.delivered_by_kind.items())}
-        summary_path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    summary = _summarise(run_dir, sc, eng, recording, figures, wall_s, interrupted)
     return RunResult(run_dir, run_exit_code(code, summary, stop), wall_s, summary, recording)

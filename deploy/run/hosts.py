@@ -120,7 +120,26 @@ def parse_hosts(data: dict, n_robots: int) -> HostsPlan:
     unknown = set(data) - {"network", "host"}
     if unknown:
         raise HostsError(f"hosts file: unknown key {sorted(unknown)[0]!r} (expected [network] and [[host]])")
-    net_raw = data.get("network", {})
+    net, subnet = _parse_network(data.get("network", {}))
+    raw_hosts = data.get("host")
+    if not isinstance(raw_hosts, list) or not raw_hosts:
+        raise HostsError("host: give at least one [[host]] table")
+    if len(raw_hosts) > min(254, subnet.num_addresses - 2):
+        raise HostsError(f"host: {len(raw_hosts)} hosts do not fit network.subnet {subnet}")
+    hosts, owner = [], {}
+    for i, h in enumerate(raw_hosts):
+        hosts.append(_parse_host(i, h, subnet, n_robots, hosts, owner))
+    worlds = [h.name for h in hosts if h.world]
+    if len(worlds) != 1:
+        raise HostsError(f"host: exactly one host must have world = true, got {len(worlds)} ({', '.join(worlds)})")
+    missing = [k for k in range(n_robots) if k not in owner]
+    if missing:
+        raise HostsError(f"host: robot(s) {missing} are on no host")
+    return HostsPlan(tuple(hosts), net)
+
+
+def _parse_network(net_raw) -> tuple[Network, ipaddress.IPv4Network]:
+    """The ``[network]`` table, and its subnet as a network."""
     if not isinstance(net_raw, dict):
         raise HostsError("network: must be a table")
     defaults = Network()
@@ -144,44 +163,37 @@ def parse_hosts(data: dict, n_robots: int) -> HostsPlan:
                   burst_kb=_number("network.burst_kb", net_raw.get("burst_kb", defaults.burst_kb), 2.0, 1e6),
                   queue_ms=_number("network.queue_ms", net_raw.get("queue_ms", defaults.queue_ms), 1.0, 10_000.0),
                   delay_ms=_number("network.delay_ms", net_raw.get("delay_ms", 0.0), 0.0, 1000.0))
-    raw_hosts = data.get("host")
-    if not isinstance(raw_hosts, list) or not raw_hosts:
-        raise HostsError("host: give at least one [[host]] table")
-    if len(raw_hosts) > min(254, subnet.num_addresses - 2):
-        raise HostsError(f"host: {len(raw_hosts)} hosts do not fit network.subnet {subnet}")
-    hosts, owner = [], {}
-    for i, h in enumerate(raw_hosts):
-        where = f"host[{i}]"
-        if not isinstance(h, dict):
-            raise HostsError(f"{where}: must be a table")
-        unknown = set(h) - {"name", "world", "agents"}
-        if unknown:
-            raise HostsError(f"{where}.{sorted(unknown)[0]}: unknown key (known: name, world, agents)")
-        name = h.get("name")
-        if not isinstance(name, str) or not HOST_NAME.fullmatch(name) or name == "sw":
-            raise HostsError(f"{where}.name: must match [a-z0-9]{{1,8}} and not be 'sw', got {name!r}")
-        if any(o.name == name for o in hosts):
-            raise HostsError(f"{where}.name: {name!r} is used twice")
-        world = h.get("world", False)
-        if not isinstance(world, bool):
-            raise HostsError(f"{where}.world: must be true or false, got {world!r}")
-        agents = h.get("agents", [])
-        if not isinstance(agents, list) or not all(isinstance(k, int) and not isinstance(k, bool) for k in agents):
-            raise HostsError(f"{where}.agents: must be a list of robot indices, got {agents!r}")
-        for k in agents:
-            if not 0 <= k < n_robots:
-                raise HostsError(f"{where}.agents: robot {k} is not in 0..{n_robots - 1} (the scenario has {n_robots})")
-            if k in owner:
-                raise HostsError(f"{where}.agents: robot {k} is already on host {owner[k]!r}")
-            owner[k] = name
-        hosts.append(Host(name, str(subnet.network_address + i + 1), world, tuple(agents)))
-    worlds = [h.name for h in hosts if h.world]
-    if len(worlds) != 1:
-        raise HostsError(f"host: exactly one host must have world = true, got {len(worlds)} ({', '.join(worlds)})")
-    missing = [k for k in range(n_robots) if k not in owner]
-    if missing:
-        raise HostsError(f"host: robot(s) {missing} are on no host")
-    return HostsPlan(tuple(hosts), net)
+    return net, subnet
+
+
+def _parse_host(i: int, h, subnet: ipaddress.IPv4Network, n_robots: int, hosts: list[Host],
+                owner: dict[int, str]) -> Host:
+    """The ``i``-th ``[[host]]`` table, at address ``subnet + i + 1``; ``hosts`` are those before it and
+    ``owner`` (robot -> host name, updated here) their agents."""
+    where = f"host[{i}]"
+    if not isinstance(h, dict):
+        raise HostsError(f"{where}: must be a table")
+    unknown = set(h) - {"name", "world", "agents"}
+    if unknown:
+        raise HostsError(f"{where}.{sorted(unknown)[0]}: unknown key (known: name, world, agents)")
+    name = h.get("name")
+    if not isinstance(name, str) or not HOST_NAME.fullmatch(name) or name == "sw":
+        raise HostsError(f"{where}.name: must match [a-z0-9]{{1,8}} and not be 'sw', got {name!r}")
+    if any(o.name == name for o in hosts):
+        raise HostsError(f"{where}.name: {name!r} is used twice")
+    world = h.get("world", False)
+    if not isinstance(world, bool):
+        raise HostsError(f"{where}.world: must be true or false, got {world!r}")
+    agents = h.get("agents", [])
+    if not isinstance(agents, list) or not all(isinstance(k, int) and not isinstance(k, bool) for k in agents):
+        raise HostsError(f"{where}.agents: must be a list of robot indices, got {agents!r}")
+    for k in agents:
+        if not 0 <= k < n_robots:
+            raise HostsError(f"{where}.agents: robot {k} is not in 0..{n_robots - 1} (the scenario has {n_robots})")
+        if k in owner:
+            raise HostsError(f"{where}.agents: robot {k} is already on host {owner[k]!r}")
+        owner[k] = name
+    return Host(name, str(subnet.network_address + i + 1), world, tuple(agents))
 
 
 def load_hosts_file(path: Path, n_robots: int) -> HostsPlan:
@@ -511,6 +523,47 @@ def _host_roles(plan: HostsPlan) -> str:
     return ", ".join(f"{h.name} {h.address} ({roles(h)})" for h in plan.hosts)
 
 
+def _write_record(run_dir: Path, record: dict) -> None:
+    (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
+
+
+def _plan_run(sc, plan: HostsPlan, run_dir: Path, run_id: str, mode: str,
+              auth: bool) -> tuple[dict[str, str], list[Proc], dict]:
+    """The run's files, namespace names and process list, and its record (written to hosts.json)."""
+    key_dir = _write_run_files(sc, run_dir, run_id, mode, auth)
+    ns = namespace_names(plan, f"{os.getpid():x}{secrets.token_hex(2)}")
+    procs = process_plan(plan, run_dir, run_id, mode, key_dir)
+    record = {"run_id": run_id, "namespaces": ns, "network": asdict(plan.network),
+              "hosts": [asdict(h) for h in plan.hosts], "processes": [asdict(p) for p in procs]}
+    _write_record(run_dir, record)
+    return ns, procs, record
+
+
+def _network_up(net: Namespaces, run: _Processes, run_dir: Path, record: dict) -> None:
+    """Build the namespaces unless a stop has come (``_Stopped``); hosts.json then names those made, also
+    after a failed ``up``."""
+    try:
+        run._check()
+        net.up()
+    finally:
+        # the namespaces made so far, for whoever cleans up after a crash of this process
+        record["namespaces_created"] = list(net.created)
+        _write_record(run_dir, record)
+
+
+def _start_and_run(run: _Processes, plan: HostsPlan, procs: list[Proc], wall0: float, timeout_s: float,
+                   progress: bool) -> int:
+    """The network's processes, the router mesh, then the world and the agents; the world's exit status."""
+    # the network first: clients start only on a complete router mesh (a route that changes under a
+    # lockstep run lost a command once: the world waited 10 s for it and the run was not reproducible)
+    run.start([p for p in procs if p.role in ("proxy", "router")])
+    run.wait_mesh(plan, MESH_TIMEOUT_S)
+    signal_point("routers")
+    _say(progress, f"router mesh complete after {time.monotonic() - wall0:.1f} s; starting the world and the agents")
+    run.start([p for p in procs if p.role in ("world", "agent")])
+    return run.wait_world(wall0 + timeout_s)
+
+
 def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, clock: str | None = None,
               auth: bool = True, timeout_s: float = 600.0, progress: bool = True,
               stop: StopRequest | None = None) -> HostsRun:
@@ -528,33 +581,15 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
     run_dir.mkdir(parents=True, exist_ok=True)
     mode = clock or sc.run.clock
     run_id = run_id or f"run-{secrets.token_hex(4)}"
-    key_dir = _write_run_files(sc, run_dir, run_id, mode, auth)
-    ns = namespace_names(plan, f"{os.getpid():x}{secrets.token_hex(2)}")
-    procs = process_plan(plan, run_dir, run_id, mode, key_dir)
-    record = {"run_id": run_id, "namespaces": ns, "network": asdict(plan.network),
-              "hosts": [asdict(h) for h in plan.hosts], "processes": [asdict(p) for p in procs]}
-    (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
+    ns, procs, record = _plan_run(sc, plan, run_dir, run_id, mode, auth)
     net = Namespaces(network_commands(plan, ns))
     run = _Processes(run_dir, ns, stop)
     code, interrupted = 0, False
     wall0 = time.monotonic()
     try:
-        try:
-            run._check()
-            net.up()
-        finally:
-            # the namespaces made so far, for whoever cleans up after a crash of this process
-            record["namespaces_created"] = list(net.created)
-            (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
+        _network_up(net, run, run_dir, record)
         _say(progress, f"namespaces up: {_host_roles(plan)}")
-        # the network first: clients start only on a complete router mesh (a route that changes under a
-        # lockstep run lost a command once: the world waited 10 s for it and the run was not reproducible)
-        run.start([p for p in procs if p.role in ("proxy", "router")])
-        run.wait_mesh(plan, MESH_TIMEOUT_S)
-        signal_point("routers")
-        _say(progress, f"router mesh complete after {time.monotonic() - wall0:.1f} s; starting the world and the agents")
-        run.start([p for p in procs if p.role in ("world", "agent")])
-        world_code = run.wait_world(wall0 + timeout_s)
+        world_code = _start_and_run(run, plan, procs, wall0, timeout_s, progress)
         if world_code != 0:
             code = 1
             sys.stderr.write(f"shoreline: error: hosts: the world exited {world_code} (see {run_dir}/world.log)\n")
@@ -579,7 +614,7 @@ def run_hosts(sc, plan: HostsPlan, run_dir: Path, *, run_id: str | None = None, 
         interrupted, code = True, stop.exit_code
     wall_s = time.monotonic() - wall0
     record.update(wall_s=wall_s, started=list(run.running), exit_codes=run.exit_codes())
-    (run_dir / "hosts.json").write_text(json.dumps(record, indent=2))
+    _write_record(run_dir, record)
     return _report(sc, run_dir, mode, wall_s, record, code, interrupted)
 
 

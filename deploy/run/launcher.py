@@ -194,6 +194,221 @@ class _FaultRunner:
                     pass
 
 
+def _realtime_launcher(sc: Scenario, mode: str) -> bool:
+    """Whether the launcher now runs raised (``restore_launcher`` undoes it): only in real time with a
+    real-time priority in the scenario, and only if the probe says the policy is granted."""
+    if mode == "realtime" and (sc.physics.rt_priority or sc.agent.rt_priority):
+        why = probe(max(sc.physics.rt_priority, sc.agent.rt_priority))
+        if why is not None:   # once for the run (each process's log says it too)
+            sys.stderr.write(f"shoreline: warning: real-time policy refused ({why}); the run keeps time at normal "
+                             "priority\n")
+        else:                 # this thread, its session and the recorder: above the load (protocol.rtsched)
+            return launcher_realtime() is None
+    return False
+
+
+class _Launch:
+    """One ``launch``: the run's files, its processes, the launcher's session, and the steps that start,
+    run and end them. Every started process is in ``started`` from the moment its Popen returns; every
+    start-up step checks ``stop`` first and every wait polls it (``_Stopped``)."""
+
+    def __init__(self, sc: Scenario, run_dir: Path, stop: StopRequest, progress: bool, clock: str | None,
+                 run_id: str | None, world_listen: str | None, auth: bool, connect: tuple[str, ...],
+                 zenoh_config: Path | None):
+        self.sc, self.run_dir, self.stop, self.connect, self.zenoh_config = sc, run_dir, stop, connect, zenoh_config
+        run_dir.mkdir(parents=True, exist_ok=True)
+        scen_path = run_dir / "scenario.json"
+        scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
+        self.run_id = run_id or f"run-{secrets.token_hex(4)}"
+        self.keys = Keys(self.run_id)
+        self.hub = world_listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.mode = clock or sc.run.clock
+        self.rt_launcher = _realtime_launcher(sc, self.mode)
+        self.keyring, self.key_args = None, []
+        if auth:
+            key_dir = generate_keys(run_dir / "keys", sc.n_robots)
+            self.keyring = KeyRing.load(key_dir, "launcher")
+            self.key_args = ["--key-dir", str(key_dir)]
+        self.zenoh_args = [a for ep in connect for a in ("--connect", ep)]
+        if zenoh_config is not None:
+            self.zenoh_args += ["--zenoh-config", str(zenoh_config)]
+        self.common = ["--scenario", str(scen_path), "--run-id", self.run_id, "--clock", self.mode, *self.key_args,
+                       *self.zenoh_args]
+        self.world = None
+        self.procs: dict = {}                  # "world" / robot -> the Popen (a restarted agent replaces its entry)
+        self.started: list[subprocess.Popen] = []   # every process ever started, to end and wait for
+        self.bus = None
+        self.recorder = None
+        self.telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
+        self.tel_lock = threading.Lock()
+        self.last_tel: dict[int, dict] = {}
+        self.prog = _Progress(sc.duration_s, progress)
+        self.wall0 = time.monotonic()
+        self.code = 0
+        self.faults = None
+        self.control = None
+
+    def _check(self) -> None:
+        if self.stop.is_set():
+            raise _Stopped
+
+    def on_tel(self, d: Decoded) -> None:
+        m: Telemetry = d.msg
+        rec = {"robot": m.robot_id, "tick": m.tick, "t": m.t_us / 1e6, "mode": m.mode, "estimates": m.estimates,
+               "counters": m.counters, "loops": m.loops}
+        with self.tel_lock:
+            self.telemetry_log.write(json.dumps(rec) + "\n")
+            if m.tick >= 0:
+                self.last_tel[m.robot_id] = rec
+
+    def spawn_agent(self, k: int, restart: int = 0) -> subprocess.Popen:
+        # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
+        params = self.run_dir / f"agent-{k}.params.json"
+        if not restart:
+            params.write_text(agent_params(self.sc, k, self.run_id, self.mode).to_json())
+            if self.recorder is not None:
+                self.recorder.attach(params.name, params.read_bytes())
+        log_name = f"agent-{k}.log" if not restart else f"agent-{k}.restart{restart}.log"
+        p = _spawn(["agent", "--params", str(params), "--connect", self.hub, *self.key_args, *self.zenoh_args,
+                    *(["--rejoin"] if restart else [])], self.run_dir / log_name)
+        self.started.append(p)
+        return p
+
+    def start_world(self) -> None:
+        self._check()
+        self.world = _spawn(["world", *self.common, "--out", str(self.run_dir), "--listen", self.hub],
+                            self.run_dir / "world.log")
+        self.started.append(self.world)
+        self.procs["world"] = self.world
+        signal_point("world")
+
+    def open_session(self, record: bool):
+        """The launcher's session, the recorder on it (``record``), the subscriptions and the run's control
+        publisher; returns the liveliness of every process of the run."""
+        keys, zenoh_config = self.keys, self.zenoh_config
+        # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
+        self.bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"],
+                                   connect=[self.hub, *self.connect], config_file=zenoh_config),
+                       "launcher", self.keyring)
+        if record:
+            # mcap and foxglove-sdk load only for a run that records
+            from deploy.record.record import Recorder
+            self.recorder = Recorder(self.run_dir / "run.mcap", self.run_id, self.sc,
+                                     verify=self.keyring.verify if self.keyring else None, clock=self.mode)
+            self.recorder.listen(self.bus)
+        live = self.bus.liveliness(keys.alive_all)
+        self.bus.subscribe(keys.clock, Clock, self.prog.on_clock, Senders.only("world"))
+        self.bus.subscribe(keys.telemetry_all, Telemetry, self.on_tel, Senders.robot_agent())
+        self.control = self.bus.publisher(keys.control)
+        return live
+
+    def wait_world_up(self, live) -> None:
+        if not _wait_alive(live, [self.keys.alive_world], WORLD_UP_TIMEOUT_S, self.stop):
+            self._check()
+            raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {self.run_dir}/world.log)")
+
+    def start_agents(self) -> None:
+        """One agent process per robot, then the world's fault requests (the runner may restart agents)."""
+        self.faults = _FaultRunner(self.run_dir, self.spawn_agent, self.procs)
+        for k in range(self.sc.n_robots):
+            self._check()
+            self.procs[k] = self.spawn_agent(k)
+            signal_point(f"agent-{k}")
+        self.bus.subscribe(self.keys.fault, FaultRequest, self.faults.on_request, Senders.only("world"))
+
+    def wait_agents_ready(self, live) -> None:
+        n = self.sc.n_robots
+        if not _wait_alive(live, [self.keys.alive_agent(k) for k in range(n)], AGENTS_READY_TIMEOUT_S, self.stop):
+            self._check()
+            dead = [k for k in range(n) if self.procs[k].poll() is not None]
+            raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
+                               f" (exited: {dead}; see {self.run_dir}/agent-*.log)")
+
+    def wait_recorder_routes(self) -> None:
+        """Until the recorder has heard every agent (``RECORDER_ROUTE_TIMEOUT_S``; past it, a warning)."""
+        if self.recorder is None:
+            return
+        by = time.monotonic() + RECORDER_ROUTE_TIMEOUT_S
+        heard = False
+        while not self.stop.is_set() and time.monotonic() < by and not heard:
+            heard = self.recorder.wait_heard([f"agent/{k}" for k in range(self.sc.n_robots)], 0.1)
+        self._check()
+        if not heard:
+            sys.stderr.write("shoreline: warning: the recorder has not heard every agent; run.mcap may miss "
+                             "their first messages\n")
+
+    def run_plan(self) -> None:
+        """Start the run and carry out the faults until the world exits; the world's failure sets ``code``."""
+        world, faults, prog = self.world, self.faults, self.prog
+        self.control.put(RunControl("start", 0))
+        while not self.stop.is_set():
+            try:
+                world.wait(0.02)
+                break
+            except subprocess.TimeoutExpired:
+                faults.poll()
+                prog.draw()
+        self._check()
+        prog.draw(final=True)
+        world_killed = any(a == "world_kill" for a, _, _ in faults.done)
+        if world.returncode != 0 and not world_killed:   # (a scheduled world_kill is not a failure)
+            self.code = 1
+        if world_killed:
+            # the fault under test: the agents must see for themselves that the world is gone and stop;
+            # a stop from here first would hide whether they do (a loaded host is slow to tell them)
+            deadline = time.monotonic() + SHUTDOWN_TIMEOUT_S
+            for p in _agents_of(self.procs):
+                while p.poll() is None and time.monotonic() < deadline and not self.stop.is_set():
+                    self.stop.wait(0.02)
+
+    def shut_down(self) -> None:
+        """World first (it writes its record), then the agents. A signal from here on only shortens the
+        waits (no exception can cut the shutdown short)."""
+        stop = self.stop
+        if self.faults is not None:
+            self.faults.poll()
+            self.faults.resume_all()
+        if self.control is not None:
+            self.control.put(RunControl("stop", 0))
+        if self.world is not None:
+            _end([self.world], STOPPED_WORLD_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
+        if self.control is not None:
+            self.control.put(RunControl("stop", 0))
+        _end(_agents_of(self.procs), STOPPED_AGENTS_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
+        if self.recorder is not None:
+            self.recorder.wait_quiet()   # every process has ended: let what is in flight arrive
+
+    def close(self) -> dict | None:
+        """Every process ever started killed if still running and waited for (also agents replaced by a
+        restart), the session and the files closed; the recording (or None)."""
+        for p in self.started:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        if self.bus is not None:
+            self.bus.close()
+        self.telemetry_log.close()
+        recording = self.recorder.close(self.run_dir / "events.jsonl") if self.recorder is not None else None
+        if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
+            recording["layout"] = str(write_layout(self.run_dir, self.sc.n_robots))
+        if self.rt_launcher:
+            restore_launcher()  # the summary and the figures: at normal priority
+        return recording
+
+    def result(self, recording: dict | None, figures: bool) -> RunResult:
+        """summary.json (and the figures with ``figures``) and the run's exit status."""
+        sc, world, procs = self.sc, self.world, self.procs
+        wall_s = time.monotonic() - self.wall0
+        interrupted = self.stop.is_set()
+        exit_codes = {"world": None if world is None else world.returncode,
+                      **{f"agent{k}": procs[k].returncode for k in range(sc.n_robots) if k in procs}}
+        # matplotlib loads only once the run is over (report draws the figures)
+        from deploy.analysis.report import write_report
+        summary = write_report(self.run_dir, sc, wall_s=wall_s, mode=self.mode, telemetry=self.last_tel,
+                               recording=recording, figures=figures, exit_codes=exit_codes, interrupted=interrupted)
+        return RunResult(self.run_dir, run_exit_code(self.code, summary, self.stop), wall_s, summary, recording)
+
+
 def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None = None, run_id: str | None = None,
            world_listen: str | None = None, auth: bool = True, record: bool = True, connect: tuple[str, ...] = (),
            zenoh_config: Path | None = None, figures: bool = True, stop: StopRequest | None = None) -> RunResult:
@@ -215,182 +430,31 @@ def launch(sc: Scenario, run_dir: Path, progress: bool = True, clock: str | None
     from agent import kernels
     kernels.warm()          # a fresh checkout compiles the firmware's kernels here once, not in every agent
     stop = stop if stop is not None else StopRequest()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    scen_path = run_dir / "scenario.json"
-    scen_path.write_text(json.dumps(scenario_to_dict(sc), indent=2))
-    run_id = run_id or f"run-{secrets.token_hex(4)}"
-    keys = Keys(run_id)
-    hub = world_listen or f"tcp/127.0.0.1:{free_tcp_port()}"
-    mode = clock or sc.run.clock
-    rt_launcher = False
-    if mode == "realtime" and (sc.physics.rt_priority or sc.agent.rt_priority):
-        why = probe(max(sc.physics.rt_priority, sc.agent.rt_priority))
-        if why is not None:   # once for the run (each process's log says it too)
-            sys.stderr.write(f"shoreline: warning: real-time policy refused ({why}); the run keeps time at normal "
-                             "priority\n")
-        else:                 # this thread, its session and the recorder: above the load (protocol.rtsched)
-            rt_launcher = launcher_realtime() is None
-    keyring, key_args = None, []
-    if auth:
-        key_dir = generate_keys(run_dir / "keys", sc.n_robots)
-        keyring = KeyRing.load(key_dir, "launcher")
-        key_args = ["--key-dir", str(key_dir)]
-    zenoh_args = [a for ep in connect for a in ("--connect", ep)]
-    if zenoh_config is not None:
-        zenoh_args += ["--zenoh-config", str(zenoh_config)]
-    common = ["--scenario", str(scen_path), "--run-id", run_id, "--clock", mode, *key_args, *zenoh_args]
-    world = None
-    procs: dict = {}                  # "world" / robot -> the Popen (a restarted agent replaces its entry)
-    started: list[subprocess.Popen] = []   # every process ever started, to end and wait for
-    bus = None
-    recorder = None
-    telemetry_log = open(run_dir / "telemetry.jsonl", "w", encoding="utf-8")
-    tel_lock = threading.Lock()
-    last_tel: dict[int, dict] = {}
-    prog = _Progress(sc.duration_s, progress)
-    wall0 = time.monotonic()
-    code = 0
-    faults = None
-
-    def on_tel(d: Decoded) -> None:
-        m: Telemetry = d.msg
-        rec = {"robot": m.robot_id, "tick": m.tick, "t": m.t_us / 1e6, "mode": m.mode, "estimates": m.estimates,
-               "counters": m.counters, "loops": m.loops}
-        with tel_lock:
-            telemetry_log.write(json.dumps(rec) + "\n")
-            if m.tick >= 0:
-                last_tel[m.robot_id] = rec
-
-    def spawn_agent(k: int, restart: int = 0) -> subprocess.Popen:
-        # each agent gets only its firmware parameters (no lab-frame quantity), not the scenario
-        params = run_dir / f"agent-{k}.params.json"
-        if not restart:
-            params.write_text(agent_params(sc, k, run_id, mode).to_json())
-            if recorder is not None:
-                recorder.attach(params.name, params.read_bytes())
-        log_name = f"agent-{k}.log" if not restart else f"agent-{k}.restart{restart}.log"
-        p = _spawn(["agent", "--params", str(params), "--connect", hub, *key_args, *zenoh_args,
-                    *(["--rejoin"] if restart else [])], run_dir / log_name)
-        started.append(p)
-        return p
-
-    control = None
+    run = _Launch(sc, run_dir, stop, progress, clock, run_id, world_listen, auth, connect, zenoh_config)
     try:
         try:
-            if stop.is_set():
-                raise _Stopped
-            world = _spawn(["world", *common, "--out", str(run_dir), "--listen", hub], run_dir / "world.log")
-            started.append(world)
-            procs["world"] = world
-            signal_point("world")
-            # with a config file its listen endpoints stay (port 0 only, checked by the CLI); else loopback, any port
-            bus = Bus(make_config(listen=None if zenoh_config else ["tcp/127.0.0.1:0"], connect=[hub, *connect],
-                                  config_file=zenoh_config), "launcher", keyring)
-            if record:
-                # mcap and foxglove-sdk load only for a run that records
-                from deploy.record.record import Recorder
-                recorder = Recorder(run_dir / "run.mcap", run_id, sc, verify=keyring.verify if keyring else None,
-                                    clock=mode)
-                recorder.listen(bus)
-            live = bus.liveliness(keys.alive_all)
-            bus.subscribe(keys.clock, Clock, prog.on_clock, Senders.only("world"))
-            bus.subscribe(keys.telemetry_all, Telemetry, on_tel, Senders.robot_agent())
-            control = bus.publisher(keys.control)
-            if not _wait_alive(live, [keys.alive_world], WORLD_UP_TIMEOUT_S, stop):
-                if stop.is_set():
-                    raise _Stopped
-                raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {run_dir}/world.log)")
-            faults = _FaultRunner(run_dir, spawn_agent, procs)
-            for k in range(sc.n_robots):
-                if stop.is_set():
-                    raise _Stopped
-                procs[k] = spawn_agent(k)
-                signal_point(f"agent-{k}")
-            bus.subscribe(keys.fault, FaultRequest, faults.on_request, Senders.only("world"))
-            if not _wait_alive(live, [keys.alive_agent(k) for k in range(sc.n_robots)], AGENTS_READY_TIMEOUT_S, stop):
-                if stop.is_set():
-                    raise _Stopped
-                dead = [k for k in range(sc.n_robots) if procs[k].poll() is not None]
-                raise RuntimeError(f"agents not ready within {AGENTS_READY_TIMEOUT_S:.0f} s"
-                                   f" (exited: {dead}; see {run_dir}/agent-*.log)")
-            if recorder is not None:
-                by = time.monotonic() + RECORDER_ROUTE_TIMEOUT_S
-                heard = False
-                while not stop.is_set() and time.monotonic() < by and not heard:
-                    heard = recorder.wait_heard([f"agent/{k}" for k in range(sc.n_robots)], 0.1)
-                if stop.is_set():
-                    raise _Stopped
-                if not heard:
-                    sys.stderr.write("shoreline: warning: the recorder has not heard every agent; run.mcap may miss "
-                                     "their first messages\n")
-            control.put(RunControl("start", 0))
-            while not stop.is_set():
-                try:
-                    world.wait(0.02)
-                    break
-                except subprocess.TimeoutExpired:
-                    faults.poll()
-                    prog.draw()
-            if stop.is_set():
-                raise _Stopped
-            prog.draw(final=True)
-            world_killed = any(a == "world_kill" for a, _, _ in faults.done)
-            if world.returncode != 0 and not world_killed:   # (a scheduled world_kill is not a failure)
-                code = 1
-            if world_killed:
-                # the fault under test: the agents must see for themselves that the world is gone and stop;
-                # a stop from here first would hide whether they do (a loaded host is slow to tell them)
-                deadline = time.monotonic() + SHUTDOWN_TIMEOUT_S
-                for p in _agents_of(procs):
-                    while p.poll() is None and time.monotonic() < deadline and not stop.is_set():
-                        stop.wait(0.02)
+            run.start_world()
+            live = run.open_session(record)
+            run.wait_world_up(live)
+            run.start_agents()
+            run.wait_agents_ready(live)
+            run.wait_recorder_routes()
+            run.run_plan()
         except KeyboardInterrupt:     # launch() called without the CLI's handlers: Ctrl-C
             stop.set(signal.SIGINT)
         except _Stopped:
             pass
         except RuntimeError as exc:
-            code = 1
+            run.code = 1
             sys.stderr.write(f"shoreline: error: run: {exc}\n")
         if stop.is_set():
             sys.stderr.write(f"\ninterrupted ({stop.name}): stopping the world and the agents\n")
-        # shut down: world first (it writes its record), then the agents. From here on a signal only
-        # shortens the waits (no exception can cut the shutdown short).
-        if faults is not None:
-            faults.poll()
-            faults.resume_all()
-        if control is not None:
-            control.put(RunControl("stop", 0))
-        if world is not None:
-            _end([world], STOPPED_WORLD_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
-        if control is not None:
-            control.put(RunControl("stop", 0))
-        _end(_agents_of(procs), STOPPED_AGENTS_S if stop.is_set() else SHUTDOWN_TIMEOUT_S)
-        if recorder is not None:
-            recorder.wait_quiet()   # every process has ended: let what is in flight arrive
+        run.shut_down()
     except KeyboardInterrupt:   # a second Ctrl-C (no CLI handlers): the finally ends everyone
         stop.set(signal.SIGINT)
     finally:
-        for p in started:       # every process ever started (also agents replaced by a restart)
-            if p.poll() is None:
-                p.kill()
-            p.wait()
-        if bus is not None:
-            bus.close()
-        telemetry_log.close()
-        recording = recorder.close(run_dir / "events.jsonl") if recorder is not None else None
-        if recording is not None:     # the Foxglove layout of this run's N, beside run.mcap
-            recording["layout"] = str(write_layout(run_dir, sc.n_robots))
-        if rt_launcher:
-            restore_launcher()  # the summary and the figures: at normal priority
-    wall_s = time.monotonic() - wall0
-    interrupted = stop.is_set()
-    exit_codes = {"world": None if world is None else world.returncode,
-                  **{f"agent{k}": procs[k].returncode for k in range(sc.n_robots) if k in procs}}
-    # matplotlib loads only once the run is over (report draws the figures)
-    from deploy.analysis.report import write_report
-    summary = write_report(run_dir, sc, wall_s=wall_s, mode=mode, telemetry=last_tel, recording=recording,
-                           figures=figures, exit_codes=exit_codes, interrupted=interrupted)
-    return RunResult(run_dir, run_exit_code(code, summary, stop), wall_s, summary, recording)
+        recording = run.close()
+    return run.result(recording, figures)
 
 
 def run_exit_code(code: int, summary: dict | None, stop: StopRequest | None) -> int:

@@ -137,25 +137,49 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
     scenarios: list[tuple[list[str], Scenario]] = [(p, load(*split_point(scenario_path, base_overrides + p)))
                                                    for p in points]
     out.mkdir(parents=True, exist_ok=True)
-    spec = {"scenario": str(resolve_scenario(scenario_path).resolve()), "overrides": list(base_overrides),
-            "vary": [[k, list(v)] for k, v in vary], "clock": clock, "faults": list(faults)}
+    _claim_study_dir(out, {"scenario": str(resolve_scenario(scenario_path).resolve()),
+                           "overrides": list(base_overrides), "vary": [[k, list(v)] for k, v in vary],
+                           "clock": clock, "faults": list(faults)})
+    rows, todo = _finished_rows(out, len(scenarios))
+    stop = stop if stop is not None else StopRequest()
+    failures = _run_points(scenarios, todo, rows, out, clock, jobs, engine, stop, client)
+    rows_done = [r for r in rows if r is not None]
+    _write_tables(out, rows_done, vary, figures, stop)
+    if failures:
+        raise StudyIncomplete(f"{len(failures)} of {len(scenarios)} grid points failed on the cluster (first, "
+                              f"{failures[0]}); the tables hold the rest: run the study again with --out {out} "
+                              "to resume")
+    return rows_done
+
+
+def _claim_study_dir(out: Path, spec: dict) -> None:
+    """Write ``study.json``, unless ``out`` holds another study's (``StudyMismatch``)."""
     spec_path = out / STUDY_JSON
     if spec_path.exists():
         old = json.loads(spec_path.read_text())
         if old != spec:
             raise StudyMismatch(f"{out}: holds a different study ({spec_path}); use another --out")
     spec_path.write_text(json.dumps(spec, indent=2))
-    rows: list[dict | None] = [None] * len(scenarios)
+
+
+def _finished_rows(out: Path, n_points: int) -> tuple[list[dict | None], list[int]]:
+    """(each grid point's row if an earlier run of the study finished it, else None; the others' indices)."""
+    rows: list[dict | None] = [None] * n_points
     todo = []
-    for i, (over, sc) in enumerate(scenarios):
+    for i in range(n_points):
         done = out / f"run{i:02d}" / DONE_JSON
         if done.exists():
             rows[i] = json.loads(done.read_text())
             print(f"{rows[i]['run']}  (done before: not run again)", flush=True)
         else:
             todo.append(i)
+    return rows, todo
 
-    stop = stop if stop is not None else StopRequest()
+
+def _run_points(scenarios, todo: list[int], rows: list[dict | None], out: Path, clock, jobs, engine, stop,
+                client) -> list[str]:
+    """Run the grid points ``todo`` (on the cluster, in a pool of processes or of threads), each row into
+    ``rows`` as it comes; the cluster's failed points (none elsewhere)."""
 
     def one(i: int) -> dict | None:
         if stop.is_set():
@@ -189,7 +213,12 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
         with ThreadPoolExecutor(max_workers=max(1, int(jobs))) as pool:
             for i, row in zip(todo, pool.map(one, todo)):
                 rows[i] = row
-    rows_done = [r for r in rows if r is not None]
+    return failures
+
+
+def _write_tables(out: Path, rows_done: list[dict], vary, figures: bool, stop: StopRequest) -> None:
+    """study.csv, study_summary.csv (printed when a point has several runs) and, with ``figures`` and no
+    stop requested by then, the study's figures."""
     with open(out / "study.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
@@ -202,11 +231,6 @@ def _run_study(scenario_path, base_overrides, vary, out, load, clock, jobs, figu
         from deploy.analysis.study_plots import write_study_figures
         for path in write_study_figures(out, rows_done, [k for k, _ in vary if k != "run.seed"]):
             print(f"figure: {path}", flush=True)
-    if failures:
-        raise StudyIncomplete(f"{len(failures)} of {len(scenarios)} grid points failed on the cluster (first, "
-                              f"{failures[0]}); the tables hold the rest: run the study again with --out {out} "
-                              "to resume")
-    return rows_done
 
 
 SUMMARY_COLUMNS = ("point", "runs", "success", "dc_err_pct_mean", "dc_err_pct_worst", "pair_err_pct_mean",
