@@ -375,65 +375,15 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
         obstacle = obstacle_from_scenario(sc)
     ts = truth_series(t, P, sc, obstacle)
     va = lyapunov_series(t, P, V, sc, obstacle)
-    plan = sc.plan
-    # the run's end: its duration, or the last ground truth if sooner (a world_kill, a stop): a segment
-    # that starts there or later was not reached
-    t_run_end = float(sc.duration_s)
-    if 0.0 < float(t[-1]) < t_run_end - 1.0 / sc.physics.tick_hz:
-        t_run_end = float(t[-1])
-
-    segments = []
-    for k, seg in enumerate(plan):
-        t0 = float(seg.t_start_s)
-        t1 = min(float(plan[k + 1].t_start_s), t_run_end) if k + 1 < len(plan) else t_run_end
-        s0 = np.asarray(seg.s, dtype=float)
-        idx = np.flatnonzero(ts.segment == k)
-        entry = {"t_start": t0, "t_end": max(t0, t1), "reached": t0 < t_run_end,
-                 "dc_desired": float(seg.dc_m), "s_desired": s0.tolist(),
-                 "dc_final": None, "s_final": None, "pair_error_final": None, "pair_deviation_final_m": None,
-                 "dc_settle_s": None,
-                 "s_settle_s": None, "lyapunov_monotone": None, "lyapunov_max_increase": None}
-        if idx.size and entry["reached"]:
-            last = idx[-1]
-            mono, rise = lyapunov_rise(va[idx], lyapunov_rtol, lyapunov_atol)
-            entry.update(dc_final=float(ts.d_c_m[last]), s_final=ts.s[last].tolist(),
-                         pair_error_final=pair_distance_error(P[last], s0),
-                         pair_deviation_final_m=pair_distance_error(P[last], s0, absolute=True),
-                         dc_settle_s=settle_time(t[idx], ts.d_c_m[idx], seg.dc_m, t0),
-                         s_settle_s=settle_time(t[idx], ts.s[idx], s0, t0),
-                         lyapunov_monotone=mono, lyapunov_max_increase=rise)
-        segments.append(entry)
-
+    t_run_end = _run_end(t, sc)
+    segments = _segment_entries(t, P, ts, va, sc.plan, t_run_end, lyapunov_rtol, lyapunov_atol)
     # a degraded run (robots lost): each segment that ends with robots missing is scored for the
     # formation of its end — the survivors against the plan with the lost robots removed
     intervals = membership_intervals(events or [], sc.n_robots, t_run_end)
     degraded = None
     if len(intervals) > 1:
-        for k, entry in enumerate(segments):
-            t1 = entry["t_end"]
-            t_from, _, members = next((iv for iv in intervals if iv[0] <= t1 - 1e-9 <= iv[1]), intervals[-1])
-            if len(members) < sc.n_robots:
-                segments[k] = _survivor_entry(entry, t, P, plan[k], members, t_from, obstacle)
-        lost_events = [e for e in (events or []) if e.get("event") in ("agent_lost", "agent_back")]
-        final = intervals[-1][2]
-        t_first_loss = intervals[1][0]
-        after = np.flatnonzero(t >= t_first_loss)
-        surv_bd = (_signed_boundary_distances(obstacle, P[after][:, list(final)].reshape(-1, 2))
-                   if after.size else np.zeros(0))
-        # min(d_c − Z) of the formation there was: every robot before the first loss, then the members
-        margins = [ts.d_c_m[t < t_first_loss] - ts.z_m[t < t_first_loss]]
-        for a, b, m in intervals[1:]:
-            sel = np.flatnonzero((t >= a) & (t <= b))
-            if len(m) >= 3 and sel.size:
-                Pm = P[sel][:, list(m)]
-                z = np.array([size(shape_from_positions(p)) for p in Pm])
-                margins.append(np.asarray(obstacle.distances(Pm.mean(axis=1)), dtype=float) - z)
-        min_margin = float(min(np.min(x) for x in margins if x.size))
-        degraded = {"lost": [{"robot": int(e["robot"]), "t": float(e["t"]), "event": e["event"]} for e in lost_events],
-                    "members_final": list(final),
-                    "intervals": [{"t_from": a, "t_to": b, "members": list(m)} for a, b, m in intervals],
-                    "survivors_min_boundary_m": float(surv_bd.min()) if surv_bd.size else None,
-                    "survivors_max_boundary_m": float(surv_bd.max()) if surv_bd.size else None}
+        _rescore_survivors(segments, intervals, t, P, sc, obstacle)
+        degraded, min_margin = _degraded_figures(t, P, ts, intervals, events, obstacle)
 
     monotone = [s["lyapunov_monotone"] for s in segments if s["lyapunov_monotone"] is not None]
     met, line, notes = plan_verdict(segments, sc.run.plan_tolerance_pct, t_run_end, interrupted, float(t[-1]))
@@ -461,6 +411,79 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
             raise ValueError(f"extra: keys {clash} are fixed summary keys")
         out.update(extra)
     return _json_value(out)
+
+
+def _run_end(t: np.ndarray, sc) -> float:
+    """The run's end (s): its duration, or the last ground truth if sooner (a world_kill, a stop): a
+    segment that starts there or later was not reached."""
+    t_run_end = float(sc.duration_s)
+    if 0.0 < float(t[-1]) < t_run_end - 1.0 / sc.physics.tick_hz:
+        t_run_end = float(t[-1])
+    return t_run_end
+
+
+def _segment_entries(t, P, ts, va, plan, t_run_end: float, lyapunov_rtol: float,
+                     lyapunov_atol: float) -> list[dict]:
+    """One entry per plan segment (keys as in the module doc), scored for every robot: the figures at
+    its last sample, its settling times and V_A's monotonicity; None figures for a segment not reached
+    or without a sample."""
+    segments = []
+    for k, seg in enumerate(plan):
+        t0 = float(seg.t_start_s)
+        t1 = min(float(plan[k + 1].t_start_s), t_run_end) if k + 1 < len(plan) else t_run_end
+        s0 = np.asarray(seg.s, dtype=float)
+        idx = np.flatnonzero(ts.segment == k)
+        entry = {"t_start": t0, "t_end": max(t0, t1), "reached": t0 < t_run_end,
+                 "dc_desired": float(seg.dc_m), "s_desired": s0.tolist(),
+                 "dc_final": None, "s_final": None, "pair_error_final": None, "pair_deviation_final_m": None,
+                 "dc_settle_s": None,
+                 "s_settle_s": None, "lyapunov_monotone": None, "lyapunov_max_increase": None}
+        if idx.size and entry["reached"]:
+            last = idx[-1]
+            mono, rise = lyapunov_rise(va[idx], lyapunov_rtol, lyapunov_atol)
+            entry.update(dc_final=float(ts.d_c_m[last]), s_final=ts.s[last].tolist(),
+                         pair_error_final=pair_distance_error(P[last], s0),
+                         pair_deviation_final_m=pair_distance_error(P[last], s0, absolute=True),
+                         dc_settle_s=settle_time(t[idx], ts.d_c_m[idx], seg.dc_m, t0),
+                         s_settle_s=settle_time(t[idx], ts.s[idx], s0, t0),
+                         lyapunov_monotone=mono, lyapunov_max_increase=rise)
+        segments.append(entry)
+    return segments
+
+
+def _rescore_survivors(segments: list[dict], intervals, t, P, sc, obstacle) -> None:
+    """Each segment that ends with robots missing (``intervals``: ``membership_intervals``), in place:
+    scored for the formation of its end (``_survivor_entry``)."""
+    for k, entry in enumerate(segments):
+        t1 = entry["t_end"]
+        t_from, _, members = next((iv for iv in intervals if iv[0] <= t1 - 1e-9 <= iv[1]), intervals[-1])
+        if len(members) < sc.n_robots:
+            segments[k] = _survivor_entry(entry, t, P, sc.plan[k], members, t_from, obstacle)
+
+
+def _degraded_figures(t, P, ts, intervals, events, obstacle) -> tuple[dict, float]:
+    """A degraded run's ``degraded`` entry (module doc) and its min(d_c − Z) of the formation there was:
+    every robot before the first loss, then the members of each interval (those of 3 robots or more)."""
+    lost_events = [e for e in (events or []) if e.get("event") in ("agent_lost", "agent_back")]
+    final = intervals[-1][2]
+    t_first_loss = intervals[1][0]
+    after = np.flatnonzero(t >= t_first_loss)
+    surv_bd = (_signed_boundary_distances(obstacle, P[after][:, list(final)].reshape(-1, 2))
+               if after.size else np.zeros(0))
+    margins = [ts.d_c_m[t < t_first_loss] - ts.z_m[t < t_first_loss]]
+    for a, b, m in intervals[1:]:
+        sel = np.flatnonzero((t >= a) & (t <= b))
+        if len(m) >= 3 and sel.size:
+            Pm = P[sel][:, list(m)]
+            z = np.array([size(shape_from_positions(p)) for p in Pm])
+            margins.append(np.asarray(obstacle.distances(Pm.mean(axis=1)), dtype=float) - z)
+    min_margin = float(min(np.min(x) for x in margins if x.size))
+    degraded = {"lost": [{"robot": int(e["robot"]), "t": float(e["t"]), "event": e["event"]} for e in lost_events],
+                "members_final": list(final),
+                "intervals": [{"t_from": a, "t_to": b, "members": list(m)} for a, b, m in intervals],
+                "survivors_min_boundary_m": float(surv_bd.min()) if surv_bd.size else None,
+                "survivors_max_boundary_m": float(surv_bd.max()) if surv_bd.size else None}
+    return degraded, min_margin
 
 
 def truth_rows(path) -> int:

@@ -100,19 +100,36 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     """(key, label, median µs, p90 µs) per stage; keys are stable (``--json``)."""
 
     sc = load_scenario_file(scenario, ["sensor.range_noise_m=0.01", "sensor.speed_noise_m_s=0.01"])
-    N = sc.n_robots
     warm = 40
     sim, cores, scans, msgs = _record_messages(sc, warm + 2 * n + 2)
+    rows = _world_rows(sc, sim, n)
+    rows += _codec_rows(sc, scans[0], msgs[warm][1], n)
+    rows += _perceive_rows(sc, scans, msgs, warm, n)
+    rows += _filter_rows(sc, msgs, warm, n)
+    return rows
+
+
+def _world_rows(sc, sim, n: int) -> list[tuple[str, str, float, float]]:
+    """The world's rows: the scan (all N robots cast together at a new physics state, per robot, sensor
+    model included), pymunk's per-ray query where the world has it, and the physics tick."""
+    N = sc.n_robots
     tick = 1.0 / sc.physics.tick_hz
     rows = []
-    # the world's scan: all N robots cast together at a new physics state, per robot (sensor model included)
     med, p90 = _time(sim.scan_all, n)
     rows.append(("scan_us", f"world: scan per robot, all {N} in one batch ({sc.sensor.rays} rays)", med / N, p90 / N))
     if hasattr(sim, "scan_pymunk"):
         rows.append(("scan_pymunk_us", f"world: scan 1 robot, pymunk per-ray query ({sc.sensor.rays} rays)",
                      *_time(lambda: sim.scan_pymunk(0), n)))
     rows.append(("physics_tick_us", f"world: physics tick ({sc.steps_per_tick} substeps, N={N})", *_time(lambda: sim.step(tick), n)))
-    t_us, (r, lab, a0, inc) = scans[0]
+    return rows
+
+
+def _codec_rows(sc, first_scan, peer_msg, n: int) -> list[tuple[str, str, float, float]]:
+    """The oracle's distances, the codec on the recorded run's first scan and on a peer message, and the
+    peer message's tag and its check."""
+    N = sc.n_robots
+    rows = []
+    t_us, (r, lab, a0, inc) = first_scan
     msg = Scan(0, 0, t_us, a0, inc, sc.sensor.max_range_m, r, lab)
     dec = Decoder(expect=Scan)
     obstacle = obstacle_from_scenario(sc)
@@ -121,35 +138,25 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     rows.append(("codec_scan_us", "codec: encode + decode a scan", *_time(lambda: dec.decode(encode(msg, "w", 0)), n)))
     pdec = Decoder(expect=PeerObservation)
     rows.append(("codec_peer_us", "codec: encode + decode a peer message",
-                 *_time(lambda: pdec.decode(encode(msgs[warm][1], "a", 0)), n)))
+                 *_time(lambda: pdec.decode(encode(peer_msg, "a", 0)), n)))
     keyring = KeyRing("agent/1", b"k" * 32, {"agent/1": b"k" * 32})
-    env = encode(msgs[warm][1], "agent/1", 0)
+    env = encode(peer_msg, "agent/1", 0)
     tagged = keyring.sign(env)
     rows.append(("auth_sign_us", "auth: tag a peer message (HMAC-SHA256)", *_time(lambda: keyring.sign(env), n)))
     rows.append(("auth_verify_us", "auth: check a peer message's tag", *_time(lambda: keyring.verify(tagged, "agent/1"), n)))
+    return rows
+
+
+def _perceive_rows(sc, scans, msgs, warm: int, n: int) -> list[tuple[str, str, float, float]]:
+    """The agent's perception: with the world's labels on the first scan, then without labels against with
+    them on the scan after the warm-up (``_steady_perceiver``), and the wrong identities it gives there."""
+    N = sc.n_robots
+    rows = []
+    t_us, (r, lab, a0, inc) = scans[0]
     core = AgentCore(core_config(sc, 0))
     rows.append(("agent_perceive_us", "agent: perception + frame measurement (perceive)",
                  *_time(lambda: core.perceive(0, t_us, r, lab, a0, inc, 1.0), n)))
-    # the same scan without labels (the default): segmentation and identities first (agent.association),
-    # in the steady state: the tracks started from the recorded run's first scan (start-up, by the peers'
-    # messages, is timed by nothing here: it happens once) and followed over the warm-up scans, with the
-    # peers' messages heard as the firmware hears them (their reported places)
-    cfg = core_config(sc, 0)
-    perceiver = Perceiver(0, N, cfg.radius_m, cfg.direction, cfg.range_noise_m)
-    t0, (r0, lab0, a00, inc0) = scans[0]
-    for j, c in locate_robots(r0, lab0, a00, inc0, cfg.radius_m).items():
-        perceiver.tracks[j] = Track(np.asarray(c, dtype=float), np.zeros(2), t0)
-
-    def hear(k: int) -> None:
-        for j in range(1, N):
-            m = msgs[k][j]
-            perceiver.peer_position(j, scans[k][0], m.positions_tangent_m, m.valid, m.occluded)
-
-    for k in range(1, warm):
-        rk = scans[k][1]
-        hear(k - 1)
-        perceiver.label(k, scans[k][0], rk[0], rk[2], rk[3], tuple(range(N)))
-    hear(warm - 1)
+    perceiver = _steady_perceiver(sc, scans, msgs, warm)
     t_w, (r_w, lab_w, a0_w, inc_w) = scans[warm]
 
     def unlabelled():
@@ -166,52 +173,88 @@ def bench(scenario: Path, n: int) -> list[tuple[str, str, float, float]]:
     got = perceiver.label(warm, t_w, r_w, a0_w, inc_w, tuple(range(N)))
     wrong = float(np.count_nonzero((got >= 0) & (lab_w >= 0) & (got != lab_w)))
     rows.append(("agent_unlabelled_wrong_ids", "agent: returns given a wrong robot id on that scan (count)", wrong, wrong))
+    return rows
 
-    def fresh_core(upto: int) -> AgentCore:
-        c = AgentCore(core_config(sc, 0))
-        for k in range(upto):
-            feed(c, k, late=False)
-            c.estimate(k)
-            c.control(k, 0, 0, True)
-        return c
 
-    def feed(c, k, late):
-        """Tick k's messages of every robot; with ``late`` the peers' arrive one tick late."""
-        own = msgs[k][0]
+def _steady_perceiver(sc, scans, msgs, warm: int) -> Perceiver:
+    """Robot 0's segmentation and identities (agent.association) in the steady state, for the scan without
+    labels (the default): the tracks started from the recorded run's first scan (start-up, by the peers'
+    messages, is timed by nothing here: it happens once) and followed over the warm-up scans, with the
+    peers' messages heard as the firmware hears them (their reported places)."""
+    N = sc.n_robots
+    cfg = core_config(sc, 0)
+    perceiver = Perceiver(0, N, cfg.radius_m, cfg.direction, cfg.range_noise_m)
+    t0, (r0, lab0, a00, inc0) = scans[0]
+    for j, c in locate_robots(r0, lab0, a00, inc0, cfg.radius_m).items():
+        perceiver.tracks[j] = Track(np.asarray(c, dtype=float), np.zeros(2), t0)
+
+    def hear(k: int) -> None:
         for j in range(1, N):
-            if late:
-                if k >= 1:
-                    c.receive(j, k - 1, msgs[k - 1][j])
-            else:
-                c.receive(j, k, msgs[k][j])
-        _file_own(c, k, own)
+            m = msgs[k][j]
+            perceiver.peer_position(j, scans[k][0], m.positions_tangent_m, m.valid, m.occluded)
 
-    def _file_own(c, k, own):
-        """This robot's own message, as perceive files it."""
-        if own.valid:
-            c.filter.add_frame(FrameMeasurement(0, k, np.asarray(own.positions_tangent_m).reshape(N, 2),
-                                                own.curvature_tangent_1_m, np.asarray(own.var_centre_m2),
-                                                own.var_normal_rad2, own.var_distance_m2, own.var_curvature_1_m2))
-        c.filter.add_speed(k, 0, own.speed_m_s)
+    for k in range(1, warm):
+        rk = scans[k][1]
+        hear(k - 1)
+        perceiver.label(k, scans[k][0], rk[0], rk[2], rk[3], tuple(range(N)))
+    hear(warm - 1)
+    return perceiver
 
+
+def _filter_rows(sc, msgs, warm: int, n: int) -> list[tuple[str, str, float, float]]:
+    """The shared filter's tick (the peers' messages in order, and one tick late as in real time), each on
+    a core fed the warm-up ticks, then the control law on a core fed one more."""
+    rows = []
     for key, label, late in (("agent_filter_tick_us", "agent: shared filter, 1 tick (N frames + N speeds)", False),
                              ("agent_filter_tick_replay_us",
                               "agent: shared filter, 1 tick + replay of 1 late tick (real time)", True)):
-        c = fresh_core(warm)
+        c = _fresh_core(sc, msgs, warm)
         ks = iter(range(warm, warm + 2 * n + 2))
 
         def step():
             k = next(ks)
-            feed(c, k, late)
+            _feed(c, msgs, k, late)
             return c.estimate(k)
 
         rows.append((key, label, *_time(step, n)))
-    c = fresh_core(warm + 1)
+    c = _fresh_core(sc, msgs, warm + 1)
     c.axes_body = np.eye(2)     # (set by perceive in the product)
     fe = c.fused
     if fe is not None and fe.state is not None:
         rows.append(("agent_control_us", "agent: control law (19), all N forces, + prediction", *_time(lambda: c.control(warm, 0, 0, True), n)))
     return rows
+
+
+def _fresh_core(sc, msgs, upto: int) -> AgentCore:
+    """Robot 0's core fed the recorded ticks before ``upto`` (in order), each estimated and controlled."""
+    c = AgentCore(core_config(sc, 0))
+    for k in range(upto):
+        _feed(c, msgs, k, late=False)
+        c.estimate(k)
+        c.control(k, 0, 0, True)
+    return c
+
+
+def _feed(c, msgs, k, late):
+    """Tick k's messages of every robot; with ``late`` the peers' arrive one tick late."""
+    own = msgs[k][0]
+    N = len(msgs[k])
+    for j in range(1, N):
+        if late:
+            if k >= 1:
+                c.receive(j, k - 1, msgs[k - 1][j])
+        else:
+            c.receive(j, k, msgs[k][j])
+    _file_own(c, k, own, N)
+
+
+def _file_own(c, k, own, N):
+    """This robot's own message, as perceive files it."""
+    if own.valid:
+        c.filter.add_frame(FrameMeasurement(0, k, np.asarray(own.positions_tangent_m).reshape(N, 2),
+                                            own.curvature_tangent_1_m, np.asarray(own.var_centre_m2),
+                                            own.var_normal_rad2, own.var_distance_m2, own.var_curvature_1_m2))
+    c.filter.add_speed(k, 0, own.speed_m_s)
 
 
 def _cpu_s() -> float:
@@ -583,7 +626,8 @@ def messages_per_tick(sc) -> dict:
             "relayed_per_message": max(len(relayed_origins(k, n, topo)) for k in range(n))}
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """``shoreline bench``'s flags (``main``)."""
     ap = argparse.ArgumentParser(prog="shoreline bench", description=__doc__.splitlines()[0])
     root = Path(__file__).resolve().parents[1] / "scenarios"
     ap.add_argument("scenarios", nargs="*", type=Path, default=[root / "paper.toml", root / "ring10.toml"])
@@ -623,6 +667,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--engine-profile", type=float, default=0.0, metavar="SIM_S",
                     help="also profile an in-process tick (paper, ring10, ring20: N = 3, 10, 20; their first SIM_S "
                          "simulated seconds each): µs per tick by stage")
+    return ap
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The flags, with the combinations that make no sense refused (a one-line error, exit 2)."""
+    ap = _parser()
     args = ap.parse_args(argv)
     if args.plot is not None and not args.lockstep:
         ap.error("--plot: needs --lockstep SIM_S (the runs it draws)")
@@ -630,7 +680,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--load and --rt-matrix: must be >= 0")
     if args.load and not (args.realtime or args.rt_matrix):
         ap.error("--load: needs --realtime SIM_S or --rt-matrix PAIRS (the runs it loads)")
-    out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
+    return args
+
+
+def _add_stages(args, out: dict) -> None:
+    """``bench`` per scenario into ``out["scenarios"]``, with pymunk's speed-up and the message count."""
     for path in ([] if args.no_stages else args.scenarios):
         rows = bench(path, args.n)
         d = {key: round(med, 2) for key, _, med, _ in rows}
@@ -645,6 +699,10 @@ def main(argv: list[str] | None = None) -> int:
             if "scan_speedup_vs_pymunk" in d:
                 print(f"  scan speed-up against pymunk's per-ray query: {d['scan_speedup_vs_pymunk']}x")
             print(f"  messages per tick: {d['messages_per_tick']}")
+
+
+def _add_run_pairs(args, out: dict) -> None:
+    """``--auth-runs`` and ``--mcap-runs``: each option's runs on and off, their wall and CPU costs."""
     for pairs, fn, key, (on, off), what in (
             (args.auth_runs, auth_runs, "auth_lockstep_wall_s", ("auth", "no auth"), "authentication"),
             (args.mcap_runs, mcap_runs, "mcap_lockstep_wall_s", ("mcap", "no mcap"), "recording run.mcap")):
@@ -663,56 +721,98 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  lockstep {args.scenarios[0].name}, {label:8s} wall {wall:7.2f} s  CPU {cpu:7.2f} s")
             print(f"  {what} cost: {out[key]['cost_pct']:+.1f} % of the lockstep wall time, "
                   f"{out[key]['cpu_cost_pct']:+.1f} % of the run's CPU time")
+
+
+def _add_floor(args, out: dict) -> None:
+    """``--floor``: the protocol's floor for N = 3 and 10."""
+    out["protocol_floor"] = {str(n): measure(n, 600 if n <= 3 else 300) for n in (3, 10)}
+    if not args.json:
+        for n, d in out["protocol_floor"].items():
+            print(f"  protocol floor, N = {n}: {d['ticks_per_s']} ticks/s ({d['sim_s_per_wall_s_at_50hz']}x real "
+                  f"time at 50 Hz), CPU per tick µs {d['cpu_us_per_tick']}")
+
+
+def _add_lockstep(args, out: dict) -> None:
+    """``--lockstep`` (and ``--plot``): the lockstep runs' speed by N."""
+    out["lockstep"] = lockstep_runs(args.lockstep)
+    if args.plot is not None:
+        plot_scaling(out["lockstep"], args.out / args.plot)
+    if not args.json:
+        print(f"  lockstep: {json.dumps(out['lockstep'])}")
+
+
+def _add_realtime(args, out: dict) -> None:
+    """``--realtime``: paper, ring10 and ring20 in real time."""
+    out["realtime"] = realtime_runs(["paper", "ring10", "ring20"], args.realtime, load=args.load)
+    if not args.json:
+        for name, d in out["realtime"].items():
+            print(f"  real time {name}: {json.dumps(d)}")
+
+
+def _add_rt_matrix(args, out: dict) -> None:
+    """``--rt-matrix``: the paper in real time, quiet and loaded, policy on and off."""
+    out["rt_matrix"] = realtime_matrix("paper", args.load or 2, args.rt_matrix)
+    if not args.json:
+        print("  real time, paper (whole plan, sigma 1 cm / 1 cm/s): quiet vs loaded, policy on vs off")
+        for r in out["rt_matrix"]:
+            print(format_matrix_row(r))
+
+
+def _add_engines(args, out: dict) -> None:
+    """``--engines``: both engines side by side."""
+    out["engines"] = engine_runs()
+    if not args.json:
+        for name, d in out["engines"].items():
+            for engine in ("processes", "inprocess"):
+                e = d[engine]
+                print(f"  {name:7s} {engine:10s} run {e['run_wall_s']:7.2f} s wall, loop {e['loop_wall_s']:7.2f} s "
+                      f"({e['sim_s_per_wall_s']:.2f}x real time), CPU {e['cpu_s']:.2f} s")
+            print(f"  {name:7s} in process {d['speedup_loop']}x faster (loop), {d['speedup_run']}x (whole run); "
+                  f"truth.csv {'byte-identical' if d['truth_identical'] else 'DIFFERS'}")
+
+
+def _add_engine_profile(args, out: dict) -> None:
+    """``--engine-profile``: an in-process tick's time by stage, one column per N."""
+    out["engine_profile"] = {str(n): engine_profile(name, args.engine_profile) for name, n in PROFILE_CASES}
+    if not args.json:
+        rows = [k for k in next(iter(out["engine_profile"].values())) if k.endswith("_us")]
+        print("  in-process tick, wall µs per tick by stage:" + "  ".join(f"N={n:>6s}" for n in out["engine_profile"]))
+        for k in rows:
+            print(f"  {k:42s}" + "  ".join(f"{d[k]:8.0f}" for d in out["engine_profile"].values()))
+
+
+def _add_per_robot(args, out: dict) -> None:
+    """``--per-robot``: the agent tick CPU per robot at N = 10 and 20, and its growth."""
+    out["per_robot"] = d = per_robot_cpu(args.per_robot)
+    if not args.json:
+        for name in PER_ROBOT_CASES:
+            r = d[name]
+            print(f"  {name:7s} N={r['n']:<3d} agent tick per robot {r['agent_us_per_robot_tick']:8.1f} µs "
+                  f"(process CPU per robot-tick {r['process_cpu_us_per_robot_tick']:8.1f} µs, median of "
+                  f"{r['blocks']} blocks)")
+        print(f"  per-robot growth N=10 -> 20: agent {d['ratio_agent']}x, process CPU {d['ratio_process_cpu']}x "
+              f"(bar 1.5x)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse_args(argv)
+    out: dict = {"unit": "microseconds per call (median)", "scenarios": {}}
+    _add_stages(args, out)
+    _add_run_pairs(args, out)
     if args.floor:
-        out["protocol_floor"] = {str(n): measure(n, 600 if n <= 3 else 300) for n in (3, 10)}
-        if not args.json:
-            for n, d in out["protocol_floor"].items():
-                print(f"  protocol floor, N = {n}: {d['ticks_per_s']} ticks/s ({d['sim_s_per_wall_s_at_50hz']}x real "
-                      f"time at 50 Hz), CPU per tick µs {d['cpu_us_per_tick']}")
+        _add_floor(args, out)
     if args.lockstep:
-        out["lockstep"] = lockstep_runs(args.lockstep)
-        if args.plot is not None:
-            plot_scaling(out["lockstep"], args.out / args.plot)
-        if not args.json:
-            print(f"  lockstep: {json.dumps(out['lockstep'])}")
+        _add_lockstep(args, out)
     if args.realtime:
-        out["realtime"] = realtime_runs(["paper", "ring10", "ring20"], args.realtime, load=args.load)
-        if not args.json:
-            for name, d in out["realtime"].items():
-                print(f"  real time {name}: {json.dumps(d)}")
+        _add_realtime(args, out)
     if args.rt_matrix:
-        out["rt_matrix"] = realtime_matrix("paper", args.load or 2, args.rt_matrix)
-        if not args.json:
-            print("  real time, paper (whole plan, sigma 1 cm / 1 cm/s): quiet vs loaded, policy on vs off")
-            for r in out["rt_matrix"]:
-                print(format_matrix_row(r))
+        _add_rt_matrix(args, out)
     if args.engines:
-        out["engines"] = engine_runs()
-        if not args.json:
-            for name, d in out["engines"].items():
-                for engine in ("processes", "inprocess"):
-                    e = d[engine]
-                    print(f"  {name:7s} {engine:10s} run {e['run_wall_s']:7.2f} s wall, loop {e['loop_wall_s']:7.2f} s "
-                          f"({e['sim_s_per_wall_s']:.2f}x real time), CPU {e['cpu_s']:.2f} s")
-                print(f"  {name:7s} in process {d['speedup_loop']}x faster (loop), {d['speedup_run']}x (whole run); "
-                      f"truth.csv {'byte-identical' if d['truth_identical'] else 'DIFFERS'}")
+        _add_engines(args, out)
     if args.engine_profile:
-        out["engine_profile"] = {str(n): engine_profile(name, args.engine_profile) for name, n in PROFILE_CASES}
-        if not args.json:
-            rows = [k for k in next(iter(out["engine_profile"].values())) if k.endswith("_us")]
-            print("  in-process tick, wall µs per tick by stage:" + "  ".join(f"N={n:>6s}" for n in out["engine_profile"]))
-            for k in rows:
-                print(f"  {k:42s}" + "  ".join(f"{d[k]:8.0f}" for d in out["engine_profile"].values()))
+        _add_engine_profile(args, out)
     if args.per_robot:
-        out["per_robot"] = d = per_robot_cpu(args.per_robot)
-        if not args.json:
-            for name in PER_ROBOT_CASES:
-                r = d[name]
-                print(f"  {name:7s} N={r['n']:<3d} agent tick per robot {r['agent_us_per_robot_tick']:8.1f} µs "
-                      f"(process CPU per robot-tick {r['process_cpu_us_per_robot_tick']:8.1f} µs, median of "
-                      f"{r['blocks']} blocks)")
-            print(f"  per-robot growth N=10 -> 20: agent {d['ratio_agent']}x, process CPU {d['ratio_process_cpu']}x "
-                  f"(bar 1.5x)")
+        _add_per_robot(args, out)
     if args.json:
         print(json.dumps(out, indent=2))
     if args.save is not None:

@@ -120,40 +120,11 @@ def measure(n: int, ticks: int = 1000, warmup: int = 100, auth: bool = True) -> 
         bus.subscribe(keys.cmd_all, ForceCommand, lambda d: inbox.put("cmd", d.msg.robot_id, d.msg.tick))
         live = bus.liveliness(keys.alive_agents)
         scans = [bus.publisher(keys.scan(k)) for k in range(n)]
-        root = str(Path(__file__).resolve().parents[2])
-        env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
-        for k in range(n):
-            cmd = [sys.executable, "-m", "deploy.bench.floor", "--agent", str(k), "--n", str(n), "--run-id", run_id,
-                   "--connect", listen] + (["--key-dir", key_dir] if key_dir else [])
-            procs.append(subprocess.Popen(cmd, env=env, cwd=root))
+        _start_agents(procs, n, run_id, listen, key_dir)
         if not live.wait_for([keys.alive_agent(k) for k in range(n)], 60.0):
             raise RuntimeError("floor: agents not ready within 60 s")
-        ranges = np.full(RAYS, 7.5)
-        labels = np.full(RAYS, -2, dtype=np.int8)
-        need = [("cmd", k) for k in range(n)]
-        children_cpu0 = None
-        t0 = c0 = 0.0
-        for tick in range(warmup + ticks):
-            if tick == warmup:
-                t0, c0 = time.perf_counter(), time.process_time()
-                children_cpu0 = [_cpu_of(p.pid) for p in procs]
-            t_us = tick * 20_000
-            for k in range(n):
-                scans[k].put(Scan(k, tick, t_us, 0.0, 2 * np.pi / RAYS, 30.0, ranges, labels, 1.0, tick - 1))
-            if not inbox.wait(need, tick, 30.0):
-                raise RuntimeError(f"floor: tick {tick}: commands missing")
-        wall = time.perf_counter() - t0
-        cpu_world = time.process_time() - c0
-        cpu_agents = sum(_cpu_of(p.pid) - c for p, c in zip(procs, children_cpu0))
-        stop = bus.publisher(keys.control)
-        deadline = time.monotonic() + 10.0
-        for p in procs:                  # until every agent has heard it and gone (the finally kills the rest)
-            while p.poll() is None and time.monotonic() < deadline:
-                stop.put(RunControl("stop", 0))
-                try:
-                    p.wait(timeout=0.2)
-                except subprocess.TimeoutExpired:
-                    pass
+        wall, cpu_world, cpu_agents = _world_ticks(scans, inbox, procs, n, ticks, warmup)
+        _stop_agents(bus.publisher(keys.control), procs)
         return {"n": n, "ticks": ticks, "ticks_per_s": round(ticks / wall, 1),
                 "sim_s_per_wall_s_at_50hz": round(ticks / wall / 50.0, 2),
                 "wall_us_per_tick": round(1e6 * wall / ticks, 1),
@@ -162,13 +133,66 @@ def measure(n: int, ticks: int = 1000, warmup: int = 100, auth: bool = True) -> 
                 "messages_per_tick": 3 * n}
     finally:
         bus.close()
-        for p in procs:
-            try:
-                p.wait(timeout=40)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        _reap(procs)
         tmp.cleanup()
+
+
+def _start_agents(procs: list[subprocess.Popen], n: int, run_id: str, listen: str, key_dir: str | None) -> None:
+    """The N agent processes (this module's ``--agent K``), each appended to ``procs`` as it starts (so
+    that the caller ends those started even if a later one fails)."""
+    root = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    for k in range(n):
+        cmd = [sys.executable, "-m", "deploy.bench.floor", "--agent", str(k), "--n", str(n), "--run-id", run_id,
+               "--connect", listen] + (["--key-dir", key_dir] if key_dir else [])
+        procs.append(subprocess.Popen(cmd, env=env, cwd=root))
+
+
+def _world_ticks(scans, inbox: _Inbox, procs: list[subprocess.Popen], n: int, ticks: int,
+                 warmup: int) -> tuple[float, float, float]:
+    """The world's side of ``warmup + ticks`` ticks: N scans out, then wait for the N commands. (wall s,
+    this process's CPU s, the agents' CPU s) of the ticks after the warm-up."""
+    ranges = np.full(RAYS, 7.5)
+    labels = np.full(RAYS, -2, dtype=np.int8)
+    need = [("cmd", k) for k in range(n)]
+    children_cpu0 = None
+    t0 = c0 = 0.0
+    for tick in range(warmup + ticks):
+        if tick == warmup:
+            t0, c0 = time.perf_counter(), time.process_time()
+            children_cpu0 = [_cpu_of(p.pid) for p in procs]
+        t_us = tick * 20_000
+        for k in range(n):
+            scans[k].put(Scan(k, tick, t_us, 0.0, 2 * np.pi / RAYS, 30.0, ranges, labels, 1.0, tick - 1))
+        if not inbox.wait(need, tick, 30.0):
+            raise RuntimeError(f"floor: tick {tick}: commands missing")
+    wall = time.perf_counter() - t0
+    cpu_world = time.process_time() - c0
+    cpu_agents = sum(_cpu_of(p.pid) - c for p, c in zip(procs, children_cpu0))
+    return wall, cpu_world, cpu_agents
+
+
+def _stop_agents(stop, procs: list[subprocess.Popen]) -> None:
+    """The stop on ``stop`` (the control publisher), again and again for at most 10 s, until every agent
+    has heard it and gone (``measure``'s finally kills the rest)."""
+    deadline = time.monotonic() + 10.0
+    for p in procs:
+        while p.poll() is None and time.monotonic() < deadline:
+            stop.put(RunControl("stop", 0))
+            try:
+                p.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def _reap(procs: list[subprocess.Popen]) -> None:
+    """Wait for every agent process (40 s each), killing one that does not end."""
+    for p in procs:
+        try:
+            p.wait(timeout=40)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 def _cpu_of(pid: int) -> float:

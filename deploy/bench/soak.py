@@ -202,7 +202,8 @@ def plot(samples: list[dict], path: Path, title: str) -> Path:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """``shoreline soak``'s flags (``main``)."""
     ap = argparse.ArgumentParser(prog="shoreline soak", description=__doc__.splitlines()[0],
                                  epilog="See the module docstring (deploy/bench/soak.py) for the judgements.")
     ap.add_argument("scenario", nargs="?", default="paper", help="scenario TOML file or bundled name (default paper)")
@@ -218,24 +219,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-missed-pct", type=float, default=0.5, help="real time: missed instants bar (0.5)")
     ap.add_argument("--settle-s", type=float, default=FIRST_MINUTE_S, metavar="S",
                     help="growth is judged from the first sample at or after S wall seconds (60: the first minute)")
-    args = ap.parse_args(argv)
-    if args.repeat_plan < 1 or args.sample_s <= 0 or args.settle_s < 0:
-        ap.error("--repeat-plan must be >= 1, --sample-s > 0 and --settle-s >= 0")
-    try:
-        sc = load_scenario_file(args.scenario, [*args.overrides, f"run.repeat={args.repeat_plan}"])
-    except (ScenarioError, OSError) as exc:
-        sys.stderr.write(f"shoreline soak: error: {str(exc).splitlines()[0]}\n")
-        return 2
-    clock = args.clock or sc.run.clock
-    out = args.out or Path("runs") / time.strftime("soak-%Y%m%d-%H%M%S")
-    stop = StopRequest()
-    handle_stop_signals(stop)
+    return ap
+
+
+def _run_sampled(sc, out: Path, clock: str, stop: StopRequest, sample_s: float) -> tuple[dict, list[dict]]:
+    """The run on a thread, sampled every ``sample_s`` wall seconds once ``truth.csv`` exists (each sample
+    printed): (``{"res": the launcher's result}`` or ``{"error": what it raised}``, the samples)."""
     result: dict = {}
 
     def go() -> None:
         try:
             result["res"] = launch(sc, out, progress=False, clock=clock, figures=False, stop=stop)
-        except BaseException as exc:   # (reported below; the sampler must not wait forever)
+        except BaseException as exc:   # (main reports it; the sampler must not wait forever)
             result["error"] = exc
 
     t = threading.Thread(target=go, name="soak-run")
@@ -252,12 +247,14 @@ def main(argv: list[str] | None = None) -> int:
                   + " ".join(f"{r}={p['rss_kb'] / 1024:.1f}" for r, p in sorted(s["processes"].items()))
                   + f", fds {sum(p['fds'] for p in s['processes'].values())}, run.mcap "
                   f"{(s['bytes']['run.mcap'] or 0) / 1e6:.1f} MB, loadavg {s['loadavg_1min']}", flush=True)
-            next_s += args.sample_s
+            next_s += sample_s
         t.join(timeout=min(1.0, max(0.05, next_s - now)))
-    if "error" in result:
-        sys.stderr.write(f"shoreline soak: error: the run failed: {result['error']!r}\n")
-        return 1
-    res = result["res"]
+    return result, samples
+
+
+def _report(args, sc, out: Path, clock: str, res, samples: list[dict]) -> bool:
+    """The verdict (``judge``) written to ``soak.json`` with the samples, ``soak.png`` drawn and every
+    judgement printed; whether every judgement holds."""
     summary = res.summary
     verdict = judge(samples, summary, clock, args.rss_growth_pct, args.mcap_linear_pct, args.max_missed_pct,
                     sc.physics.tick_hz, sc.n_robots, args.settle_s)
@@ -273,6 +270,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"soak: {name:16s} {'ok ' if v.get('ok') else 'NOT'} "
               + json.dumps({k: x for k, x in v.items() if k not in ("ok", "by_process")}))
     print(f"soak: {'every judgement holds' if ok else 'a judgement fails'}; {out / 'soak.json'}")
+    return ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
+    args = ap.parse_args(argv)
+    if args.repeat_plan < 1 or args.sample_s <= 0 or args.settle_s < 0:
+        ap.error("--repeat-plan must be >= 1, --sample-s > 0 and --settle-s >= 0")
+    try:
+        sc = load_scenario_file(args.scenario, [*args.overrides, f"run.repeat={args.repeat_plan}"])
+    except (ScenarioError, OSError) as exc:
+        sys.stderr.write(f"shoreline soak: error: {str(exc).splitlines()[0]}\n")
+        return 2
+    clock = args.clock or sc.run.clock
+    out = args.out or Path("runs") / time.strftime("soak-%Y%m%d-%H%M%S")
+    stop = StopRequest()
+    handle_stop_signals(stop)
+    result, samples = _run_sampled(sc, out, clock, stop, args.sample_s)
+    if "error" in result:
+        sys.stderr.write(f"shoreline soak: error: the run failed: {result['error']!r}\n")
+        return 1
+    res = result["res"]
+    ok = _report(args, sc, out, clock, res, samples)
     if stop.is_set():
         return stop.exit_code
     return 1 if res.exit_code not in (0, 4) else (0 if ok else 4)
