@@ -344,3 +344,31 @@ def test_the_firmware_process_loads_nothing_from_the_reference():
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
+
+
+MAX_FUNCTION_LINES = 60
+LONG_REASON = "stays one function"
+
+
+def _long_functions(tree: ast.AST, limit: int = MAX_FUNCTION_LINES) -> list[tuple[int, str, int]]:
+    """(line, name, length) of each function or method longer than ``limit`` lines (``def`` to its last
+    line, decorators left out) whose docstring does not say why it ``stays one function``."""
+    return [(node.lineno, node.name, node.end_lineno - node.lineno + 1) for node in ast.walk(tree)
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and node.end_lineno - node.lineno + 1 > limit
+            and LONG_REASON not in " ".join((ast.get_docstring(node) or "").split())]
+
+
+def test_no_function_is_long_without_saying_why():
+    """Small shells: a function over 60 lines is split into parts with one job each, or its docstring says
+    why it ``stays one function`` (a compiled kernel, whose parts would cost calls in the hot loop)."""
+    bad = [f"{path.relative_to(ROOT)}:{line} {name} ({length} lines)" for path in _modules().values()
+           for line, name, length in _long_functions(ast.parse(path.read_text(), str(path)))]
+    assert not bad, f"{len(bad)} functions over {MAX_FUNCTION_LINES} lines without a reason: {bad}"
+
+
+def test_the_length_check_finds_a_long_function_and_takes_a_reason():
+    body = "\n".join(f"    x{i} = {i}" for i in range(61))
+    assert [n for _, n, _ in _long_functions(ast.parse(f"def f():\n{body}\n"))] == ["f"]
+    assert _long_functions(ast.parse(f'def f():\n    """It stays one\n    function: a kernel."""\n{body}\n')) == []
+    assert _long_functions(ast.parse(f"def f():\n{body}\n"), limit=62) == []

@@ -57,8 +57,10 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.membership import reduced_plan
 from agent.shape import body_positions, shape_from_positions, size
 from deploy.analysis.oracle import lyapunov_series, obstacle_from_scenario, truth_series
+from world.node import truth_header     # the world writes truth.csv: one definition of its header
 
 SETTLE_REL = 0.02
 """Settling band: |x − x⁰| ≤ SETTLE_REL·|x⁰| (Table II targets are all non-zero)."""
@@ -82,8 +84,6 @@ SEGMENT_KEYS = ("t_start", "t_end", "reached", "dc_desired", "s_desired", "dc_fi
 
 
 # ------------------------------------------------------------------------------------------- truth.csv
-from agent.membership import reduced_plan
-from world.node import truth_header  # noqa: E402  (the world writes truth.csv; one definition of its header)
 
 
 def read_truth_csv(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
