@@ -155,14 +155,14 @@ _FIELD_SPECS: dict[type, tuple] = {}   # message class -> ((field name, required
 # Field declarations. A field's annotation names its check, and its ``field`` metadata the check's
 # argument: each scalar or float-list field is declared once, in its class, and checked from there.
 
-_CHECK_OF_TYPE = {          # annotation (a string: ``from __future__ import annotations``) -> check
-    "int": _int,
-    "float": _float,
-    "float | None": _optional_float,
-    "bool": _bool,
-    "str": _str,
-    "tuple[float, ...]": _float_list,
-    "tuple[float, float]": _float_list,
+_CHECK_OF_TYPE = {   # annotation (a string: ``from __future__ import annotations``) -> (check, its default bound)
+    "int": (_int, None),
+    "float": (_float, None),
+    "float | None": (_optional_float, None),
+    "bool": (_bool, None),
+    "str": (_str, None),
+    "tuple[float, ...]": (_float_list, None),
+    "tuple[float, float]": (_float_list, 2),
 }
 
 
@@ -191,14 +191,13 @@ def _declared_checks(cls: type) -> tuple:
     checks = []
     for f in fields(cls):
         kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-        check = _CHECK_OF_TYPE.get(kind)
+        check, default = _CHECK_OF_TYPE.get(kind, (None, None))
         if check is None:
             if f.name not in cls.CHECKED_BY_CLASS:
                 raise TypeError(f"{cls.__name__}.{f.name}: annotation {kind!r} has no check; "
                                 "name it in CHECKED_BY_CLASS and check it in _check_more")
             continue
-        arg = f.metadata.get("arg", 2 if kind == "tuple[float, float]" else None)
-        checks.append((f.name, check, arg))
+        checks.append((f.name, check, f.metadata.get("arg", default)))
     _CHECKS[cls] = tuple(checks)
     return _CHECKS[cls]
 
@@ -219,7 +218,9 @@ class Message:
         """Check and normalise every declared field (numpy scalars -> ``int``/``float``, lists ->
         tuples), in field order, then the class's own checks; raise ValueError naming the field."""
         cls = type(self)
-        checks = _CHECKS.get(cls) or _declared_checks(cls)
+        checks = _CHECKS.get(cls)
+        if checks is None:
+            checks = _declared_checks(cls)
         n = cls.__name__
         s = object.__setattr__
         for name, check, arg in checks:
