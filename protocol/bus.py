@@ -182,19 +182,9 @@ class Bus:
                 self.last_reject[key] = f"{reason}: {detail}"
 
         def receive(key_expr: str, raw: bytes) -> None:
-            env = raw if keyring is None else split(raw)
-            if env is None:
-                reject("unauthenticated", f"{len(raw)} bytes without a tag")
-                return
-            d = decoder.decode(env)
+            d = self._checked(raw, decoder, reject)
             if d is None:
-                reject("malformed", decoder.last_error or "undecodable")
                 return
-            if keyring is not None:
-                why = keyring.verify(raw, d.src)
-                if why is not None:
-                    reject(why, f"{d.type} from {d.src!r}")
-                    return
             if allow is not None and not allow(d.src, d.msg):
                 reject("not_allowed", f"{d.type} from {d.src!r}")
                 return
@@ -210,6 +200,25 @@ class Bus:
                 reject("handler_error", repr(exc))
 
         return receive
+
+    def _checked(self, raw: bytes, decoder: Decoder, reject: Callable[[str, str], None]) -> Decoded | None:
+        """The first checks of ``receiver``: the tag is there, the envelope decodes (as ``decoder`` expects),
+        the tag is its sender's; the decoded message, or None after ``reject(reason, detail)``."""
+        keyring = self.keyring
+        env = raw if keyring is None else split(raw)
+        if env is None:
+            reject("unauthenticated", f"{len(raw)} bytes without a tag")
+            return None
+        d = decoder.decode(env)
+        if d is None:
+            reject("malformed", decoder.last_error or "undecodable")
+            return None
+        if keyring is not None:
+            why = keyring.verify(raw, d.src)
+            if why is not None:
+                reject(why, f"{d.type} from {d.src!r}")
+                return None
+        return d
 
     def liveliness(self, key: str) -> Liveliness:
         live = Liveliness()

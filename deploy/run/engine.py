@@ -75,6 +75,9 @@ class MemoryNet:
         self._watchers: list[tuple[zenoh.KeyExpr, Liveliness]] = []
         self.delivered = 0
         self.delivered_by_kind: dict[str, int] = {}   # deliveries by kind (peer, scan, cmd, ...)
+        # the put being delivered and what its first checks gave, by (expected type, keyed): its receivers
+        # share one tag check and one decoding of its bytes (MemoryBus._checked)
+        self.checked: tuple[bytes | None, dict] = (None, {})
         self.put_ns: dict[str, int] = {}     # wall time in publishers' puts (encode, tag, every receiver's checks
                                              # and handler), by kind: scan, speed, cmd, peer, telemetry, ...
 
@@ -91,11 +94,16 @@ class MemoryNet:
         return bool(self._route(key))
 
     def put(self, sender, key: str, data: bytes) -> None:
-        for bus, receive, remote_only in self._route(key):
-            if remote_only and bus is sender:
-                continue
-            self.delivered += 1
-            receive(key, data)
+        outer = self.checked            # (a handler may put in turn: each put has its own)
+        self.checked = (data, {})
+        try:
+            for bus, receive, remote_only in self._route(key):
+                if remote_only and bus is sender:
+                    continue
+                self.delivered += 1
+                receive(key, data)
+        finally:
+            self.checked = outer
 
     def subscribe(self, bus, key: str, receive, remote_only: bool) -> tuple:
         entry = (zenoh.KeyExpr(key), bus, receive, remote_only)
@@ -209,6 +217,26 @@ class MemoryBus(Bus):
 
     def publisher(self, key: str) -> _MemoryPublisher:
         return _MemoryPublisher(self, key)
+
+    def _checked(self, raw, decoder, reject):
+        """``Bus._checked``, done once per put for all its receivers that expect the same type: every one
+        of them would decode the same bytes to the same message and check the same tag with the same
+        sender's key (compared here, key for key). The sender rule, the replay guard and the handler stay
+        each receiver's own; a rejection is not shared (each receiver finds and counts its own)."""
+        data, done = self.net.checked
+        if data is not raw:
+            return super()._checked(raw, decoder, reject)
+        keyring = self.keyring
+        slot = (decoder.expect, keyring is None)
+        hit = done.get(slot)
+        if hit is not None:
+            d, sender_key = hit
+            if keyring is None or keyring.peers.get(d.src) == sender_key:
+                return d
+        d = super()._checked(raw, decoder, reject)
+        if d is not None:
+            done[slot] = (d, None if keyring is None else keyring.peers.get(d.src))
+        return d
 
     def subscribe(self, key, expect, handler, allow=None, remote_only=False):
         sub = _Subscription(self.net, self.net.subscribe(self, key, self.receiver(key, expect, handler, allow),

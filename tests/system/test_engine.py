@@ -142,3 +142,44 @@ def test_memory_bus_liveliness_follows_tokens_and_a_closed_bus_drops_them():
     agent.close()                                        # as a killed process: its token goes
     assert live.snapshot() == set() and late.snapshot() == set()
     assert [e[1] for e in live.events] == ["up", "down"]
+
+
+def test_one_put_is_checked_once_for_its_receivers_but_each_keeps_its_own_rules(monkeypatch):
+    """The receivers of one put share its tag check and decoding (the same bytes, the same sender key):
+    one decoding for three receivers. The sender rule and the replay guard stay each receiver's own, a
+    receiver that holds another key for the sender still finds the tag bad, and a receiver that expects
+    another type still refuses it."""
+    import secrets
+    from deploy.run.engine import MemoryBus
+    from protocol.auth import KeyRing, Senders
+    from protocol.codec import Decoder
+    from protocol.messages import Clock, RunControl
+    net, world, agent = _pair()
+    keys = dict(world.keyring.peers)
+    other = MemoryBus(net, "agent/1", KeyRing("agent/1", keys["agent/1"], dict(keys)))
+    forged = MemoryBus(net, "agent/2", KeyRing("agent/2", keys["agent/2"],
+                                               dict(keys) | {"world": secrets.token_bytes(32)}))
+    decodes = []
+    real_decode = Decoder.decode
+    monkeypatch.setattr(Decoder, "decode", lambda self, data: decodes.append(1) or real_decode(self, data))
+    got = {name: [] for name in ("agent", "other", "picky", "forged", "wrong_type")}
+    agent.subscribe("r/clock", Clock, got["agent"].append, Senders.only("world"))
+    other.subscribe("r/clock", Clock, got["other"].append, Senders.only("world"))
+    other.subscribe("r/clock", Clock, got["picky"].append, Senders.only("launcher"))
+    forged.subscribe("r/clock", Clock, got["forged"].append, Senders.only("world"))
+    forged.subscribe("r/clock", RunControl, got["wrong_type"].append)
+    pub = world.publisher("r/clock")
+    pub.put(Clock(1, 20_000, "lockstep"))
+    assert [len(got[k]) for k in got] == [1, 1, 0, 0, 0]
+    assert got["agent"][0] is got["other"][0]                    # one decoding, shared
+    # decoded once for the Clock receivers (the forged key ring's second, failing, try included) and
+    # once for the RunControl one
+    assert len(decodes) == 3
+    assert other.reasons == {"not_allowed": 1}
+    assert forged.reasons == {"bad_mac": 1, "malformed": 1}
+    assert f"expected {RunControl.TYPE!r}" in forged.last_reject["r/clock"]
+    raw = []
+    agent.subscribe_raw("r/**", lambda key, data: raw.append(data))
+    pub.put(Clock(2, 40_000, "lockstep"))
+    net.put(None, "r/clock", raw[-1])                            # a replay: every receiver refuses it itself
+    assert agent.reasons == {"replay": 1} and other.reasons == {"not_allowed": 3, "replay": 1}
