@@ -293,6 +293,222 @@ def closest_on_poly(coef, scale, qx, qy, lo, hi):
     return x
 
 
+@njit(cache=True)
+def _invert(m, n):
+    """The inverse of the leading n × n block of ``m`` (Gauss–Jordan, partial pivoting); ok False when a
+    pivot is not above 1e-13 of the largest diagonal entry (the block is singular at working precision)."""
+    a = np.zeros((n, 2 * n))
+    big = 0.0
+    for i in range(n):
+        for j in range(n):
+            a[i, j] = m[i, j]
+        a[i, n + i] = 1.0
+        big = max(big, abs(m[i, i]))
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(a[r, c]) > abs(a[p, c]):
+                p = r
+        if not abs(a[p, c]) > 1e-13 * big:
+            return a[:, n:], False
+        if p != c:
+            for j in range(2 * n):
+                a[c, j], a[p, j] = a[p, j], a[c, j]
+        inv_p = 1.0 / a[c, c]
+        for j in range(2 * n):
+            a[c, j] *= inv_p
+        for r in range(n):
+            if r != c and a[r, c] != 0.0:
+                f = a[r, c]
+                for j in range(2 * n):
+                    a[r, j] -= f * a[c, j]
+    return a[:, n:].copy(), True
+
+
+@njit(cache=True)
+def _poly_lsq(x, y, scale, deg):
+    """Least squares y ≈ Σ_k coef_k (x/scale)^k, k ≤ deg, by the normal equations: (coef, their inverse =
+    the coefficients' covariance per unit variance of y). A degree the points cannot carry (a singular
+    system) is lowered until they can; at degree 0 the covariance of a singular system is inf."""
+    while True:
+        nc = deg + 1
+        m = np.zeros((nc, nc))
+        b = np.zeros(nc)
+        v = np.empty(nc)
+        for i in range(x.size):
+            u = x[i] / scale
+            v[0] = 1.0
+            for k in range(1, nc):
+                v[k] = v[k - 1] * u
+            for j in range(nc):
+                b[j] += v[j] * y[i]
+                for k in range(nc):
+                    m[j, k] += v[j] * v[k]
+        cov, ok = _invert(m, nc)
+        if ok or deg == 0:
+            coef = np.zeros(nc)
+            for j in range(nc):
+                for k in range(nc):
+                    coef[j] += cov[j, k] * b[k]
+            if not ok:
+                cov[:, :] = np.inf
+            return coef, cov
+        deg -= 1
+
+
+@njit(cache=True)
+def _gains(cov, u, scale):
+    """vᵀ cov v for v = ∂^d/∂x^d of the monomials (x/scale)^k at x = u·scale, d = 0, 1, 2: the variances
+    of y, y′ and y″ per unit variance of the points' y."""
+    nc = cov.shape[0]
+    v0 = np.zeros(nc)
+    v1 = np.zeros(nc)
+    v2 = np.zeros(nc)
+    for k in range(nc):
+        v0[k] = u ** k
+        if k >= 1:
+            v1[k] = k * u ** (k - 1) / scale
+        if k >= 2:
+            v2[k] = k * (k - 1) * u ** (k - 2) / (scale * scale)
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    for j in range(nc):
+        for k in range(nc):
+            g0 += v0[j] * cov[j, k] * v0[k]
+            g1 += v1[j] * cov[j, k] * v1[k]
+            g2 += v2[j] * cov[j, k] * v2[k]
+    return g0, g1, g2
+
+
+@njit(cache=True)
+def _fit_local(px, py, ox, oy, eyx, eyy, qx, qy, half_m, extent, max_degree, out):
+    """The local fit of ``agent.perception.closest_boundary_point`` (``tests/reference/perception.py:
+    fit_local``): y(x) by least squares in the frame at (ox, oy) with y along (eyx, eyy), its closest point
+    to q, the normal toward q, κ and the variance gains. ``out``: point x, y, normal x, y, κ, gains 0–2.
+    The fit is :func:`_poly_lsq`'s, the gains :func:`_gains`'."""
+    exx, exy = eyy, -eyx
+    n = px.size
+    x = np.empty(n)
+    y = np.empty(n)
+    for i in range(n):
+        rx, ry = px[i] - ox, py[i] - oy
+        x[i] = rx * exx + ry * exy
+        y[i] = rx * eyx + ry * eyy
+    scale = max(half_m, 1e-9)
+    coef, cov = _poly_lsq(x, y, scale, min(max_degree, 3 if n >= 7 else 2))
+    nc = coef.size
+    qlx = (qx - ox) * exx + (qy - oy) * exy
+    qly = (qx - ox) * eyx + (qy - oy) * eyy
+    lo = x.min() - extent
+    hi = x.max() + extent
+    xs = closest_on_poly(coef, scale, qlx, qly, lo, hi)
+    c1 = np.zeros(max(nc - 1, 1))
+    for k in range(1, nc):
+        c1[k - 1] = k * coef[k]
+    c2 = np.zeros(max(nc - 2, 1))
+    for k in range(1, nc - 1):
+        c2[k - 1] = k * c1[k]
+    u = xs / scale
+    ys = _horner(coef, u)
+    y1 = _horner(c1, u) / scale
+    y2 = _horner(c2, u) / (scale * scale)
+    norm = math.sqrt(1.0 + y1 * y1)
+    nlx, nly = -y1 / norm, 1.0 / norm
+    kappa = y2 / norm ** 3
+    ptx = ox + xs * exx + ys * eyx
+    pty = oy + xs * exy + ys * eyy
+    nx = nlx * exx + nly * eyx
+    ny = nlx * exy + nly * eyy
+    g0, g1, g2 = _gains(cov, u, scale)
+    g1 /= norm ** 4
+    g2 /= norm ** 6
+    dx, dy = qx - ptx, qy - pty
+    if dx * nx + dy * ny < 0.0 and math.hypot(dx, dy) > 1e-9:   # orient toward the query
+        nx, ny, kappa = -nx, -ny, -kappa
+    out[0], out[1], out[2], out[3], out[4] = ptx, pty, nx, ny, kappa
+    out[5], out[6], out[7] = g0, g1, g2
+
+
+@njit(cache=True)
+def _window(run_pts, along, half, enough, min_points):
+    """The run points of the window, in run order: those with ``along`` ≤ h, or, when not ``enough`` of
+    them (oblique or sparse hits), the ``min_points`` nearest the centre (ties by run order)."""
+    n = along.size
+    if enough:
+        sel = along <= half
+    else:
+        sel = np.zeros(n, dtype=np.bool_)
+        order = np.argsort(along, kind="mergesort")
+        for i in range(min(min_points, n)):
+            sel[order[i]] = True
+    used = 0
+    for i in range(n):
+        if sel[i]:
+            used += 1
+    px = np.empty(used)
+    py = np.empty(used)
+    j = 0
+    for i in range(n):
+        if sel[i]:
+            px[j], py[j] = run_pts[i, 0], run_pts[i, 1]
+            j += 1
+    return px, py
+
+
+@njit(cache=True)
+def fit_run(run_pts, arc, ox, oy, range_m, qx, qy, half, spacing_m, min_points, range_noise_m, fixed_window,
+            max_turn_rad, min_half_window_rays):
+    """Step 10 of ``agent.perception.closest_boundary_point`` on one boundary run, whole
+    (``agent.perception._fit_run`` documents it; ``tests/reference/perception.py: fit_run`` is its numpy
+    reference): two passes of the local fit, the window shrunk where the tangent turns too fast.
+    Returns an array: point x, y, normal x, y, κ, gains 0–2, the points used, the half-window h."""
+    max_degree = 2 if range_noise_m > 0.0 else 3
+    tx, ty = qx - ox, qy - oy
+    d0 = math.hypot(tx, ty)
+    if d0 > 1e-9 * (1.0 + range_m):
+        eyx, eyy = tx / d0, ty / d0
+    else:
+        eyx, eyy = -ox / range_m, -oy / range_m
+    n = run_pts.shape[0]
+    res = np.empty(10)
+    res[0], res[1], res[2], res[3], res[4] = ox, oy, eyx, eyy, 0.0
+    res[5] = res[6] = res[7] = np.inf
+    res[8] = 0.0
+    fit = np.empty(8)
+    arc_c = 0.0
+    along = np.empty(n)
+    for _pass in range(2):
+        for _shrink in range(3):
+            count = 0
+            for i in range(n):       # the tangent coordinate; the arc-length guard: no re-entry
+                a = (run_pts[i, 0] - ox) * eyy - (run_pts[i, 1] - oy) * eyx
+                along[i] = abs(a) if abs(arc[i] - arc_c) <= 2.0 * half + spacing_m else np.inf
+                if along[i] <= half:
+                    count += 1
+            px, py = _window(run_pts, along, half, count >= min_points, min_points)
+            used = px.size
+            _fit_local(px, py, ox, oy, eyx, eyy, qx, qy, half, spacing_m, max_degree, fit)
+            res[:8] = fit
+            res[8] = used
+            kappa = fit[4]
+            if fixed_window or abs(kappa) * half <= max_turn_rad:
+                break
+            new_half = max(max_turn_rad / abs(kappa), min_half_window_rays * spacing_m)
+            if new_half >= half:
+                break
+            half = new_half
+        ox, oy, eyx, eyy = res[0], res[1], res[2], res[3]
+        best = np.inf
+        for i in range(n):
+            d = math.hypot(run_pts[i, 0] - ox, run_pts[i, 1] - oy)
+            if d < best:
+                best = d
+                arc_c = arc[i]
+    res[9] = half
+    return res
+
+
 def warm() -> None:
     """Compile (or load from the cache) every kernel once. The launcher calls it before it starts the
     agents, so that a fresh checkout compiles once, not once per agent process at the run's start."""
@@ -304,6 +520,8 @@ def warm() -> None:
     pts = np.column_stack((r * ux, r * uy))
     contiguous_run(np.ones(3, dtype=np.bool_), pts, 1, 1.0, np.full(3, 1.0), True)
     closest_on_poly(np.array([0.0, 0.0, 1.0]), 1.0, 0.0, 1.0, -1.0, 1.0)
+    run = np.array([[-0.2, 1.0], [-0.1, 1.0], [0.0, 1.0], [0.1, 1.0], [0.2, 1.0]])
+    fit_run(run, np.arange(5) * 0.1, 0.0, 1.0, 1.0, 0.0, 0.0, 0.25, 0.1, 3, 0.0, False, 0.35, 3.5)
     b = np.linspace(-np.pi, np.pi, 8, endpoint=False)       # an unlabelled scan's segmentation, association
     segment_scan(np.full(8, 2.0), b, True, 0.1, 0.0, 4.0, 6.0, 3.0, 2e-3, 1e-12, 1e-9)
     greedy_pairs(np.ones((2, 2)), np.full(2, 2.0), 0.1)

@@ -1,13 +1,15 @@
 """Numpy twins of the firmware's compiled perception loops (``agent.kernels``), for the tests that hold
 the kernels to them (tests/unit/agent/test_perception.py): the disc fit (``kernels.fit_disc``), the
-boundary run (``kernels.contiguous_run``) and the closest point of a fitted polynomial
-(``kernels.closest_on_poly``). Same steps, same stop tests, numpy instead of scalar loops."""
+boundary run (``kernels.contiguous_run``), the closest point of a fitted polynomial
+(``kernels.closest_on_poly``) and the fit of a boundary run (``kernels.fit_run``). Same steps, same stop
+tests, numpy instead of scalar loops (and LAPACK's least squares where the kernel solves the normal
+equations)."""
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.perception import CENTRE_REJECT_TOL_M, CENTRE_STEP_TOL_M, _horner
+from agent.perception import CENTRE_REJECT_TOL_M, CENTRE_STEP_TOL_M, MAX_TURN_RAD, MIN_HALF_WINDOW_RAYS
 
 E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
 
@@ -186,3 +188,113 @@ def closest_on_poly(
             break
         x = x_new
     return x
+
+
+def _horner(c: list[float], u):
+    """Σ c_k u^k (u a float or an array); plain Horner, no numpy.polynomial object overhead."""
+    acc = 0.0 * u
+    for ck in reversed(c):
+        acc = acc * u + ck
+    return acc
+
+
+
+def fit_local(
+    pts_w: NDArray[np.float64],
+    origin: NDArray[np.float64],
+    ey: NDArray[np.float64],
+    query: NDArray[np.float64],
+    half_m: float,
+    extent: float,
+    max_degree: int = 3,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float, tuple[float, float, float]]:
+    """The numpy twin of ``kernels._fit_local``: fit y(x) in the local frame (x along −E·ey, y along ey,
+    origin ``origin``) and solve. Returns (point, unit normal toward the query, signed curvature, gains),
+    body frame; ``gains`` are the least-squares variances of y, y′ and y″ at the solution per unit
+    variance of the points' y."""
+    ex = np.array([ey[1], -ey[0]])                   # ey = E ex
+    rel = pts_w - origin
+    x = rel @ ex
+    y = rel @ ey
+    n = x.size
+    deg = min(max_degree, 3 if n >= 7 else 2)
+    scale = max(half_m, 1e-9)
+    vander = np.vander(x / scale, deg + 1, increasing=True)
+    coef, *_ = np.linalg.lstsq(vander, y, rcond=None)
+    try:
+        cov = np.linalg.inv(vander.T @ vander)
+    except np.linalg.LinAlgError:
+        cov = np.full((deg + 1, deg + 1), np.inf)
+    q = np.array([(query - origin) @ ex, (query - origin) @ ey])
+    lo = float(x.min()) - extent
+    hi = float(x.max()) + extent
+    xs = closest_on_poly(np.ascontiguousarray(coef, dtype=float), scale, q, lo, hi)
+    c0 = [float(c) for c in coef]
+    c1 = [k * c0[k] for k in range(1, len(c0))]
+    c2 = [k * c1[k] for k in range(1, len(c1))]
+    u = xs / scale
+    ys = _horner(c0, u)
+    y1 = _horner(c1, u) / scale
+    y2 = _horner(c2, u) / scale**2
+    norm = np.sqrt(1.0 + y1 * y1)
+    n_loc = np.array([-y1, 1.0]) / norm               # +y side: toward the query
+    kappa = y2 / norm**3
+    point = origin + xs * ex + ys * ey
+    normal = n_loc[0] * ex + n_loc[1] * ey
+    powers = np.arange(deg + 1, dtype=float)
+    v0 = u ** powers
+    v1 = np.where(powers >= 1, powers * u ** np.maximum(powers - 1, 0), 0.0) / scale
+    v2 = np.where(powers >= 2, powers * (powers - 1) * u ** np.maximum(powers - 2, 0), 0.0) / scale**2
+    gains = (float(v0 @ cov @ v0), float(v1 @ cov @ v1) / norm**4, float(v2 @ cov @ v2) / norm**6)
+    # Orient toward the query (the provisional frame already does, unless the query is on the curve).
+    if (query - point) @ normal < 0.0 and np.hypot(*(query - point)) > 1e-9:
+        normal, kappa = -normal, -kappa
+    return point, normal, float(kappa), gains
+
+
+
+def fit_run(
+    run_pts: NDArray[np.float64],
+    arc: NDArray[np.float64],
+    origin: NDArray[np.float64],
+    range_m: float,
+    q: NDArray[np.float64],
+    half: float,
+    spacing_m: float,
+    min_points: int,
+    range_noise_m: float,
+    fixed_window: bool,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float, int, tuple[float, float, float], float]:
+    """The numpy twin of ``kernels.fit_run`` (``agent.perception._fit_run`` documents the steps), with
+    LAPACK's least squares (``np.linalg.lstsq``) for the local fits."""
+    max_degree = 2 if range_noise_m > 0.0 else 3
+    to_q = q - origin
+    d0 = float(np.hypot(*to_q))
+    ey = to_q / d0 if d0 > 1e-9 * (1.0 + range_m) else -origin / range_m
+
+    point, normal, kappa, used, gains = origin, ey, 0.0, 0, (np.inf, np.inf, np.inf)
+    arc_c = 0.0
+    for _pass in range(2):
+        # Pass 1: frame at the discrete minimum; pass 2: frame at the refined point, so that the
+        # window is centred on the closest point rather than on the nearest ray.
+        tangent = np.array([ey[1], -ey[0]])
+        along_all = (run_pts - origin) @ tangent             # tangent coordinate (m)
+        for _shrink in range(3):
+            # arc-length guard: a run that curls back cannot re-enter the window
+            along = np.where(np.abs(arc - arc_c) <= 2.0 * half + spacing_m, along_all, np.inf)
+            sel = np.abs(along) <= half
+            if np.count_nonzero(sel) < min_points:
+                # oblique or sparse hits: take the min_points run points nearest the centre
+                sel = np.zeros(run_pts.shape[0], dtype=bool)
+                sel[np.argsort(np.abs(along))[:min_points]] = True
+            point, normal, kappa, gains = fit_local(run_pts[sel], origin, ey, q, half, spacing_m, max_degree)
+            used = int(np.count_nonzero(sel))
+            if fixed_window or abs(kappa) * half <= MAX_TURN_RAD:
+                break
+            new_half = max(MAX_TURN_RAD / abs(kappa), MIN_HALF_WINDOW_RAYS * spacing_m)
+            if new_half >= half:
+                break
+            half = new_half
+        origin, ey = point, normal
+        arc_c = float(arc[np.argmin(np.hypot(*(run_pts - point).T))])
+    return point, normal, kappa, used, gains, half

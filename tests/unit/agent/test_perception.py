@@ -433,6 +433,43 @@ def test_compiled_boundary_run_and_poly_solve_match_the_numpy_reference():
         assert abs(got - ref) < 1e-12, (trial, got, ref)
 
 
+@pytest.mark.parametrize("noise_m", [0.0, 0.01])
+def test_compiled_fit_of_a_boundary_run_matches_the_numpy_reference(noise_m):
+    """``kernels.fit_run`` (normal equations) against ``reference.fit_run`` (LAPACK's least squares): runs
+    of convex and concave arcs and of an ellipse, seen from near and far, with and without range noise;
+    windows fixed and shrinking. The point and the normal agree to 1e-9 m, κ to 1e-7 1/m, the gains
+    to 1e-9 relative, the points used exactly and the half-window (shrunk by κ) to 1e-7 relative."""
+    rng = np.random.default_rng(5)
+    for trial in range(60):
+        radius = float(rng.choice([-1, 1]) * rng.uniform(0.8, 6.0))      # < 0: seen from inside (concave)
+        dist = float(rng.uniform(0.3, 2.5))
+        n = int(rng.integers(9, 60))
+        spacing = 2 * np.pi / 360 * dist
+        s = (np.arange(n) - rng.uniform(0.3, 0.7) * n) * spacing            # arc length along the run
+        if trial % 3 == 2:                                                  # a piece of an ellipse
+            t = s / 2.0 + rng.uniform(0, 2 * np.pi)
+            pts = np.column_stack((3.0 * np.cos(t), 1.5 * np.sin(t) + dist + 1.5))
+        else:
+            phi = s / radius
+            pts = np.column_stack((radius * np.sin(phi), dist + radius * (1 - np.cos(phi))))
+        pts = pts + rng.normal(0.0, noise_m, pts.shape) if noise_m else pts
+        arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))))
+        m0 = int(np.argmin(np.hypot(*pts.T)))
+        arc = arc - arc[m0]
+        q = rng.normal(0.0, 0.3, 2)
+        half = float(rng.uniform(3.5, 12.0) * spacing)
+        fixed = bool(trial % 2) or noise_m > 0.0
+        rng_m = float(np.hypot(*pts[m0]))
+        args = (pts, arc, pts[m0], rng_m, q, half, spacing, P.MIN_POINTS, noise_m, fixed)
+        ref = reference.fit_run(*args)
+        got = P._fit_run(*args)
+        assert np.allclose(got[0], ref[0], atol=1e-9, rtol=0), (trial, got[0], ref[0])
+        assert np.allclose(got[1], ref[1], atol=1e-9, rtol=0), (trial, got[1], ref[1])
+        assert abs(got[2] - ref[2]) < 1e-7, (trial, got[2], ref[2])
+        assert got[3] == ref[3] and abs(got[5] - ref[5]) <= 1e-7 * ref[5], (trial, got[3], ref[3], got[5], ref[5])
+        assert np.allclose(got[4], ref[4], rtol=1e-9, atol=0), (trial, got[4], ref[4])
+
+
 # --------------------------------------------------------------------------------------------
 # Scans without labels (issue 16): segmentation from geometry, identity without the world's help
 # --------------------------------------------------------------------------------------------
