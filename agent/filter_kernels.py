@@ -246,6 +246,58 @@ def speed_updates(x, P, n, speeds, var, has, gate):
     return x, P, acc_n, rej_n, ll
 
 
+@njit(cache=True)
+def propagate(X, F, dt, n):
+    """``agent.fusion._propagate`` compiled (``tests/reference/fusion.py: propagate`` is its numpy twin):
+    the states X (B, 4N + 1) over dt under the lab-held forces F (B or 1, N, 2); (new states, θ (B,))."""
+    B = X.shape[0]
+    out = np.empty_like(X)
+    th_all = np.empty(B)
+    rx = np.empty(n)
+    ry = np.empty(n)
+    for bi in range(B):
+        fb = bi if F.shape[0] > 1 else 0
+        k = X[bi, 4 * n]
+        a = 0.0
+        b = 0.0
+        for j in range(n):
+            fx, fy = F[fb, j, 0], F[fb, j, 1]
+            rx[j] = X[bi, 2 * j] + X[bi, 2 * n + 2 * j] * dt + 0.5 * fx * dt * dt
+            ry[j] = X[bi, 2 * j + 1] + X[bi, 2 * n + 2 * j + 1] * dt + 0.5 * fy * dt * dt
+            a += rx[j]
+            b += ry[j]
+        a /= n
+        b /= n
+        th = math.atan2(k * a, 1.0 - k * b)
+        ka = k * a
+        if abs(ka) < 1e-8:       # arc length σ = θ/κ, continuous through κ = 0 (σ → a)
+            ratio = 1.0 / (1.0 - k * b)
+        else:
+            ratio = th / ka
+        sig = a * ratio
+        t2 = th * th
+        if abs(th) < 1e-4:
+            sinc = 1.0 - t2 / 6.0
+            cosc = th / 2.0 - th * t2 / 24.0
+        else:
+            sinc = math.sin(th) / th
+            cosc = (1.0 - math.cos(th)) / th
+        ox, oy = sig * sinc, sig * cosc
+        c, s = math.cos(th), math.sin(th)
+        for j in range(n):
+            dx = rx[j] - ox
+            dy = ry[j] - oy
+            out[bi, 2 * j] = c * dx + s * dy
+            out[bi, 2 * j + 1] = -s * dx + c * dy
+            vx = X[bi, 2 * n + 2 * j] + F[fb, j, 0] * dt
+            vy = X[bi, 2 * n + 2 * j + 1] + F[fb, j, 1] * dt
+            out[bi, 2 * n + 2 * j] = c * vx + s * vy
+            out[bi, 2 * n + 2 * j + 1] = -s * vx + c * vy
+        out[bi, 4 * n] = k
+        th_all[bi] = th
+    return out, th_all
+
+
 def warm() -> None:
     """Compile (or load from the cache) every kernel once (``agent.kernels.warm`` calls it)."""
     n = 2
@@ -255,3 +307,5 @@ def warm() -> None:
                        np.full(2, 0.1), np.full(2, 1e-3), np.full(2, 20.0), 1e-10)
     speed_updates(np.ones(4 * n + 1), np.eye(4 * n + 1), n, np.ones(n), np.full(n, 1e-4),
                   np.ones(n, dtype=np.bool_), 15.0)
+    propagate(np.ones((3, 4 * n + 1)), np.ones((1, n, 2)), 0.02, n)
+    propagate(np.ones((3, 4 * n + 1)), np.ones((3, n, 2)), 0.02, n)

@@ -1,6 +1,6 @@
-"""Numpy twin of the shared filter's compiled frame covariance (``agent.filter_kernels._frame_covariance``,
-without κ's variance), for the tests that hold the compiled update to the textbook one
-(tests/unit/agent/test_fusion.py)."""
+"""Numpy twins of the shared filter's compiled frame covariance (``agent.filter_kernels._frame_covariance``,
+without κ's variance) and batch propagation (``agent.filter_kernels.propagate``), for the tests that hold
+the compiled filter to the textbook one (tests/unit/agent/test_fusion.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -31,3 +31,42 @@ def frame_covariance(q: np.ndarray, seen: np.ndarray, var_centre: np.ndarray, va
     R[1::2, 1::2] += np.diag(vc)
     R[np.diag_indices_from(R)] += floor_m2
     return R
+
+
+def propagate(X: np.ndarray, F: np.ndarray, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Batch propagation over dt under forces F (B or 1, N, 2) held in the lab frame.
+
+    Robots move as double integrators in the current axes; the new origin is the closest point to the
+    new COM on the osculating circle y = κx²/2 (κ w.r.t. y_o), reached after turning θ = atan2(κa, 1 −
+    κb) for a COM at (a, b). Returns the new states and θ (the axes turn by θ; a lab-held vector's
+    components rotate by −θ)."""
+    B = X.shape[0]
+    q = X[:, :2 * n].reshape(B, n, 2)
+    w = X[:, 2 * n:4 * n].reshape(B, n, 2)
+    k = X[:, 4 * n]
+    r = q + w * dt + 0.5 * F * dt * dt
+    v = w + F * dt
+    a = r[:, :, 0].mean(axis=1)
+    b = r[:, :, 1].mean(axis=1)
+    th = np.arctan2(k * a, 1.0 - k * b)
+    # arc length σ = θ/κ, continuous through κ = 0 (σ → a): σ = a·atan2(κa, 1−κb)/(κa)
+    ka = k * a
+    small = np.abs(ka) < 1e-8
+    ratio = np.where(small, 1.0 / np.where(small, 1.0 - k * b, 1.0), th / np.where(small, 1.0, ka))
+    sig = a * ratio
+    t2 = th * th
+    sinc = np.where(np.abs(th) < 1e-4, 1.0 - t2 / 6.0, np.sin(th) / np.where(th == 0.0, 1.0, th))
+    cosc = np.where(np.abs(th) < 1e-4, th / 2.0 - th * t2 / 24.0, (1.0 - np.cos(th)) / np.where(th == 0.0, 1.0, th))
+    ox, oy = sig * sinc, sig * cosc
+    c, s = np.cos(th), np.sin(th)
+    dx = r[:, :, 0] - ox[:, None]
+    dy = r[:, :, 1] - oy[:, None]
+    out = np.empty_like(X)
+    qn = out[:, :2 * n].reshape(B, n, 2)
+    qn[:, :, 0] = c[:, None] * dx + s[:, None] * dy
+    qn[:, :, 1] = -s[:, None] * dx + c[:, None] * dy
+    wn = out[:, 2 * n:4 * n].reshape(B, n, 2)
+    wn[:, :, 0] = c[:, None] * v[:, :, 0] + s[:, None] * v[:, :, 1]
+    wn[:, :, 1] = -s[:, None] * v[:, :, 0] + c[:, None] * v[:, :, 1]
+    out[:, 4 * n] = k
+    return out, th

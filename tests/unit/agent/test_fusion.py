@@ -11,7 +11,7 @@ import pytest
 
 from agent.fusion import (DIVERGED, OK, WARMING, FilterConfig, FormationFilter, FrameMeasurement, _propagate,
                           chi2_quantile)
-from reference.fusion import frame_covariance
+from reference.fusion import frame_covariance, propagate as reference_propagate
 
 N = 3
 DT = 0.02
@@ -354,3 +354,20 @@ def test_a_state_that_gates_out_every_speed_reading_is_restarted():
     assert f.counters["speeds_rejected"] >= N * cfg.diverge_ticks
     f, st = run(bias_from=60, ticks=80, one_off=True)
     assert DIVERGED not in st and f.counters["resets"] == 0
+
+
+@pytest.mark.parametrize("n", [3, 10, 20])
+def test_compiled_propagation_matches_the_numpy_reference(n):
+    """``filter_kernels.propagate`` against its numpy twin: batches of states (positions, velocities, κ of
+    either sign, near 0 and exactly 0, COMs ahead and behind), one force for the batch or one per state;
+    the same states and turns to 1e-12."""
+    rng = np.random.default_rng(n)
+    for trial in range(30):
+        B = int(rng.integers(1, 2 * n + 3))
+        X = rng.normal(0.0, 1.0, (B, 4 * n + 1))
+        X[:, 4 * n] = rng.choice([0.0, 1e-10, -0.3, 0.5, 2.0], B) if trial % 2 else rng.normal(0.0, 0.5, B)
+        F = rng.normal(0.0, 2.0, (B if trial % 3 else 1, n, 2))
+        got, th = _propagate(X, F, 0.02, n)
+        ref, th_ref = reference_propagate(X, F, 0.02, n)
+        assert np.allclose(got, ref, atol=1e-12, rtol=0) and np.allclose(th, th_ref, atol=1e-12, rtol=0), trial
+
