@@ -16,6 +16,7 @@ must be > 0 m and angles in (0, 2π) rad; see :func:`shape_variable_kinds`.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import tomllib
@@ -73,8 +74,10 @@ def segment_indices(starts: Sequence[float], t_s) -> np.ndarray:
 
 
 def segment_index(starts: Sequence[float], t_s: float) -> int:
-    """:func:`segment_indices` of one time."""
-    return int(segment_indices(starts, t_s))
+    """:func:`segment_indices` of one time (the same float comparisons, by ``bisect``: no arrays for one
+    time, the firmware asks twice a tick)."""
+    k = bisect.bisect_right(starts, float(t_s) + SEGMENT_TIME_TOL_S) - 1
+    return min(max(k, 0), len(starts) - 1)
 
 
 def formation_size(s: Sequence[float]) -> float:

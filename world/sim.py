@@ -55,6 +55,13 @@ class CollisionEvent(NamedTuple):
     j: int
 
 
+_BOUND_MARGIN_M = 0.25
+"""How far beyond the current minimum a boundary query of ``WorldSim._track_min_distances`` reaches: the
+farther, the longer the bound it leaves lasts (a robot moves about 1.5 mm a substep at 0.75 m/s)."""
+_BOUND_SLACK_M = 1e-9
+"""Round-off allowance of that bound (Chipmunk's distances are exact to about 1e-15 m here)."""
+
+
 def _exact_position(body: pymunk.Body, dt: float) -> None:
     """Position update x += (v + ½ f/m dt) dt: exact for the force held over the substep.
 
@@ -102,6 +109,7 @@ class WorldSim:
         self.min_robot_robot_m = math.inf
         self._pair_rows = np.triu_indices(n, 1)
         self.min_robot_boundary_m = math.inf
+        self._boundary_bounds: list[tuple[float, float, float] | None] = [None] * n   # (x, y, L): _track_min_distances
         self._track_min_distances(initial=True)
 
     def _set_parameters(self, obstacle: Obstacle, n: int, radius_m, rays, max_range_m, min_range_m,
@@ -413,21 +421,32 @@ class WorldSim:
             self.collisions.append(CollisionEvent(self._t_event_s(), KIND_ROBOT_BOUNDARY, k, LABEL_BOUNDARY))
 
     def _track_min_distances(self, initial: bool = False) -> None:
+        """Lower the two tracked minima by this substep's distances. A robot's boundary query (a pymunk
+        call, most of this method's cost) is skipped when it cannot lower the minimum: the last query
+        left a lower bound L on the robot's distance (the distance found, or the reach when nothing was
+        within it), and the distance now is at least L less the robot's displacement since (the triangle
+        inequality; ``_BOUND_SLACK_M`` covers round-off). The minima are the same as with every query."""
         bodies = self._bodies
-        n = len(bodies)
+        pos = [b.position for b in bodies]
+        n = len(pos)
         if n > 1:
-            p = np.array([tuple(b.position) for b in bodies])
+            p = np.array(pos)
             iu, ju = self._pair_rows
             d = float(np.min(np.hypot(p[iu, 0] - p[ju, 0], p[iu, 1] - p[ju, 1])))
             if d < self.min_robot_robot_m:
                 self.min_robot_robot_m = d
+        bounds = self._boundary_bounds
         for i in range(n):
-            pi = bodies[i].position
-            # only shapes nearer than the current minimum can lower it: a cheap, local query
-            reach = 1e9 if initial else min(self.min_robot_boundary_m, 1e9)
-            info = self.space.point_query_nearest(pi, reach, self._boundary_query)
-            if info is not None and info.distance < self.min_robot_boundary_m:
-                self.min_robot_boundary_m = info.distance
+            pi = pos[i]
+            m = self.min_robot_boundary_m
+            last = bounds[i]
+            if initial or last is None or last[2] - math.hypot(pi.x - last[0], pi.y - last[1]) <= m + _BOUND_SLACK_M:
+                # only shapes within the minimum (+ a margin, for a bound that lasts) can lower it
+                reach = 1e9 if initial else min(m, 1e9) + _BOUND_MARGIN_M
+                info = self.space.point_query_nearest(pi, reach, self._boundary_query)
+                if info is not None and info.distance < m:
+                    self.min_robot_boundary_m = info.distance
+                bounds[i] = (pi.x, pi.y, reach if info is None else info.distance)
             if self._in_boundary_contact[i]:
                 release = self.radius_m + self.contact_release_m
                 if self.space.point_query_nearest(pi, release, self._boundary_query) is None:

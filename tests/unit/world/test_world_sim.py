@@ -293,3 +293,36 @@ def test_default_sensor_headings_are_drawn_from_the_seed():
     assert np.array_equal(mk(1).headings(), mk(1).headings())
     assert not np.array_equal(mk(1).headings(), mk(2).headings())
 
+
+
+def test_tracked_minima_equal_every_substeps_exact_distances():
+    """The minimum robot-boundary and robot-robot distances, with the boundary queries the bound lets
+    ``_track_min_distances`` skip, equal the minima of every substep's exact distances (a query of every
+    robot with unbounded reach after each substep), bit for bit: robots pushed about near, onto and along
+    the boundary, and into each other."""
+    import pymunk
+    ob = Obstacle.ellipse([0.0, 0.0], [A, B], 0.1, 2000)
+    sim = WorldSim(ob, [[-10.4, 0.5], [-10.4, -0.5], [-10.9, 0.0]], [[0.6, 0.0]] * 3, 0.1,
+                   [0.3, 1.2, -2.0], [0.0, 0.5, -0.2], 360, 30.0, 0.1, 0.0, 0.0, 0.002, 7)
+    everything = pymunk.ShapeFilter(mask=0b10)
+
+    def exact():
+        p = sim.positions()
+        rb = min(sim.space.point_query_nearest(tuple(q), 1e9, everything).distance for q in p)
+        rr = min(float(np.hypot(*(p[i] - p[j]))) for i in range(3) for j in range(i + 1, 3))
+        return rb, rr
+
+    rb, rr = exact()
+    frng = np.random.default_rng(11)
+    skipped_somewhere = False
+    for tick in range(300):
+        for k in range(3):
+            sim.set_force_body(k, *frng.normal(0.0, 3.0, 2) + (2.0 if tick % 100 < 30 else -1.0) * np.array([1.0, 0.0]))
+        for _ in range(10):
+            before = [b for b in sim._boundary_bounds]
+            sim.step_substeps(1)
+            skipped_somewhere |= any(a is b for a, b in zip(before, sim._boundary_bounds))
+            b_now, r_now = exact()
+            rb, rr = min(rb, b_now), min(rr, r_now)
+            assert sim.min_robot_boundary_m == rb and sim.min_robot_robot_m == rr, tick
+    assert skipped_somewhere and rb < 0.3 and any(c.kind == KIND_ROBOT_BOUNDARY for c in sim.collisions)
