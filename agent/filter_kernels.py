@@ -298,6 +298,208 @@ def propagate(X, F, dt, n):
     return out, th_all
 
 
+@njit(cache=True)
+def _jpjt(J, P):
+    """J P Jᵀ (square, the predicted covariance), as loops: for the 13 × 13 to 41 × 41 of N = 3 to 10 a
+    compiled loop costs less than numpy's call; at 81 × 81 (N = 20) about 0.2 ms more a filter tick."""
+    d = J.shape[0]
+    T = np.zeros((d, d))
+    for i in range(d):
+        for p in range(d):
+            jip = J[i, p]
+            if jip != 0.0:
+                for j in range(d):
+                    T[i, j] += jip * P[p, j]
+    out = np.zeros((d, d))
+    for i in range(d):
+        for j in range(d):
+            acc = 0.0
+            for p in range(d):
+                acc += T[i, p] * J[j, p]
+            out[i, j] = acc
+    return out
+
+
+@njit(cache=True)
+def _rotate_rows(F, c, s):
+    """Lab-held vectors F (N, 2) in axes turned by θ (c = cos θ, s = sin θ)."""
+    out = np.empty_like(F)
+    for j in range(F.shape[0]):
+        out[j, 0] = c * F[j, 0] + s * F[j, 1]
+        out[j, 1] = -s * F[j, 0] + c * F[j, 1]
+    return out
+
+
+@njit(cache=True)
+def predict(x, P0, held_f, F_new, guess_var, fd, phase, dt, accel_sigma, kappa_walk, n):
+    """``agent.fusion.FormationFilter._predict`` compiled: the state propagated over the tick (the held
+    force until ``phase`` of it, then the new one: :func:`propagate`), the covariance through the finite-
+    difference Jacobian (steps ``fd``), white acceleration noise per robot axis plus each guessed force's
+    variance, κ's random walk along the distance travelled. Returns (x, P, the new force in the new
+    axes, the turn θ)."""
+    dim = x.size
+    X = np.empty((dim + 1, dim))
+    for r in range(dim + 1):
+        for c in range(dim):
+            X[r, c] = x[c]
+    for r in range(dim):
+        X[r + 1, r] += fd[r]
+    Fb = np.empty((1, n, 2))
+    if phase > 0.0:
+        Fb[0] = held_f
+        X1, th1 = propagate(X, Fb, phase * dt, n)
+        Fn = np.empty((dim + 1, n, 2))
+        for r in range(dim + 1):
+            Fn[r] = _rotate_rows(F_new, math.cos(th1[r]), math.sin(th1[r]))
+        X2, th2 = propagate(X1, Fn, (1.0 - phase) * dt, n)
+        th0 = th1[0] + th2[0]
+    else:
+        Fb[0] = F_new
+        X2, th = propagate(X, Fb, dt, n)
+        th0 = th[0]
+    xn = X2[0].copy()
+    J = np.empty((dim, dim))
+    for r in range(dim):          # J[:, c] = (X2[c + 1] − xn) / fd[c]
+        for c in range(dim):
+            J[r, c] = (X2[c + 1, r] - xn[r]) / fd[c]
+    P = _jpjt(J, P0)
+    sa2 = accel_sigma * accel_sigma
+    qpp, qpv, qvv = sa2 * dt ** 3 / 3.0, sa2 * dt ** 2 / 2.0, sa2 * dt
+    for i in range(2 * n):
+        g = guess_var[i // 2]
+        P[i, i] += qpp + g * dt ** 4 / 4.0
+        P[2 * n + i, 2 * n + i] += qvv + g * dt ** 2
+        P[i, 2 * n + i] += qpv + g * dt ** 3 / 2.0
+        P[2 * n + i, i] += qpv + g * dt ** 3 / 2.0
+    mean_wx = 0.0
+    for j in range(n):
+        mean_wx += xn[2 * n + 2 * j]
+    travelled = abs(mean_wx / n) * dt
+    P[4 * n, 4 * n] += kappa_walk * kappa_walk * travelled + 1e-10
+    for i in range(dim):
+        for j in range(i + 1, dim):
+            v = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = v
+            P[j, i] = v
+    return xn, P, _rotate_rows(F_new, math.cos(th0), math.sin(th0)), th0
+
+
+@njit(cache=True)
+def _lu_solve(A, B):
+    """A⁻¹ B and log |det A| (LU with partial pivoting, as LAPACK's gesv); ok False when A is singular."""
+    m = A.shape[0]
+    LU = A.copy()
+    X = B.copy()
+    logdet = 0.0
+    for c in range(m):
+        p = c
+        for r in range(c + 1, m):
+            if abs(LU[r, c]) > abs(LU[p, c]):
+                p = r
+        if LU[p, c] == 0.0:
+            return X, 0.0, False
+        if p != c:
+            for j in range(m):
+                LU[c, j], LU[p, j] = LU[p, j], LU[c, j]
+            for j in range(X.shape[1]):
+                X[c, j], X[p, j] = X[p, j], X[c, j]
+        logdet += math.log(abs(LU[c, c]))
+        for r in range(c + 1, m):
+            f = LU[r, c] / LU[c, c]
+            if f != 0.0:
+                for j in range(c + 1, m):
+                    LU[r, j] -= f * LU[c, j]
+                for j in range(X.shape[1]):
+                    X[r, j] -= f * X[c, j]
+    for c in range(m - 1, -1, -1):
+        for j in range(X.shape[1]):
+            acc = X[c, j]
+            for k in range(c + 1, m):
+                acc -= LU[c, k] * X[k, j]
+            X[c, j] = acc / LU[c, c]
+    return X, logdet, True
+
+
+@njit(cache=True)
+def _push_through(P, hy, Lam, Pyy, b):
+    """C = (I + Λ P_yy)⁻¹ [b | Λ P_yx] and log |det (I + Λ P_yy)| (:func:`_lu_solve`); ok False if singular."""
+    dy = hy.size
+    dim = P.shape[0]
+    A = np.eye(dy)
+    for a in range(dy):
+        for c in range(dy):
+            acc = 0.0
+            for k in range(dy):
+                acc += Lam[a, k] * Pyy[k, c]
+            A[a, c] += acc
+    rhs = np.zeros((dy, 1 + dim))
+    for a in range(dy):
+        rhs[a, 0] = b[a]
+        for k in range(dy):
+            lak = Lam[a, k]
+            if lak != 0.0:
+                for c in range(dim):
+                    rhs[a, 1 + c] += lak * P[hy[k], c]
+    return _lu_solve(A, rhs)
+
+
+@njit(cache=True)
+def fuse_frames(x, P, Q, var_centre, var_angle, var_dist, kappa, var_kappa, gates, floor_m2, n):
+    """``agent.fusion.FormationFilter._fuse_frames`` compiled: the tick's frames gated and summed in
+    information form (:func:`frames_information`), then one update of the state over y = (positions, κ):
+    x⁺ = x + P_xy T b, P⁺ = P − P_xy T Λ P_yx with T = (I + Λ P_yy)⁻¹ (push-through identity), and the
+    accepted frames' joint log-likelihood (Woodbury, determinant lemma) added to the rejected ones'.
+    Returns (x, P, frames accepted, log-likelihood)."""
+    dim = x.size
+    dy = 2 * n + 1
+    hy = np.empty(dy, dtype=np.int64)
+    for i in range(2 * n):
+        hy[i] = i
+    hy[2 * n] = 4 * n
+    yv = np.empty(dy)
+    Pyy = np.empty((dy, dy))
+    for a in range(dy):
+        yv[a] = x[hy[a]]
+        for c in range(dy):
+            Pyy[a, c] = P[hy[a], hy[c]]
+    Lam, b, quad, logdet_r, status, ll = frames_information(yv, Pyy, Q, var_centre, var_angle, var_dist, kappa,
+                                                            var_kappa, gates, floor_m2)
+    accepted = 0
+    for f in range(status.size):
+        if status[f] == 1:
+            accepted += 1
+    if not np.any(Lam != 0.0):
+        return x, P, accepted, ll
+    C, logdet_a, ok = _push_through(P, hy, Lam, Pyy, b)
+    if not ok:
+        return x, P, accepted, ll
+    xn = x.copy()
+    Pn = P.copy()
+    for r in range(dim):
+        acc = 0.0
+        for a in range(dy):
+            acc += P[r, hy[a]] * C[a, 0]
+        xn[r] += acc
+        for c in range(dim):
+            acc = 0.0
+            for a in range(dy):
+                acc += P[r, hy[a]] * C[a, 1 + c]
+            Pn[r, c] -= acc
+    bpc = 0.0
+    for a in range(dy):
+        acc = 0.0
+        for c in range(dy):
+            acc += Pyy[a, c] * C[c, 0]
+        bpc += b[a] * acc
+    ll += -0.5 * (quad - bpc) - 0.5 * (logdet_r + logdet_a)
+    for i in range(dim):
+        for j in range(i + 1, dim):
+            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            Pn[i, j] = v
+            Pn[j, i] = v
+    return xn, Pn, accepted, ll
+
+
 def warm() -> None:
     """Compile (or load from the cache) every kernel once (``agent.kernels.warm`` calls it)."""
     n = 2
@@ -309,3 +511,10 @@ def warm() -> None:
                   np.ones(n, dtype=np.bool_), 15.0)
     propagate(np.ones((3, 4 * n + 1)), np.ones((1, n, 2)), 0.02, n)
     propagate(np.ones((3, 4 * n + 1)), np.ones((3, n, 2)), 0.02, n)
+    d = 4 * n + 1
+    fd = np.full(d, 1e-6)
+    for phase in (0.0, 0.9):
+        predict(np.zeros(d), np.eye(d), np.zeros((n, 2)), np.ones((n, 2)), np.zeros(n), fd, phase, 0.02, 0.15,
+                0.15, n)
+    fuse_frames(np.zeros(d), np.eye(d), Q, vc, np.full(2, 1e-5), np.full(2, 1e-5), np.full(2, 0.1),
+                np.full(2, 1e-3), np.full(2, 20.0), 1e-10, n)

@@ -186,12 +186,6 @@ def _propagate(X: np.ndarray, F: np.ndarray, dt: float, n: int) -> tuple[np.ndar
     return filter_kernels.propagate(X, np.ascontiguousarray(F, dtype=np.float64), float(dt), n)
 
 
-def _rotate_into(F: np.ndarray, th: float) -> np.ndarray:
-    """Components of lab-held vectors (N, 2) in axes turned by θ."""
-    c, s = math.cos(th), math.sin(th)
-    return np.column_stack([c * F[:, 0] + s * F[:, 1], -s * F[:, 0] + c * F[:, 1]])
-
-
 class FormationFilter:
     """The shared filter. Feed it with ``add_frame``, ``add_speed`` and ``set_force`` (any tick in the
     history window, any order), then ``advance(tick)``; the result is a pure function of what was
@@ -211,8 +205,6 @@ class FormationFilter:
         self._turn = 0.0
         # finite-difference steps for the prediction Jacobian
         self._fd = np.concatenate([np.full(2 * self.n, 1e-6), np.full(2 * self.n, 1e-6), [1e-7]])
-        # the components every frame measures: positions and κ
-        self._hy = np.concatenate([np.arange(2 * self.n), [4 * self.n]])
 
     # -- inputs ---------------------------------------------------------------------------------
     def _slot(self, tick: int) -> _Slot | None:
@@ -313,52 +305,28 @@ class FormationFilter:
                  guess_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """x, P at the next tick and the held force in the new axes (the turn is ``self._turn``).
         ``guess_var`` (N,): the acceleration variance of each robot's guessed force, taken as held
-        over the tick."""
-        cfg, n = self.cfg, self.n
-        dt = cfg.tick_s
-        X = np.vstack([x[None, :], x[None, :] + np.diag(self._fd)])
-        phase = cfg.actuation_phase
-        if phase > 0.0:
-            X1, th1 = _propagate(X, held_f[None], phase * dt, n)
-            c, s = np.cos(th1), np.sin(th1)
-            Fn = np.empty((X.shape[0], n, 2))
-            Fn[:, :, 0] = c[:, None] * F_new[None, :, 0] + s[:, None] * F_new[None, :, 1]
-            Fn[:, :, 1] = -s[:, None] * F_new[None, :, 0] + c[:, None] * F_new[None, :, 1]
-            X2, th2 = _propagate(X1, Fn, (1.0 - phase) * dt, n)
-            th = th1 + th2
-        else:
-            X2, th = _propagate(X, F_new[None], dt, n)
-        xn = X2[0]
-        J = ((X2[1:] - xn[None, :]) / self._fd[:, None]).T
-        P = J @ P0 @ J.T
-        # white acceleration noise per robot axis
-        sa2 = cfg.accel_sigma_m_s2 ** 2
-        qpp, qpv, qvv = sa2 * dt ** 3 / 3.0, sa2 * dt ** 2 / 2.0, sa2 * dt
-        i = np.arange(2 * n)
-        P[i, i] += qpp
-        P[2 * n + i, 2 * n + i] += qvv
-        P[i, 2 * n + i] += qpv
-        P[2 * n + i, i] += qpv
-        if np.any(guess_var > 0.0):
-            g = np.repeat(guess_var, 2)
-            P[i, i] += g * dt ** 4 / 4.0
-            P[2 * n + i, 2 * n + i] += g * dt ** 2
-            P[i, 2 * n + i] += g * dt ** 3 / 2.0
-            P[2 * n + i, i] += g * dt ** 3 / 2.0
-        travelled = abs(float(np.mean(xn[2 * n:4 * n:2]))) * dt
-        P[4 * n, 4 * n] += cfg.kappa_walk_1_m ** 2 * travelled + 1e-10
-        held = _rotate_into(F_new, float(th[0]))
-        self._turn = float(th[0])
-        return xn, 0.5 * (P + P.T), held
+        over the tick (``filter_kernels.predict``; ``tests/reference/fusion.py: predict`` its twin)."""
+        cfg = self.cfg
+        xn, P, held, th = filter_kernels.predict(x, P0, held_f, F_new, guess_var, self._fd, cfg.actuation_phase,
+                                                 cfg.tick_s, cfg.accel_sigma_m_s2, cfg.kappa_walk_1_m, self.n)
+        self._turn = th
+        return xn, P, held
 
     def _fuse_frames(self, x, P, frames: list[FrameMeasurement]) -> tuple[np.ndarray, np.ndarray, int, float]:
-        """A tick's frame measurements fused in one information-form update (``agent.filter_kernels``):
-        each gated against the prediction, the accepted ones' information summed over y = (positions,
-        κ), then one update of the state. Returns x, P, the number accepted and the log-likelihood
-        (the accepted frames' joint one, plus each rejected frame's own against the prediction)."""
-        n, F = self.n, len(frames)
-        if F == 0:
+        """A tick's frame measurements fused in one information-form update (``filter_kernels.fuse_frames``;
+        ``tests/reference/fusion.py: fuse_frames`` its twin): each gated against the prediction, the
+        accepted ones' information summed over y = (positions, κ), then one update of the state. Returns
+        x, P, the number accepted and the log-likelihood (the accepted frames' joint one, plus each
+        rejected frame's own against the prediction)."""
+        if not frames:
             return x, P, 0, 0.0
+        Q, vc, scal, gates = self._frame_arrays(frames)
+        return filter_kernels.fuse_frames(x, P, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10, self.n)
+
+    def _frame_arrays(self, frames: list[FrameMeasurement]):
+        """The frames stacked for ``filter_kernels.fuse_frames``: positions (F, N, 2), centre variances
+        (F, N), (var_angle, var_dist, κ, var_κ) (4, F) and each frame's χ² gate (F,)."""
+        n, F = self.n, len(frames)
         Q = np.empty((F, n, 2))
         vc = np.empty((F, n))
         scal = np.empty((4, F))
@@ -370,23 +338,7 @@ class FormationFilter:
             scal[:, f] = (m.var_angle_rad2, m.var_dist_m2, m.kappa_1_m, m.var_kappa)
             seen = int(np.count_nonzero(np.all(np.isfinite(m.q_m), axis=1)))
             gates[f] = self._gate[min(2 * seen + 1, top)]
-        hy = self._hy
-        Pyy = P[np.ix_(hy, hy)]
-        Lam, b, quad, logdet_r, status, ll = filter_kernels.frames_information(
-            x[hy], Pyy, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10)
-        accepted = int(np.count_nonzero(status == 1))
-        if not np.any(Lam):
-            return x, P, accepted, ll
-        # x⁺ = x + P_xy T b, P⁺ = P − P_xy T Λ P_yx with T = (I + Λ P_yy)⁻¹ (push-through identity)
-        A = np.eye(hy.size) + Lam @ Pyy
-        C = np.linalg.solve(A, np.column_stack([b, Lam @ P[hy, :]]))
-        Pxy = P[:, hy]
-        x = x + Pxy @ C[:, 0]
-        P = P - Pxy @ C[:, 1:]
-        # the accepted frames' joint log-likelihood: Σ_stack = R_blk + H P_yy Hᵀ (Woodbury, det lemma)
-        _, logdet_a = np.linalg.slogdet(A)
-        ll += -0.5 * (quad - float(b @ (Pyy @ C[:, 0]))) - 0.5 * (logdet_r + logdet_a)
-        return x, 0.5 * (P + P.T), accepted, ll
+        return Q, vc, scal, gates
 
     def _initialise(self, slot: _Slot) -> _Post | None:
         """First state from the tick's frame measurements: precision-weighted positions and κ,

@@ -1,9 +1,15 @@
-"""Numpy twins of the shared filter's compiled frame covariance (``agent.filter_kernels._frame_covariance``,
-without κ's variance) and batch propagation (``agent.filter_kernels.propagate``), for the tests that hold
-the compiled filter to the textbook one (tests/unit/agent/test_fusion.py)."""
+"""Numpy twins of the shared filter's compiled parts, for the tests that hold the compiled filter to the
+textbook one (tests/unit/agent/test_fusion.py): the frame covariance (``agent.filter_kernels._frame_covariance``,
+without κ's variance), the batch propagation (``filter_kernels.propagate``), the prediction
+(``filter_kernels.predict``) and the frames' update (``filter_kernels.fuse_frames``). ``predict`` and
+``fuse_frames`` take the ``agent.fusion.FormationFilter`` whose configuration they use."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from agent.filter_kernels import frames_information
 
 E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
 
@@ -70,3 +76,66 @@ def propagate(X: np.ndarray, F: np.ndarray, dt: float, n: int) -> tuple[np.ndarr
     wn[:, :, 1] = -s[:, None] * v[:, :, 0] + c[:, None] * v[:, :, 1]
     out[:, 4 * n] = k
     return out, th
+
+
+def predict(self, x: np.ndarray, P0: np.ndarray, held_f: np.ndarray, F_new: np.ndarray,
+             guess_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The numpy twin of ``filter_kernels.predict`` for the filter ``self``: (x, P, the held force in the
+    new axes, the turn θ)."""
+    cfg, n = self.cfg, self.n
+    dt = cfg.tick_s
+    X = np.vstack([x[None, :], x[None, :] + np.diag(self._fd)])
+    phase = cfg.actuation_phase
+    if phase > 0.0:
+        X1, th1 = propagate(X, held_f[None], phase * dt, n)
+        c, s = np.cos(th1), np.sin(th1)
+        Fn = np.empty((X.shape[0], n, 2))
+        Fn[:, :, 0] = c[:, None] * F_new[None, :, 0] + s[:, None] * F_new[None, :, 1]
+        Fn[:, :, 1] = -s[:, None] * F_new[None, :, 0] + c[:, None] * F_new[None, :, 1]
+        X2, th2 = propagate(X1, Fn, (1.0 - phase) * dt, n)
+        th = th1 + th2
+    else:
+        X2, th = propagate(X, F_new[None], dt, n)
+    xn = X2[0]
+    J = ((X2[1:] - xn[None, :]) / self._fd[:, None]).T
+    P = J @ P0 @ J.T
+    # white acceleration noise per robot axis
+    sa2 = cfg.accel_sigma_m_s2 ** 2
+    qpp, qpv, qvv = sa2 * dt ** 3 / 3.0, sa2 * dt ** 2 / 2.0, sa2 * dt
+    i = np.arange(2 * n)
+    P[i, i] += qpp
+    P[2 * n + i, 2 * n + i] += qvv
+    P[i, 2 * n + i] += qpv
+    P[2 * n + i, i] += qpv
+    if np.any(guess_var > 0.0):
+        g = np.repeat(guess_var, 2)
+        P[i, i] += g * dt ** 4 / 4.0
+        P[2 * n + i, 2 * n + i] += g * dt ** 2
+        P[i, 2 * n + i] += g * dt ** 3 / 2.0
+        P[2 * n + i, i] += g * dt ** 3 / 2.0
+    travelled = abs(float(np.mean(xn[2 * n:4 * n:2]))) * dt
+    P[4 * n, 4 * n] += cfg.kappa_walk_1_m ** 2 * travelled + 1e-10
+    c0, s0 = math.cos(float(th[0])), math.sin(float(th[0]))
+    held = np.column_stack([c0 * F_new[:, 0] + s0 * F_new[:, 1], -s0 * F_new[:, 0] + c0 * F_new[:, 1]])
+    return xn, 0.5 * (P + P.T), held, float(th[0])
+
+def fuse_frames(self, x, P, Q, vc, scal, gates) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """The numpy twin of ``filter_kernels.fuse_frames`` for the filter ``self``, on its stacked frames
+    (``agent.fusion.FormationFilter._frame_arrays``): (x, P, frames accepted, log-likelihood)."""
+    hy = np.concatenate([np.arange(2 * self.n), [4 * self.n]])      # what every frame measures: positions, κ
+    Pyy = P[np.ix_(hy, hy)]
+    Lam, b, quad, logdet_r, status, ll = frames_information(
+        x[hy], Pyy, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10)
+    accepted = int(np.count_nonzero(status == 1))
+    if not np.any(Lam):
+        return x, P, accepted, ll
+    # x⁺ = x + P_xy T b, P⁺ = P − P_xy T Λ P_yx with T = (I + Λ P_yy)⁻¹ (push-through identity)
+    A = np.eye(hy.size) + Lam @ Pyy
+    C = np.linalg.solve(A, np.column_stack([b, Lam @ P[hy, :]]))
+    Pxy = P[:, hy]
+    x = x + Pxy @ C[:, 0]
+    P = P - Pxy @ C[:, 1:]
+    # the accepted frames' joint log-likelihood: Σ_stack = R_blk + H P_yy Hᵀ (Woodbury, det lemma)
+    _, logdet_a = np.linalg.slogdet(A)
+    ll += -0.5 * (quad - float(b @ (Pyy @ C[:, 0]))) - 0.5 * (logdet_r + logdet_a)
+    return x, 0.5 * (P + P.T), accepted, ll

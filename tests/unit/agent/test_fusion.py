@@ -11,6 +11,7 @@ import pytest
 
 from agent.fusion import (DIVERGED, OK, WARMING, FilterConfig, FormationFilter, FrameMeasurement, _propagate,
                           chi2_quantile)
+from reference import fusion as reference
 from reference.fusion import frame_covariance, propagate as reference_propagate
 
 N = 3
@@ -370,4 +371,36 @@ def test_compiled_propagation_matches_the_numpy_reference(n):
         got, th = _propagate(X, F, 0.02, n)
         ref, th_ref = reference_propagate(X, F, 0.02, n)
         assert np.allclose(got, ref, atol=1e-12, rtol=0) and np.allclose(th, th_ref, atol=1e-12, rtol=0), trial
+
+
+@pytest.mark.parametrize("n", [3, 10, 20])
+def test_compiled_prediction_and_frame_update_match_the_numpy_reference(n):
+    """``filter_kernels.predict`` and ``fuse_frames`` (loops) against their numpy twins (BLAS, LAPACK): random
+    states and covariances, held and new forces, guessed forces, with and without an actuation phase;
+    frames seeing all, some or none of the robots, gross ones among them. The same to round-off."""
+    rng = np.random.default_rng(40 + n)
+    for trial in range(12):
+        filt = FormationFilter(FilterConfig(n_robots=n, tick_s=DT, actuation_phase=0.9 if trial % 2 else 0.0))
+        x, P, frames = _random_tick(n, rng, int(rng.integers(0, n + 1)), gross=(1,) if trial % 3 == 0 else ())
+        if trial % 4 == 3:
+            frames.append(FrameMeasurement(n, 0, np.full((n, 2), np.nan), 0.1, np.full(n, 1e-4), 1e-5, 1e-5, 1e-3))
+        x0 = x.copy()
+        x[2 * n:4 * n] = rng.normal(0.5, 0.3, 2 * n)
+        held, F = rng.normal(0.0, 1.0, (n, 2)), rng.normal(0.0, 1.0, (n, 2))
+        guess = np.where(rng.random(n) < 0.3, rng.uniform(0.1, 2.0, n), 0.0)
+        xn, Pn, hn = filt._predict(x, P, held, F, guess)
+        xr, Pr, hr, thr = reference.predict(filt, x, P, held, F, guess)
+        scale = np.abs(Pr).max()
+        assert np.abs(xn - xr).max() < 1e-12 and np.abs(hn - hr).max() < 1e-12 and abs(filt._turn - thr) < 1e-12
+        # (P through the finite-difference Jacobian: a last-bit difference of a propagated state over the
+        # 1e-6 step is 1e-10 of J)
+        assert np.abs(Pn - Pr).max() < 1e-8 * scale and np.array_equal(Pn, Pn.T)
+        if not frames:
+            continue
+        got = filt._fuse_frames(x0, P, frames)        # (the frames measure _random_tick's state x0)
+        ref = reference.fuse_frames(filt, x0, P, *filt._frame_arrays(frames))
+        scale = np.abs(ref[1]).max()
+        # to the conditioning of the frames' covariance (as the sequential-update test: its 1e-10 m² floor)
+        assert got[2] == ref[2] and abs(got[3] - ref[3]) <= 1e-6 * max(1.0, abs(ref[3])), (trial, got[2:], ref[2:])
+        assert np.abs(got[0] - ref[0]).max() < 1e-8 and np.abs(got[1] - ref[1]).max() < 1e-8 * scale, trial
 
