@@ -20,7 +20,9 @@ the world at the control rate), through :mod:`deploy.analysis.oracle` — never 
                         plan_tolerance_pct (``run.plan_tolerance_pct``, %) of the plan (:func:`plan_verdict`)
     verdict             one line: "PLAN MET" or "PLAN MISSED: <segment, figure, by how much>"
                         ("INTERRUPTED ..." for a run stopped by a signal: not scored)
-    verdict_notes       what the verdict left out (segments not reached, cut short, too few robots)
+    verdict_notes       what the verdict left out (segments not reached, cut short, too few robots) and
+                        what makes the run less than it claims (a lockstep world that went on without
+                        an agent's command: not reproducible)
     interrupted         the run was stopped by a signal before its end
     degraded            null, or for a run that lost robots (the world's agent_lost / agent_back
                         events): ``lost`` (robot, t, event), ``intervals`` (who was in the formation
@@ -356,6 +358,21 @@ def _survivor_entry(entry: dict, t, P, seg, members: tuple[int, ...], since: flo
     return entry
 
 
+def _command_timeout_notes(events) -> list[str]:
+    """A note when the lockstep world went on without a live agent's command (its ``command_timeout``
+    events, after ``world.node.LOCKSTEP_COMMAND_DEADLINE_S`` of waiting): the host starved that agent, the
+    robot held its last force for the tick, and the run is not the deterministic one of its scenario and
+    seed (a rerun on a quieter host may differ)."""
+    late = [e for e in events or () if e.get("event") == "command_timeout"]
+    if not late:
+        return []
+    robots = sorted({r for e in late for r in e.get("robots") or ()})
+    first = late[0].get("tick")
+    return [f"lockstep: the world went on without a command from robot{'s' if len(robots) > 1 else ''} "
+            f"{', '.join(map(str, robots))} {len(late)} time{'s' if len(late) > 1 else ''} (first at tick {first}): "
+            "a host that starved the agents; this run is not reproducible from its scenario and seed"]
+
+
 def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None, mode=None, extra=None,
                      lyapunov_rtol: float = LYAPUNOV_RTOL, lyapunov_atol: float = LYAPUNOV_ATOL,
                      events=None, interrupted: bool = False) -> dict:
@@ -387,6 +404,7 @@ def summarize_arrays(t, P, V, sc, obstacle=None, *, collisions=None, wall_s=None
 
     monotone = [s["lyapunov_monotone"] for s in segments if s["lyapunov_monotone"] is not None]
     met, line, notes = plan_verdict(segments, sc.run.plan_tolerance_pct, t_run_end, interrupted, float(t[-1]))
+    notes += _command_timeout_notes(events)
     out = {
         "segments": segments,
         "min_dc_minus_Z": float(np.min(ts.d_c_m - ts.z_m)) if degraded is None else min_margin,

@@ -363,3 +363,21 @@ def test_a_segment_after_the_last_ground_truth_is_not_reached():
     assert [g["reached"] for g in summary["segments"]] == [True, False]
     assert summary["segments"][0]["t_end"] == pytest.approx(t[keep][-1])
     assert any("not reached in 2 s" in n for n in summary["verdict_notes"]), summary["verdict_notes"]
+
+
+def test_a_lockstep_world_that_went_on_without_a_command_is_said_not_reproducible():
+    """The world's ``command_timeout`` events (a starved host: the lockstep world waited its deadline for
+    a live agent's command and went on) put one note in the verdict's notes naming the robots, how
+    often and from which tick; the plan's verdict itself is the truth's, unchanged."""
+    t, P, V = _rigid_formation_around_ellipse(3, 2.0)
+    s0 = shape_from_positions(P[0])
+    sc = _scenario([(0.0, s0.tolist(), 1.5)], 2.0, positions=P[0].tolist(), velocities=V[0].tolist())
+    clean = summarize_arrays(t, P, V, sc, events=[{"event": "agent_ready", "robot": 0}])
+    events = [{"event": "command_timeout", "tick": 40, "robots": [2]},
+              {"event": "command_timeout", "tick": 41, "robots": [0, 2]}]
+    starved = summarize_arrays(t, P, V, sc, events=events)
+    assert not any("reproducible" in n for n in clean["verdict_notes"])
+    new = [n for n in starved["verdict_notes"] if n not in clean["verdict_notes"]]
+    assert new == ["lockstep: the world went on without a command from robots 0, 2 2 times (first at tick 40): "
+                   "a host that starved the agents; this run is not reproducible from its scenario and seed"]
+    assert starved["verdict"] == clean["verdict"] and starved["plan_met"] == clean["plan_met"]
