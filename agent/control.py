@@ -79,12 +79,16 @@ class Target:
     contact_m: float = 0.0
     _key: tuple = field(init=False, repr=False, compare=False)
 
+    _w0: float = field(init=False, repr=False, compare=False)
+
     def __post_init__(self):
         object.__setattr__(self, "_key", tuple(float(x) for x in np.asarray(self.s0, dtype=float)))
+        object.__setattr__(self, "_w0", float(self.dc0_m - size(self.s0)))
 
     @property
     def w0_m(self) -> float:
-        return float(self.dc0_m - size(self.s0))
+        """d⁰ − Z(s⁰): the planned margin of (12)."""
+        return self._w0
 
     def chart(self, gains: Gains) -> Chart:
         return _chart(self._key, float(self.contact_m), gains.shape_chart, float(gains.k_s), float(gains.k_pair))

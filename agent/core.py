@@ -22,7 +22,7 @@ A tick, for robot i:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -62,10 +62,23 @@ class CoreConfig:
     accel_sigma_m_s2: float = 0.15
     control_s: float = 0.0            # the command's hold period (s); 0: one tick
 
+    _starts: tuple = field(init=False, repr=False, compare=False)
+    _targets: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        # one Target per plan segment, built once (the firmware asks twice a tick); s⁰ read-only: shared
+        targets = []
+        for _, s0, d0 in self.plan:
+            s0 = np.array(s0, dtype=float)
+            s0.flags.writeable = False
+            targets.append(Target(s0, float(d0), 2.0 * self.radius_m))
+        object.__setattr__(self, "_starts", tuple(float(ts) for ts, _, _ in self.plan))
+        object.__setattr__(self, "_targets", tuple(targets))
+
     def target_at(self, t_s: float) -> tuple[int, Target]:
-        idx = segment_index([ts for ts, _, _ in self.plan], t_s)
-        _, s0, d0 = self.plan[idx]
-        return idx, Target(np.asarray(s0, dtype=float), float(d0), 2.0 * self.radius_m)
+        """The plan segment in force at ``t_s`` and its target."""
+        idx = segment_index(self._starts, t_s)
+        return idx, self._targets[idx]
 
 
 @dataclass(frozen=True)

@@ -534,24 +534,30 @@ class PeerObservation(Message):
 def _check_telemetry_maps(n: str, estimates: Any, loops: Any, counters: Any):
     if not isinstance(estimates, Mapping):
         raise ValueError(f"{n}.estimates: must be a dict[str, float | list[float]]")
+    # (plain str keys, floats and ints pass as they are; a field's name is formatted only for the check of
+    # a value that needs one: formatting every name was most of a telemetry message's cost)
     est: dict[str, float | list[float]] = {}
     for k, v in estimates.items():
-        _str(n, "estimates key", k)
+        if type(k) is not str:
+            _str(n, "estimates key", k)
         if isinstance(v, (list, tuple, np.ndarray)):
-            est[k] = [_float(n, f"estimates[{k!r}][]", x) for x in v]
+            est[k] = [x if type(x) is float else _float(n, f"estimates[{k!r}][]", x) for x in v]
         else:
-            est[k] = _float(n, f"estimates[{k!r}]", v)
+            est[k] = v if type(v) is float else _float(n, f"estimates[{k!r}]", v)
     if not isinstance(loops, Mapping):
         raise ValueError(f"{n}.loops: must be a dict[str, dict[str, int]]")
     lp: dict[str, dict[str, int]] = {}
     for k, v in loops.items():
-        _str(n, "loops key", k)
+        if type(k) is not str:
+            _str(n, "loops key", k)
         if not isinstance(v, Mapping):
             raise ValueError(f"{n}.loops[{k!r}]: must be a dict[str, int]")
-        lp[k] = {_str(n, f"loops[{k!r}] key", kk): _int(n, f"loops[{k!r}][{kk!r}]", vv) for kk, vv in v.items()}
+        lp[k] = {kk if type(kk) is str else _str(n, f"loops[{k!r}] key", kk):
+                 vv if type(vv) is int else _int(n, f"loops[{k!r}][{kk!r}]", vv) for kk, vv in v.items()}
     if not isinstance(counters, Mapping):
         raise ValueError(f"{n}.counters: must be a dict[str, int]")
-    ct = {_str(n, "counters key", k): _int(n, f"counters[{k!r}]", v) for k, v in counters.items()}
+    ct = {k if type(k) is str else _str(n, "counters key", k): v if type(v) is int else _int(n, f"counters[{k!r}]", v)
+          for k, v in counters.items()}
     return est, lp, ct
 
 
