@@ -110,6 +110,7 @@ class WorldSim:
         self._pair_rows = np.triu_indices(n, 1)
         self.min_robot_boundary_m = math.inf
         self._boundary_bounds: list[tuple[float, float, float] | None] = [None] * n   # (x, y, L): _track_min_distances
+        self._pair_bound = None
         self._track_min_distances(initial=True)
 
     def _set_parameters(self, obstacle: Obstacle, n: int, radius_m, rays, max_range_m, min_range_m,
@@ -425,16 +426,22 @@ class WorldSim:
         call, most of this method's cost) is skipped when it cannot lower the minimum: the last query
         left a lower bound L on the robot's distance (the distance found, or the reach when nothing was
         within it), and the distance now is at least L less the robot's displacement since (the triangle
-        inequality; ``_BOUND_SLACK_M`` covers round-off). The minima are the same as with every query."""
+        inequality; ``_BOUND_SLACK_M`` covers round-off). Likewise the pairs: every pair's distance now is at
+        least the closest pair's when they were last computed less twice the largest displacement since. The
+        minima are the same as with every query and every pair."""
         bodies = self._bodies
         pos = [b.position for b in bodies]
         n = len(pos)
         if n > 1:
-            p = np.array(pos)
-            iu, ju = self._pair_rows
-            d = float(np.min(np.hypot(p[iu, 0] - p[ju, 0], p[iu, 1] - p[ju, 1])))
-            if d < self.min_robot_robot_m:
-                self.min_robot_robot_m = d
+            last = self._pair_bound           # (positions then, the closest pair's distance then)
+            if initial or last is None or last[1] - 2.0 * max(
+                    math.hypot(q.x - p0[0], q.y - p0[1]) for q, p0 in zip(pos, last[0])) <= self.min_robot_robot_m + _BOUND_SLACK_M:
+                p = np.array(pos)
+                iu, ju = self._pair_rows
+                d = float(np.min(np.hypot(p[iu, 0] - p[ju, 0], p[iu, 1] - p[ju, 1])))
+                if d < self.min_robot_robot_m:
+                    self.min_robot_robot_m = d
+                self._pair_bound = (pos, d)
         bounds = self._boundary_bounds
         for i in range(n):
             pi = pos[i]

@@ -313,16 +313,19 @@ def test_tracked_minima_equal_every_substeps_exact_distances():
         return rb, rr
 
     rb, rr = exact()
+    rr_start = rr
     frng = np.random.default_rng(11)
-    skipped_somewhere = False
+    skipped_somewhere = pairs_skipped = False
     for tick in range(300):
         for k in range(3):
             sim.set_force_body(k, *frng.normal(0.0, 3.0, 2) + (2.0 if tick % 100 < 30 else -1.0) * np.array([1.0, 0.0]))
         for _ in range(10):
-            before = [b for b in sim._boundary_bounds]
+            before, before_pair = list(sim._boundary_bounds), sim._pair_bound
             sim.step_substeps(1)
             skipped_somewhere |= any(a is b for a, b in zip(before, sim._boundary_bounds))
+            pairs_skipped |= sim._pair_bound is before_pair
             b_now, r_now = exact()
             rb, rr = min(rb, b_now), min(rr, r_now)
             assert sim.min_robot_boundary_m == rb and sim.min_robot_robot_m == rr, tick
-    assert skipped_somewhere and rb < 0.3 and any(c.kind == KIND_ROBOT_BOUNDARY for c in sim.collisions)
+    assert skipped_somewhere and pairs_skipped and rb < 0.3 and rr < rr_start - 0.03, (rb, rr, rr_start)
+    assert any(c.kind == KIND_ROBOT_BOUNDARY for c in sim.collisions)
