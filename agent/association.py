@@ -226,14 +226,23 @@ class Perceiver:
         decimetres), only on the axes (a few degrees at worst)."""
         if not 0 <= src < self.n or src == self.me or len(positions_tangent_m) != 2 * self.n:
             return
-        rows = np.asarray(positions_tangent_m, dtype=float).reshape(self.n, 2)
-        q = rows[src]
-        if not np.all(np.isfinite(q)):
+        # (plain floats: numpy's calls cost more than the arithmetic on 2N numbers; the mean over the rows
+        # seen is summed in row order, as numpy's axis-0 mean does, so the floats are the same)
+        p = positions_tangent_m
+        qx, qy = float(p[2 * src]), float(p[2 * src + 1])
+        if not (math.isfinite(qx) and math.isfinite(qy)):
             return
         if valid:
-            seen = np.all(np.isfinite(rows), axis=1)
-            q = q - rows[seen].mean(axis=0)
-        self.reports[src] = (int(t_us), q, bool(occluded) and not valid)
+            sx = sy = 0.0
+            k = 0
+            for j in range(self.n):
+                x, y = float(p[2 * j]), float(p[2 * j + 1])
+                if math.isfinite(x) and math.isfinite(y):
+                    sx += x
+                    sy += y
+                    k += 1
+            qx, qy = qx - sx / k, qy - sy / k
+        self.reports[src] = (int(t_us), np.array([qx, qy]), bool(occluded) and not valid)
 
     def note_labels(self, tick: int, run_labels) -> None:
         """A labelled scan's labels (run ids, the world's): kept for the telemetry as :meth:`label`'s are, so

@@ -235,11 +235,12 @@ class AgentCore:
         if src == self.me or not 0 <= src < n:
             return
         if m.valid and len(m.positions_tangent_m) == 2 * n:
-            q = np.asarray(m.positions_tangent_m, dtype=float).reshape(n, 2)
-            var_c = np.asarray(m.var_centre_m2, dtype=float)
-            if np.all(var_c > 0) and m.var_normal_rad2 > 0 and m.var_distance_m2 > 0 and m.var_curvature_1_m2 > 0:
-                self.filter.add_frame(FrameMeasurement(src, tick, q, m.curvature_tangent_1_m, var_c,
-                                                       m.var_normal_rad2, m.var_distance_m2, m.var_curvature_1_m2))
+            if (all(v > 0 for v in m.var_centre_m2) and m.var_normal_rad2 > 0 and m.var_distance_m2 > 0
+                    and m.var_curvature_1_m2 > 0):
+                q = np.array(m.positions_tangent_m, dtype=float).reshape(n, 2)
+                self.filter.add_frame(FrameMeasurement(src, tick, q, m.curvature_tangent_1_m,
+                                                       np.array(m.var_centre_m2, dtype=float), m.var_normal_rad2,
+                                                       m.var_distance_m2, m.var_curvature_1_m2))
         self.filter.add_speed(tick, src, m.speed_m_s)
         if m.force_valid and m.force_tick >= 0:
             self.filter.set_force(m.force_tick, src, np.asarray(m.force_tangent_n, dtype=float), actual=True)

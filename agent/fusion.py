@@ -243,7 +243,7 @@ class FormationFilter:
         if old is not None and old[1] and not actual:
             return
         f = np.asarray(force_o, dtype=float).reshape(2)
-        if old is not None and old[1] == actual and np.array_equal(old[0], f):
+        if old is not None and old[1] == actual and old[0][0] == f[0] and old[0][1] == f[1]:
             return
         s.forces[robot] = (f, actual)
         # the force of tick k acts on the prediction into tick k+1
