@@ -299,9 +299,10 @@ def propagate(X, F, dt, n):
 
 
 @njit(cache=True)
-def _jpjt(J, P):
+def jpjt(J, P):
     """J P Jᵀ (square, the predicted covariance), as loops: for the 13 × 13 to 41 × 41 of N = 3 to 10 a
-    compiled loop costs less than numpy's call; at 81 × 81 (N = 20) about 0.2 ms more a filter tick."""
+    compiled loop costs about what numpy's call does; at 81 × 81 (N = 20) four times BLAS's
+    (``agent.fusion.LOOPS_MAX_DIM`` chooses)."""
     d = J.shape[0]
     T = np.zeros((d, d))
     for i in range(d):
@@ -331,12 +332,10 @@ def _rotate_rows(F, c, s):
 
 
 @njit(cache=True)
-def predict(x, P0, held_f, F_new, guess_var, fd, phase, dt, accel_sigma, kappa_walk, n):
-    """``agent.fusion.FormationFilter._predict`` compiled: the state propagated over the tick (the held
-    force until ``phase`` of it, then the new one: :func:`propagate`), the covariance through the finite-
-    difference Jacobian (steps ``fd``), white acceleration noise per robot axis plus each guessed force's
-    variance, κ's random walk along the distance travelled. Returns (x, P, the new force in the new
-    axes, the turn θ)."""
+def predict_jacobian(x, held_f, F_new, fd, phase, dt, n):
+    """The state part of ``agent.fusion.FormationFilter._predict``: the state propagated over the tick (the
+    held force until ``phase`` of it, then the new one: :func:`propagate`) and its finite-difference
+    Jacobian (steps ``fd``). Returns (x, J, the new force in the new axes, the turn θ)."""
     dim = x.size
     X = np.empty((dim + 1, dim))
     for r in range(dim + 1):
@@ -362,7 +361,14 @@ def predict(x, P0, held_f, F_new, guess_var, fd, phase, dt, accel_sigma, kappa_w
     for r in range(dim):          # J[:, c] = (X2[c + 1] − xn) / fd[c]
         for c in range(dim):
             J[r, c] = (X2[c + 1, r] - xn[r]) / fd[c]
-    P = _jpjt(J, P0)
+    return xn, J, _rotate_rows(F_new, math.cos(th0), math.sin(th0)), th0
+
+
+@njit(cache=True)
+def process_noise(P, xn, guess_var, dt, accel_sigma, kappa_walk, n):
+    """The covariance part of the prediction, on J P Jᵀ in place: white acceleration noise per robot axis
+    plus each guessed force's variance, κ's random walk along the distance travelled, symmetrised."""
+    dim = P.shape[0]
     sa2 = accel_sigma * accel_sigma
     qpp, qpv, qvv = sa2 * dt ** 3 / 3.0, sa2 * dt ** 2 / 2.0, sa2 * dt
     for i in range(2 * n):
@@ -381,7 +387,7 @@ def predict(x, P0, held_f, F_new, guess_var, fd, phase, dt, accel_sigma, kappa_w
             v = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = v
             P[j, i] = v
-    return xn, P, _rotate_rows(F_new, math.cos(th0), math.sin(th0)), th0
+    return P
 
 
 @njit(cache=True)
@@ -514,7 +520,7 @@ def warm() -> None:
     d = 4 * n + 1
     fd = np.full(d, 1e-6)
     for phase in (0.0, 0.9):
-        predict(np.zeros(d), np.eye(d), np.zeros((n, 2)), np.ones((n, 2)), np.zeros(n), fd, phase, 0.02, 0.15,
-                0.15, n)
+        xn, J, _, _ = predict_jacobian(np.zeros(d), np.zeros((n, 2)), np.ones((n, 2)), fd, phase, 0.02, n)
+        process_noise(jpjt(J, np.eye(d)), xn, np.zeros(n), 0.02, 0.15, 0.15, n)
     fuse_frames(np.zeros(d), np.eye(d), Q, vc, np.full(2, 1e-5), np.full(2, 1e-5), np.full(2, 0.1),
                 np.full(2, 1e-3), np.full(2, 20.0), 1e-10, n)

@@ -186,6 +186,12 @@ def _propagate(X: np.ndarray, F: np.ndarray, dt: float, n: int) -> tuple[np.ndar
     return filter_kernels.propagate(X, np.ascontiguousarray(F, dtype=np.float64), float(dt), n)
 
 
+LOOPS_MAX_DIM = 41
+"""The largest state (4N + 1, so N ≤ 10) whose dense products (J P Jᵀ, the frames' update) the filter runs as
+compiled loops; above, numpy's BLAS runs them (at 81 × 81, N = 20, loops cost four times BLAS's). Each N
+always takes the same path: robots fed the same messages still agree bit for bit."""
+
+
 class FormationFilter:
     """The shared filter. Feed it with ``add_frame``, ``add_speed`` and ``set_force`` (any tick in the
     history window, any order), then ``advance(tick)``; the result is a pure function of what was
@@ -305,10 +311,13 @@ class FormationFilter:
                  guess_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """x, P at the next tick and the held force in the new axes (the turn is ``self._turn``).
         ``guess_var`` (N,): the acceleration variance of each robot's guessed force, taken as held
-        over the tick (``filter_kernels.predict``; ``tests/reference/fusion.py: predict`` its twin)."""
+        over the tick (``filter_kernels.predict_jacobian``, the product J P Jᵀ, ``process_noise``;
+        ``tests/reference/fusion.py: predict`` is the numpy twin)."""
         cfg = self.cfg
-        xn, P, held, th = filter_kernels.predict(x, P0, held_f, F_new, guess_var, self._fd, cfg.actuation_phase,
-                                                 cfg.tick_s, cfg.accel_sigma_m_s2, cfg.kappa_walk_1_m, self.n)
+        xn, J, held, th = filter_kernels.predict_jacobian(x, held_f, F_new, self._fd, cfg.actuation_phase,
+                                                          cfg.tick_s, self.n)
+        P = filter_kernels.jpjt(J, P0) if self.dim <= LOOPS_MAX_DIM else J @ P0 @ J.T
+        filter_kernels.process_noise(P, xn, guess_var, cfg.tick_s, cfg.accel_sigma_m_s2, cfg.kappa_walk_1_m, self.n)
         self._turn = th
         return xn, P, held
 
@@ -321,7 +330,31 @@ class FormationFilter:
         if not frames:
             return x, P, 0, 0.0
         Q, vc, scal, gates = self._frame_arrays(frames)
-        return filter_kernels.fuse_frames(x, P, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10, self.n)
+        if self.dim <= LOOPS_MAX_DIM:
+            return filter_kernels.fuse_frames(x, P, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10, self.n)
+        return self._fuse_frames_blas(x, P, Q, vc, scal, gates)
+
+    def _fuse_frames_blas(self, x, P, Q, vc, scal, gates) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """``filter_kernels.fuse_frames`` with numpy's BLAS and LAPACK for the dense products (above
+        ``LOOPS_MAX_DIM``, where they cost more as loops than numpy's calls do), on the stacked frames
+        (:meth:`_frame_arrays`); a test holds the two to each other."""
+        hy = np.concatenate([np.arange(2 * self.n), [4 * self.n]])      # what every frame measures: positions, κ
+        Pyy = P[np.ix_(hy, hy)]
+        Lam, b, quad, logdet_r, status, ll = filter_kernels.frames_information(
+            x[hy], Pyy, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10)
+        accepted = int(np.count_nonzero(status == 1))
+        if not np.any(Lam):
+            return x, P, accepted, ll
+        # x⁺ = x + P_xy T b, P⁺ = P − P_xy T Λ P_yx with T = (I + Λ P_yy)⁻¹ (push-through identity)
+        A = np.eye(hy.size) + Lam @ Pyy
+        C = np.linalg.solve(A, np.column_stack([b, Lam @ P[hy, :]]))
+        Pxy = P[:, hy]
+        x = x + Pxy @ C[:, 0]
+        P = P - Pxy @ C[:, 1:]
+        # the accepted frames' joint log-likelihood: Σ_stack = R_blk + H P_yy Hᵀ (Woodbury, det lemma)
+        _, logdet_a = np.linalg.slogdet(A)
+        ll += -0.5 * (quad - float(b @ (Pyy @ C[:, 0]))) - 0.5 * (logdet_r + logdet_a)
+        return x, 0.5 * (P + P.T), accepted, ll
 
     def _frame_arrays(self, frames: list[FrameMeasurement]):
         """The frames stacked for ``filter_kernels.fuse_frames``: positions (F, N, 2), centre variances

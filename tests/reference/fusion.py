@@ -1,15 +1,14 @@
 """Numpy twins of the shared filter's compiled parts, for the tests that hold the compiled filter to the
 textbook one (tests/unit/agent/test_fusion.py): the frame covariance (``agent.filter_kernels._frame_covariance``,
-without κ's variance), the batch propagation (``filter_kernels.propagate``), the prediction
-(``filter_kernels.predict``) and the frames' update (``filter_kernels.fuse_frames``). ``predict`` and
-``fuse_frames`` take the ``agent.fusion.FormationFilter`` whose configuration they use."""
+without κ's variance), the batch propagation (``filter_kernels.propagate``) and the prediction
+(``agent.fusion.FormationFilter._predict``; it takes the filter whose configuration it uses). The frames'
+update has both forms in the firmware (``FormationFilter._fuse_frames_blas`` beside the compiled one)."""
 from __future__ import annotations
 
 import math
 
 import numpy as np
 
-from agent.filter_kernels import frames_information
 
 E = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90°
 
@@ -118,24 +117,3 @@ def predict(self, x: np.ndarray, P0: np.ndarray, held_f: np.ndarray, F_new: np.n
     c0, s0 = math.cos(float(th[0])), math.sin(float(th[0]))
     held = np.column_stack([c0 * F_new[:, 0] + s0 * F_new[:, 1], -s0 * F_new[:, 0] + c0 * F_new[:, 1]])
     return xn, 0.5 * (P + P.T), held, float(th[0])
-
-def fuse_frames(self, x, P, Q, vc, scal, gates) -> tuple[np.ndarray, np.ndarray, int, float]:
-    """The numpy twin of ``filter_kernels.fuse_frames`` for the filter ``self``, on its stacked frames
-    (``agent.fusion.FormationFilter._frame_arrays``): (x, P, frames accepted, log-likelihood)."""
-    hy = np.concatenate([np.arange(2 * self.n), [4 * self.n]])      # what every frame measures: positions, κ
-    Pyy = P[np.ix_(hy, hy)]
-    Lam, b, quad, logdet_r, status, ll = frames_information(
-        x[hy], Pyy, Q, vc, scal[0], scal[1], scal[2], scal[3], gates, 1e-10)
-    accepted = int(np.count_nonzero(status == 1))
-    if not np.any(Lam):
-        return x, P, accepted, ll
-    # x⁺ = x + P_xy T b, P⁺ = P − P_xy T Λ P_yx with T = (I + Λ P_yy)⁻¹ (push-through identity)
-    A = np.eye(hy.size) + Lam @ Pyy
-    C = np.linalg.solve(A, np.column_stack([b, Lam @ P[hy, :]]))
-    Pxy = P[:, hy]
-    x = x + Pxy @ C[:, 0]
-    P = P - Pxy @ C[:, 1:]
-    # the accepted frames' joint log-likelihood: Σ_stack = R_blk + H P_yy Hᵀ (Woodbury, det lemma)
-    _, logdet_a = np.linalg.slogdet(A)
-    ll += -0.5 * (quad - float(b @ (Pyy @ C[:, 0]))) - 0.5 * (logdet_r + logdet_a)
-    return x, 0.5 * (P + P.T), accepted, ll

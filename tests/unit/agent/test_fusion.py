@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agent import filter_kernels
 from agent.fusion import (DIVERGED, OK, WARMING, FilterConfig, FormationFilter, FrameMeasurement, _propagate,
                           chi2_quantile)
 from reference import fusion as reference
@@ -375,7 +376,8 @@ def test_compiled_propagation_matches_the_numpy_reference(n):
 
 @pytest.mark.parametrize("n", [3, 10, 20])
 def test_compiled_prediction_and_frame_update_match_the_numpy_reference(n):
-    """``filter_kernels.predict`` and ``fuse_frames`` (loops) against their numpy twins (BLAS, LAPACK): random
+    """The prediction (its J P Jᵀ as loops up to ``LOOPS_MAX_DIM``) against its numpy twin, and the frames'
+    update as compiled loops (``filter_kernels.fuse_frames``) against the firmware's BLAS form: random
     states and covariances, held and new forces, guessed forces, with and without an actuation phase;
     frames seeing all, some or none of the robots, gross ones among them. The same to round-off."""
     rng = np.random.default_rng(40 + n)
@@ -397,8 +399,9 @@ def test_compiled_prediction_and_frame_update_match_the_numpy_reference(n):
         assert np.abs(Pn - Pr).max() < 1e-8 * scale and np.array_equal(Pn, Pn.T)
         if not frames:
             continue
-        got = filt._fuse_frames(x0, P, frames)        # (the frames measure _random_tick's state x0)
-        ref = reference.fuse_frames(filt, x0, P, *filt._frame_arrays(frames))
+        Q, vc, scal, gates = filt._frame_arrays(frames)   # (the frames measure _random_tick's state x0)
+        got = filter_kernels.fuse_frames(x0, P, Q, vc, *scal, gates, 1e-10, n)
+        ref = filt._fuse_frames_blas(x0, P, Q, vc, scal, gates)
         scale = np.abs(ref[1]).max()
         # to the conditioning of the frames' covariance (as the sequential-update test: its 1e-10 m² floor)
         assert got[2] == ref[2] and abs(got[3] - ref[3]) <= 1e-6 * max(1.0, abs(ref[3])), (trial, got[2:], ref[2:])
