@@ -66,12 +66,9 @@ class CoreConfig:
     _targets: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        # one Target per plan segment, built once (the firmware asks twice a tick); s⁰ read-only: shared
-        targets = []
-        for _, s0, d0 in self.plan:
-            s0 = np.array(s0, dtype=float)
-            s0.flags.writeable = False
-            targets.append(Target(s0, float(d0), 2.0 * self.radius_m))
+        # one Target per plan segment, built once (the firmware asks twice a tick; nothing writes to its s⁰:
+        # a read-only array would be another type to the compiled kernels, compiled at its first call)
+        targets = [Target(np.array(s0, dtype=float), float(d0), 2.0 * self.radius_m) for _, s0, d0 in self.plan]
         object.__setattr__(self, "_starts", tuple(float(ts) for ts, _, _ in self.plan))
         object.__setattr__(self, "_targets", tuple(targets))
 

@@ -525,6 +525,12 @@ def warm() -> None:
     b = np.linspace(-np.pi, np.pi, 8, endpoint=False)       # an unlabelled scan's segmentation, association
     segment_scan(np.full(8, 2.0), b, True, 0.1, 0.0, 4.0, 6.0, 3.0, 2e-3, 1e-12, 1e-9)
     greedy_pairs(np.ones((2, 2)), np.full(2, 2.0), 0.1)
+    cva = np.zeros((2, 3, 2))                # the association's tracks (agent.association)
+    discs = np.array([[1.0, 0.0], [0.0, 1.0]])
+    gate_near_discs(np.array([-2, -2], dtype=np.int64), np.ones(2), np.ones(2), np.zeros(2), discs, 0.1, -2, -3)
+    pred, _, pairs, _, _ = track_match(cva, np.full(2, 0.02), discs, 0.1, 1.0, 0.5, 0.05)
+    track_update(pred, discs, np.full(2, 0.02), cva, np.array([0, 1], dtype=np.int64), np.array([0, 1], dtype=np.int64),
+                 0.5, 0.1)
     filter_kernels.warm()                 # the shared filter's (agent.fusion)
     shape_kernels.warm()                  # the shape decomposition's and the law's (agent.shape, agent.control)
 

@@ -230,5 +230,9 @@ def warm() -> None:
     """Compile (or load from the cache) every kernel once."""
     r = np.array([[0.0, 0.0], [1.0, 0.0], [0.3, 0.8]])
     s, rho, D = decompose_of(r, np.ones((3, 2)))[:3]
+    shape_of(r)                        # (the ones the firmware also calls from Python, not only from kernels)
+    body(s)
+    geometry_of(s)
+    jacobian_of(rho, D, 0.1)
     potential(s, s, rho, D, np.array([0, 0, 1]), np.array([1, 2, 2]), np.ones(3), 0.2, 1.0, 1.0)
     solve(np.eye(2), np.ones(2))
