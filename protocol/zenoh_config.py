@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import random
 import re
 import socket
+from pathlib import Path
 from typing import Sequence
 
 import zenoh
@@ -129,10 +131,32 @@ def make_config(
     return conf
 
 
+def _ephemeral_ports() -> tuple[int, int]:
+    """The kernel's ephemeral port range (Linux's file, else its default)."""
+    try:
+        lo, hi = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free on ``host`` a moment ago (for tests). Another process may take it
-    before you bind it; tests pick a fresh one each time."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    """A TCP port that was free on ``host`` a moment ago: drawn at random outside the kernel's ephemeral
+    range and checked bindable. The kernel hands ports of that range to every ``bind(0)`` and outgoing
+    connection (every Zenoh peer listening on ``tcp/127.0.0.1:0``), so one from it could be taken by
+    another session before the world binds it; one outside it only by another such draw."""
+    lo, hi = _ephemeral_ports()
+    start, stop = (max(1024, lo - 12000), lo) if lo > 2048 else (hi + 1, 65536)
+    draw = random.SystemRandom()
+    for _ in range(64):
+        port = draw.randrange(start, stop)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:   # (a range all taken: any free port)
         s.bind((host, 0))
         return int(s.getsockname()[1])
 

@@ -113,15 +113,25 @@ def _end(procs: list[subprocess.Popen], timeout_s: float, term_s: float = 3.0) -
             p.wait()
 
 
-def _wait_alive(live, keys: list[str], timeout_s: float, stop: StopRequest) -> bool:
-    """``live.wait_for`` in slices, so that a stop request ends the wait (False) within 0.1 s."""
+def _wait_alive(live, keys: list[str], timeout_s: float, stop: StopRequest, gone=None) -> bool:
+    """``live.wait_for`` in slices, so that a stop request, or ``gone()`` turning true (the process that
+    would declare the token has ended), ends the wait (False) within 0.1 s."""
     deadline = time.monotonic() + timeout_s
     while not stop.is_set():
         if live.wait_for(keys, min(0.1, max(0.0, deadline - time.monotonic()))):
             return True
-        if time.monotonic() >= deadline:
+        if time.monotonic() >= deadline or (gone is not None and gone()):
             return False
     return False
+
+
+def _last_line(path: Path) -> str:
+    """The last non-empty line of a log (its error, for a process that died), or ''."""
+    try:
+        lines = [x.strip() for x in path.read_text(encoding="utf-8", errors="replace").splitlines() if x.strip()]
+    except OSError:
+        return ""
+    return lines[-1][:300] if lines else ""
 
 
 class _FaultRunner:
@@ -303,9 +313,15 @@ class _Launch:
         return live
 
     def wait_world_up(self, live) -> None:
-        if not _wait_alive(live, [self.keys.alive_world], WORLD_UP_TIMEOUT_S, self.stop):
+        world = self.procs["world"]
+        if not _wait_alive(live, [self.keys.alive_world], WORLD_UP_TIMEOUT_S, self.stop,
+                           gone=lambda: world.poll() is not None):
             self._check()
-            raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {self.run_dir}/world.log)")
+            log = self.run_dir / "world.log"
+            if world.poll() is not None:
+                raise RuntimeError(f"the world exited ({world.returncode}) before it came up: {_last_line(log)} "
+                                   f"(see {log})")
+            raise RuntimeError(f"the world did not come up within {WORLD_UP_TIMEOUT_S:.0f} s (see {log})")
 
     def start_agents(self) -> None:
         """One agent process per robot, then the world's fault requests (the runner may restart agents)."""

@@ -127,3 +127,20 @@ def test_bad_join_options_get_one_line_naming_the_problem_and_exit_2(tmp_path):
         lines = res.stderr.strip().splitlines()
         assert res.returncode == 2 and len(lines) == 1 and named in lines[0], (extra, res.stderr)
     assert not out.exists()
+
+
+def test_a_listen_endpoint_already_taken_ends_the_run_with_the_worlds_error_not_a_timeout(tmp_path):
+    """The world cannot bind its endpoint (another socket holds the port): the launcher sees the world
+    process end and says so in one line with the world's own error, instead of waiting out its 30 s for
+    a token that cannot come."""
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen(1)
+        port = held.getsockname()[1]
+        res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", str(SHORT), "--set", "run.duration_s=0.5",
+                              "--listen", f"tcp/127.0.0.1:{port}", "--no-mcap", "--no-figures", "--no-progress",
+                              "--out", str(tmp_path / "run")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    err = [x for x in res.stderr.splitlines() if x.strip()]
+    assert res.returncode != 0 and len(err) == 1, res.stdout + res.stderr
+    assert "the world exited" in err[0] and "already in use" in err[0] and "did not come up" not in err[0], err[0]

@@ -72,9 +72,16 @@ def test_cli_arguments_map_onto_make_config():
         p.parse_args(["--zenoh-mode", "hub"])
 
 
-def test_free_tcp_port_is_bindable():
-    port = free_tcp_port()
-    assert 0 < port < 65536
+def test_free_tcp_port_is_bindable_and_outside_the_ephemeral_range():
+    """Outside the kernel's ephemeral range, which every bind(0) and outgoing connection draws from (a
+    port from it was once taken by another run's session before the world could bind it)."""
+    import socket
+    from protocol.zenoh_config import _ephemeral_ports
+    lo, hi = _ephemeral_ports()
+    ports = {free_tcp_port() for _ in range(20)}
+    assert all(1024 <= p < 65536 and not lo <= p <= hi for p in ports) and len(ports) > 1, ports
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", ports.pop()))
 
 
 def exchange(listener_conf, talker_conf, key, deadline_s=10.0):
